@@ -1,0 +1,60 @@
+"""The ``octopilot`` command line.
+
+Each subcommand lives in its own module of this package and exposes ``register(subparsers)``,
+which adds its parser and sets ``func`` (``args -> int`` exit code). Every
+:class:`~octopilot.errors.OctopilotError` becomes one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from ..errors import OctopilotError
+
+__all__ = ["main", "build_parser"]
+
+# Subcommand modules, in the order `octopilot --help` lists them.
+_COMMANDS = ("demo", "convert", "info", "check", "plan", "bench", "report", "fly", "sim")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, like every other bad input
+        self.exit(2, f"octopilot: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    parser = _Parser(prog="octopilot", description="Collision-free UAV paths on OctoMaps.")
+    parser.add_argument("--version", action="version", version=f"octopilot {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in _COMMANDS:
+        try:
+            module = importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"{__name__}.{name}":
+                continue  # command not part of this build
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except OctopilotError as exc:
+        print(f"octopilot: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("octopilot: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0

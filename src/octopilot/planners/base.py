@@ -1,0 +1,322 @@
+"""One planner interface: configure once, solve many queries, get a frozen :class:`PlanResult`.
+
+A planner subclass implements :meth:`Planner._solve`; the public :meth:`Planner.solve` validates
+the query, measures time, counts map queries and re-verifies every path with the collision
+checker before returning it, so a planner bug becomes an :class:`~octopilot.errors.UnsafePathError`,
+never an unsafe path (the split follows OMPL's Planner / ProblemDefinition).
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .._validate import as_point, rng_from_seed
+from ..collision import CollisionChecker
+from ..errors import (
+    InputError,
+    InvalidGoalError,
+    InvalidStartError,
+    NoPathError,
+    PlanningTimeoutError,
+    UnknownPlannerError,
+    UnsafePathError,
+)
+
+__all__ = [
+    "PlanStatus",
+    "PlanResult",
+    "RawPlan",
+    "Planner",
+    "register_planner",
+    "get_planner",
+    "available_planners",
+    "make_planner",
+    "plan",
+]
+
+
+class PlanStatus(enum.Enum):
+    SOLVED = "solved"
+    NO_PATH = "no_path"
+    INVALID_START = "invalid_start"
+    INVALID_GOAL = "invalid_goal"
+    TIMEOUT = "timeout"
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """What a planner returns for one query.
+
+    Attributes
+    ----------
+    status : PlanStatus
+    path : (n, 3) float64 array, start and goal included exactly; (0, 3) when not solved.
+    length : float, metres (``inf`` when not solved).
+    time_s : float, wall time of the whole solve (post-processing and verification included).
+    map_queries : int, point and segment queries the planner made (the study's "octomap checks").
+    iterations : int, iterations (sampling planners) or node expansions (search planners).
+    seed : int or None, the seed the planner was given.
+    planner : str, registry name.
+    options : mapping of the planner's options.
+    start, goal : (3,) float64.
+    message : str, a human-readable reason when not solved.
+    stats : mapping of planner-specific extra figures (e.g. cost before post-processing).
+    """
+
+    status: PlanStatus
+    path: np.ndarray
+    length: float
+    time_s: float
+    map_queries: int
+    iterations: int
+    seed: int | None
+    planner: str
+    options: Mapping[str, Any]
+    start: np.ndarray
+    goal: np.ndarray
+    message: str = ""
+    stats: Mapping[str, Any] = field(default_factory=dict)
+
+    def __bool__(self) -> bool:
+        return self.status is PlanStatus.SOLVED
+
+    def raise_for_status(self) -> PlanResult:
+        """Return self when solved, else raise the matching :class:`PlanningError`."""
+        if self.status is PlanStatus.SOLVED:
+            return self
+        exc = {
+            PlanStatus.NO_PATH: NoPathError,
+            PlanStatus.INVALID_START: InvalidStartError,
+            PlanStatus.INVALID_GOAL: InvalidGoalError,
+            PlanStatus.TIMEOUT: PlanningTimeoutError,
+        }[self.status]
+        raise exc(self.message or f"{self.planner}: {self.status.value}")
+
+
+@dataclass
+class RawPlan:
+    """What :meth:`Planner._solve` hands back to the base class (mutable, internal)."""
+
+    status: PlanStatus
+    path: np.ndarray | None = None
+    iterations: int = 0
+    kernel_queries: int = 0  # queries made inside compiled kernels, not seen by the checker
+    message: str = ""
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def path_length(path: np.ndarray) -> float:
+    """Sum of segment lengths of an ``(n, 3)`` path."""
+    if len(path) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+class Planner:
+    """Base class of every planner.
+
+    Parameters
+    ----------
+    checker : CollisionChecker
+        The map and vehicle radius the planner plans on.
+    **options
+        Planner-specific keyword-only options (see each planner's docstring).
+    """
+
+    name: ClassVar[str] = "planner"
+    #: whether the planner uses randomness (then ``seed`` matters)
+    randomized: ClassVar[bool] = False
+
+    def __init__(self, checker: CollisionChecker, **options: Any) -> None:
+        if not isinstance(checker, CollisionChecker):
+            raise InputError(f"checker must be a CollisionChecker, got {type(checker).__name__}")
+        self.checker = checker
+        self.options: dict[str, Any] = dict(options)
+
+    # -- to implement -----------------------------------------------------------------------
+    def _solve(
+        self,
+        start: np.ndarray,
+        goal: np.ndarray,
+        *,
+        rng: np.random.Generator,
+        deadline: float,
+        max_iterations: int | None,
+    ) -> RawPlan:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    # -- the one call shape -----------------------------------------------------------------
+    def solve(
+        self,
+        start: object,
+        goal: object,
+        *,
+        seed: int | None = None,
+        time_limit: float | None = None,
+        max_iterations: int | None = None,
+    ) -> PlanResult:
+        """Plan from ``start`` to ``goal``; never raises for planning failures (see status).
+
+        ``time_limit`` (seconds) and ``max_iterations`` stop the search; ``None`` means the
+        planner's own default. The same ``seed`` gives the same path.
+        """
+        t0 = time.perf_counter()
+        s = as_point(start, "start")
+        g = as_point(goal, "goal")
+        if time_limit is not None and not (float(time_limit) > 0):
+            raise InputError(f"time_limit must be > 0 seconds, got {time_limit!r}")
+        if max_iterations is not None and int(max_iterations) < 1:
+            raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
+        rng = rng_from_seed(seed)
+        chk = self.checker
+        q0 = chk.queries
+        bad = self._endpoint_problem(s, "start")
+        if bad:
+            return self._result(PlanStatus.INVALID_START, None, t0, q0, 0, seed, s, g, bad)
+        bad = self._endpoint_problem(g, "goal")
+        if bad:
+            return self._result(PlanStatus.INVALID_GOAL, None, t0, q0, 0, seed, s, g, bad)
+        deadline = t0 + float(time_limit) if time_limit is not None else float("inf")
+        raw = self._solve(s, g, rng=rng, deadline=deadline, max_iterations=max_iterations)
+        if raw.status is not PlanStatus.SOLVED:
+            return self._result(raw.status, None, t0, q0, raw.iterations, seed, s, g,
+                                raw.message or f"{self.name}: {raw.status.value}",
+                                raw.kernel_queries, raw.stats)
+        path = np.array(raw.path, dtype=np.float64, copy=True).reshape(-1, 3)
+        path[0], path[-1] = s, g  # start and goal included exactly
+        self.verify(path)
+        return self._result(PlanStatus.SOLVED, path, t0, q0, raw.iterations, seed, s, g,
+                            raw.message, raw.kernel_queries, raw.stats)
+
+    def verify(self, path: np.ndarray) -> None:
+        """Raise :class:`UnsafePathError` unless every segment of ``path`` is collision-free."""
+        if path.ndim != 2 or path.shape[1] != 3 or len(path) < 2 or not np.isfinite(path).all():
+            raise UnsafePathError(f"{self.name} returned a malformed path of shape {path.shape}")
+        # verification is octopilot's guarantee, not the planner's work: not counted as queries
+        ok = self.checker.segments_free(path[:-1], path[1:], count=False)
+        if not ok.all():
+            i = int(np.argmin(ok))
+            raise UnsafePathError(
+                f"{self.name} returned a path whose segment {i} "
+                f"({path[i].round(3).tolist()} -> {path[i + 1].round(3).tolist()}) is not "
+                f"collision-free for radius {self.checker.radius:g} m (planner bug)"
+            )
+
+    def _endpoint_problem(self, p: np.ndarray, what: str) -> str:
+        chk = self.checker
+        if not chk.map.contains(p):
+            b = chk.map.bounds
+            return (f"{what} {p.round(3).tolist()} is outside the bounds "
+                    f"x {b[0, 0]:g}..{b[1, 0]:g}, y {b[0, 1]:g}..{b[1, 1]:g}, "
+                    f"z {b[0, 2]:g}..{b[1, 2]:g}")
+        if not chk.point_free(p, count=False):
+            c = float(chk.clearance(p.reshape(1, 3))[0])
+            return (f"{what} {p.round(3).tolist()} is in collision for radius {chk.radius:g} m "
+                    f"(clearance {c:.3f} m)")
+        return ""
+
+    def _result(self, status, path, t0, q0, iterations, seed, s, g, message="",
+                kernel_queries=0, stats=None) -> PlanResult:
+        if path is None:
+            path = np.zeros((0, 3))
+            length = float("inf")
+        else:
+            length = path_length(path)
+        path.setflags(write=False)
+        s.setflags(write=False)
+        g.setflags(write=False)
+        return PlanResult(
+            status=status,
+            path=path,
+            length=length,
+            time_s=time.perf_counter() - t0,
+            map_queries=int(self.checker.queries - q0 + kernel_queries),
+            iterations=int(iterations),
+            seed=seed if not isinstance(seed, np.random.Generator) else None,
+            planner=self.name,
+            options=dict(self.options),
+            start=s,
+            goal=g,
+            message=message,
+            stats=dict(stats or {}),
+        )
+
+
+_REGISTRY: dict[str, Callable[..., Planner]] = {}
+
+
+def register_planner(name: str) -> Callable[[type[Planner]], type[Planner]]:
+    """Class decorator: make a planner available under ``name`` to the CLI, bench and flight."""
+
+    def deco(cls: type[Planner]) -> type[Planner]:
+        cls.name = name
+        _REGISTRY[name] = cls
+        return cls
+
+    return deco
+
+
+def register_planner_factory(name: str, factory: Callable[..., Planner]) -> None:
+    """Register a factory ``(checker, **options) -> Planner`` (for planners found at run time)."""
+    _REGISTRY[name] = factory
+
+
+def available_planners() -> list[str]:
+    """Names of every registered planner, sorted."""
+    from . import _load_all
+
+    _load_all()
+    return sorted(_REGISTRY)
+
+
+def get_planner(name: str) -> Callable[..., Planner]:
+    from . import _load_all
+
+    _load_all()
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise UnknownPlannerError(
+            f"unknown planner {name!r}; available: {', '.join(sorted(_REGISTRY))}"
+        ) from None
+
+
+def make_planner(name: str, checker: CollisionChecker, **options: Any) -> Planner:
+    """Build the planner registered as ``name`` on ``checker`` with ``options``."""
+    factory = get_planner(name)
+    try:
+        return factory(checker, **options)
+    except TypeError as exc:  # unknown option names
+        raise InputError(f"planner {name!r}: {exc}") from exc
+
+
+def plan(
+    occupancy: Any,
+    start: object,
+    goal: object,
+    *,
+    planner: str = "thetastar",
+    radius: float = 0.4,
+    seed: int | None = None,
+    time_limit: float | None = None,
+    max_iterations: int | None = None,
+    **options: Any,
+) -> PlanResult:
+    """Plan a verified collision-free path or raise (``NoPathError``, ``InvalidStartError``...).
+
+    ``occupancy`` is an :class:`~octopilot.occupancy.OccupancyMap` or a
+    :class:`CollisionChecker` (whose radius then wins).
+    """
+    if isinstance(occupancy, CollisionChecker):
+        checker = occupancy
+    else:
+        checker = CollisionChecker(occupancy, radius)
+    p = make_planner(planner, checker, **options)
+    res = p.solve(start, goal, seed=seed, time_limit=time_limit, max_iterations=max_iterations)
+    return res.raise_for_status()
