@@ -1,0 +1,56 @@
+"""octopilot: collision-free UAV paths from Gazebo worlds to PX4 flights.
+
+>>> import octopilot
+>>> m = octopilot.OccupancyMap.from_boxes([(1, 2, -1, 1, 0, 2)], resolution=0.1,
+...                                       bounds=[-2, 4, -2, 2, 0, 2])
+>>> chk = octopilot.CollisionChecker(m, radius=0.4)
+>>> chk.point_free([0, 0, 1])
+True
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .collision import CollisionChecker
+from .errors import (
+    InputError,
+    InvalidGoalError,
+    InvalidStartError,
+    MapFormatError,
+    NoPathError,
+    OctopilotError,
+    PlanningError,
+    PlanningTimeoutError,
+    UnsafePathError,
+)
+from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from .planners import PlanResult, PlanStatus, available_planners, make_planner, plan
+
+try:
+    __version__ = version("octopilot")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "__version__",
+    "OccupancyMap",
+    "CollisionChecker",
+    "FREE",
+    "OCCUPIED",
+    "UNKNOWN",
+    "plan",
+    "make_planner",
+    "available_planners",
+    "PlanResult",
+    "PlanStatus",
+    "OctopilotError",
+    "InputError",
+    "MapFormatError",
+    "PlanningError",
+    "NoPathError",
+    "InvalidStartError",
+    "InvalidGoalError",
+    "PlanningTimeoutError",
+    "UnsafePathError",
+]

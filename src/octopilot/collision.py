@@ -1,0 +1,399 @@
+"""Exact, conservative collision checking for a spherical vehicle of radius r.
+
+A point is *free* when it lies inside the map's bounds and the ball of radius ``r`` around it
+touches no blocked cell's cube: its exact distance to the union of blocked cubes is ``>= r``.
+A segment is free when every point on it is.
+
+How it stays exact and fast
+---------------------------
+The map's clearance field ``D`` (distance from a cell centre to the nearest blocked cell
+centre, from ``edt``) bounds the true distance ``d(p)`` of a point ``p`` in cell ``c``
+(``e = |p - c|``, ``h = res / 2``)::
+
+    D - e - h*sqrt(3)  <=  d(p)  <=  D + e - h
+
+Most queries are settled by these bounds. The rest (points within about a cell of distance
+``r`` of an obstacle) get the exact point-to-cube distance from a table of neighbour offsets
+sorted by centre distance, scanned from ``D`` outward and stopped as soon as no further cell can
+be closer. Segments are checked by sphere tracing (Hart 1996, "Sphere tracing"): from a point
+at distance ``d >= r + tol`` the next ``d - r`` metres are safe, so we step that far.
+
+Margins (state them, the planners rely on them)
+-----------------------------------------------
+* ``point_free``: exact, no margin (up to float rounding).
+* ``segment_free``: never calls free a segment any point of which is closer than ``r``; may call
+  non-free a segment whose closest approach is in ``[r, r + tol)``, ``tol = res / 4``
+  (0.017 m at 0.068 m): at most a quarter cell over-cautious.
+* Cells outside the grid count as blocked only when the map's ``unknown`` policy is
+  ``"occupied"``; points outside the map's bounds are never free.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from ._validate import as_point, as_points, as_radius
+from .occupancy import OccupancyMap
+
+__all__ = [
+    "CollisionChecker",
+    "point_free_nb",
+    "segment_free_nb",
+    "clearance_nb",
+    "clearance_naive",
+    "segment_min_distance_naive",
+]
+
+SQRT3 = math.sqrt(3.0)
+#: segment over-caution as a fraction of the resolution (one place for the tolerance)
+SEGMENT_TOL_CELLS = 0.25
+
+# geom tuple layout (kept as a plain tuple so numba kernels of other modules can take it)
+# 0 field f4[:,:,:]   1 blocked b1[:,:,:]   2 origin f8[3]   3 res   4 bmin f8[3]   5 bmax f8[3]
+# 6 radius  7 tol  8 outside_blocked (bool)  9 offsets i8[:,3]  10 offdist f8[:]  11 cap_max
+
+
+@nb.njit(cache=True, inline="always")
+def _cube_dist(px, py, pz, ox, oy, oz, res, i, j, k):
+    """Exact distance from point p to the cube of cell (i, j, k)."""
+    lo = ox + i * res
+    dx = max(lo - px, 0.0, px - (lo + res))
+    lo = oy + j * res
+    dy = max(lo - py, 0.0, py - (lo + res))
+    lo = oz + k * res
+    dz = max(lo - pz, 0.0, pz - (lo + res))
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@nb.njit(cache=True)
+def clearance_nb(geom, x, y, z, cap):
+    """Exact distance from (x, y, z) to the nearest blocked cube if it is below ``cap``;
+    otherwise some value ``>= min(cap, geom cap_max)`` (a valid lower bound). 0 outside the grid."""
+    field, blocked, origin, res = geom[0], geom[1], geom[2], geom[3]
+    outside_blocked, offsets, offdist, cap_max = geom[8], geom[9], geom[10], geom[11]
+    if cap > cap_max:
+        cap = cap_max
+    nx, ny, nz = field.shape
+    fi = (x - origin[0]) / res
+    fj = (y - origin[1]) / res
+    fk = (z - origin[2]) / res
+    i = int(math.floor(fi))
+    j = int(math.floor(fj))
+    k = int(math.floor(fk))
+    if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+        return 0.0
+    dcen = field[i, j, k]
+    if dcen == 0.0:
+        return 0.0
+    h = 0.5 * res
+    cx = fi - i - 0.5
+    cy = fj - j - 0.5
+    cz = fk - k - 0.5
+    e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
+    slack = e + h * SQRT3
+    if dcen - slack >= cap:
+        return dcen - slack
+    # first offset whose centre distance can hold a blocked cell: centre distances < D are free
+    lo_i = np.searchsorted(offdist, dcen - 1e-6 * res)
+    best = cap
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    n = offdist.shape[0]
+    for q in range(lo_i, n):
+        if offdist[q] - slack >= best:
+            return best
+        a = i + offsets[q, 0]
+        b = j + offsets[q, 1]
+        c = k + offsets[q, 2]
+        if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
+            if not outside_blocked:
+                continue
+        elif not blocked[a, b, c]:
+            continue
+        d = _cube_dist(x, y, z, ox, oy, oz, res, a, b, c)
+        if d < best:
+            best = d
+    # table exhausted: every cell beyond it is at least this far
+    rest = offdist[n - 1] - slack
+    return best if best < rest else rest
+
+
+@nb.njit(cache=True)
+def _in_bounds(geom, x, y, z):
+    bmin, bmax = geom[4], geom[5]
+    return (bmin[0] <= x <= bmax[0]) and (bmin[1] <= y <= bmax[1]) and (bmin[2] <= z <= bmax[2])
+
+
+@nb.njit(cache=True)
+def point_free_nb(geom, x, y, z):
+    """Whether the vehicle's ball at (x, y, z) is inside the bounds and touches no blocked cube."""
+    if not _in_bounds(geom, x, y, z):
+        return False
+    field, origin, res, r = geom[0], geom[2], geom[3], geom[6]
+    fi = (x - origin[0]) / res
+    fj = (y - origin[1]) / res
+    fk = (z - origin[2]) / res
+    i = int(math.floor(fi))
+    j = int(math.floor(fj))
+    k = int(math.floor(fk))
+    nx, ny, nz = field.shape
+    # the top faces of the bounds may coincide with the grid's end
+    i = min(max(i, 0), nx - 1)
+    j = min(max(j, 0), ny - 1)
+    k = min(max(k, 0), nz - 1)
+    dcen = field[i, j, k]
+    if dcen == 0.0:
+        return False
+    cx = fi - i - 0.5
+    cy = fj - j - 0.5
+    cz = fk - k - 0.5
+    e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
+    if dcen - e - 0.5 * res * SQRT3 >= r:
+        return True
+    if dcen + e - 0.5 * res < r:
+        return False
+    return clearance_nb(geom, x, y, z, r) >= r
+
+
+@nb.njit(cache=True)
+def segment_free_nb(geom, ax, ay, az, bx, by, bz):
+    """Whether every point of segment a-b is free (at most ``tol`` over-cautious)."""
+    if not (_in_bounds(geom, ax, ay, az) and _in_bounds(geom, bx, by, bz)):
+        return False  # bounds are a box: both ends inside means the whole segment is
+    field, origin, res, r, tol = geom[0], geom[2], geom[3], geom[6], geom[7]
+    nx, ny, nz = field.shape
+    dx = bx - ax
+    dy = by - ay
+    dz = bz - az
+    length = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if length > 0.0:
+        dx /= length
+        dy /= length
+        dz /= length
+    need = r + tol
+    h3 = 0.5 * res * SQRT3
+    t = 0.0
+    while True:
+        x = ax + t * dx
+        y = ay + t * dy
+        z = az + t * dz
+        fi = (x - origin[0]) / res
+        fj = (y - origin[1]) / res
+        fk = (z - origin[2]) / res
+        i = min(max(int(math.floor(fi)), 0), nx - 1)
+        j = min(max(int(math.floor(fj)), 0), ny - 1)
+        k = min(max(int(math.floor(fk)), 0), nz - 1)
+        dcen = field[i, j, k]
+        if dcen == 0.0:
+            return False
+        cx = fi - i - 0.5
+        cy = fj - j - 0.5
+        cz = fk - k - 0.5
+        e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
+        lower = dcen - e - h3
+        if lower >= need:
+            step = lower - r
+        else:
+            if dcen + e - 0.5 * res < r:
+                return False
+            # exact distance; a larger cap buys longer steps for a few more table entries
+            d = clearance_nb(geom, x, y, z, need + 4.0 * tol)
+            if d < need:
+                return False
+            step = d - r
+        t += step
+        if t >= length:
+            return True
+
+
+@nb.njit(cache=True, parallel=True)
+def _points_free_batch(geom, pts):
+    out = np.empty(pts.shape[0], dtype=np.bool_)
+    for n in nb.prange(pts.shape[0]):
+        out[n] = point_free_nb(geom, pts[n, 0], pts[n, 1], pts[n, 2])
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _segments_free_batch(geom, a, b):
+    out = np.empty(a.shape[0], dtype=np.bool_)
+    for n in nb.prange(a.shape[0]):
+        out[n] = segment_free_nb(geom, a[n, 0], a[n, 1], a[n, 2], b[n, 0], b[n, 1], b[n, 2])
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _clearance_batch(geom, pts, cap):
+    out = np.empty(pts.shape[0], dtype=np.float64)
+    for n in nb.prange(pts.shape[0]):
+        out[n] = clearance_nb(geom, pts[n, 0], pts[n, 1], pts[n, 2], cap)
+    return out
+
+
+def _offset_table(radius_cells: float) -> tuple[np.ndarray, np.ndarray]:
+    """All integer offsets within ``radius_cells`` sorted by length (in cells)."""
+    n = int(math.ceil(radius_cells))
+    ax = np.arange(-n, n + 1)
+    g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    d = np.sqrt((g.astype(np.float64) ** 2).sum(axis=1))
+    keep = d <= radius_cells
+    g, d = g[keep], d[keep]
+    order = np.argsort(d, kind="stable")
+    return np.ascontiguousarray(g[order], dtype=np.int64), np.ascontiguousarray(d[order])
+
+
+class CollisionChecker:
+    """Collision checks for a ball of ``radius`` metres on an :class:`OccupancyMap`.
+
+    See the module docstring for the margins. Every query method counts what it answers
+    (``point_queries``, ``segment_queries``; their sum is ``queries``, the study's
+    "octomap checks"); pass ``count=False`` for checks that are not the caller's work.
+
+    Parameters
+    ----------
+    occupancy : OccupancyMap
+    radius : float, metres, > 0.
+    clearance_range : float, metres; :meth:`clearance` is exact below this distance
+        (default ``max(radius, 1.0)``) and reports a lower bound beyond it.
+
+    Examples
+    --------
+    >>> m = OccupancyMap.from_boxes([(1, 2, -1, 1, 0, 2)], resolution=0.1,
+    ...                             bounds=[-2, 4, -2, 2, 0, 2])
+    >>> chk = CollisionChecker(m, 0.4)
+    >>> chk.point_free([0.6, 0, 1]), chk.point_free([0.61, 0, 1])
+    (True, False)
+    >>> chk.segment_free([0, -1.5, 1], [3, -1.5, 1])
+    True
+    >>> chk.queries
+    3
+    """
+
+    def __init__(self, occupancy: OccupancyMap, radius: float, *,
+                 clearance_range: float | None = None) -> None:
+        if not isinstance(occupancy, OccupancyMap):
+            from .errors import InputError
+
+            raise InputError(f"expected an OccupancyMap, got {type(occupancy).__name__}")
+        self.map = occupancy
+        self.radius = as_radius(radius)
+        res = occupancy.resolution
+        self.tol = SEGMENT_TOL_CELLS * res
+        rng = max(self.radius, 1.0) if clearance_range is None else as_radius(
+            clearance_range, "clearance_range")
+        # table reach: the largest cap plus the bound's slack (e + h*sqrt(3) <= res*sqrt(3))
+        reach = max(rng, self.radius + 5.0 * self.tol) + SQRT3 * res
+        offsets, offdist_cells = _offset_table(reach / res + 1.0)
+        offdist = offdist_cells * res
+        cap_max = float(offdist[-1] - SQRT3 * res)
+        self.clearance_range = cap_max
+        self.geom = (
+            occupancy.clearance_field,
+            occupancy.blocked,
+            np.ascontiguousarray(occupancy.origin, dtype=np.float64),
+            float(res),
+            np.ascontiguousarray(occupancy.bounds[0], dtype=np.float64),
+            np.ascontiguousarray(occupancy.bounds[1], dtype=np.float64),
+            float(self.radius),
+            float(self.tol),
+            bool(occupancy.outside_blocked),
+            offsets,
+            offdist,
+            cap_max,
+        )
+        self.point_queries = 0
+        self.segment_queries = 0
+
+    @property
+    def queries(self) -> int:
+        """Point plus segment queries answered so far."""
+        return self.point_queries + self.segment_queries
+
+    def reset_counts(self) -> None:
+        self.point_queries = 0
+        self.segment_queries = 0
+
+    def point_free(self, point: object, *, count: bool = True) -> bool:
+        """Whether the vehicle at ``point`` (3,) is collision-free (exact)."""
+        p = as_point(point)
+        if count:
+            self.point_queries += 1
+        return bool(point_free_nb(self.geom, p[0], p[1], p[2]))
+
+    def points_free(self, points: object, *, count: bool = True) -> np.ndarray:
+        """``(n,) bool`` for ``points`` ``(n, 3)``."""
+        p = as_points(points)
+        if count:
+            self.point_queries += len(p)
+        return _points_free_batch(self.geom, p)
+
+    def segment_free(self, a: object, b: object, *, count: bool = True) -> bool:
+        """Whether the straight segment ``a``-``b`` is collision-free."""
+        pa = as_point(a, "a")
+        pb = as_point(b, "b")
+        if count:
+            self.segment_queries += 1
+        return bool(segment_free_nb(self.geom, pa[0], pa[1], pa[2], pb[0], pb[1], pb[2]))
+
+    def segments_free(self, a: object, b: object, *, count: bool = True) -> np.ndarray:
+        """``(n,) bool`` for segments ``a[i]``-``b[i]``, ``a``, ``b`` ``(n, 3)``."""
+        pa = as_points(a, "a")
+        pb = as_points(b, "b")
+        if pa.shape != pb.shape:
+            from .errors import InputError
+
+            raise InputError(f"a and b must have the same shape, got {pa.shape} and {pb.shape}")
+        if count:
+            self.segment_queries += len(pa)
+        return _segments_free_batch(self.geom, pa, pb)
+
+    def clearance(self, points: object) -> np.ndarray:
+        """``(n,)`` exact distance in metres from each point to the nearest blocked cube.
+
+        Exact below :attr:`clearance_range`; beyond it a lower bound of at least that range.
+        0 for points outside the grid or inside a blocked cell. Not counted as queries.
+        """
+        p = as_points(points)
+        return _clearance_batch(self.geom, p, np.inf)
+
+    def __repr__(self) -> str:
+        return f"CollisionChecker(radius={self.radius:g}, {self.map!r})"
+
+
+# -- slow twins (brute force over every blocked cube; for tests and references) ---------------
+
+def _blocked_cubes(occupancy: OccupancyMap) -> np.ndarray:
+    idx = np.argwhere(occupancy.blocked)
+    return occupancy.origin + idx * occupancy.resolution  # lower corners (m, 3)
+
+
+def clearance_naive(occupancy: OccupancyMap, points: object) -> np.ndarray:
+    """Brute-force twin of :meth:`CollisionChecker.clearance` (no range cap, no outside cells)."""
+    p = as_points(points)
+    lo = _blocked_cubes(occupancy)
+    if len(lo) == 0:
+        return np.full(len(p), np.inf)
+    hi = lo + occupancy.resolution
+    out = np.empty(len(p))
+    for n, q in enumerate(p):
+        d = np.maximum(np.maximum(lo - q, 0.0), q - hi)
+        out[n] = np.sqrt((d * d).sum(axis=1)).min()
+    return out
+
+
+def segment_min_distance_naive(occupancy: OccupancyMap, a: object, b: object,
+                               spacing: float | None = None) -> tuple[float, float]:
+    """Brute-force bounds ``(lower, upper)`` on the distance from segment a-b to blocked cubes.
+
+    Samples the segment every ``spacing`` (default res / 20): the true minimum lies within
+    ``spacing / 2`` below the sampled minimum.
+    """
+    pa, pb = as_point(a, "a"), as_point(b, "b")
+    s = occupancy.resolution / 20 if spacing is None else float(spacing)
+    n = max(2, int(math.ceil(np.linalg.norm(pb - pa) / s)) + 1)
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    d = clearance_naive(occupancy, pa + t * (pb - pa))
+    step = np.linalg.norm(pb - pa) / (n - 1)
+    return float(d.min() - step / 2), float(d.min())
