@@ -1,0 +1,250 @@
+"""``octopilot plan``: one collision-free path on a map, printed, saved as JSON and drawn.
+
+Exit codes: 0 a path was found, 1 no path (or the time limit ran out first), 2 bad input
+(unreadable map, malformed point, start or goal outside the bounds or in collision, unknown
+planner). The JSON written by ``-o`` (:func:`result_to_json`) is what ``octopilot fly --path``
+reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register", "result_to_json", "write_result_json", "parse_point", "run"]
+
+_PLOT_SUFFIXES = (".png", ".html")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "plan",
+        help="plan a collision-free path on a map",
+        description=(
+            "Plan a collision-free path for a spherical vehicle of --radius on MAP "
+            "(.bt/.ot OctoMap or octopilot .npz). Prints one summary line. Exit code 0 when a "
+            "path is found, 1 when there is none, 2 on bad input."
+        ),
+    )
+    # Coordinates like "-1,2,0.5" start with "-": let them be option values, not options.
+    p._negative_number_matcher = re.compile(r"^-[0-9.]")  # type: ignore[attr-defined]
+    p.add_argument("map", metavar="MAP", help="map file: .bt or .ot (OctoMap) or .npz")
+    p.add_argument("--start", required=True, metavar="X,Y,Z", help="start point, metres")
+    p.add_argument("--goal", required=True, metavar="X,Y,Z", help="goal point, metres")
+    p.add_argument("--planner", default="thetastar", metavar="NAME",
+                   help="planner registry name (default: thetastar; an unknown name lists them)")
+    p.add_argument("--radius", default="0.4", metavar="R",
+                   help="vehicle radius in metres (default: 0.4)")
+    p.add_argument("--bounds", metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
+                   help="planning bounds (default: the map's extent)")
+    p.add_argument("--unknown", choices=("free", "occupied"), default="free",
+                   help="how unknown space counts (default: free, as in the study)")
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed of randomised planners (same seed, same path)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="stop the planner after S seconds")
+    p.add_argument("-o", "--output", metavar="PATH.json", help="write the result as JSON")
+    p.add_argument("--plot", action="append", default=[], metavar="FILE.png|FILE.html",
+                   help="draw the map with the path: .png top view coloured by height, .html "
+                        "interactive 3D view (self-contained); may be given twice for both")
+    p.set_defaults(func=run)
+
+
+def parse_point(text: str, name: str) -> Any:
+    """``"x,y,z"`` -> finite ``(3,) float64`` (raises :class:`~octopilot.errors.InputError`)."""
+    import numpy as np
+
+    from .._validate import parse_floats
+
+    return np.asarray(parse_floats(text, 3, name), dtype=np.float64)
+
+
+def _json_value(v: Any) -> Any:
+    """Options and stats as plain JSON (numpy scalars and arrays, enums, paths, inf)."""
+    import enum
+
+    import numpy as np
+
+    if isinstance(v, enum.Enum):
+        return _json_value(v.value)
+    if isinstance(v, np.ndarray):
+        return _json_value(v.tolist())
+    if isinstance(v, np.generic):
+        return _json_value(v.item())
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {str(k): _json_value(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_value(x) for x in v]
+    if v is None or isinstance(v, bool | int | str):
+        return v
+    return str(v)
+
+
+def result_to_json(result: Any, radius: float) -> dict[str, Any]:
+    """A :class:`~octopilot.planners.base.PlanResult` as a JSON-ready dict.
+
+    Keys: ``status`` ("solved", "no_path", ...), ``planner``, ``path`` (list of [x, y, z], empty
+    when not solved), ``length`` (metres, None when not solved), ``time_s``, ``map_queries``,
+    ``iterations``, ``seed``, ``radius``, ``start``, ``goal``, ``options``, ``message``,
+    ``stats`` and ``octopilot_version``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from octopilot.planners.base import PlanResult, PlanStatus
+    >>> r = PlanResult(status=PlanStatus.SOLVED, path=np.array([[0., 0, 1], [3, 4, 1]]),
+    ...                length=5.0, time_s=0.01, map_queries=7, iterations=2, seed=3,
+    ...                planner="astar", options={}, start=np.array([0., 0, 1]),
+    ...                goal=np.array([3., 4, 1]))
+    >>> d = result_to_json(r, 0.4)
+    >>> d["status"], d["path"], d["length"], d["radius"]
+    ('solved', [[0.0, 0.0, 1.0], [3.0, 4.0, 1.0]], 5.0, 0.4)
+    """
+    from .. import __version__
+
+    length = float(result.length)
+    return {
+        "status": result.status.value,
+        "planner": result.planner,
+        "path": [[float(c) for c in p] for p in result.path],
+        "length": length if math.isfinite(length) else None,
+        "time_s": float(result.time_s),
+        "map_queries": int(result.map_queries),
+        "iterations": int(result.iterations),
+        "seed": None if result.seed is None else int(result.seed),
+        "radius": float(radius),
+        "start": [float(c) for c in result.start],
+        "goal": [float(c) for c in result.goal],
+        "options": _json_value(dict(result.options)),
+        "message": result.message,
+        "stats": _json_value(dict(result.stats)),
+        "octopilot_version": __version__,
+    }
+
+
+def write_result_json(path: str | os.PathLike[str], result: Any, radius: float) -> Path:
+    """Write :func:`result_to_json` to ``path`` (atomically: a reader never sees half a file)."""
+    from ..errors import InputError
+
+    out = Path(path)
+    tmp = out.with_name(out.name + ".part")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(_dumps(result_to_json(result, radius)))
+        os.replace(tmp, out)
+    except OSError as exc:
+        raise InputError(f"cannot write {out}: {exc.strerror or exc}") from None
+    return out
+
+
+def _dumps(record: dict[str, Any]) -> str:
+    """One key per line, each value compact: a path of 500 waypoints stays 500 short lines."""
+    lines = []
+    for k, v in record.items():
+        if k == "path":
+            body = ",\n  ".join(json.dumps(p) for p in v)
+            lines.append(f'{json.dumps(k)}: [\n  {body}\n ]' if v else f'{json.dumps(k)}: []')
+        else:
+            lines.append(f"{json.dumps(k)}: {json.dumps(v)}")
+    return "{\n " + ",\n ".join(lines) + "\n}\n"
+
+
+def _check_plot_targets(targets: list[str]) -> list[Path]:
+    from ..errors import InputError
+    from ..viz import require_plotting
+
+    out = []
+    for t in targets:
+        p = Path(t)
+        suffix = p.suffix.lower()
+        if suffix not in _PLOT_SUFFIXES:
+            raise InputError(f"--plot must end in .png (top view) or .html (3D view), got {t!r}")
+        require_plotting(suffix[1:])
+        out.append(p)
+    return out
+
+
+def _summary(result: Any) -> str:
+    import numpy as np
+
+    straight = float(np.linalg.norm(result.goal - result.start))
+    rel = result.length / straight - 1 if straight > 0 else 0.0
+    seed = "" if result.seed is None else f", seed {result.seed}"
+    return (f"{result.planner}: solved, length {result.length:.3f} m "
+            f"(straight {straight:.3f} m, +{100 * rel:.1f}%), {len(result.path)} waypoints, "
+            f"{result.time_s:.3f} s, {result.map_queries} map queries{seed}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``octopilot plan`` (see :func:`register` for the arguments)."""
+    import numpy as np
+
+    from .._validate import as_bounds, as_radius, parse_floats
+    from ..collision import CollisionChecker
+    from ..errors import InputError, InvalidGoalError, InvalidStartError, MapFormatError
+    from ..occupancy import OccupancyMap
+    from ..planners import PlanStatus, available_planners, make_planner
+
+    # all the cheap checks first, so a typo fails before a big map is read
+    start = parse_point(args.start, "--start")
+    goal = parse_point(args.goal, "--goal")
+    radius = as_radius(args.radius, "--radius")
+    bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") if args.bounds \
+        else None
+    if args.seed is not None and args.seed < 0:
+        raise InputError(f"--seed must be >= 0, got {args.seed}")
+    if args.time_limit is not None and not (args.time_limit > 0 and math.isfinite(args.time_limit)):
+        raise InputError(f"--time-limit must be seconds > 0, got {args.time_limit:g}")
+    names = available_planners()
+    if args.planner not in names:
+        raise InputError(f"unknown planner {args.planner!r}; available: {', '.join(names)}")
+    plots = _check_plot_targets(args.plot)
+    map_path = Path(args.map)
+    if not map_path.is_file():
+        raise MapFormatError(f"map file not found: {map_path}")
+    if map_path.suffix.lower() not in (".bt", ".ot", ".npz"):
+        raise MapFormatError(f"{map_path}: map must be a .bt, .ot or .npz file")
+
+    occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
+    checker = CollisionChecker(occupancy, radius)
+    planner = make_planner(args.planner, checker)
+    result = planner.solve(start, goal, seed=args.seed, time_limit=args.time_limit)
+
+    if result.status is PlanStatus.INVALID_START:
+        raise InvalidStartError(result.message)
+    if result.status is PlanStatus.INVALID_GOAL:
+        raise InvalidGoalError(result.message)
+    if args.output:
+        write_result_json(args.output, result, radius)
+    if plots:
+        _draw(plots, occupancy, result, map_path)
+    if result.status is PlanStatus.SOLVED:
+        print(_summary(result))
+        return 0
+    reason = "time limit reached" if result.status is PlanStatus.TIMEOUT else "no path"
+    print(f"octopilot: {reason}: {args.planner} found no path from {np.round(start, 3).tolist()} "
+          f"to {np.round(goal, 3).tolist()} ({result.message or result.status.value}; "
+          f"{result.time_s:.3f} s)", file=sys.stderr)
+    return 1
+
+
+def _draw(plots: list[Path], occupancy: Any, result: Any, map_path: Path) -> None:
+    from .. import viz
+
+    paths = {result.planner: result.path} if len(result.path) else {}
+    title = f"{map_path.name}: {result.planner}, {result.status.value}"
+    if len(result.path):
+        title += f", {result.length:.2f} m"
+    for p in plots:
+        if p.suffix.lower() == ".png":
+            viz.plot_top_view(occupancy, paths, result.start, result.goal, p, title=title)
+        else:
+            viz.plot_3d_html(occupancy, paths, result.start, result.goal, p, title=title)
