@@ -1,0 +1,45 @@
+"""Arguments and helpers shared by the subcommands (one place for map loading and parsing)."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from .._validate import as_bounds, parse_floats
+from ..errors import InputError
+
+
+def point_arg(text: str, name: str) -> np.ndarray:
+    return np.array(parse_floats(text, 3, name))
+
+
+def bounds_arg(text: str | None) -> np.ndarray | None:
+    if text is None:
+        return None
+    return as_bounds(parse_floats(text, 6, "--bounds"), "--bounds")
+
+
+def add_map_args(p: argparse.ArgumentParser) -> None:
+    """MAP positional plus --bounds and --unknown, as every map-reading command takes them."""
+    p.add_argument("map", metavar="MAP", help="OctoMap .bt/.ot file (or octopilot .npz)")
+    p.add_argument("--bounds", metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
+                   help="planning bounds (default: the map's bounding box)")
+    p.add_argument("--unknown", choices=("free", "occupied"), default="free",
+                   help="how unknown space counts (default free, as in the study)")
+
+
+def load_map(args: argparse.Namespace):
+    from ..occupancy import OccupancyMap
+
+    return OccupancyMap.load(args.map, bounds=bounds_arg(args.bounds), unknown=args.unknown)
+
+
+def radius_arg(text: str) -> float:
+    try:
+        r = float(text)
+    except ValueError:
+        raise InputError(f"--radius must be a number, got {text!r}") from None
+    if not np.isfinite(r) or r <= 0:
+        raise InputError(f"--radius must be > 0, got {text}")
+    return r
