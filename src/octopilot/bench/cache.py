@@ -33,7 +33,8 @@ def cache_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "octopilot"
 
 
-def model_search_dirs(world: Path, model_paths: Iterable[str | os.PathLike[str]] = ()) -> list[Path]:
+def model_search_dirs(world: Path,
+                      model_paths: Iterable[str | os.PathLike[str]] = ()) -> list[Path]:
     """Folders searched for ``model://`` models of ``world``: the given ones, then ``models/``
     beside the world (where the embedded test zone keeps its cafe table)."""
     dirs = [Path(p) for p in model_paths]
