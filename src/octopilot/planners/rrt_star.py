@@ -1,0 +1,201 @@
+"""The study's RRT* and "RRT* optimised" (RRT* plus the study's post-processing).
+
+``rrtstar``
+    RRT* (Karaman & Frazzoli 2011, "Sampling-based algorithms for optimal motion planning",
+    IJRR 30(7)) as the study ran it: samples drawn uniformly in the map's planning bounds, every
+    ``goal_every``-th iteration steered toward the goal instead, extensions of at most ``step``
+    metres, a new node's parent chosen and its neighbours rewired within
+    ``r(n) = min(rewire_radius, gamma * (log n / n) ** (1/3))`` of it (``n`` nodes in the tree).
+    The search runs at least ``i_min`` iterations, then stops as soon as the goal is in the
+    tree, and gives up after ``i_max`` (status ``TIMEOUT``: a sampling planner cannot prove
+    that no path exists).
+``rrtstar-opt``
+    ``rrtstar`` followed by the study's post-processing (:mod:`octopilot.postprocess`):
+    over-sample to at most ``spacing`` metres, keep from each waypoint the furthest later one
+    in line of sight, over-sample again. Planning time and map queries include it.
+
+The iterations run in the compiled kernel :func:`~octopilot.planners._tree_kernels.grow_nb`
+(bucket-grid nearest neighbours, lazy choose-parent, rewiring with cost propagation), which
+calls the collision checker's numba kernel itself; its segment checks are reported in
+``map_queries``. Samples come from the solve's seeded generator in batches, so the same seed
+gives the same path however the batches fall (unless a time limit cuts the search short).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ..collision import CollisionChecker
+from ..errors import InputError
+from ..postprocess import oversample, shortcut
+from ._tree_kernels import Tree
+from .base import Planner, PlanStatus, RawPlan, path_length, register_planner
+
+__all__ = ["RRTStar", "RRTStarOpt", "default_gamma"]
+
+#: OMPL's default: gamma is this factor above Karaman & Frazzoli's lower bound gamma*
+REWIRE_FACTOR = 1.1
+#: iterations per kernel call after the first ``i_min`` (how often the time limit is looked at)
+_BATCH = 1024
+
+
+def default_gamma(checker: CollisionChecker) -> float:
+    """Karaman & Frazzoli's rewiring constant for the checker's free space, times 1.1.
+
+    ``gamma* = 2 (1 + 1/d)^(1/d) (mu(X_free) / zeta_d)^(1/d)`` with ``d = 3``, ``zeta_3`` the
+    unit ball's volume and ``mu(X_free)`` the bounds' volume times the fraction of grid cells
+    whose centre is at least the vehicle radius from every blocked cell centre.
+    """
+    m = checker.map
+    field = m.clearance_field
+    free_fraction = float(np.count_nonzero(field >= checker.radius)) / field.size
+    b = m.bounds
+    volume = float(np.prod(b[1] - b[0])) * free_fraction
+    d = 3.0
+    zeta = 4.0 / 3.0 * math.pi
+    gamma_star = 2.0 * (1.0 + 1.0 / d) ** (1.0 / d) * (volume / zeta) ** (1.0 / d)
+    return REWIRE_FACTOR * gamma_star
+
+
+def _positive(name: str, value: object) -> float:
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} must be a number, got {value!r}") from exc
+    if not math.isfinite(v) or v <= 0:
+        raise InputError(f"{name} must be > 0 and finite, got {value!r}")
+    return v
+
+
+def _count(name: str, value: object, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise InputError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise InputError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+@register_planner("rrtstar")
+class RRTStar(Planner):
+    """The study's RRT*.
+
+    Parameters
+    ----------
+    checker : CollisionChecker
+    step : float, metres, longest extension toward a sample (0.7).
+    rewire_radius : float, metres, cap of the choose-parent / rewire neighbourhood (2.0).
+    gamma : float or None, the neighbourhood constant; ``None`` derives it from the free
+        volume (:func:`default_gamma`).
+    i_min : int, iterations run before the search may stop at the first path (500).
+    i_max : int, iterations after which the search gives up (100,000); a ``max_iterations``
+        given to :meth:`solve` replaces it.
+    goal_every : int, every this many iterations the goal is the sample (20).
+
+    Examples
+    --------
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> m = OccupancyMap.from_boxes([], resolution=0.1, bounds=[0, 4, 0, 4, 0, 2])
+    >>> planner = RRTStar(CollisionChecker(m, 0.4), i_min=100)
+    >>> res = planner.solve([1, 1, 1], [3, 3, 1], seed=0)
+    >>> bool(res), res.length >= 8 ** 0.5
+    (True, True)
+    """
+
+    randomized: ClassVar[bool] = True
+
+    def __init__(self, checker: CollisionChecker, *, step: float = 0.7,
+                 rewire_radius: float = 2.0, gamma: float | None = None, i_min: int = 500,
+                 i_max: int = 100_000, goal_every: int = 20) -> None:
+        super().__init__(checker, step=step, rewire_radius=rewire_radius, gamma=gamma,
+                         i_min=i_min, i_max=i_max, goal_every=goal_every)
+        self.step = _positive("step", step)
+        self.rewire_radius = _positive("rewire_radius", rewire_radius)
+        self.gamma = default_gamma(checker) if gamma is None else _positive("gamma", gamma)
+        self.i_min = _count("i_min", i_min, 0)
+        self.i_max = _count("i_max", i_max, 1)
+        self.goal_every = _count("goal_every", goal_every, 1)
+
+    def _grow(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
+              deadline: float, max_iterations: int | None) -> tuple[Tree, str]:
+        """Grow the tree until the stop rule; return it and why it stopped."""
+        i_stop = self.i_max if max_iterations is None else int(max_iterations)
+        b = self.checker.map.bounds
+        lo = np.ascontiguousarray(b[0], dtype=np.float64)
+        span = b[1] - b[0]
+        # buckets about the neighbourhood's size: a near query then visits <= 27 of them
+        tree = Tree(start, b, cell=max(self.rewire_radius, self.step),
+                    capacity=min(i_stop, 4 * _BATCH) + 1)
+        fpar = np.array([self.step, self.rewire_radius, self.gamma], dtype=np.float64)
+        ipar = np.array([self.i_min, i_stop, self.goal_every], dtype=np.int64)
+        geom = self.checker.geom
+        goal = np.ascontiguousarray(goal, dtype=np.float64)
+        batch = max(1, min(self.i_min, i_stop))  # the first call runs the compulsory i_min
+        while True:
+            it = tree.iterations
+            if tree.goal_index >= 0 and it >= self.i_min:
+                return tree, "goal reached"
+            if it >= i_stop:
+                return tree, f"iteration limit {i_stop}"
+            if time.perf_counter() >= deadline:
+                return tree, "time limit"
+            k = min(batch, i_stop - it)
+            samples = lo + rng.random((k, 3)) * span
+            tree.grow(geom, samples, goal, fpar, ipar)
+            batch = _BATCH
+
+    def _solve(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
+               deadline: float, max_iterations: int | None) -> RawPlan:
+        tree, why = self._grow(start, goal, rng=rng, deadline=deadline,
+                               max_iterations=max_iterations)
+        stats: dict[str, Any] = {"nodes": tree.n, "rewires": tree.rewires, "stop": why,
+                                 "gamma": self.gamma}
+        if tree.goal_index < 0:
+            return RawPlan(PlanStatus.TIMEOUT, iterations=tree.iterations,
+                           kernel_queries=tree.queries, stats=stats,
+                           message=(f"{self.name}: goal not reached after {tree.iterations} "
+                                    f"iterations ({why})"))
+        path = tree.path_to(tree.goal_index)
+        stats["tree_cost"] = float(tree.cost[tree.goal_index])
+        return RawPlan(PlanStatus.SOLVED, path=path, iterations=tree.iterations,
+                       kernel_queries=tree.queries, stats=stats)
+
+
+@register_planner("rrtstar-opt")
+class RRTStarOpt(RRTStar):
+    """RRT* followed by the study's post-processing (over-sample, filter, over-sample).
+
+    Parameters
+    ----------
+    spacing : float, metres, largest gap between waypoints after over-sampling (0.7).
+    **rrt_options
+        The options of :class:`RRTStar`.
+    """
+
+    def __init__(self, checker: CollisionChecker, *, spacing: float = 0.7,
+                 **rrt_options: Any) -> None:
+        super().__init__(checker, **rrt_options)
+        self.spacing = _positive("spacing", spacing)
+        self.options["spacing"] = spacing
+
+    def _solve(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
+               deadline: float, max_iterations: int | None) -> RawPlan:
+        raw = super()._solve(start, goal, rng=rng, deadline=deadline,
+                             max_iterations=max_iterations)
+        if raw.status is not PlanStatus.SOLVED or raw.path is None:
+            return raw
+        t0 = time.perf_counter()
+        chk = self.checker
+        path = raw.path
+        raw.stats["raw_length"] = path_length(path)
+        raw.stats["raw_waypoints"] = len(path)
+        # each step checks its pieces, so the path stays verified from one step to the next
+        dense = oversample(path, self.spacing, checker=chk)
+        kept = shortcut(dense, chk)
+        raw.stats["filtered_waypoints"] = len(kept)
+        raw.path = oversample(kept, self.spacing, checker=chk)
+        raw.stats["postprocess_s"] = time.perf_counter() - t0
+        return raw

@@ -1,0 +1,241 @@
+"""Path post-processing: over-sampling, the study's line-of-sight filter, verified smoothing.
+
+The study's "RRT* optimised" post-processes a raw RRT* path in three steps: over-sample it to at
+most 0.7 m between waypoints, *filter* it (from each kept waypoint jump to the furthest later
+waypoint in line of sight, a greedy shortcut in the spirit of Geraerts & Overmars 2007,
+"Creating high-quality paths for motion planning"), then over-sample again so a flight controller
+gets closely spaced set-points. :func:`oversample` and :func:`shortcut` are those steps;
+:func:`smooth` adds random partial shortcuts (Geraerts & Overmars' "partial shortcut").
+
+Every function that can change where a path goes checks each new segment with the collision
+checker, in the direction the path runs, so the result is free whenever it returns.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._validate import as_points, rng_from_seed
+from .collision import CollisionChecker
+from .errors import InputError, UnsafePathError
+
+__all__ = ["oversample", "shortcut", "smooth"]
+
+#: refuse to over-sample into more points than this (a typo like spacing 1e-9 would exhaust memory)
+MAX_OVERSAMPLED_POINTS = 10_000_000
+#: how many later waypoints :func:`shortcut` checks per batch (furthest first)
+_SHORTCUT_BATCH = 16
+
+
+def _as_path(path: object, name: str = "path") -> np.ndarray:
+    p = as_points(path, name)
+    if len(p) < 2:
+        raise InputError(f"{name} needs at least 2 points (start and goal), got {len(p)}")
+    return p
+
+
+def _as_checker(checker: object) -> CollisionChecker:
+    if not isinstance(checker, CollisionChecker):
+        raise InputError(f"checker must be a CollisionChecker, got {type(checker).__name__}")
+    return checker
+
+
+def _pieces(length: np.ndarray, max_spacing: float) -> np.ndarray:
+    # ceil of length / spacing, at least one piece per segment (zero-length ones included)
+    return np.maximum(np.ceil(length / max_spacing - 1e-12), 1).astype(np.int64)
+
+
+def oversample(path: object, max_spacing: float, *,
+               checker: CollisionChecker | None = None) -> np.ndarray:
+    """Insert evenly spaced points so that no gap between consecutive waypoints exceeds
+    ``max_spacing``; every original vertex is kept, in order.
+
+    Parameters
+    ----------
+    path : (n, 3) float, n >= 2.
+    max_spacing : float, metres, > 0.
+    checker : CollisionChecker, optional
+        When given, a segment is only split if every piece checks free in the checker (the
+        checker is a quarter cell over-cautious, so a piece of a free segment can, rarely,
+        fail on its own). Such a segment is kept whole, so a path whose segments were free
+        stays free piece by piece. These checks are counted as the checker's queries.
+
+    Returns
+    -------
+    (m, 3) float64, m >= n.
+
+    Examples
+    --------
+    >>> oversample([[0, 0, 0], [1, 0, 0]], 0.3).round(2)[:, 0].tolist()
+    [0.0, 0.25, 0.5, 0.75, 1.0]
+    """
+    p = _as_path(path)
+    try:
+        s = float(max_spacing)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"max_spacing must be a number, got {max_spacing!r}") from exc
+    if not math.isfinite(s) or s <= 0:
+        raise InputError(f"max_spacing must be > 0 and finite, got {s:g}")
+    if checker is not None:
+        _as_checker(checker)
+    seg = np.diff(p, axis=0)
+    length = np.linalg.norm(seg, axis=1)
+    k = _pieces(length, s)
+    total = int(k.sum()) + 1
+    if total > MAX_OVERSAMPLED_POINTS:
+        raise InputError(
+            f"over-sampling a {length.sum():.1f} m path at {s:g} m would make {total} points "
+            f"(more than {MAX_OVERSAMPLED_POINTS}); use a larger max_spacing"
+        )
+    # point j of segment i is p[i] + (j / k[i]) * seg[i], j = 0..k[i]-1; then the last vertex
+    seg_of = np.repeat(np.arange(len(seg)), k)
+    first = np.concatenate(([0], np.cumsum(k)[:-1]))
+    j = np.arange(total - 1) - np.repeat(first, k)
+    frac = j / k[seg_of]
+    out = np.empty((total, 3))
+    out[:-1] = p[seg_of] + frac[:, None] * seg[seg_of]
+    out[first] = p[:-1]  # original vertices exactly, not p + 0 * seg
+    out[-1] = p[-1]
+    if checker is None:
+        return out
+    ok = checker.segments_free(out[:-1], out[1:])
+    bad = np.unique(seg_of[~ok])
+    if len(bad) == 0:
+        return out
+    keep = np.ones(total, dtype=bool)
+    for i in bad:  # drop the inserted points of a segment that does not split cleanly
+        keep[first[i] + 1:first[i] + k[i]] = False
+    return out[keep]
+
+
+def shortcut(path: object, checker: CollisionChecker) -> np.ndarray:
+    """The study's filter: from each kept waypoint go straight to the furthest later waypoint
+    in line of sight.
+
+    Starts at the first waypoint; from the current one, the later waypoints are tried from the
+    last backwards (in batches through :meth:`CollisionChecker.segments_free`, counted) and the
+    furthest one whose segment is free becomes the next kept waypoint. The result keeps the
+    first and last waypoints, is a subsequence of ``path``, every one of its segments was
+    checked free, and it is never longer than ``path`` (triangle inequality).
+
+    Parameters
+    ----------
+    path : (n, 3) float, n >= 2.
+    checker : CollisionChecker
+
+    Returns
+    -------
+    (k, 3) float64, 2 <= k <= n.
+
+    Raises
+    ------
+    InputError
+        If from some waypoint no later waypoint (not even the next) is in line of sight:
+        the path given was not collision-free there.
+
+    Examples
+    --------
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> m = OccupancyMap.from_boxes([], resolution=0.1, bounds=[0, 4, 0, 4, 0, 2])
+    >>> chk = CollisionChecker(m, 0.4)
+    >>> shortcut([[1, 1, 1], [2, 1.5, 1], [3, 1, 1]], chk).tolist()
+    [[1.0, 1.0, 1.0], [3.0, 1.0, 1.0]]
+    """
+    p = _as_path(path)
+    chk = _as_checker(checker)
+    n = len(p)
+    kept = [0]
+    i = 0
+    while i < n - 1:
+        nxt = -1
+        hi = n  # candidates j in [lo, hi), tried furthest first
+        while hi > i + 1 and nxt < 0:
+            lo = max(i + 1, hi - _SHORTCUT_BATCH)
+            cand = np.arange(hi - 1, lo - 1, -1)
+            ok = chk.segments_free(np.broadcast_to(p[i], (len(cand), 3)), p[cand])
+            if ok.any():
+                nxt = int(cand[int(np.argmax(ok))])
+            hi = lo
+        if nxt < 0:
+            raise InputError(
+                f"path is not collision-free: no later waypoint is in line of sight of waypoint "
+                f"{i} {p[i].round(3).tolist()} for radius {chk.radius:g} m"
+            )
+        kept.append(nxt)
+        i = nxt
+    return p[kept].copy()
+
+
+def smooth(path: object, checker: CollisionChecker, *, iterations: int = 100,
+           seed: int | np.random.Generator | None = None) -> np.ndarray:
+    """Random partial shortcuts: join two random points of the path by a straight segment
+    when it is free (Geraerts & Overmars 2007).
+
+    Each iteration draws two arc-length positions ``s1 < s2`` on the path; the points there
+    ``q1``, ``q2`` replace everything between them when the three segments
+    ``p[i]-q1``, ``q1-q2``, ``q2-p[j]`` all check free (the pieces are re-checked because the
+    checker may be a quarter cell over-cautious on a piece of a free segment). Only shorter
+    paths are accepted. The input is verified first and the result again at the end, so an
+    unverified path is never returned.
+
+    Parameters
+    ----------
+    path : (n, 3) float, n >= 2, collision-free.
+    checker : CollisionChecker
+    iterations : int >= 0, number of random shortcut attempts.
+    seed : int, Generator or None.
+
+    Returns
+    -------
+    (k, 3) float64, same first and last point, length <= the input's.
+
+    Raises
+    ------
+    InputError
+        If ``path`` is not collision-free.
+    """
+    p = _as_path(path)
+    chk = _as_checker(checker)
+    if not isinstance(iterations, int | np.integer) or iterations < 0:
+        raise InputError(f"iterations must be an integer >= 0, got {iterations!r}")
+    rng = rng_from_seed(seed)
+    ok = chk.segments_free(p[:-1], p[1:], count=False)
+    if not ok.all():
+        i = int(np.argmin(ok))
+        raise InputError(
+            f"path is not collision-free: segment {i} ({p[i].round(3).tolist()} -> "
+            f"{p[i + 1].round(3).tolist()}) collides for radius {chk.radius:g} m"
+        )
+    pts = p.copy()
+    for _ in range(int(iterations)):
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        cum = np.concatenate(([0.0], np.cumsum(seg)))
+        total = cum[-1]
+        if len(pts) < 3 or total <= 0.0:
+            break
+        s1, s2 = np.sort(rng.uniform(0.0, total, 2))
+        i = min(int(np.searchsorted(cum, s1, side="right")) - 1, len(seg) - 1)
+        j = min(int(np.searchsorted(cum, s2, side="right")) - 1, len(seg) - 1)
+        if j <= i:  # same segment: already straight
+            continue
+        q1 = pts[i] + (s1 - cum[i]) / seg[i] * (pts[i + 1] - pts[i]) if seg[i] > 0 else pts[i]
+        q2 = pts[j] + (s2 - cum[j]) / seg[j] * (pts[j + 1] - pts[j]) if seg[j] > 0 else pts[j]
+        new_len = (cum[i] + np.linalg.norm(q1 - pts[i]) + np.linalg.norm(q2 - q1)
+                   + np.linalg.norm(pts[j + 1] - q2) + (total - cum[j + 1]))
+        if not new_len < total - 1e-9:
+            continue
+        a = np.stack([pts[i], q1, q2])
+        b = np.stack([q1, q2, pts[j + 1]])
+        if not chk.segments_free(a, b).all():
+            continue
+        pts = np.concatenate([pts[:i + 1], [q1, q2], pts[j + 1:]])
+    # drop points that coincide with their predecessor (a draw exactly on a vertex)
+    keep = np.concatenate(([True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 0.0))
+    keep[-1] = True
+    pts = pts[keep]
+    final = chk.segments_free(pts[:-1], pts[1:], count=False)
+    if not final.all():  # pragma: no cover - every segment above was checked
+        raise UnsafePathError("smooth produced a segment that does not re-verify (bug)")
+    return pts
