@@ -145,6 +145,7 @@ def read_octree(path: str | os.PathLike[str]):
     if first.startswith(BT_HEADER):
         if b"\ndata\n" not in head:
             raise MapFormatError(f"{p}: truncated .bt header (no 'data' line)")
+        _check_bt_body(p)
         tree = octomap.OcTree(0.1)
         ok = tree.readBinary(os.fspath(p).encode())
         if not ok:
@@ -170,6 +171,23 @@ def read_octree(path: str | os.PathLike[str]):
         f"{p}: not an OctoMap file (expected a '# Octomap OcTree binary file' .bt or "
         "'# Octomap OcTree file' .ot header)"
     )
+
+
+def _check_bt_body(p: Path) -> None:
+    """Refuse a truncated ``.bt``: OctoMap reads past the end of the stream without noticing.
+
+    In depth-first pre-order the tree is complete exactly when the inner nodes announced
+    (``11`` child codes, plus the root) equal the 2-byte records present.
+    """
+    data = p.read_bytes()
+    at = data.find(b"\ndata\n")
+    body = np.frombuffer(data, dtype=np.uint8, offset=at + 6)
+    inner = 1 + sum(int(np.count_nonzero(((body >> (2 * i)) & 3) == 3)) for i in range(4))
+    if 2 * inner > len(body):
+        raise MapFormatError(
+            f"{p}: truncated .bt: the tree announces {inner} inner nodes "
+            f"({2 * inner} bytes) but the file holds {len(body)} bytes of tree data"
+        )
 
 
 def _header_field(head: bytes, name: bytes) -> bytes:
