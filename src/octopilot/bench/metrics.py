@@ -58,12 +58,14 @@ def turn_angles_deg(path: object) -> list[float]:
     d = np.diff(p, axis=0)
     n = np.linalg.norm(d, axis=1)
     keep = n > _MIN_SEGMENT
-    d, n = d[keep], n[keep]
+    d = d[keep]
     if len(d) < 2:
         return []
-    u = d / n[:, None]
-    cos = np.clip(np.einsum("ij,ij->i", u[:-1], u[1:]), -1.0, 1.0)
-    return np.degrees(np.arccos(cos)).tolist()
+    # atan2(|a x b|, a . b) stays accurate near 0 and 180 degrees, where arccos loses digits
+    a, b = d[:-1], d[1:]
+    cross = np.linalg.norm(np.cross(a, b), axis=1)
+    dot = np.einsum("ij,ij->i", a, b)
+    return np.degrees(np.arctan2(cross, dot)).tolist()
 
 
 def relative_length(path: object) -> float | None:
