@@ -1,0 +1,254 @@
+"""The benchmark runner end to end through the CLI on a tiny real .bt map.
+
+Covers: the JSONL record contract (every field, recomputed metrics, derived seeds), suite.json,
+resume after a really killed process (SIGKILL mid-study, plus a half-written last line), the
+same records from parallel workers as from one process, and one clear error for bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from octopilot.bench.metrics import sample_path
+from octopilot.bench.runner import RECORD_KEYS, BenchError, read_results, run_bench, run_seed
+from octopilot.bench.suite import load_suite
+from octopilot.collision import CollisionChecker, clearance_naive
+from octopilot.occupancy import OccupancyMap
+
+SUITE = """
+name = "tiny"
+map = "tiny.bt"
+radius = 0.3
+unknown = "free"
+bounds = [0, 4, 0, 3, 0, 2]
+
+[[scenarios]]
+id = "wall"
+start = [0.5, 0.5, 1]
+goal = [3.5, 0.5, 1]
+description = "around the end of a wall"
+
+[[scenarios]]
+id = "up"
+start = [0.5, 2.5, 1]
+goal = [3.5, 2.5, 2.5]
+bounds = [0, 4, 0, 3, 0, 3]
+description = "over the wall, higher bounds"
+
+[[planners]]
+name = "rrtstar"
+runs = 2
+"""
+
+WALL = (1.5, 2.0, 0.0, 2.0, 0.0, 2.0)
+
+
+@pytest.fixture()
+def tiny(tmp_path: Path) -> Path:
+    """A folder with a real .bt (one wall) and a suite file using it."""
+    m = OccupancyMap.from_boxes([WALL], resolution=0.1, bounds=[0, 4, 0, 3, 0, 2])
+    m.save(tmp_path / "tiny.bt")
+    (tmp_path / "tiny.toml").write_text(textwrap.dedent(SUITE))
+    return tmp_path
+
+
+def cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "octopilot", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def check_record(rec: dict, suite) -> None:
+    assert tuple(rec) == RECORD_KEYS
+    sc = suite.scenario(rec["scenario"])
+    assert rec["suite"] == "tiny" and rec["planner"] == "rrtstar"
+    assert rec["status"] == "solved", rec["message"]
+    assert rec["seed"] == run_seed(5, "rrtstar", sc.id, rec["run"])
+    path = np.asarray(rec["path"])
+    assert path.shape[1] == 3 and len(path) >= 2
+    assert np.allclose(path[0], sc.start) and np.allclose(path[-1], sc.goal)
+    assert rec["start"] == sc.start.tolist() and rec["goal"] == sc.goal.tolist()
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert rec["waypoint_dists"] == pytest.approx(seg.tolist())
+    assert rec["length"] == pytest.approx(seg.sum())
+    assert rec["straight"] == pytest.approx(np.linalg.norm(sc.goal - sc.start))
+    assert rec["rel_length"] == pytest.approx(rec["length"] / rec["straight"] - 1)
+    d = np.diff(path, axis=0)
+    cos = np.einsum("ij,ij->i", d[:-1], d[1:]) / (seg[:-1] * seg[1:])
+    assert rec["turn_angles_deg"] == pytest.approx(
+        np.degrees(np.arccos(np.clip(cos, -1, 1))).tolist(), abs=1e-4)
+    assert rec["time_s"] > 0 and rec["map_queries"] > 0 and rec["iterations"] > 0
+    # clearance recomputed by brute force on the scenario's own map
+    m = OccupancyMap.from_octomap(suite.map, bounds=sc.bounds)
+    brute = float(clearance_naive(m, sample_path(path, 0.025)).min())
+    assert rec["min_clearance"] == pytest.approx(brute, abs=1e-6)
+    assert rec["min_clearance"] >= 0.3 - 1e-9  # the vehicle never touches the wall
+    assert rec["radius"] == 0.3 and isinstance(rec["octopilot_version"], str)
+    assert set(rec["machine"]) == {"hostname", "cpu", "cores", "python", "platform"}
+    assert rec["options"] == {} and isinstance(rec["timestamp"], str)
+
+
+def test_bench_cli_end_to_end(tiny):
+    out = tiny / "study"
+    r = cli("bench", "tiny.toml", "-o", str(out), "--seed", "5", "-q", cwd=tiny)
+    assert r.returncode == 0, r.stderr
+    assert "4 runs done" in r.stdout
+    suite = load_suite(tiny / "tiny.toml")
+    recs = read_results(out / "results.jsonl")
+    assert sorted((x["scenario"], x["run"]) for x in recs) == [
+        ("up", 0), ("up", 1), ("wall", 0), ("wall", 1)]
+    for rec in recs:
+        check_record(rec, suite)
+    # the higher bounds of scenario "up" let the path go over the 2 m wall
+    assert max(p[2] for x in recs if x["scenario"] == "up" for p in x["path"]) <= 3.0
+    meta = json.loads((out / "suite.json").read_text())
+    assert meta["name"] == "tiny" and meta["seed"] == 5 and meta["radius"] == 0.3
+    assert meta["map"] == str((tiny / "tiny.bt").resolve())
+    assert [s["id"] for s in meta["scenarios"]] == ["wall", "up"]
+    assert meta["scenarios"][1]["bounds"] == [0, 4, 0, 3, 0, 3]
+    assert meta["planners"][0]["name"] == "rrtstar" and meta["planners"][0]["runs"] == 2
+    # the report is written at the end when the report module is there
+    try:
+        import octopilot.bench.report  # noqa: F401
+    except ImportError:
+        assert "report unavailable" in r.stderr
+    else:
+        assert (out / "report.md").is_file(), r.stderr
+    # a second bench into the same folder without --resume is refused, nothing is lost
+    r2 = cli("bench", "tiny.toml", "-o", str(out), "-q", "--no-report", cwd=tiny)
+    assert r2.returncode == 2
+    assert r2.stderr.strip().splitlines() == [
+        f"octopilot: error: {out} already holds benchmark results; pass --resume to go on "
+        "with them or choose another output folder"]
+    assert len(read_results(out / "results.jsonl")) == 4
+
+
+def test_resume_after_a_killed_run(tiny):
+    out = tiny / "killed"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "octopilot", "bench", "tiny.toml", "-o", str(out), "--seed", "5",
+         "--runs", "100000", "-q", "--no-report"],
+        cwd=tiny, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    results = out / "results.jsonl"
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if results.exists() and results.read_bytes().count(b"\n") >= 3:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read().decode()  # still running: kill it
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    before = read_results(results)
+    assert len(before) >= 3
+    assert all(x["scenario"] == "wall" for x in before)  # planner, scenario, run order
+    # a kill during a write leaves half a line: resume must drop it and go on
+    with results.open("ab") as fh:
+        fh.write(b'{"suite": "tiny", "scenario": "wall", "planner": "rrt')
+    assert len(read_results(results)) == len(before)
+
+    r = cli("bench", "tiny.toml", "-o", str(out), "--seed", "5", "--runs", "3", "--resume",
+            "-q", "--no-report", cwd=tiny)
+    assert r.returncode == 0, r.stderr
+    recs = read_results(results)
+    text = results.read_text()
+    assert text.endswith("\n") and "rrt\n" not in text and '"rrt{' not in text
+    keys = [(x["scenario"], x["run"]) for x in recs]
+    assert len(keys) == len(set(keys))  # no run recorded twice
+    assert recs[:len(before)] == before  # the killed study's records are kept as they were
+    wanted = {("wall", i) for i in range(3)} | {("up", i) for i in range(3)}
+    assert wanted <= set(keys)
+    new = recs[len(before):]
+    assert {(x["scenario"], x["run"]) for x in new} == wanted - {
+        (x["scenario"], x["run"]) for x in before}
+    suite = load_suite(tiny / "tiny.toml")
+    for rec in new:
+        check_record(rec, suite)
+
+
+def test_parallel_jobs_give_the_same_records(tiny):
+    suite = load_suite(tiny / "tiny.toml")
+    one = run_bench(suite, tiny / "one", seed=5, jobs=1, progress=False)
+    two = run_bench(suite, tiny / "two", seed=5, jobs=2, progress=False)
+    assert one.completed == two.completed == 4 and one.total == 4
+
+    def by_key(path):
+        return {(x["scenario"], x["run"]): x for x in read_results(path)}
+
+    a, b = by_key(one.results), by_key(two.results)
+    assert a.keys() == b.keys()
+    for k in a:  # same seed, same path, whichever process ran it
+        assert a[k]["seed"] == b[k]["seed"]
+        assert np.allclose(a[k]["path"], b[k]["path"])
+        assert a[k]["map_queries"] == b[k]["map_queries"]
+
+
+def test_runs_and_planner_overrides(tiny):
+    suite = load_suite(tiny / "tiny.toml")
+    res = run_bench(suite, tiny / "o", runs=1, planners=["rrtstar-opt", "rrtstar"], seed=1,
+                    progress=False)
+    recs = read_results(res.results)
+    assert sorted((x["planner"], x["scenario"]) for x in recs) == [
+        ("rrtstar", "up"), ("rrtstar", "wall"), ("rrtstar-opt", "up"), ("rrtstar-opt", "wall")]
+    # resuming with nothing left to do runs nothing
+    again = run_bench(suite, tiny / "o", runs=1, planners=["rrtstar-opt", "rrtstar"], seed=1,
+                      resume=True, progress=False)
+    assert again.completed == 0 and again.skipped == 4
+
+
+def test_cannot_resume_another_study(tiny):
+    suite = load_suite(tiny / "tiny.toml")
+    run_bench(suite, tiny / "o", runs=1, seed=1, progress=False)
+    with pytest.raises(BenchError, match="was run with --seed 1, not 2"):
+        run_bench(suite, tiny / "o", runs=1, seed=2, resume=True, progress=False)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ('name = "rrtstar"', 'name = "warp-drive"', "unknown planner 'warp-drive'; available:"),
+        ("start = [0.5, 0.5, 1]", "start = [1.6, 0.5, 1]",
+         "scenario wall: start [1.6, 0.5, 1.0] is in collision for radius 0.3 m"),
+        ("runs = 2", "runs = 2\noptions = { step = -1 }", "planner rrtstar:"),
+    ],
+)
+def test_bad_suites_give_one_error_line(tiny, old, new, message):
+    (tiny / "bad.toml").write_text(textwrap.dedent(SUITE).replace(old, new))
+    r = cli("bench", "bad.toml", "-o", str(tiny / "bad"), "-q", cwd=tiny)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("octopilot: error: ")
+    assert message in lines[0]
+    assert not (tiny / "bad" / "results.jsonl").exists()
+
+
+def test_truncated_line_in_the_middle_is_an_error(tmp_path):
+    p = tmp_path / "results.jsonl"
+    p.write_text('{"a": 1}\n{"b": \n{"c": 3}\n')
+    with pytest.raises(BenchError, match="line 2 is not a JSON record"):
+        read_results(p)
+
+
+def test_checker_clearance_agrees_with_metric_on_tiny_map(tiny):
+    # guards the brute-force reference used above against a map read the wrong way round
+    m = OccupancyMap.from_octomap(tiny / "tiny.bt", bounds=[0, 4, 0, 3, 0, 2])
+    chk = CollisionChecker(m, 0.3)
+    p = np.array([[1.0, 1.0, 1.0]])
+    assert chk.clearance(p)[0] == pytest.approx(0.5, abs=1e-9)
+    assert clearance_naive(m, p)[0] == pytest.approx(0.5, abs=1e-9)
