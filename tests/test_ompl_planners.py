@@ -184,3 +184,26 @@ def test_without_ompl_nothing_is_registered():
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_seeded_path_is_the_same_in_a_fresh_process(door_checker):
+    # The documented guarantee: same seed + iteration budget -> the same path in any process
+    # (OMPL's seed generator is global, so a fresh interpreter is the real test).
+    res = make_planner("ompl:RRTstar", door_checker, time_limit=60.0).solve(
+        START, GOAL, seed=4, max_iterations=800)
+    assert res
+    code = (
+        "from octopilot.collision import CollisionChecker\n"
+        "from octopilot.occupancy import OccupancyMap\n"
+        "from octopilot.planners import make_planner\n"
+        f"m = OccupancyMap.from_boxes({WALL!r}, resolution=0.1, bounds={BOUNDS!r})\n"
+        f"chk = CollisionChecker(m, {RADIUS!r})\n"
+        f"r = make_planner('ompl:RRTstar', chk, time_limit=60.0).solve({START!r}, {GOAL!r}, "
+        "seed=4, max_iterations=800)\n"
+        "print(r.path.tobytes().hex())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    other = np.frombuffer(bytes.fromhex(out.stdout.strip()), dtype=np.float64).reshape(-1, 3)
+    np.testing.assert_array_equal(other, res.path)
