@@ -48,6 +48,9 @@ __all__ = [
 ]
 
 SQRT3 = math.sqrt(3.0)
+#: the clearance field is float32: bound its relative rounding error (a few ulp) from both sides
+FIELD_LO = 1.0 - 1e-6
+FIELD_HI = 1.0 + 1e-6
 #: segment over-caution as a fraction of the resolution (one place for the tolerance)
 SEGMENT_TOL_CELLS = 0.25
 
@@ -85,7 +88,7 @@ def clearance_nb(geom, x, y, z, cap):
     k = int(math.floor(fk))
     if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
         return 0.0
-    dcen = field[i, j, k]
+    dcen = float(field[i, j, k]) * FIELD_LO
     if dcen == 0.0:
         return 0.0
     h = 0.5 * res
@@ -97,7 +100,7 @@ def clearance_nb(geom, x, y, z, cap):
     if dcen - slack >= cap:
         return dcen - slack
     # first offset whose centre distance can hold a blocked cell: centre distances < D are free
-    lo_i = np.searchsorted(offdist, dcen - 1e-6 * res)
+    lo_i = np.searchsorted(offdist, dcen - 1e-9 * res)
     best = cap
     ox, oy, oz = origin[0], origin[1], origin[2]
     n = offdist.shape[0]
@@ -143,16 +146,16 @@ def point_free_nb(geom, x, y, z):
     i = min(max(i, 0), nx - 1)
     j = min(max(j, 0), ny - 1)
     k = min(max(k, 0), nz - 1)
-    dcen = field[i, j, k]
+    dcen = float(field[i, j, k])
     if dcen == 0.0:
         return False
     cx = fi - i - 0.5
     cy = fj - j - 0.5
     cz = fk - k - 0.5
     e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
-    if dcen - e - 0.5 * res * SQRT3 >= r:
+    if dcen * FIELD_LO - e - 0.5 * res * SQRT3 >= r:
         return True
-    if dcen + e - 0.5 * res < r:
+    if dcen * FIELD_HI + e - 0.5 * res < r:
         return False
     return clearance_nb(geom, x, y, z, r) >= r
 
@@ -185,18 +188,18 @@ def segment_free_nb(geom, ax, ay, az, bx, by, bz):
         i = min(max(int(math.floor(fi)), 0), nx - 1)
         j = min(max(int(math.floor(fj)), 0), ny - 1)
         k = min(max(int(math.floor(fk)), 0), nz - 1)
-        dcen = field[i, j, k]
+        dcen = float(field[i, j, k])
         if dcen == 0.0:
             return False
         cx = fi - i - 0.5
         cy = fj - j - 0.5
         cz = fk - k - 0.5
         e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
-        lower = dcen - e - h3
+        lower = dcen * FIELD_LO - e - h3
         if lower >= need:
             step = lower - r
         else:
-            if dcen + e - 0.5 * res < r:
+            if dcen * FIELD_HI + e - 0.5 * res < r:
                 return False
             # exact distance; a larger cap buys longer steps for a few more table entries
             d = clearance_nb(geom, x, y, z, need + 4.0 * tol)
