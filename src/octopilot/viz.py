@@ -22,7 +22,8 @@ import numpy as np
 from ._validate import as_point, as_points
 from .errors import InputError, OctopilotError
 
-__all__ = ["plot_top_view", "plot_3d_html", "planner_colors", "column_heights", "surface_mesh"]
+__all__ = ["plot_top_view", "plot_3d_html", "planner_colors", "column_heights", "surface_mesh",
+           "require_plotting", "PlotDependencyError"]
 
 _OCCUPIED = 1  # octopilot.occupancy.OCCUPIED
 _UNKNOWN = 2  # octopilot.occupancy.UNKNOWN
@@ -34,8 +35,11 @@ _PALETTE = (
 )
 
 
-class PlotDependencyError(OctopilotError):
-    """matplotlib or plotly (the ``plot`` extra) is not installed."""
+class PlotDependencyError(OctopilotError, ImportError):
+    """matplotlib or plotly (the ``plot`` extra) is not installed.
+
+    Also an :class:`ImportError`, so callers that treat drawing as optional can catch it as one.
+    """
 
 
 def _require(module: str) -> Any:
