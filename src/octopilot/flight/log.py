@@ -1,0 +1,105 @@
+"""Flight log: one CSV row per LOCAL_POSITION_NED the autopilot sent, from connection to the end.
+
+Columns (:data:`COLUMNS`): wall time since the log began, the autopilot's ``time_boot_ms``,
+the flight phase, PX4 mode, armed flag, landed state, the vehicle's world ENU position and
+velocity, its local NED position, and the setpoint being streamed (world ENU; empty when none).
+Rows are flushed as they come, so a log of an aborted flight holds everything up to the abort.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .frames import mode_name
+
+__all__ = ["COLUMNS", "FlightLog", "read_flight_log"]
+
+COLUMNS = ("t", "time_boot_ms", "phase", "mode", "armed", "landed_state",
+           "x", "y", "z", "vx", "vy", "vz", "n", "e", "d", "sp_x", "sp_y", "sp_z")
+
+
+class FlightLog:
+    """Collects the rows in memory and, when ``path`` is given, writes them to a CSV file."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.path = Path(path) if path is not None else None
+        self._lock = threading.Lock()
+        self._rows: list[tuple] = []
+        self._t0 = time.monotonic()
+        self._file = None
+        self._writer = None
+        if self.path is not None:
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._file = self.path.open("w", newline="")
+            except OSError as exc:
+                raise InputError(f"cannot write the flight log {self.path}: "
+                                 f"{exc.strerror or exc}") from None
+            self._writer = csv.writer(self._file)
+            self._writer.writerow(COLUMNS)
+            self._file.flush()
+
+    def record(self, *, time_boot_ms: int, phase: str, custom_mode: int, armed: bool,
+               landed_state: int, world: np.ndarray, world_vel: np.ndarray, ned: np.ndarray,
+               setpoint: np.ndarray | None) -> None:
+        sp = (math.nan,) * 3 if setpoint is None else tuple(float(c) for c in setpoint)
+        row = (round(time.monotonic() - self._t0, 4), int(time_boot_ms), phase,
+               mode_name(custom_mode), int(bool(armed)), int(landed_state),
+               *(float(c) for c in world), *(float(c) for c in world_vel),
+               *(float(c) for c in ned), *sp)
+        with self._lock:
+            self._rows.append(row)
+            if self._writer is not None:
+                self._writer.writerow(["" if isinstance(v, float) and math.isnan(v) else
+                                       (f"{v:.4f}" if isinstance(v, float) else v) for v in row])
+                self._file.flush()
+
+    def rows(self) -> list[tuple]:
+        with self._lock:
+            return list(self._rows)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The columns as arrays (strings for phase and mode)."""
+        return _to_arrays(self.rows())
+
+    def close(self) -> None:
+        with self._lock:
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+                self._writer = None
+
+
+def _to_arrays(rows: list) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for i, name in enumerate(COLUMNS):
+        vals = [r[i] for r in rows]
+        if name in ("phase", "mode"):
+            out[name] = np.array(vals, dtype=str)
+        elif name in ("time_boot_ms", "armed", "landed_state"):
+            out[name] = np.array(vals, dtype=np.int64)
+        else:
+            out[name] = np.array([math.nan if v in ("", None) else float(v) for v in vals])
+    return out
+
+
+def read_flight_log(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a CSV written by :class:`FlightLog` into column arrays."""
+    p = Path(path)
+    try:
+        with p.open(newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            if header is None or tuple(header) != COLUMNS:
+                raise InputError(f"{p} is not an octopilot flight log (header {header!r})")
+            rows = [tuple(r) for r in reader]
+    except OSError as exc:
+        raise InputError(f"cannot read the flight log {p}: {exc.strerror or exc}") from None
+    return _to_arrays(rows)

@@ -1,0 +1,453 @@
+"""A simulated PX4 multirotor that speaks MAVLink 2 over UDP like PX4 SITL's offboard link.
+
+What it reproduces of PX4 (v1.14 defaults), because the Offboard client depends on it:
+
+- UDP: binds local port 14580 and sends to 127.0.0.1:14540 (PX4 SITL's ``-u 14580 -o 14540``),
+  and answers whichever address last sent to it.
+- HEARTBEAT at 1 Hz from system 1, component 1: ``type`` 2 (quadrotor), ``autopilot`` 12
+  (PX4), ``base_mode`` with CUSTOM_MODE_ENABLED and SAFETY_ARMED, ``custom_mode`` =
+  ``(main << 16) | (sub << 24)``. It boots in Hold (AUTO.LOITER).
+- Offboard: setpoints (``SET_POSITION_TARGET_LOCAL_NED``) count as a stream while they come
+  faster than 2 Hz; OFFBOARD is accepted only after more than 1 s of such a stream
+  (otherwise COMMAND_ACK 1, temporarily rejected), arming in OFFBOARD needs a live stream
+  (else 1), and when setpoints stop for ``COM_OF_LOSS_T`` = 1 s in OFFBOARD the failsafe
+  switches to Hold (no RC, so ``COM_OBL_RC_ACT`` = Position falls back to Hold).
+- ``MAV_CMD_DO_SET_MODE`` (176), ``MAV_CMD_COMPONENT_ARM_DISARM`` (400, disarming in the air
+  needs the force magic 21196), ``MAV_CMD_NAV_LAND`` (21, descends at ``MPC_LAND_SPEED``),
+  ``MAV_CMD_SET_MESSAGE_INTERVAL`` (511), ``MAV_CMD_REQUEST_MESSAGE`` (512); anything else
+  gets ``MAV_RESULT_UNSUPPORTED`` (3). Every COMMAND_LONG gets a COMMAND_ACK.
+- Landing: EXTENDED_SYS_STATE ``landed_state`` (1 on ground, 2 in air, 4 landing); auto-disarm
+  ``COM_DISARM_LAND`` = 2 s after touchdown, and ``COM_DISARM_PRFLT`` = 10 s after arming
+  without taking off.
+- Parameters: PARAM_REQUEST_READ of a few parameters, integers bit-packed in the float field
+  as PX4 does.
+
+It is not PX4: there is no estimator, no mixer and no obstacle. Positions are exact, the
+vehicle is a point mass under PX4's position/velocity P loops (:mod:`._model`). Sim time runs
+``speedup`` times faster than wall time, every PX4 timer (rates, loss and disarm times) in
+sim time, as PX4 SITL's lock-step does with ``PX4_SIM_SPEED_FACTOR``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import socket
+import struct
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import FlightError, InputError
+from ._model import MulticopterModel, MulticopterParams
+from .frames import (
+    HOLD_MODE,
+    LAND_MODE,
+    MAV_FRAME_LOCAL_NED,
+    OFFBOARD_MODE,
+    PX4_AUTO_LAND,
+    PX4_AUTO_LOITER,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    mode_name,
+    px4_custom_mode,
+)
+
+__all__ = ["SimConfig", "SimVehicle", "run_sim", "parse_address"]
+
+os.environ.setdefault("MAVLINK20", "1")
+
+# MAVLink enum values used here (common.xml)
+_MAV_TYPE_QUADROTOR = 2
+_MAV_AUTOPILOT_PX4 = 12
+_FLAG_CUSTOM = 1
+_FLAG_AUTO = 4
+_FLAG_GUIDED = 8
+_FLAG_STABILIZE = 16
+_FLAG_ARMED = 128
+_STATE_STANDBY, _STATE_ACTIVE = 3, 4
+_ACCEPTED, _TEMP_REJECTED, _DENIED, _UNSUPPORTED = 0, 1, 2, 3
+_LANDED_ON_GROUND, _LANDED_IN_AIR, _LANDED_LANDING = 1, 2, 4
+_CMD_NAV_LAND, _CMD_DO_SET_MODE, _CMD_ARM = 21, 176, 400
+_CMD_SET_INTERVAL, _CMD_REQUEST_MESSAGE = 511, 512
+_FORCE_MAGIC = 21196
+_MSG_HEARTBEAT, _MSG_LOCAL_POSITION_NED, _MSG_EXTENDED_SYS_STATE = 0, 32, 245
+_PARAM_INT32, _PARAM_REAL32 = 6, 9
+
+_PHYSICS_DT = 1.0 / 250.0  # s of sim time per physics step
+
+
+def parse_address(text: str, name: str) -> tuple[str, int]:
+    """``"host:port"`` -> ``(host, port)``; raises :class:`InputError`."""
+    host, _, port = str(text).rpartition(":")
+    try:
+        p = int(port)
+    except ValueError:
+        raise InputError(f"{name} must be HOST:PORT, got {text!r}") from None
+    if not host or not 0 <= p <= 65535:
+        raise InputError(f"{name} must be HOST:PORT with a port 0..65535, got {text!r}")
+    return host, p
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Settings of one simulated vehicle (``octopilot sim`` options)."""
+
+    bind: tuple[str, int] = ("0.0.0.0", 14580)
+    target: tuple[str, int] = ("127.0.0.1", 14540)
+    speedup: float = 1.0
+    system_id: int = 1
+    component_id: int = 1
+    #: fault injection for tests and demos: refuse OFFBOARD / arming (COMMAND_ACK 1)
+    reject_offboard: bool = False
+    reject_arm: bool = False
+    params: MulticopterParams = field(default_factory=MulticopterParams)
+    offboard_loss_timeout: float = 1.0  # COM_OF_LOSS_T, s
+    disarm_land_delay: float = 2.0  # COM_DISARM_LAND, s
+    disarm_preflight_delay: float = 10.0  # COM_DISARM_PRFLT, s
+    # default rates (Hz, sim time) of PX4's "onboard" MAVLink profile for what we model
+    position_rate: float = 30.0
+    extended_state_rate: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (self.speedup > 0 and math.isfinite(self.speedup)) or self.speedup > 50:
+            raise InputError(f"speedup must be in (0, 50], got {self.speedup!r}")
+
+
+class SimVehicle:
+    """One simulated vehicle bound to a UDP port; :meth:`run` serves until :meth:`stop`."""
+
+    def __init__(self, config: SimConfig | None = None) -> None:
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        self.cfg = cfg = config or SimConfig()
+        self._ml = mavlink2
+        self.mav = mavlink2.MAVLink(None, srcSystem=cfg.system_id, srcComponent=cfg.component_id)
+        self.mav.robust_parsing = True
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind(cfg.bind)
+        except OSError as exc:
+            self.sock.close()
+            raise FlightError(f"sim cannot bind UDP {cfg.bind[0]}:{cfg.bind[1]}: {exc}") from None
+        self.sock.setblocking(False)
+        self.peer = cfg.target
+        self.model = MulticopterModel(cfg.params)
+        self.custom_mode = HOLD_MODE
+        self.armed = False
+        self.landed = True
+        self.airborne_since_arm = False
+        self.t = 0.0  # sim time, s
+        self._t_armed = 0.0
+        self._t_touchdown: float | None = None
+        self._ground_since: float | None = None
+        self.hold_target = np.zeros(3)
+        self.setpoint: np.ndarray | None = None
+        self.setpoint_yaw = math.nan
+        self._sp_last = -math.inf
+        self._sp_stream_start = -math.inf
+        self._running = False
+        self._intervals = {
+            _MSG_HEARTBEAT: 1.0,
+            _MSG_LOCAL_POSITION_NED: 1.0 / cfg.position_rate,
+            _MSG_EXTENDED_SYS_STATE: 1.0 / cfg.extended_state_rate,
+        }
+        self._next_send = dict.fromkeys(self._intervals, 0.0)
+        self._params = {
+            "COM_OF_LOSS_T": (cfg.offboard_loss_timeout, _PARAM_REAL32),
+            "COM_DISARM_LAND": (cfg.disarm_land_delay, _PARAM_REAL32),
+            "COM_OBL_RC_ACT": (0, _PARAM_INT32),
+            "MPC_XY_P": (cfg.params.xy_p, _PARAM_REAL32),
+            "MPC_Z_P": (cfg.params.z_p, _PARAM_REAL32),
+            "MPC_XY_VEL_MAX": (cfg.params.xy_vel_max, _PARAM_REAL32),
+            "MPC_LAND_SPEED": (cfg.params.land_speed, _PARAM_REAL32),
+            "MAV_SYS_ID": (cfg.system_id, _PARAM_INT32),
+        }
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.sock.getsockname()
+
+    # -- sending ------------------------------------------------------------------------
+    def _send(self, msg) -> None:
+        try:
+            self.sock.sendto(msg.pack(self.mav), self.peer)
+        except OSError:
+            pass  # nobody listening yet: UDP drops it, as PX4's link does
+
+    def _heartbeat(self) -> None:
+        # every modelled mode (Hold, Land, Offboard) is auto + guided + stabilised in PX4
+        base = _FLAG_CUSTOM | _FLAG_AUTO | _FLAG_GUIDED | _FLAG_STABILIZE
+        if self.armed:
+            base |= _FLAG_ARMED
+        status = _STATE_ACTIVE if self.armed else _STATE_STANDBY
+        self._send(self.mav.heartbeat_encode(_MAV_TYPE_QUADROTOR, _MAV_AUTOPILOT_PX4, base,
+                                             self.custom_mode, status))
+
+    def _local_position(self) -> None:
+        p, v = self.model.pos, self.model.vel
+        self._send(self.mav.local_position_ned_encode(
+            self._boot_ms(), float(p[0]), float(p[1]), float(p[2]),
+            float(v[0]), float(v[1]), float(v[2])))
+
+    def _extended_state(self) -> None:
+        if self.landed:
+            ls = _LANDED_ON_GROUND
+        elif self.custom_mode == LAND_MODE:
+            ls = _LANDED_LANDING
+        else:
+            ls = _LANDED_IN_AIR
+        self._send(self.mav.extended_sys_state_encode(3, ls))  # 3 = VTOL state MC
+
+    def _statustext(self, text: str, severity: int = 4) -> None:
+        self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
+
+    def _ack(self, msg, command: int, result: int) -> None:
+        self._send(self.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
+                                               msg.get_srcComponent()))
+
+    def _boot_ms(self) -> int:
+        return int(self.t * 1000.0) & 0xFFFFFFFF
+
+    # -- receiving ----------------------------------------------------------------------
+    def _for_me(self, msg) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, self.cfg.system_id) and tc in (0, self.cfg.component_id)
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "SET_POSITION_TARGET_LOCAL_NED" and self._for_me(msg):
+            self._on_setpoint(msg)
+        elif kind == "COMMAND_LONG" and self._for_me(msg):
+            self._on_command(msg)
+        elif kind == "PARAM_REQUEST_READ" and self._for_me(msg):
+            self._on_param_request(msg)
+
+    def _stream_alive(self) -> bool:
+        return self.t - self._sp_last < self.cfg.offboard_loss_timeout
+
+    def _on_setpoint(self, msg) -> None:
+        if msg.coordinate_frame != MAV_FRAME_LOCAL_NED or msg.type_mask & 0b111:
+            return  # only local NED position setpoints are modelled
+        if self.t - self._sp_last >= 0.5:  # slower than 2 Hz: a new stream begins
+            self._sp_stream_start = self.t
+        self._sp_last = self.t
+        self.setpoint = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+        self.setpoint_yaw = float(msg.yaw) if not msg.type_mask & 1024 else math.nan
+
+    def _offboard_available(self) -> bool:
+        return self.t - self._sp_last < 0.5 and self.t - self._sp_stream_start > 1.0
+
+    def _on_command(self, msg) -> None:
+        cmd = msg.command
+        if cmd == _CMD_DO_SET_MODE:
+            self._ack(msg, cmd, self._set_mode(msg))
+        elif cmd == _CMD_ARM:
+            self._ack(msg, cmd, self._arm_disarm(msg))
+        elif cmd == _CMD_NAV_LAND:
+            if not self.armed:
+                self._statustext("Land denied: vehicle not armed")
+                self._ack(msg, cmd, _TEMP_REJECTED)
+            else:
+                self._enter(LAND_MODE)
+                self._ack(msg, cmd, _ACCEPTED)
+        elif cmd == _CMD_SET_INTERVAL:
+            mid, us = int(msg.param1), float(msg.param2)
+            if mid not in self._intervals:
+                self._ack(msg, cmd, _UNSUPPORTED)
+                return
+            if us < 0:
+                self._intervals[mid] = math.inf
+            elif us == 0:  # default rate
+                self._intervals[mid] = {_MSG_HEARTBEAT: 1.0,
+                                        _MSG_LOCAL_POSITION_NED: 1.0 / self.cfg.position_rate,
+                                        _MSG_EXTENDED_SYS_STATE:
+                                            1.0 / self.cfg.extended_state_rate}[mid]
+            else:
+                self._intervals[mid] = us * 1e-6
+            self._next_send[mid] = self.t
+            self._ack(msg, cmd, _ACCEPTED)
+        elif cmd == _CMD_REQUEST_MESSAGE:
+            sender = {_MSG_HEARTBEAT: self._heartbeat,
+                      _MSG_LOCAL_POSITION_NED: self._local_position,
+                      _MSG_EXTENDED_SYS_STATE: self._extended_state}.get(int(msg.param1))
+            self._ack(msg, cmd, _ACCEPTED if sender else _UNSUPPORTED)
+            if sender:
+                sender()
+        else:
+            self._ack(msg, cmd, _UNSUPPORTED)
+
+    def _set_mode(self, msg) -> int:
+        if not int(msg.param1) & _FLAG_CUSTOM:
+            self._statustext("Mode change denied: only custom modes")
+            return _DENIED
+        main, sub = int(msg.param2), int(msg.param3)
+        if main == PX4_MAIN_OFFBOARD:
+            if self.cfg.reject_offboard or not self._offboard_available():
+                self._statustext("Switching to Offboard is currently not available")
+                return _TEMP_REJECTED
+            self._enter(OFFBOARD_MODE)
+            return _ACCEPTED
+        if main == PX4_MAIN_AUTO and sub in (PX4_AUTO_LOITER, PX4_AUTO_LAND):
+            self._enter(px4_custom_mode(main, sub))
+            return _ACCEPTED
+        self._statustext(f"Mode {mode_name(px4_custom_mode(main, sub))} not available")
+        return _TEMP_REJECTED  # manual modes need RC, others are not modelled
+
+    def _arm_disarm(self, msg) -> int:
+        if float(msg.param1) >= 0.5:
+            if self.armed:
+                return _ACCEPTED
+            if self.cfg.reject_arm:
+                self._statustext("Arming denied: preflight checks failed")
+                return _TEMP_REJECTED
+            if self.custom_mode == OFFBOARD_MODE and not self._stream_alive():
+                self._statustext("Arming denied: no offboard signal")
+                return _TEMP_REJECTED
+            self.armed = True
+            self.airborne_since_arm = False
+            self._t_armed = self.t
+            self._statustext("Armed by external command", 6)
+            return _ACCEPTED
+        if not self.armed:
+            return _ACCEPTED
+        if not self.landed and int(msg.param2) != _FORCE_MAGIC:
+            self._statustext("Disarming denied: not landed")
+            return _TEMP_REJECTED
+        self._disarm("external command")
+        return _ACCEPTED
+
+    def _on_param_request(self, msg) -> None:
+        names = list(self._params)
+        pid = msg.param_id
+        if isinstance(pid, bytes):
+            pid = pid.decode(errors="replace")
+        pid = pid.rstrip("\x00")
+        if msg.param_index >= 0:
+            if msg.param_index >= len(names):
+                return
+            pid = names[msg.param_index]
+        if pid not in self._params:
+            return  # PX4 stays silent for unknown names
+        value, ptype = self._params[pid]
+        if ptype == _PARAM_INT32:  # PX4 sends integers bit-packed in the float field
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        else:
+            wire = float(value)
+        self._send(self.mav.param_value_encode(pid.encode(), wire, ptype, len(names),
+                                               names.index(pid)))
+
+    # -- the vehicle --------------------------------------------------------------------
+    def _enter(self, mode: int) -> None:
+        if mode != self.custom_mode:
+            self.hold_target = self.model.pos.copy()
+            self.custom_mode = mode
+            self._statustext(f"Mode: {mode_name(mode)}", 6)
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self._t_touchdown = None
+        self._statustext(f"Disarmed by {why}", 6)
+
+    def _update_modes(self) -> None:
+        if self.custom_mode == OFFBOARD_MODE and not self._stream_alive():
+            self._statustext("Failsafe: offboard control lost, holding", 3)
+            self._enter(HOLD_MODE)
+        if not self.armed:
+            return
+        if self.landed and self.airborne_since_arm:
+            if self._t_touchdown is None:
+                self._t_touchdown = self.t
+            elif self.t - self._t_touchdown >= self.cfg.disarm_land_delay:
+                self._disarm("auto disarm on land")
+        elif not self.airborne_since_arm and \
+                self.t - self._t_armed >= self.cfg.disarm_preflight_delay:
+            self._disarm("auto disarm, no takeoff")
+        if self.armed and self.landed and self.custom_mode == LAND_MODE and \
+                not self.airborne_since_arm:
+            self._disarm("auto disarm on land")
+
+    def _physics(self, dt: float) -> None:
+        m = self.model
+        if not self.armed:
+            m.step(dt, m.pos, thrust=False)
+        elif self.custom_mode == OFFBOARD_MODE and self.setpoint is not None:
+            m.step(dt, self.setpoint, self.setpoint_yaw)
+        elif self.custom_mode == LAND_MODE:
+            m.step(dt, self.hold_target, vz_target=m.params.land_speed)
+        else:  # Hold: where the mode was entered (on the ground: stays there)
+            m.step(dt, self.hold_target if not self.landed else m.pos)
+        # land detector: airborne at once when lifting off, landed after 0.5 s on the ground
+        if m.pos[2] < -0.05:
+            if self.landed:
+                self.landed = False
+                self.airborne_since_arm = self.armed
+                self._t_touchdown = None
+            self._ground_since = None
+        elif not self.landed and m.on_ground:
+            if self._ground_since is None:
+                self._ground_since = self.t
+            elif self.t - self._ground_since >= 0.5:
+                self.landed = True
+                self._t_touchdown = self.t
+        if not self.landed and self.armed:
+            self.airborne_since_arm = True
+
+    def _emit(self) -> None:
+        for mid, send in ((_MSG_HEARTBEAT, self._heartbeat),
+                          (_MSG_LOCAL_POSITION_NED, self._local_position),
+                          (_MSG_EXTENDED_SYS_STATE, self._extended_state)):
+            if self.t >= self._next_send[mid]:
+                send()
+                # catch up without bursts after a stall: next slot from now
+                self._next_send[mid] = max(self._next_send[mid] + self._intervals[mid], self.t)
+
+    def _receive(self, timeout: float) -> None:
+        r, _, _ = select.select([self.sock], [], [], max(timeout, 0.0))
+        if not r:
+            return
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ICMP port unreachable from an earlier send
+                continue
+            self.peer = addr  # PX4 answers whoever talks to it
+            for msg in self.mav.parse_buffer(data) or []:
+                if msg.get_type() != "BAD_DATA":
+                    self._handle(msg)
+
+    def run(self, duration: float | None = None) -> None:
+        """Serve until :meth:`stop` or for ``duration`` seconds of sim time."""
+        self._running = True
+        wall0 = time.monotonic()
+        k = self.cfg.speedup
+        while self._running:
+            target_t = (time.monotonic() - wall0) * k
+            while self.t + _PHYSICS_DT <= target_t:
+                self.t += _PHYSICS_DT
+                self._physics(_PHYSICS_DT)
+                self._update_modes()
+                self._emit()
+            if duration is not None and self.t >= duration:
+                break
+            self._receive(min(0.005, _PHYSICS_DT / k))
+
+    def stop(self) -> None:
+        self._running = False
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def run_sim(config: SimConfig, *, duration: float | None = None) -> None:
+    """Run one simulated vehicle in this process (``octopilot sim``)."""
+    sim = SimVehicle(config)
+    try:
+        sim.run(duration)
+    finally:
+        sim.close()
