@@ -1,0 +1,175 @@
+"""Reading collision meshes (COLLADA, STL, OBJ) through trimesh.
+
+trimesh reads a COLLADA file's node transforms but leaves its ``<unit meter=...>`` and
+``<up_axis>`` as metadata, so they are applied here, as Gazebo's COLLADA loader does: the unit
+scales the vertices, and a ``Y_UP`` file is turned so its Y becomes Z (``X_UP``: X becomes Z).
+Vertices are merged so a mesh's connected parts and their closedness can be found.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ..errors import WorldError
+
+__all__ = ["MeshData", "load_mesh", "mesh_parts"]
+
+# Y_UP -> Z_UP is +90 degrees about X: (x, y, z) -> (x, -z, y); X_UP -> Z_UP is -90 about Y.
+_UP_AXIS = {
+    "Z_UP": np.eye(3),
+    "Y_UP": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
+    "X_UP": np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]]),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class MeshData:
+    """Triangles of one mesh file in its own frame (metres, Z up), vertices merged.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64.
+    faces : (m, 3) int64.
+    part : (m,) int64, connected part of each face.
+    watertight : (p,) bool per part.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    part: np.ndarray
+    watertight: np.ndarray
+
+
+_CACHE: dict[tuple[str, float, str | None, bool], MeshData] = {}
+
+
+def _collada_asset(path: Path) -> tuple[float, str]:
+    """``(metres per unit, up axis)`` from a COLLADA file's ``<asset>``."""
+    unit, up = 1.0, "Y_UP"  # the COLLADA defaults
+    try:
+        for _, elem in ET.iterparse(path, events=("end",)):
+            tag = elem.tag.rsplit("}", 1)[-1]
+            if tag == "unit":
+                unit = float(elem.get("meter", "1"))
+            elif tag == "up_axis":
+                up = (elem.text or "Y_UP").strip().upper()
+            elif tag == "asset":
+                break
+    except (ET.ParseError, ValueError) as exc:
+        raise WorldError(f"mesh {path} cannot be read: {exc}") from exc
+    if not np.isfinite(unit) or unit <= 0:
+        raise WorldError(f"mesh {path}: unit meter must be > 0, got {unit:g}")
+    if up not in _UP_AXIS:
+        raise WorldError(f"mesh {path}: unknown up_axis {up!r}")
+    return unit, up
+
+
+def mesh_parts(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Connected parts of a triangle set and whether each is closed.
+
+    A part is watertight when every edge is used by exactly two of its faces, once in each
+    direction (closed and consistently oriented, so inside and outside are defined).
+
+    Returns
+    -------
+    part : (m,) int64, part of each face.
+    watertight : (p,) bool.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    m = len(faces)
+    if m == 0:
+        return np.zeros(0, np.int64), np.zeros(0, bool)
+    a = faces.ravel()
+    b = np.roll(faces, -1, axis=1).ravel()
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_vertices, n_vertices))
+    _, vlabel = connected_components(graph, directed=False)
+    part_of_face = vlabel[faces[:, 0]]
+    _, part = np.unique(part_of_face, return_inverse=True)
+    p = int(part.max()) + 1
+    # directed edges: a closed oriented surface uses each exactly once and its reverse once
+    directed = np.stack([a, b], axis=1)
+    fpart = np.repeat(part, 3)
+    key = directed[:, 0] * n_vertices + directed[:, 1]
+    rkey = directed[:, 1] * n_vertices + directed[:, 0]
+    uniq, counts = np.unique(key, return_counts=True)
+    ok = np.ones(p, bool)
+    dup = np.isin(key, uniq[counts > 1])
+    ok[np.unique(fpart[dup])] = False
+    missing = ~np.isin(rkey, uniq)
+    ok[np.unique(fpart[missing])] = False
+    degenerate = (a == b)
+    ok[np.unique(fpart[degenerate])] = False
+    return part.astype(np.int64), ok
+
+
+def load_mesh(path: Path, *, submesh: str | None = None, center: bool = False,
+              referrer: str = "") -> MeshData:
+    """Triangles of a mesh file, in metres with Z up.
+
+    Parameters
+    ----------
+    path : ``.dae``, ``.stl`` or ``.obj`` (anything trimesh reads).
+    submesh : only the COLLADA node or geometry of this name (SDF ``<submesh><name>``).
+    center : move the submesh so its bounding-box centre is the origin (SDF ``<center>``).
+    """
+    path = Path(path)
+    where = f" ({referrer})" if referrer else ""
+    if not path.is_file():
+        raise WorldError(f"mesh file not found: {path}{where}")
+    stamp = path.stat().st_mtime
+    key = (str(path.resolve()), stamp, submesh, center)
+    if key in _CACHE:
+        return _CACHE[key]
+    import trimesh  # heavy, only when a mesh is read
+
+    suffix = path.suffix.lower()
+    try:
+        loaded = trimesh.load(str(path), force=None, process=False)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise WorldError(f"mesh {path} cannot be read by trimesh: {type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''}{where}") from exc
+    pieces: list[tuple[np.ndarray, np.ndarray]] = []
+    if isinstance(loaded, trimesh.Scene):
+        names = []
+        for node in loaded.graph.nodes_geometry:
+            transform, gname = loaded.graph[node]
+            geom = loaded.geometry[gname]
+            names.append(node)
+            if submesh is not None and submesh not in (node, gname, geom.metadata.get("name")):
+                continue
+            if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+                continue
+            v = trimesh.transform_points(np.asarray(geom.vertices, float), transform)
+            pieces.append((v, np.asarray(geom.faces, np.int64)))
+        if submesh is not None and not pieces:
+            raise WorldError(f"mesh {path} has no submesh {submesh!r} (it has: "
+                             f"{', '.join(sorted(set(names)))}){where}")
+    elif isinstance(loaded, trimesh.Trimesh):
+        pieces.append((np.asarray(loaded.vertices, float), np.asarray(loaded.faces, np.int64)))
+    if not pieces or sum(len(f) for _, f in pieces) == 0:
+        raise WorldError(f"mesh {path} cannot be read by trimesh: no triangles found{where}")
+    offsets = np.cumsum([0] + [len(v) for v, _ in pieces])
+    vertices = np.concatenate([v for v, _ in pieces])
+    faces = np.concatenate([f + o for (_, f), o in zip(pieces, offsets[:-1], strict=True)])
+    if suffix == ".dae":
+        unit, up = _collada_asset(path)
+        vertices = (vertices * unit) @ _UP_AXIS[up].T
+    if not np.all(np.isfinite(vertices)):
+        raise WorldError(f"mesh {path} has non-finite vertices{where}")
+    if center:
+        vertices = vertices - (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
+    merged = trimesh.Trimesh(vertices, faces, process=True, validate=False)
+    v = np.ascontiguousarray(merged.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(merged.faces, dtype=np.int64)
+    if len(f) == 0:
+        raise WorldError(f"mesh {path} has only degenerate triangles{where}")
+    part, watertight = mesh_parts(f, len(v))
+    data = MeshData(vertices=v, faces=f, part=part, watertight=watertight)
+    _CACHE[key] = data
+    return data
