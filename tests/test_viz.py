@@ -50,6 +50,17 @@ def test_column_heights_step_and_unknown() -> None:
     assert unknown_only.sum() == 1
 
 
+def test_column_fill_tells_doors_from_walls() -> None:
+    state = np.zeros((3, 1, 10), np.uint8)
+    state[0, 0, :] = OCCUPIED  # wall: solid to its top
+    state[1, 0, 7:] = OCCUPIED  # lintel over a door: 3 of 10 cells
+    m = OccupancyMap.from_array(state, resolution=RES)
+    fill = viz.column_fill(m)
+    assert fill[:, 0].tolist() == pytest.approx([1.0, 0.3, 0.0])
+    top, _ = viz.column_heights(m)
+    assert top[0, 0] == pytest.approx(top[1, 0]) == pytest.approx(1.0)
+
+
 def _block_any_loop(occ: np.ndarray, k: int) -> np.ndarray:
     shape = [-(-n // k) for n in occ.shape]
     out = np.zeros(shape, bool)

@@ -6,7 +6,8 @@ matplotlib and plotly are the optional extra ``plot`` (``pip install octopilot[p
 imported only when a function here is called.
 
 The top view colours every ``(x, y)`` column by the height of its highest occupied cell (the
-"height colour" of a 2.5D map); columns that hold only unknown cells are grey. The 3D view draws
+"height colour" of a 2.5D map), paler where the column has room under its top (doors,
+windows, tables); columns that hold only unknown cells are grey. The 3D view draws
 the exposed faces of occupied voxels as one mesh, on a coarser grid when the map is large so that
 the HTML stays small (``max_faces``).
 """
@@ -22,8 +23,8 @@ import numpy as np
 from ._validate import as_point, as_points
 from .errors import InputError, OctopilotError
 
-__all__ = ["plot_top_view", "plot_3d_html", "planner_colors", "column_heights", "surface_mesh",
-           "require_plotting", "PlotDependencyError"]
+__all__ = ["plot_top_view", "plot_3d_html", "planner_colors", "column_heights", "column_fill",
+           "surface_mesh", "require_plotting", "PlotDependencyError"]
 
 _OCCUPIED = 1  # octopilot.occupancy.OCCUPIED
 _UNKNOWN = 2  # octopilot.occupancy.UNKNOWN
@@ -94,6 +95,19 @@ def _clean_paths(paths: Mapping[str, object] | None) -> dict[str, np.ndarray]:
     return out
 
 
+def _columns(occupancy: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    state, res, origin = _map_arrays(occupancy)
+    nz = state.shape[2]
+    occ = state == _OCCUPIED
+    has = occ.any(axis=2)
+    # argmax of the z-reversed column finds the highest occupied index in one pass
+    top_idx = nz - 1 - np.argmax(occ[:, :, ::-1], axis=2)
+    top = np.where(has, origin[2] + (top_idx + 1) * res, np.nan)
+    unknown_only = ~has & (state == _UNKNOWN).any(axis=2)
+    fill = np.where(has, occ.sum(axis=2, dtype=np.int32) / (top_idx + 1.0), 0.0)
+    return top, unknown_only, fill
+
+
 def column_heights(occupancy: Any) -> tuple[np.ndarray, np.ndarray]:
     """Top of the highest occupied cell of every ``(x, y)`` column, and which columns are unknown.
 
@@ -104,16 +118,17 @@ def column_heights(occupancy: Any) -> tuple[np.ndarray, np.ndarray]:
     unknown_only : (nx, ny) bool
         Columns with no occupied cell but at least one unknown cell.
     """
-    state, res, origin = _map_arrays(occupancy)
-    nz = state.shape[2]
-    occ = state == _OCCUPIED
-    has = occ.any(axis=2)
-    # argmax of the z-reversed column finds the highest occupied index in one pass
-    top_idx = nz - 1 - np.argmax(occ[:, :, ::-1], axis=2)
-    top = origin[2] + (top_idx + 1) * res
-    top = np.where(has, top, np.nan)
-    unknown_only = ~has & (state == _UNKNOWN).any(axis=2)
+    top, unknown_only, _ = _columns(occupancy)
     return top, unknown_only
+
+
+def column_fill(occupancy: Any) -> np.ndarray:
+    """Fraction of each column's cells, from the grid's floor to its top, that are occupied.
+
+    1 for a solid wall, less where there is a way under the top (a door under a lintel, a
+    window, a table): the top view draws such columns paler. 0 where nothing is occupied.
+    """
+    return _columns(occupancy)[2]
 
 
 def _view_limits(occupancy: Any, pts: list[np.ndarray], margin: float) -> np.ndarray:
@@ -199,12 +214,16 @@ def plot_top_view(
         cmap_colors.setdefault(lab, auto.get(lab, _PALETTE[0]))
 
     state, res, origin = _map_arrays(occupancy)
-    top, unknown_only = column_heights(occupancy)
+    top, unknown_only, fill = _columns(occupancy)
     nx, ny = state.shape[:2]
     extent = (origin[0], origin[0] + nx * res, origin[1], origin[1] + ny * res)
+    pts = list(cleaned.values()) + [q.reshape(1, 3) for q in (s, g) if q is not None]
+    lim = _view_limits(occupancy, pts, margin)
 
     if isinstance(path_or_ax, str | Path):
-        fig = mfig.Figure(figsize=(9, 6), layout="constrained")
+        aspect = (lim[0, 1] - lim[0, 0]) / max(lim[1, 1] - lim[1, 0], 1e-9)
+        fig = mfig.Figure(figsize=(float(np.clip(6.5 * aspect + 2.0, 5.0, 16.0)), 6.5),
+                          layout="constrained")
         ax = fig.add_subplot()
         out: Path | None = Path(path_or_ax)
     else:
@@ -220,10 +239,13 @@ def plot_top_view(
     if np.isfinite(top).any():
         zmin = float(np.nanmin(top)) - res
         zmax = float(np.nanmax(top))
+        # a column with room under its top (door, window, table) is paler than a solid one
+        alpha = np.where(np.isfinite(top), 0.35 + 0.65 * fill, 0.0).T
         im = ax.imshow(top.T, origin="lower", extent=extent, cmap="viridis",
                        vmin=min(zmin, float(origin[2])), vmax=max(zmax, zmin + res),
-                       interpolation="nearest", aspect="equal")
-        fig.colorbar(im, ax=ax, label="top of occupied column, z (m)", shrink=0.85)
+                       interpolation="nearest", aspect="equal", alpha=alpha)
+        cb = fig.colorbar(im, ax=ax, label="top of occupied column, z (m)", shrink=0.85)
+        cb.solids.set_alpha(1.0)
     for lab, p in cleaned.items():
         length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
         ax.plot(p[:, 0], p[:, 1], "-", color=cmap_colors[lab], lw=1.8,
@@ -233,8 +255,6 @@ def plot_top_view(
         ax.plot(s[0], s[1], "o", color="#00c000", mec="black", ms=9, label="start", zorder=5)
     if g is not None:
         ax.plot(g[0], g[1], "*", color="#ff2020", mec="black", ms=14, label="goal", zorder=5)
-    pts = list(cleaned.values()) + [q.reshape(1, 3) for q in (s, g) if q is not None]
-    lim = _view_limits(occupancy, pts, margin)
     ax.set_xlim(*lim[0])
     ax.set_ylim(*lim[1])
     ax.set_xlabel("x (m)")
