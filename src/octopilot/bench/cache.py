@@ -52,8 +52,10 @@ def _converter_sources() -> list[Path]:
 
 
 def world_digest(world: str | os.PathLike[str], *, resolution: float,
-                 model_paths: Iterable[str | os.PathLike[str]] = ()) -> str:
-    """Hex SHA-256 of the world, the models it includes (recursively), resolution and converter.
+                 model_paths: Iterable[str | os.PathLike[str]] = (),
+                 bounds: object = None) -> str:
+    """Hex SHA-256 of the world, the models it includes (recursively), resolution, bounds and
+    the converter's sources.
 
     A model that cannot be found is hashed by its name (the conversion will then report it).
     """
@@ -66,6 +68,7 @@ def world_digest(world: str | os.PathLike[str], *, resolution: float,
         raise WorldError(f"cannot read world {wpath}: {exc.strerror}") from None
     h = hashlib.sha256()
     h.update(b"resolution:%r\n" % float(resolution))
+    h.update(b"bounds:%r\n" % (_bounds_tuple(bounds),))
     h.update(b"world:" + data)
     resolver = ModelResolver(model_search_dirs(wpath, model_paths))
     seen: set[str] = set()
@@ -91,17 +94,26 @@ def world_digest(world: str | os.PathLike[str], *, resolution: float,
     return h.hexdigest()
 
 
+def _bounds_tuple(bounds: object) -> tuple[float, ...] | None:
+    if bounds is None:
+        return None
+    from .._validate import as_bounds
+
+    return tuple(float(v) for v in as_bounds(bounds).ravel())
+
+
 def cached_map_path(world: str | os.PathLike[str], *, resolution: float,
-                    model_paths: Iterable[str | os.PathLike[str]] = ()) -> Path:
+                    model_paths: Iterable[str | os.PathLike[str]] = (),
+                    bounds: object = None) -> Path:
     """Where the converted map of ``world`` at ``resolution`` is (or will be) cached."""
     w = Path(world)
-    digest = world_digest(w, resolution=resolution, model_paths=model_paths)
+    digest = world_digest(w, resolution=resolution, model_paths=model_paths, bounds=bounds)
     return cache_dir() / "maps" / f"{w.stem}-{resolution:g}m-{digest[:16]}.bt"
 
 
 def converted_map(world: str | os.PathLike[str], *, resolution: float,
                   model_paths: Iterable[str | os.PathLike[str]] = (),
-                  progress: bool = False) -> Path:
+                  bounds: object = None, progress: bool = False) -> Path:
     """The ``.bt`` of ``world`` converted at ``resolution``: from the cache, or converted now.
 
     Parameters
@@ -109,11 +121,13 @@ def converted_map(world: str | os.PathLike[str], *, resolution: float,
     world : path of a Gazebo ``.world``/``.sdf``.
     resolution : float, metres per voxel.
     model_paths : extra folders holding ``model://`` models.
+    bounds : 6 numbers or ``(2, 3)``, optional: the converted volume (every cell in it is
+        known, free or occupied); default the scene's extent plus the converter's margin.
     progress : bool, say on stderr when a conversion is needed and how long it took.
     """
     w = Path(world).resolve()
     dirs = model_search_dirs(w, model_paths)
-    target = cached_map_path(w, resolution=resolution, model_paths=model_paths)
+    target = cached_map_path(w, resolution=resolution, model_paths=model_paths, bounds=bounds)
     if target.is_file() and target.stat().st_size > 0:
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -123,7 +137,7 @@ def converted_map(world: str | os.PathLike[str], *, resolution: float,
         print(f"octopilot: converting {w.name} at {resolution:g} m (cached in {target.parent})",
               file=sys.stderr, flush=True)
     try:
-        _convert(w, tmp, resolution=resolution, model_paths=dirs)
+        _convert(w, tmp, resolution=resolution, model_paths=dirs, bounds=bounds)
         os.replace(tmp, target)
     finally:
         if tmp.exists():
@@ -134,8 +148,9 @@ def converted_map(world: str | os.PathLike[str], *, resolution: float,
     return target
 
 
-def _convert(world: Path, out: Path, *, resolution: float, model_paths: list[Path]) -> None:
+def _convert(world: Path, out: Path, *, resolution: float, model_paths: list[Path],
+             bounds: object) -> None:
     """Convert with octopilot's world converter and write the ``.bt`` to ``out``."""
-    from ..world import convert_world
+    from ..world.convert import convert_world
 
-    convert_world(world, resolution=resolution, model_paths=model_paths).save(out)
+    convert_world(world, out, resolution=resolution, model_paths=model_paths, bounds=bounds)

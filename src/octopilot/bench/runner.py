@@ -355,7 +355,11 @@ def resolve_map(suite: Suite, *, progress: bool = False) -> Path:
     from .cache import converted_map
 
     assert suite.world is not None and suite.resolution is not None
-    return converted_map(suite.world, resolution=suite.resolution, progress=progress)
+    # convert the union of the scenarios' bounds, so every cell a planner can reach is known
+    lo = np.min([sc.bounds[0] for sc in suite.scenarios], axis=0)
+    hi = np.max([sc.bounds[1] for sc in suite.scenarios], axis=0)
+    return converted_map(suite.world, resolution=suite.resolution, bounds=np.stack([lo, hi]),
+                         progress=progress)
 
 
 def run_bench(
