@@ -77,6 +77,7 @@ _MSG_HEARTBEAT, _MSG_LOCAL_POSITION_NED, _MSG_EXTENDED_SYS_STATE = 0, 32, 245
 _PARAM_INT32, _PARAM_REAL32 = 6, 9
 
 _PHYSICS_DT = 1.0 / 250.0  # s of sim time per physics step
+_MAX_CATCH_UP = 0.1  # s of sim time per loop wake-up
 
 
 def parse_address(text: str, name: str) -> tuple[str, int]:
@@ -424,10 +425,16 @@ class SimVehicle:
     def run(self, duration: float | None = None) -> None:
         """Serve until :meth:`stop` or for ``duration`` seconds of sim time."""
         self._running = True
-        wall0 = time.monotonic()
         k = self.cfg.speedup
+        last = time.monotonic()
+        target_t = self.t
         while self._running:
-            target_t = (time.monotonic() - wall0) * k
+            now = time.monotonic()
+            # Like PX4's lock-step SITL, sim time waits when this process is starved of CPU
+            # (at most _MAX_CATCH_UP per wake-up), so a stall here never looks like a gap in
+            # the client's setpoint stream.
+            target_t += min((now - last) * k, _MAX_CATCH_UP)
+            last = now
             while self.t + _PHYSICS_DT <= target_t:
                 self.t += _PHYSICS_DT
                 self._physics(_PHYSICS_DT)

@@ -1,0 +1,194 @@
+"""``octopilot fly``: plan (or read) a path, verify it, fly it with PX4 Offboard, land.
+
+Prints the plan, then the flight time, the largest distance between the flown track and the
+path, and the smallest clearance of the flown track. Exit 0 after a landed flight, 1 when the
+planner finds no path, 2 on bad input or an aborted flight (the error says why).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+__all__ = ["register", "run", "read_path_json"]
+
+_DEFAULT_PLANNER = "thetastar"
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "fly",
+        help="plan, verify and fly a path with PX4 Offboard (MAVLink), then land",
+        description=(
+            "Plan a path on MAP (or read one with --path), verify it and the vertical take-off "
+            "and landing columns, fly it with PX4 in Offboard mode over MAVLink (PX4 SITL or "
+            "`octopilot sim`), land, and print the flight time, the largest track-to-path "
+            "distance and the smallest clearance of the flown track."
+        ),
+    )
+    p._negative_number_matcher = re.compile(r"^-[0-9.]")  # type: ignore[attr-defined]
+    p.add_argument("map", metavar="MAP", help="map file: .bt or .ot (OctoMap) or .npz")
+    p.add_argument("--start", metavar="X,Y,Z", help="start point, metres (world ENU)")
+    p.add_argument("--goal", metavar="X,Y,Z", help="goal point, metres")
+    p.add_argument("--path", metavar="PATH.json",
+                   help="fly a path written by `octopilot plan -o` instead of planning")
+    p.add_argument("--planner", default=None, metavar="NAME",
+                   help=f"planner registry name (default: {_DEFAULT_PLANNER})")
+    p.add_argument("--radius", default=None, metavar="R",
+                   help="vehicle radius in metres (default: 0.4, or the radius in --path)")
+    p.add_argument("--bounds", metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
+                   help="planning bounds (default: the map's extent)")
+    p.add_argument("--unknown", choices=("free", "occupied"), default="free",
+                   help="how unknown space counts (default: free, as in the study)")
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed of randomised planners")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="stop the planner after S seconds")
+    p.add_argument("--speed", type=float, default=1.0, metavar="V",
+                   help="commanded speed along the path, m/s (default 1.0)")
+    p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
+                   help="pymavlink connection string (default udpin:0.0.0.0:14540, where "
+                        "PX4 SITL's offboard link sends)")
+    p.add_argument("--origin", metavar="X,Y,Z",
+                   help="world position of the vehicle's local origin, where it started "
+                        "(default: the ground point below the path start)")
+    p.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
+                   help="seconds to wait for the autopilot's HEARTBEAT (default 10)")
+    p.add_argument("--log", metavar="FLIGHT.csv", help="write the flight log (CSV)")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the map, path and flown track")
+    p.set_defaults(func=run)
+
+
+def read_path_json(path: str | Path) -> tuple[Any, float | None, str]:
+    """Read a ``octopilot plan -o`` file: ``(path (n, 3), radius or None, planner)``."""
+    import numpy as np
+
+    from .._validate import as_points
+    from ..errors import InputError
+
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except OSError as exc:
+        raise InputError(f"cannot read --path {p}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"--path {p} is not JSON: {exc}") from None
+    if not isinstance(data, dict) or "path" not in data:
+        raise InputError(f"--path {p} has no 'path' key (write it with `octopilot plan -o`)")
+    if data.get("status", "solved") != "solved":
+        raise InputError(f"--path {p} holds no path: status {data.get('status')!r} "
+                         f"({data.get('message', '')})")
+    pts = as_points(data["path"], f"--path {p}: path")
+    if len(pts) < 2:
+        raise InputError(f"--path {p}: a path needs at least 2 waypoints, got {len(pts)}")
+    radius = data.get("radius")
+    if radius is not None:
+        try:
+            radius = float(radius)
+        except (TypeError, ValueError):
+            raise InputError(f"--path {p}: radius must be a number, got {radius!r}") from None
+    return np.ascontiguousarray(pts), radius, str(data.get("planner", "?"))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``octopilot fly`` (see :func:`register`)."""
+    import numpy as np
+
+    from .._validate import as_bounds, as_radius, parse_floats
+    from ..errors import InputError, MapFormatError
+
+    # every cheap check before reading the map or touching the vehicle
+    if args.path is None and (args.start is None or args.goal is None):
+        raise InputError("fly needs --start and --goal (to plan) or --path PATH.json")
+    if args.path is not None and (args.start or args.goal or args.planner):
+        raise InputError("--path flies a planned path: leave out --start, --goal and --planner")
+    if not (args.speed > 0 and math.isfinite(args.speed)):
+        raise InputError(f"--speed must be > 0 m/s, got {args.speed:g}")
+    if not (args.heartbeat_timeout > 0):
+        raise InputError(f"--heartbeat-timeout must be > 0 s, got {args.heartbeat_timeout:g}")
+    origin = np.array(parse_floats(args.origin, 3, "--origin")) if args.origin else None
+    bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") \
+        if args.bounds else None
+    if args.plot:
+        if Path(args.plot).suffix.lower() != ".png":
+            raise InputError(f"--plot must end in .png, got {args.plot!r}")
+        from ..viz import require_plotting
+
+        require_plotting("png")
+    map_path = Path(args.map)
+    if not map_path.is_file():
+        raise MapFormatError(f"map file not found: {map_path}")
+
+    if args.path is not None:
+        path, json_radius, planner = read_path_json(args.path)
+        radius = as_radius(args.radius if args.radius is not None else
+                           (json_radius if json_radius is not None else 0.4), "--radius")
+    else:
+        radius = as_radius(args.radius if args.radius is not None else 0.4, "--radius")
+        start = np.array(parse_floats(args.start, 3, "--start"))
+        goal = np.array(parse_floats(args.goal, 3, "--goal"))
+
+    from ..collision import CollisionChecker
+    from ..occupancy import OccupancyMap
+
+    occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
+    checker = CollisionChecker(occupancy, radius)
+    if args.path is None:
+        path, planner = _plan(args, checker, start, goal)
+        if path is None:
+            return 1
+    else:
+        print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
+              f"{float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()):.3f} m")
+
+    from ..flight.mission import fly_path
+
+    result = fly_path(path, checker, connect=args.connect, origin=origin, speed=args.speed,
+                      log_path=args.log, heartbeat_timeout=args.heartbeat_timeout)
+    print(f"flight: {result.flight_time_s:.1f} s from arming to touchdown at "
+          f"{args.speed:g} m/s; max distance track to path {result.max_deviation:.3f} m; "
+          f"min clearance of the track {result.min_clearance:.3f} m (radius {radius:g} m); "
+          f"closest to goal {result.goal_error:.3f} m")
+    if args.log:
+        print(f"flight log: {args.log} ({len(result.track)} positions in flight)")
+    if args.plot:
+        from .. import viz
+
+        viz.plot_top_view(occupancy, {"path": result.path, "flown": result.track},
+                          path[0], path[-1], args.plot,
+                          title=f"{map_path.name}: {planner}, flown at {args.speed:g} m/s")
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def _plan(args: argparse.Namespace, checker: Any, start: Any, goal: Any) -> tuple[Any, str]:
+    import sys
+
+    from ..errors import InputError, InvalidGoalError, InvalidStartError
+    from ..planners import PlanStatus, available_planners, make_planner
+
+    names = available_planners()
+    name = args.planner or _DEFAULT_PLANNER
+    if name not in names:
+        raise InputError(f"unknown planner {name!r}; available: {', '.join(names)}")
+    if args.seed is not None and args.seed < 0:
+        raise InputError(f"--seed must be >= 0, got {args.seed}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise InputError(f"--time-limit must be seconds > 0, got {args.time_limit:g}")
+    res = make_planner(name, checker).solve(start, goal, seed=args.seed,
+                                            time_limit=args.time_limit)
+    if res.status is PlanStatus.INVALID_START:
+        raise InvalidStartError(res.message)
+    if res.status is PlanStatus.INVALID_GOAL:
+        raise InvalidGoalError(res.message)
+    if not res:
+        print(f"octopilot: no path: {name} found no path ({res.message or res.status.value}); "
+              "nothing flown", file=sys.stderr)
+        return None, name
+    print(f"plan: {name}, length {res.length:.3f} m, {len(res.path)} waypoints, "
+          f"{res.time_s:.3f} s")
+    return res.path, name
