@@ -207,8 +207,8 @@ def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1
         The autopilot's position P gain, 1/s (PX4 ``MPC_XY_P``, 0.95 by default).
     ground_clearance : float, optional
         Height above the take-off point below which the columns are not verified (the vehicle
-        stands on the ground there). Default: the radius when the ground itself is blocked in
-        the map, else 0 (the whole column is verified).
+        stands on the ground there). Default: the radius plus half a cell when the ground
+        itself is blocked in the map, else 0 (the whole column is verified).
 
     Raises
     ------
@@ -240,7 +240,9 @@ def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1
         lo = max(t0[2], float(checker.map.bounds[0, 2]))
         gc = ground_clearance
         if gc is None:
-            gc = 0.0 if checker.point_free([top[0], top[1], lo], count=False) else r
+            # half a cell above the radius: the segment check is a quarter cell over-cautious
+            gc = 0.0 if checker.point_free([top[0], top[1], lo], count=False) else \
+                r + 0.5 * float(checker.map.resolution)
         z_lo = min(lo + gc, top[2])
         bottom = np.array([top[0], top[1], z_lo])
         if z_lo < top[2] and not checker.segment_free(bottom, top, count=False):
