@@ -246,9 +246,12 @@ def plot_top_view(
                        interpolation="nearest", aspect="equal", alpha=alpha)
         cb = fig.colorbar(im, ax=ax, label="top of occupied column, z (m)", shrink=0.85)
         cb.solids.set_alpha(1.0)
-    for lab, p in cleaned.items():
+    n_paths = len(cleaned)
+    for i, (lab, p) in enumerate(cleaned.items()):
         length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-        ax.plot(p[:, 0], p[:, 1], "-", color=cmap_colors[lab], lw=1.8,
+        # earlier paths wider, so a path drawn over an identical one still shows both colours
+        lw = 1.6 + 2.4 * (n_paths - 1 - i) / max(n_paths - 1, 1)
+        ax.plot(p[:, 0], p[:, 1], "-", color=cmap_colors[lab], lw=lw,
                 label=f"{lab} ({length:.2f} m)")
         ax.plot(p[1:-1, 0], p[1:-1, 1], ".", color=cmap_colors[lab], ms=4)
     if s is not None:
@@ -261,10 +264,14 @@ def plot_top_view(
     ax.set_ylabel("y (m)")
     if title:
         ax.set_title(title)
-    if ax.get_legend_handles_labels()[0]:
+    handles, labels_ = ax.get_legend_handles_labels()
+    if handles and out is None:
         ax.legend(loc="best", fontsize="small", framealpha=0.85)
     if out is None:
         return ax
+    if handles:  # below the map, where it hides no wall, path or goal
+        fig.legend(handles, labels_, loc="outside lower center", fontsize="small",
+                   ncol=min(len(handles), 4), frameon=False)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)
     return out

@@ -465,7 +465,8 @@ def _boxes(ax: Any, vals: list[np.ndarray], pos: list[float], width: float,
         patch.set_facecolor(cols[i])
         patch.set_alpha(0.8)
         if len(vals[i]) <= 20:  # few runs (A* runs once): show them, a box alone hides them
-            ax.plot(np.full(len(vals[i]), pos[i]), vals[i], ".", color="black", ms=4, zorder=3)
+            ax.plot(np.full(len(vals[i]), pos[i]), vals[i], "o", color=cols[i], mec="black",
+                    ms=5, zorder=3)
 
 
 def _style(ax: Any, m: Metric, vals: list[np.ndarray], title: str) -> None:
