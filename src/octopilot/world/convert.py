@@ -36,6 +36,7 @@ class Conversion:
     ----------
     map : the occupancy map (FREE / OCCUPIED cells over ``map.bounds``).
     world : what was read.
+    models : number of top-level models whose shapes were voxelised.
     shapes : number of shapes voxelised.
     occupied : number of occupied cells.
     seconds : wall time of reading plus voxelising (not writing).
@@ -44,6 +45,7 @@ class Conversion:
 
     map: OccupancyMap
     world: World
+    models: int
     shapes: int
     occupied: int
     seconds: float
@@ -56,7 +58,7 @@ class Conversion:
         shape = "x".join(str(s) for s in m.shape)
         secs = self.seconds if total_seconds is None else total_seconds
         dest = f" -> {output}" if output is not None else ""
-        return (f"{self.world.path.name}: {len(self.world.models)} models, {self.shapes} shapes, "
+        return (f"{self.world.path.name}: {self.models} models, {self.shapes} shapes, "
                 f"{self.occupied} occupied cells of {int(np.prod(m.shape))} "
                 f"({shape} at {m.resolution:g} m), {secs:.2f} s{dest}")
 
@@ -186,7 +188,8 @@ def world_to_map(world: World | str | os.PathLike[str], *, resolution: float = 0
     state = np.where(occ > 0, OCCUPIED, FREE).astype(np.uint8)
     occupied = int(np.count_nonzero(occ))
     m = OccupancyMap(state, resolution=res, origin_key=okey, bounds=b)
-    return Conversion(map=m, world=world, shapes=len(shapes), occupied=occupied,
+    models = len({s.source.split("::")[0] for s in shapes})
+    return Conversion(map=m, world=world, models=models, shapes=len(shapes), occupied=occupied,
                       seconds=time.perf_counter() - t0, notices=tuple(notices))
 
 

@@ -129,31 +129,12 @@ def load_mesh(path: Path, *, submesh: str | None = None, center: bool = False,
     import trimesh  # heavy, only when a mesh is read
 
     suffix = path.suffix.lower()
-    try:
-        loaded = trimesh.load(str(path), force=None, process=False)
-    except Exception as exc:  # trimesh raises many types for unreadable files
-        raise WorldError(f"mesh {path} cannot be read by trimesh: {type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else ''}{where}") from exc
-    pieces: list[tuple[np.ndarray, np.ndarray]] = []
-    if isinstance(loaded, trimesh.Scene):
-        names = []
-        for node in loaded.graph.nodes_geometry:
-            transform, gname = loaded.graph[node]
-            geom = loaded.geometry[gname]
-            names.append(node)
-            if submesh is not None and submesh not in (node, gname, geom.metadata.get("name")):
-                continue
-            if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
-                continue
-            v = trimesh.transform_points(np.asarray(geom.vertices, float), transform)
-            pieces.append((v, np.asarray(geom.faces, np.int64)))
-        if submesh is not None and not pieces:
-            raise WorldError(f"mesh {path} has no submesh {submesh!r} (it has: "
-                             f"{', '.join(sorted(set(names)))}){where}")
-    elif isinstance(loaded, trimesh.Trimesh):
-        pieces.append((np.asarray(loaded.vertices, float), np.asarray(loaded.faces, np.int64)))
+    if suffix == ".dae":
+        pieces = _collada_pieces(path, submesh, where)
+    else:
+        pieces = _trimesh_pieces(path, submesh, where)
     if not pieces or sum(len(f) for _, f in pieces) == 0:
-        raise WorldError(f"mesh {path} cannot be read by trimesh: no triangles found{where}")
+        raise WorldError(f"mesh {path} cannot be read: no triangles found{where}")
     offsets = np.cumsum([0] + [len(v) for v, _ in pieces])
     vertices = np.concatenate([v for v, _ in pieces])
     faces = np.concatenate([f + o for (_, f), o in zip(pieces, offsets[:-1], strict=True)])
@@ -173,3 +154,93 @@ def load_mesh(path: Path, *, submesh: str | None = None, center: bool = False,
     data = MeshData(vertices=v, faces=f, part=part, watertight=watertight)
     _CACHE[key] = data
     return data
+
+
+def _trimesh_pieces(path: Path, submesh: str | None, where: str
+                    ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Triangles of an STL / OBJ / other file trimesh reads, per geometry."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), force=None, process=False)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise WorldError(f"mesh {path} cannot be read by trimesh: {type(exc).__name__}: "
+                         f"{first}{where}") from exc
+    pieces: list[tuple[np.ndarray, np.ndarray]] = []
+    names: list[str] = []
+    if isinstance(loaded, trimesh.Scene):
+        for node in loaded.graph.nodes_geometry:
+            transform, gname = loaded.graph[node]
+            geom = loaded.geometry[gname]
+            names.append(str(node))
+            if submesh is not None and submesh not in (node, gname):
+                continue
+            if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+                continue
+            v = trimesh.transform_points(np.asarray(geom.vertices, float), transform)
+            pieces.append((v, np.asarray(geom.faces, np.int64)))
+    elif isinstance(loaded, trimesh.Trimesh) and len(loaded.faces):
+        names.append("")
+        if submesh is None:
+            pieces.append((np.asarray(loaded.vertices, float),
+                           np.asarray(loaded.faces, np.int64)))
+    else:
+        raise WorldError(f"mesh {path} cannot be read by trimesh: no triangles found{where}")
+    if submesh is not None and not pieces:
+        raise WorldError(f"mesh {path} has no submesh {submesh!r} (it has: "
+                         f"{', '.join(sorted(set(n for n in names if n))) or 'no names'}){where}")
+    return pieces
+
+
+def _collada_pieces(path: Path, submesh: str | None, where: str
+                    ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Triangles of a COLLADA file with node transforms applied (file units, file up axis).
+
+    pycollada is used directly (as trimesh does) because trimesh drops node names, which
+    ``<submesh><name>`` refers to; a submesh matches a node's or a geometry's id or name.
+    """
+    import collada
+
+    try:
+        doc = collada.Collada(str(path), ignore=[collada.common.DaeUnsupportedError,
+                                                 collada.common.DaeBrokenRefError])
+    except Exception as exc:  # pycollada raises many types for broken files
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise WorldError(f"mesh {path} cannot be read: {type(exc).__name__}: {first}{where}"
+                         ) from exc
+    pieces: list[tuple[np.ndarray, np.ndarray]] = []
+    names: set[str] = set()
+
+    def visit(node, matrix: np.ndarray, labels: tuple[str, ...]) -> None:
+        if isinstance(node, collada.scene.GeometryNode):
+            geom = node.geometry
+            tags = labels + tuple(x for x in (geom.id, geom.name) if x)
+            names.update(tags)
+            if submesh is not None and submesh not in tags:
+                return
+            for prim in geom.primitives:
+                if isinstance(prim, collada.polylist.Polylist | collada.polygons.Polygons):
+                    prim = prim.triangleset()
+                if not isinstance(prim, collada.triangleset.TriangleSet) or prim.vertex is None:
+                    continue
+                idx = np.asarray(prim.vertex_index, dtype=np.int64).reshape(-1, 3)
+                if len(idx) == 0:
+                    continue
+                v = np.asarray(prim.vertex, dtype=np.float64)
+                v = v @ matrix[:3, :3].T + matrix[:3, 3]
+                pieces.append((v, idx))
+        elif isinstance(node, collada.scene.Node):
+            own = labels + tuple(x for x in (node.id, getattr(node, "name", None)) if x)
+            m = matrix @ np.asarray(node.matrix, dtype=np.float64)
+            for child in node.children or ():
+                visit(child, m, own)
+
+    if doc.scene is None:
+        raise WorldError(f"mesh {path} cannot be read: no <scene> in the COLLADA file{where}")
+    for top in doc.scene.nodes:
+        visit(top, np.eye(4), ())
+    if submesh is not None and not pieces:
+        raise WorldError(f"mesh {path} has no submesh {submesh!r} (it has: "
+                         f"{', '.join(sorted(names)) or 'no names'}){where}")
+    return pieces

@@ -58,7 +58,7 @@ class ModelResolver:
                 self._cache[name] = cand
                 return cand
         where = ", ".join(str(d) for d in self.search_dirs) or "none (give --model-path DIR)"
-        ref = f" (in {referrer})" if referrer else ""
+        ref = f" (model://{name}, {referrer})" if referrer else f" (model://{name})"
         raise ModelNotFoundError(f"model {name!r} not found{ref}; searched: {where}")
 
     @staticmethod

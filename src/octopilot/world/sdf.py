@@ -163,7 +163,8 @@ class _Reader:
         if uri_el is None or not (uri_el.text or "").strip():
             raise WorldError(f"{where}: <include> without <uri>")
         uri = uri_el.text.strip()
-        target = self.resolver.resolve(uri, base_dir=base_dir, referrer=where)
+        target = self.resolver.resolve(uri, base_dir=base_dir,
+                                       referrer=f"included in {where or 'the world'}")
         if target.is_dir():
             target = self.resolver.model_sdf(target)
         elif not target.is_file():
