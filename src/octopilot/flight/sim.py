@@ -126,7 +126,7 @@ class SimVehicle:
         self.cfg = cfg = config or SimConfig()
         self._ml = mavlink2
         self.mav = mavlink2.MAVLink(None, srcSystem=cfg.system_id, srcComponent=cfg.component_id)
-        self.mav.robust_parsing = True
+        self._rx = self._new_parser()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind(cfg.bind)
@@ -166,6 +166,11 @@ class SimVehicle:
             "MPC_LAND_SPEED": (cfg.params.land_speed, _PARAM_REAL32),
             "MAV_SYS_ID": (cfg.system_id, _PARAM_INT32),
         }
+
+    def _new_parser(self):
+        rx = self._ml.MAVLink(None)
+        rx.robust_parsing = True
+        return rx
 
     @property
     def address(self) -> tuple[str, int]:
@@ -230,6 +235,9 @@ class SimVehicle:
     def _stream_alive(self) -> bool:
         return self.t - self._sp_last < self.cfg.offboard_loss_timeout
 
+    def _stream_present(self) -> bool:  # faster than 2 Hz right now
+        return self.t - self._sp_last < 0.5
+
     def _on_setpoint(self, msg) -> None:
         if msg.coordinate_frame != MAV_FRAME_LOCAL_NED or msg.type_mask & 0b111:
             return  # only local NED position setpoints are modelled
@@ -240,7 +248,7 @@ class SimVehicle:
         self.setpoint_yaw = float(msg.yaw) if not msg.type_mask & 1024 else math.nan
 
     def _offboard_available(self) -> bool:
-        return self.t - self._sp_last < 0.5 and self.t - self._sp_stream_start > 1.0
+        return self._stream_present() and self.t - self._sp_stream_start > 1.0
 
     def _on_command(self, msg) -> None:
         cmd = msg.command
@@ -305,7 +313,7 @@ class SimVehicle:
             if self.cfg.reject_arm:
                 self._statustext("Arming denied: preflight checks failed")
                 return _TEMP_REJECTED
-            if self.custom_mode == OFFBOARD_MODE and not self._stream_alive():
+            if self.custom_mode == OFFBOARD_MODE and not self._stream_present():
                 self._statustext("Arming denied: no offboard signal")
                 return _TEMP_REJECTED
             self.armed = True
@@ -418,9 +426,29 @@ class SimVehicle:
             except OSError:  # e.g. ICMP port unreachable from an earlier send
                 continue
             self.peer = addr  # PX4 answers whoever talks to it
-            for msg in self.mav.parse_buffer(data) or []:
+            try:
+                msgs = self._rx.parse_buffer(data) or []
+            except self._ml.MAVError:
+                msgs = []
+            if self._rx.buf_len():
+                # a UDP datagram holds whole packets: drop what a broken one left behind so
+                # it cannot swallow the next datagram
+                self._rx = self._new_parser()
+            for msg in msgs:
                 if msg.get_type() != "BAD_DATA":
                     self._handle(msg)
+
+    def advance_to(self, t: float) -> None:
+        """Step physics, mode logic and the message streams up to sim time ``t``."""
+        while self.t + _PHYSICS_DT <= t:
+            self.t += _PHYSICS_DT
+            self._physics(_PHYSICS_DT)
+            self._update_modes()
+            self._emit()
+
+    def handle(self, msg) -> None:
+        """Act on one received MAVLink message (what :meth:`run` does with each packet)."""
+        self._handle(msg)
 
     def run(self, duration: float | None = None) -> None:
         """Serve until :meth:`stop` or for ``duration`` seconds of sim time."""
@@ -435,11 +463,7 @@ class SimVehicle:
             # the client's setpoint stream.
             target_t += min((now - last) * k, _MAX_CATCH_UP)
             last = now
-            while self.t + _PHYSICS_DT <= target_t:
-                self.t += _PHYSICS_DT
-                self._physics(_PHYSICS_DT)
-                self._update_modes()
-                self._emit()
+            self.advance_to(target_t)
             if duration is not None and self.t >= duration:
                 break
             self._receive(min(0.005, _PHYSICS_DT / k))

@@ -1,0 +1,228 @@
+"""The simulated vehicle keeps PX4's rules. Real MAVLink 2 over loopback UDP, with sim time
+stepped by the test (``advance_to``) so every timing rule is checked deterministically."""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import struct
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+mavlink2 = pytest.importorskip("pymavlink.dialects.v20.common")
+
+from octopilot.flight.frames import (  # noqa: E402
+    HOLD_MODE,
+    LAND_MODE,
+    OFFBOARD_MODE,
+    TYPE_MASK_POSITION_YAW,
+)
+from octopilot.flight.sim import SimConfig, SimVehicle  # noqa: E402
+
+
+class Link:
+    """A ground station socket talking to one SimVehicle (which the test steps by hand)."""
+
+    def __init__(self, **cfg):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sim = SimVehicle(SimConfig(bind=("127.0.0.1", 0), target=self.sock.getsockname(),
+                                        **cfg))
+        self.mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=191)
+        self.rx = mavlink2.MAVLink(None)
+        self.inbox = []
+        self.magics = set()
+
+    def close(self):
+        self.sim.close()
+        self.sock.close()
+
+    def send(self, msg):
+        self.sock.sendto(msg.pack(self.mav), self.sim.address)
+        self.sim._receive(0.5)
+
+    def drain(self):
+        while select.select([self.sock], [], [], 0.05)[0]:
+            data, _ = self.sock.recvfrom(65535)
+            self.magics.add(data[0])
+            self.inbox.extend(self.rx.parse_buffer(data) or [])
+        out, self.inbox = self.inbox, []
+        return out
+
+    def command(self, cmd, *params):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.drain()
+        self.send(self.mav.command_long_encode(1, 1, cmd, 0, *p))
+        acks = [m for m in self.drain() if m.get_type() == "COMMAND_ACK"]
+        assert len(acks) == 1 and acks[0].command == cmd
+        return acks[0].result
+
+    def setpoint(self, n=0.0, e=0.0, d=0.0):
+        self.send(self.mav.set_position_target_local_ned_encode(
+            0, 1, 1, 1, TYPE_MASK_POSITION_YAW, n, e, d, 0, 0, 0, 0, 0, 0, 0.0, 0))
+
+    def stream(self, seconds, rate=10.0, **sp):
+        """Setpoints at ``rate`` for ``seconds`` of sim time."""
+        t_end = self.sim.t + seconds
+        while self.sim.t < t_end - 1e-9:
+            self.setpoint(**sp)
+            self.sim.advance_to(self.sim.t + 1.0 / rate)
+
+    def last(self, kind):
+        msgs = [m for m in self.drain() if m.get_type() == kind]
+        return msgs[-1] if msgs else None
+
+    def heartbeat(self):
+        self.sim.advance_to(self.sim.t + 1.01)  # one heartbeat period
+        return self.last("HEARTBEAT")
+
+
+@pytest.fixture
+def link():
+    lk = Link()
+    yield lk
+    lk.close()
+
+
+def offboard_armed(link):
+    link.stream(1.2)
+    assert link.command(176, 1, 6, 0) == 0
+    assert link.command(400, 1) == 0
+
+
+def test_heartbeat_like_px4(link):
+    link.sim.advance_to(0.1)
+    msgs = link.drain()
+    hb = next(m for m in msgs if m.get_type() == "HEARTBEAT")
+    assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
+    assert hb.autopilot == 12 and hb.type == 2  # PX4, quadrotor
+    assert hb.base_mode & 1 and not hb.base_mode & 128  # custom mode, disarmed
+    assert hb.custom_mode == HOLD_MODE
+    assert link.magics == {0xFD}  # every packet is MAVLink 2
+    ess = next(m for m in msgs if m.get_type() == "EXTENDED_SYS_STATE")
+    assert ess.landed_state == 1  # on ground
+    assert any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
+
+
+def test_offboard_needs_more_than_one_second_of_stream(link):
+    assert link.command(176, 1, 6, 0) == 1  # no stream: temporarily rejected
+    link.stream(0.8)
+    assert link.command(176, 1, 6, 0) == 1  # 0.8 s of stream is not enough
+    link.stream(0.4)
+    assert link.command(176, 1, 6, 0) == 0
+    link.setpoint()
+    assert link.heartbeat().custom_mode == OFFBOARD_MODE == 393216
+
+
+def test_offboard_needs_a_stream_faster_than_2_hz(link):
+    link.stream(3.0, rate=1.5)
+    assert link.command(176, 1, 6, 0) == 1
+
+
+def test_arming_in_offboard_needs_the_stream(link):
+    link.stream(1.2)
+    assert link.command(176, 1, 6, 0) == 0
+    link.sim.advance_to(link.sim.t + 0.6)  # stream stopped 0.6 s ago: slower than 2 Hz
+    assert link.command(400, 1) == 1
+    link.stream(0.3)
+    assert link.command(400, 1) == 0
+    link.setpoint()
+    assert link.heartbeat().base_mode & 128
+
+
+def test_setpoint_loss_leaves_offboard_after_com_of_loss_t(link):
+    offboard_armed(link)
+    link.stream(3.0, d=-1.0)  # climb to 1 m
+    t_stop = link.sim.t
+    link.sim.advance_to(t_stop + 0.9)
+    assert link.sim.custom_mode == OFFBOARD_MODE
+    link.sim.advance_to(t_stop + 1.1)
+    assert link.sim.custom_mode == HOLD_MODE
+    texts = [m.text for m in link.drain() if m.get_type() == "STATUSTEXT"]
+    assert any("offboard" in t.lower() for t in texts)
+    link.sim.advance_to(link.sim.t + 2.0)  # Hold keeps it in the air where it was
+    assert link.sim.model.pos[2] == pytest.approx(-1.0, abs=0.15)
+
+
+def test_land_and_auto_disarm(link):
+    offboard_armed(link)
+    link.stream(4.0, d=-1.0)
+    assert link.sim.model.pos[2] == pytest.approx(-1.0, abs=0.1)
+    assert link.command(21, 0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan")) == 0
+    assert link.sim.custom_mode == LAND_MODE
+    link.sim.advance_to(link.sim.t + 0.5)
+    assert link.last("EXTENDED_SYS_STATE").landed_state == 4  # landing
+    while not link.sim.landed:
+        link.sim.advance_to(link.sim.t + 0.05)
+        assert link.sim.t < 60
+    touchdown = link.sim.t
+    assert link.sim.armed
+    link.sim.advance_to(touchdown + 1.8)
+    assert link.sim.armed  # COM_DISARM_LAND = 2 s
+    link.sim.advance_to(touchdown + 2.1)
+    assert not link.sim.armed
+    assert link.last("EXTENDED_SYS_STATE").landed_state == 1
+
+
+def test_disarm_in_air_needs_force(link):
+    offboard_armed(link)
+    link.stream(3.0, d=-1.0)
+    assert link.command(400, 0) == 1
+    assert link.command(400, 0, 21196) == 0
+    assert not link.sim.armed
+
+
+def test_preflight_auto_disarm(link):
+    link.stream(1.2)
+    assert link.command(400, 1) == 0  # armed in Hold, never takes off
+    link.sim.advance_to(link.sim.t + 9.5)
+    assert link.sim.armed
+    link.sim.advance_to(link.sim.t + 0.6)  # COM_DISARM_PRFLT = 10 s
+    assert not link.sim.armed
+
+
+def test_unsupported_command_and_modes(link):
+    assert link.command(22) == 3  # NAV_TAKEOFF is not modelled: UNSUPPORTED
+    assert link.command(176, 1, 3, 0) == 1  # Position mode needs RC
+    assert link.command(176, 0, 6, 0) == 2  # no custom-mode flag
+
+
+def test_set_message_interval(link):
+    assert link.command(511, 32, 1e6 / 50) == 0  # LOCAL_POSITION_NED at 50 Hz
+    link.drain()
+    link.sim.advance_to(link.sim.t + 1.0)
+    n = sum(m.get_type() == "LOCAL_POSITION_NED" for m in link.drain())
+    assert 48 <= n <= 52
+
+
+def test_param_values_are_bit_packed(link):
+    link.drain()
+    link.send(link.mav.param_request_read_encode(1, 1, b"COM_OBL_RC_ACT", -1))
+    pv = link.last("PARAM_VALUE")
+    assert pv.param_type == 6  # INT32, bytes copied into the float
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 0
+    link.send(link.mav.param_request_read_encode(1, 1, b"MAV_SYS_ID", -1))
+    pv = link.last("PARAM_VALUE")
+    assert pv.param_value != 1.0
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 1
+    link.send(link.mav.param_request_read_encode(1, 1, b"MPC_XY_P", -1))
+    assert link.last("PARAM_VALUE").param_value == pytest.approx(0.95)
+
+
+@pytest.mark.parametrize("cfg,cmd", [({"reject_offboard": True}, (176, 1, 6, 0)),
+                                     ({"reject_arm": True}, (400, 1))])
+def test_fault_injection(cfg, cmd):
+    lk = Link(**cfg)
+    try:
+        lk.stream(1.2)
+        assert lk.command(*cmd) == 1
+    finally:
+        lk.close()
+
+
+def test_garbage_on_the_port_is_ignored(link):
+    link.sock.sendto(b"\xfd\x09garbage that is not mavlink", link.sim.address)
+    link.sim._receive(0.2)
+    assert link.command(511, 32, 1e6 / 20) == 0
