@@ -58,6 +58,8 @@ def register(subparsers: Any) -> None:
                         "(default: the ground point below the path start)")
     p.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
                    help="seconds to wait for the autopilot's HEARTBEAT (default 10)")
+    p.add_argument("--setpoint-rate", type=float, default=20.0, metavar="HZ",
+                   help="setpoint stream rate, Hz (default 20; PX4 needs more than 2)")
     p.add_argument("--log", metavar="FLIGHT.csv", help="write the flight log (CSV)")
     p.add_argument("--plot", metavar="FILE.png", help="draw the map, path and flown track")
     p.set_defaults(func=run)
@@ -108,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--path flies a planned path: leave out --start, --goal and --planner")
     if not (args.speed > 0 and math.isfinite(args.speed)):
         raise InputError(f"--speed must be > 0 m/s, got {args.speed:g}")
+    if not (args.setpoint_rate > 2 and math.isfinite(args.setpoint_rate)):
+        raise InputError(f"--setpoint-rate must be > 2 Hz, got {args.setpoint_rate:g}")
     if not (args.heartbeat_timeout > 0):
         raise InputError(f"--heartbeat-timeout must be > 0 s, got {args.heartbeat_timeout:g}")
     origin = np.array(parse_floats(args.origin, 3, "--origin")) if args.origin else None
@@ -148,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
     from ..flight.mission import fly_path
 
     result = fly_path(path, checker, connect=args.connect, origin=origin, speed=args.speed,
-                      log_path=args.log, heartbeat_timeout=args.heartbeat_timeout)
+                      log_path=args.log, heartbeat_timeout=args.heartbeat_timeout,
+                      setpoint_rate=args.setpoint_rate)
     print(f"flight: {result.flight_time_s:.1f} s from arming to touchdown at "
           f"{args.speed:g} m/s; max distance track to path {result.max_deviation:.3f} m; "
           f"min clearance of the track {result.min_clearance:.3f} m (radius {radius:g} m); "
