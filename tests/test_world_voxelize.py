@@ -158,7 +158,8 @@ def test_tilted_cylinder_cells(primitives):
     def far(c):
         u = local(c)
         rho = RES * np.sqrt(3) / 2 + 1e-9
-        return near & ((np.hypot(u[..., 0], u[..., 1]) > 0.3 + rho) | (np.abs(u[..., 2]) > 0.6 + rho))
+        radial = np.hypot(u[..., 0], u[..., 1])
+        return near & ((radial > 0.3 + rho) | (np.abs(u[..., 2]) > 0.6 + rho))
 
     _check_convex(m, inside, far)
 
