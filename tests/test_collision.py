@@ -105,7 +105,11 @@ def test_unknown_policy():
     p = [0.8, 1.0, 0.5]
     assert CollisionChecker(free, 0.3).point_free(p)
     assert not CollisionChecker(occ, 0.3).point_free(p)
-    # with unknown occupied the outside of the grid is blocked too
+    # with unknown occupied the outside of the grid is blocked too, at its exact distance
+    empty = OccupancyMap.empty([0, 1, 0, 1, 0, 1], resolution=RES, unknown="occupied")
+    assert CollisionChecker(empty, 0.2).clearance([[0.3, 0.55, 0.45]])[0] == pytest.approx(0.3)
+    corner = CollisionChecker(empty, 0.2).clearance([[0.13, 0.14, 0.9]])[0]
+    assert corner == pytest.approx(0.1)
     assert not CollisionChecker(occ, 0.3).point_free([0.1, 1.0, 0.5])
     assert CollisionChecker(free, 0.3).point_free([0.1, 1.0, 0.5])
 
@@ -179,3 +183,21 @@ def test_numba_kernels_match_interpreted_twins(args):
         assert clearance_nb(chk.geom, *p, 0.5) == pytest.approx(
             clearance_nb.py_func(chk.geom, *p, 0.5), abs=1e-12)
         assert segment_free_nb(chk.geom, *p, *q) == segment_free_nb.py_func(chk.geom, *p, *q)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_interior_fast_path_agrees_with_brute_force(seed):
+    """Points far enough from the grid's faces take the flat-index path of the kernel."""
+    rng = np.random.default_rng(seed)
+    s = np.where(rng.random((40, 40, 40)) < 0.02, OCCUPIED, FREE).astype(np.uint8)
+    m = OccupancyMap.from_array(s, resolution=0.05)
+    chk = CollisionChecker(m, 0.15, clearance_range=0.3)
+    reach = chk.geom[14]
+    assert reach < 15
+    pts = (reach + 1 + rng.random((400, 3)) * (40 - 2 * reach - 2)) * 0.05
+    d = clearance_naive(m, pts)
+    got = chk.clearance(pts)
+    small = d < chk.clearance_range
+    assert small.sum() > 300
+    np.testing.assert_allclose(got[small], d[small], atol=1e-9)
+    np.testing.assert_array_equal(chk.points_free(pts), d >= 0.15)

@@ -57,6 +57,7 @@ SEGMENT_TOL_CELLS = 0.25
 # geom tuple layout (kept as a plain tuple so numba kernels of other modules can take it)
 # 0 field f4[:,:,:]   1 blocked b1[:,:,:]   2 origin f8[3]   3 res   4 bmin f8[3]   5 bmax f8[3]
 # 6 radius  7 tol  8 outside_blocked (bool)  9 offsets i8[:,3]  10 offdist f8[:]  11 cap_max
+# 12 deltas i8[:] (offsets as flat-index steps)  13 blocked flat b1[:]  14 reach (max |offset|)
 
 
 @nb.njit(cache=True, inline="always")
@@ -104,6 +105,20 @@ def clearance_nb(geom, x, y, z, cap):
     best = cap
     ox, oy, oz = origin[0], origin[1], origin[2]
     n = offdist.shape[0]
+    deltas, flat, reach = geom[12], geom[13], geom[14]
+    if reach <= i < nx - reach and reach <= j < ny - reach and reach <= k < nz - reach:
+        # the whole table lies inside the grid: flat indexing, no bounds checks
+        base = (i * ny + j) * nz + k
+        for q in range(lo_i, n):
+            if offdist[q] - slack >= best:
+                return best
+            if flat[base + deltas[q]]:
+                d = _cube_dist(x, y, z, ox, oy, oz, res, i + offsets[q, 0], j + offsets[q, 1],
+                               k + offsets[q, 2])
+                if d < best:
+                    best = d
+        rest = offdist[n - 1] - slack
+        return best if best < rest else rest
     for q in range(lo_i, n):
         if offdist[q] - slack >= best:
             return best
@@ -305,6 +320,10 @@ class CollisionChecker:
             offsets,
             offdist,
             cap_max,
+            (offsets[:, 0] * occupancy.shape[1] + offsets[:, 1]) * occupancy.shape[2]
+            + offsets[:, 2],
+            occupancy.blocked.reshape(-1),
+            int(np.abs(offsets).max()),
         )
         self.point_queries = 0
         self.segment_queries = 0

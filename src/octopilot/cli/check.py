@@ -21,7 +21,7 @@ def run(args: argparse.Namespace) -> int:
     point = point_arg(args.point, "--point")
     radius = radius_arg(args.radius)
     m = load_map(args)
-    chk = CollisionChecker(m, radius)
+    chk = CollisionChecker(m, radius, clearance_range=max(2.0, 2 * radius))
     inside = m.contains(point)
     clearance = float(chk.clearance(point.reshape(1, 3))[0])
     free = chk.point_free(point)
