@@ -57,6 +57,8 @@ def maps(tmp_path_factory) -> dict[str, Path]:
     tree.updateInnerOccupancy()
     assert tree.writeBinary(str(d / "octomap.bt").encode())
     out["octomap"] = d / "octomap.bt"
+    assert tree.write(str(d / "octomap.ot").encode())  # the full (.ot) format too
+    out["octomap_ot"] = d / "octomap.ot"
 
     # a goal sealed in a hollow box: reachable by no planner
     box = [(2.0, 3.6, -0.8, 0.8, 0.0, 0.2), (2.0, 3.6, -0.8, 0.8, 1.8, 2.0),
@@ -91,7 +93,7 @@ def _check_path_json(path_json: Path, map_path: Path, bounds: str | None) -> dic
     return data
 
 
-@pytest.mark.parametrize("which", ["ours", "octomap", "npz"])
+@pytest.mark.parametrize("which", ["ours", "octomap", "octomap_ot", "npz"])
 def test_plan_solves_and_writes_json(capsys, tmp_path, maps, planner, which) -> None:
     name, extra = planner
     out = tmp_path / "p.json"
@@ -201,6 +203,16 @@ def test_plan_bad_input_exit_2_one_line(capsys, maps, planner, args, needle) -> 
     if "unknown planner" in needle:
         for known in available_planners():
             assert known in err[0]
+
+
+def test_plan_unknown_as_occupied_says_why(capsys, maps, planner) -> None:
+    # octomap-python's tree holds only the block: with unknown counted as blocked the start's
+    # open space is "in collision", and the message says it is unknown space
+    rc, _, err = _run(capsys, str(maps["octomap"]), "--start", START, "--goal", GOAL,
+                      "--planner", planner[0], "--bounds", BOUNDS, "--unknown", "occupied")
+    assert rc == 2 and len(err) == 1
+    assert "start [-1.0, 0.0, 1.0] is in collision" in err[0]
+    assert "unknown space, which --unknown occupied counts as blocked" in err[0]
 
 
 def test_plan_missing_map_exit_2(capsys, tmp_path, planner) -> None:

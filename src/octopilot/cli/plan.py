@@ -219,9 +219,9 @@ def run(args: argparse.Namespace) -> int:
     result = planner.solve(start, goal, seed=args.seed, time_limit=args.time_limit)
 
     if result.status is PlanStatus.INVALID_START:
-        raise InvalidStartError(result.message)
+        raise InvalidStartError(result.message + _unknown_hint(occupancy, start))
     if result.status is PlanStatus.INVALID_GOAL:
-        raise InvalidGoalError(result.message)
+        raise InvalidGoalError(result.message + _unknown_hint(occupancy, goal))
     if args.output:
         write_result_json(args.output, result, radius)
     if plots:
@@ -234,6 +234,19 @@ def run(args: argparse.Namespace) -> int:
           f"to {np.round(goal, 3).tolist()} ({result.message or result.status.value}; "
           f"{result.time_s:.3f} s)", file=sys.stderr)
     return 1
+
+
+def _unknown_hint(occupancy: Any, point: Any) -> str:
+    """Why a point in open space is 'in collision': its cell is unknown, counted as blocked."""
+    from ..occupancy import UNKNOWN
+
+    if occupancy.unknown != "occupied" or not occupancy.contains(point):
+        return ""
+    i = occupancy.index_of(point.reshape(1, 3))[0]
+    i = [min(max(int(c), 0), n - 1) for c, n in zip(i, occupancy.shape, strict=True)]
+    if occupancy.state[i[0], i[1], i[2]] == UNKNOWN:
+        return "; its cell is unknown space, which --unknown occupied counts as blocked"
+    return ""
 
 
 def _draw(plots: list[Path], occupancy: Any, result: Any, map_path: Path) -> None:
