@@ -98,6 +98,25 @@ def check_record(rec: dict, suite) -> None:
     assert rec["options"] == {} and isinstance(rec["timestamp"], str)
 
 
+def check_report(out: Path, recs: list[dict]) -> None:
+    """The report's files exist and its per-scenario medians are the records' medians."""
+    assert (out / "report.md").is_file()
+    assert (out / "report.html").is_file()
+    assert list((out / "figures").glob("*.png"))
+    rows = [line for line in (out / "report.md").read_text().splitlines()
+            if line.startswith("| wall | rrtstar |")]
+    assert rows, "no per-scenario row for wall / rrtstar in report.md"
+    header = next(line for line in (out / "report.md").read_text().splitlines()
+                  if line.startswith("| scenario | planner |"))
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    wall = [x for x in recs if x["scenario"] == "wall"]
+    for name, key in (("planning time (s)", "time_s"), ("relative length", "rel_length"),
+                      ("map queries", "map_queries")):
+        shown = float(cells[cols.index(name)])
+        assert shown == pytest.approx(float(np.median([x[key] for x in wall])), rel=1e-3), name
+
+
 def test_bench_cli_end_to_end(tiny):
     out = tiny / "study"
     r = cli("bench", "tiny.toml", "-o", str(out), "--seed", "5", "-q", cwd=tiny)
@@ -123,7 +142,7 @@ def test_bench_cli_end_to_end(tiny):
     except ImportError:
         assert "report unavailable" in r.stderr
     else:
-        assert (out / "report.md").is_file(), r.stderr
+        check_report(out, recs)
     # a second bench into the same folder without --resume is refused, nothing is lost
     r2 = cli("bench", "tiny.toml", "-o", str(out), "-q", "--no-report", cwd=tiny)
     assert r2.returncode == 2
@@ -138,7 +157,7 @@ def test_resume_after_a_killed_run(tiny):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
         [sys.executable, "-m", "octopilot", "bench", "tiny.toml", "-o", str(out), "--seed", "5",
-         "--runs", "100000", "-q", "--no-report"],
+         "--runs", "5000", "-q", "--no-report"],
         cwd=tiny, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     results = out / "results.jsonl"
     deadline = time.monotonic() + 240

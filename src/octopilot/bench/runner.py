@@ -175,6 +175,13 @@ def _bounds_key(b: np.ndarray) -> tuple[float, ...]:
     return tuple(float(v) for v in np.asarray(b).ravel())
 
 
+def _union_bounds(scenarios: Iterable[Scenario]) -> np.ndarray:
+    """``(2, 3)`` bounds holding every scenario's bounds."""
+    scs = list(scenarios)
+    return np.stack([np.min([s.bounds[0] for s in scs], axis=0),
+                     np.max([s.bounds[1] for s in scs], axis=0)])
+
+
 def _warmup_map(radius: float, resolution: float) -> Any:
     """A small map (a wall with a way around it) that exercises every kernel of a planner."""
     from ..occupancy import OccupancyMap
@@ -195,11 +202,14 @@ class _Context:
         self.job = job
         suite = job.suite
         self.checkers: dict[tuple[float, ...], Any] = {}
+        # read the file once over all scenarios' bounds, then crop (reading is the slow part)
+        whole_bounds = _union_bounds(suite.scenarios)
+        whole = OccupancyMap.from_octomap(job.map_path, bounds=whole_bounds, unknown=suite.unknown)
         for sc in suite.scenarios:
             k = _bounds_key(sc.bounds)
             if k not in self.checkers:
-                m = OccupancyMap.from_octomap(job.map_path, bounds=sc.bounds,
-                                              unknown=suite.unknown)
+                same = np.array_equal(sc.bounds, whole_bounds)
+                m = whole if same else whole.cropped(sc.bounds)
                 m.clearance_field  # noqa: B018 - build the lazy field now, not in the first run
                 self.checkers[k] = CollisionChecker(m, suite.radius)
         self.resolution = next(iter(self.checkers.values())).map.resolution
@@ -356,10 +366,8 @@ def resolve_map(suite: Suite, *, progress: bool = False) -> Path:
 
     assert suite.world is not None and suite.resolution is not None
     # convert the union of the scenarios' bounds, so every cell a planner can reach is known
-    lo = np.min([sc.bounds[0] for sc in suite.scenarios], axis=0)
-    hi = np.max([sc.bounds[1] for sc in suite.scenarios], axis=0)
-    return converted_map(suite.world, resolution=suite.resolution, bounds=np.stack([lo, hi]),
-                         progress=progress)
+    return converted_map(suite.world, resolution=suite.resolution,
+                         bounds=_union_bounds(suite.scenarios), progress=progress)
 
 
 def run_bench(
