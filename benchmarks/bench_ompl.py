@@ -13,7 +13,8 @@ line - 1) of the solved runs, median wall time and map queries of all runs; then
 ``thetastar time / OMPL time`` and ``OMPL length / octopilot length`` for each octopilot planner.
 Times are wall-clock on a shared machine: noisy, compare orders of magnitude.
 
-Run: ``python benchmarks/bench_ompl.py [--runs 5] [--scenarios ABCDEF] [--time-limit 2]``.
+Run: ``python benchmarks/bench_ompl.py [--runs 5] [--scenarios ABCDEF] [--time-limit 2]
+[--range M]`` (``--range`` sets Informed RRT*'s steering range; BIT* has none).
 """
 
 from __future__ import annotations
@@ -71,12 +72,16 @@ def _warm_up(names: list[str], time_limit: float) -> None:
 
 
 def run_scenario(sid: str, names: list[str], *, runs: int, time_limit: float, radius: float,
-                 resolution: float) -> dict[str, Runs]:
+                 resolution: float, ompl_range: float | None = None) -> dict[str, Runs]:
     sc = SCENARIOS[sid]
     checker = CollisionChecker(test_zone_map(resolution, bounds=sc.bounds), radius)
     out: dict[str, Runs] = {}
     for name in names:
-        opts = {"time_limit": time_limit} if name.startswith("ompl:") else {}
+        opts: dict[str, float] = {}
+        if name.startswith("ompl:"):
+            opts["time_limit"] = time_limit
+            if ompl_range is not None and name != "ompl:BITstar":  # BIT* has no steering range
+                opts["range"] = ompl_range
         planner = make_planner(name, checker, **opts)
         rec = Runs(name)
         for seed in range(runs if planner.randomized else 1):
@@ -135,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=5, help="runs per randomised planner (>= 1)")
     ap.add_argument("--scenarios", default="ABCDEF", help="scenario ids, e.g. ADE")
     ap.add_argument("--time-limit", type=float, default=2.0, help="OMPL solve time per run, s")
+    ap.add_argument("--range", type=float, default=None, dest="ompl_range",
+                    help="steering range of OMPL's Informed RRT*, m (default: OMPL's, 20%% of "
+                         "the bounds' diagonal)")
     ap.add_argument("--radius", type=float, default=0.4)
     ap.add_argument("--resolution", type=float, default=0.068)
     args = ap.parse_args(argv)
@@ -142,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--runs must be >= 1")
     if args.time_limit <= 0:
         ap.error("--time-limit must be > 0")
+    if args.ompl_range is not None and not args.ompl_range > 0:
+        ap.error("--range must be > 0")
     unknown = [s for s in args.scenarios if s not in SCENARIOS]
     if unknown:
         ap.error(f"unknown scenario(s) {''.join(unknown)}; known: {''.join(SCENARIOS)}")
@@ -158,11 +168,13 @@ def main(argv: list[str] | None = None) -> int:
                                                if absent else ""))
     print(f"radius {args.radius} m, resolution {args.resolution} m, OMPL time limit "
           f"{args.time_limit} s, {args.runs} runs per randomised planner "
-          f"(seeds 0..{args.runs - 1})")
+          f"(seeds 0..{args.runs - 1}), Informed RRT* range "
+          f"{'OMPL default' if args.ompl_range is None else f'{args.ompl_range} m'}")
     _warm_up(names, args.time_limit)
     for sid in args.scenarios:
         results = run_scenario(sid, names, runs=args.runs, time_limit=args.time_limit,
-                               radius=args.radius, resolution=args.resolution)
+                               radius=args.radius, resolution=args.resolution,
+                               ompl_range=args.ompl_range)
         print_scenario(sid, results)
         sys.stdout.flush()
     return 0
