@@ -33,6 +33,12 @@ How the problem is handed to OMPL
   Only an *exact* solution counts: when OMPL ends with an approximate solution or none, the
   status is ``TIMEOUT`` (the time or iteration budget ran out; a sampling planner cannot prove
   that no path exists) or ``NO_PATH`` (OMPL reported the problem infeasible or failed).
+- Cost: every check is a call from OMPL's C++ back into Python (about 10 us of overhead on top
+  of the check itself), so these planners make some 10^4 to 10^5 checks per second, far fewer
+  than OMPL with a C++ checker. On the test zone, Informed RRT* with OMPL's default range spends
+  most of its time inside ``segment_free`` (long edges); BIT* mostly in its own bookkeeping.
+  OMPL tests its termination condition between steps, so a solve can overrun its time limit
+  by the length of one step (a BIT* batch, typically well under a second).
 
 Determinism
 -----------
