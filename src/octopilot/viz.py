@@ -284,7 +284,7 @@ def _block_any(occ: np.ndarray, k: int) -> np.ndarray:
     pad = [(0, (-n) % k) for n in occ.shape]
     o = np.pad(occ, pad)
     a, b, c = (n // k for n in o.shape)
-    return o.reshape(a, k, b, k, c, k).any(axis=(1, 3, 5))
+    return np.asarray(o.reshape(a, k, b, k, c, k).any(axis=(1, 3, 5)))
 
 
 # For each face direction: the axis, the side (0 low, 1 high) and the four corner offsets, in

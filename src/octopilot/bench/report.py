@@ -693,13 +693,13 @@ def write_report(run_dir: str | os.PathLike[str], *, views: bool = True) -> Path
             doc.p("Median-length path of each planner: " + "; ".join(
                 f"{lab} run {medians[(sid, lab)].get('run')} "
                 f"({float(medians[(sid, lab)]['length']):.3f} m)" for lab in paths) + ".")
-        m = maps.get(sid)
-        if m is None:
+        occ = maps.get(sid)
+        if occ is None:
             continue
         title = f"scenario {sid}: median path per planner"
-        top = viz.plot_top_view(m, paths, start, goal, fig_dir / f"top_{_safe(sid)}.png",
+        top = viz.plot_top_view(occ, paths, start, goal, fig_dir / f"top_{_safe(sid)}.png",
                                 title=title, colors=colors)
-        view = viz.plot_3d_html(m, paths, start, goal, fig_dir / f"view3d_{_safe(sid)}.html",
+        view = viz.plot_3d_html(occ, paths, start, goal, fig_dir / f"view3d_{_safe(sid)}.html",
                                 title=title, colors=colors, include_plotlyjs="directory")
         doc.img(f"{FIGURES}/{top.name}", f"top view of scenario {sid}")
         doc.links([(f"{FIGURES}/{view.name}", f"3D view of scenario {sid} (interactive)")])
