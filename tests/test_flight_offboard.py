@@ -230,3 +230,27 @@ def test_cli_fly_bad_input(door_world, argv, msg, capsys):
                  "--connect", f"udpin:127.0.0.1:{free_port()}"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("octopilot: error:") and msg in err, err
+
+
+def test_ctrl_c_holds_then_lands(door_world, door_path, sim_factory):
+    chk, _ = door_world
+    sim = sim_factory()
+
+    def interrupt(follower, state):
+        if follower.s > 2.0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(FlightAbortedError, match=r"interrupted \(Ctrl-C\); held, then landed") \
+            as err:
+        fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE, on_step=interrupt)
+    assert err.value.landed
+
+
+def test_client_reads_bit_packed_params(sim_factory):
+    sim = sim_factory()
+    with OffboardClient(sim.url, setpoint_rate=RATE) as client:
+        assert client.get_param("MAV_SYS_ID") == 1
+        assert isinstance(client.get_param("COM_OBL_RC_ACT"), int)
+        assert client.get_param("COM_OF_LOSS_T") == pytest.approx(1.0)
+        st = client.wait_position()
+        assert st.mode == "AUTO.LOITER" and not st.armed

@@ -3,14 +3,12 @@ stepped by the test (``advance_to``) so every timing rule is checked determinist
 
 from __future__ import annotations
 
-import os
 import select
 import socket
 import struct
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
 mavlink2 = pytest.importorskip("pymavlink.dialects.v20.common")
 
 from octopilot.flight.frames import (  # noqa: E402

@@ -166,7 +166,7 @@ class Trajectory:
 
     def contains(self, p: object, tol: float = 1e-6) -> bool:
         """Whether ``p`` lies on the verified polyline (take-off column and path)."""
-        return bool(polyline_distance(np.reshape(p, (1, 3)), self.points)[0] <= tol)
+        return bool(polyline_distance(as_point(p, "point")[None], self.points)[0] <= tol)
 
 
 def _turn_angles(points: np.ndarray) -> np.ndarray:

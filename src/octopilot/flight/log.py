@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,8 +34,8 @@ class FlightLog:
         self._lock = threading.Lock()
         self._rows: list[tuple] = []
         self._t0 = time.monotonic()
-        self._file = None
-        self._writer = None
+        self._file: Any = None
+        self._writer: Any = None
         if self.path is not None:
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -23,6 +23,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -169,7 +170,7 @@ class OffboardClient:
         self.target_component = int(target_component)
         self.source_system = int(source_system)
         self.on_position = on_position
-        self.conn = None
+        self.conn: Any = None
         self._lock = threading.Lock()  # state below
         self._send_lock = threading.Lock()  # pymavlink's sequence counter and socket
         self._stream_gate = threading.Lock()  # held by the streamer around each setpoint
@@ -219,7 +220,7 @@ class OffboardClient:
 
     def _wait_first_heartbeat(self) -> None:
         deadline = time.monotonic() + self.heartbeat_timeout
-        others = set()
+        others: set[str] = set()
         while True:
             left = deadline - time.monotonic()
             if left <= 0:

@@ -31,7 +31,6 @@ sim time, as PX4 SITL's lock-step does with ``PX4_SIM_SPEED_FACTOR``.
 from __future__ import annotations
 
 import math
-import os
 import select
 import socket
 import struct
@@ -56,8 +55,6 @@ from .frames import (
 )
 
 __all__ = ["SimConfig", "SimVehicle", "run_sim", "parse_address"]
-
-os.environ.setdefault("MAVLINK20", "1")
 
 # MAVLink enum values used here (common.xml)
 _MAV_TYPE_QUADROTOR = 2
