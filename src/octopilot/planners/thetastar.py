@@ -1,0 +1,234 @@
+"""``thetastar``: any-angle search on the map's own cells, then shortcutting and polishing.
+
+1. Lazy Theta* (Nash, Koenig & Tovey 2010, "Lazy Theta*: any-angle path planning and path
+   length analysis in 3D") over the cells whose centre is free for the vehicle's radius,
+   26-connected, from the start point to the goal point. Line of sight is first read off the
+   cell levels (see :mod:`._grid_kernels`) and asked of the exact checker only where a segment
+   passes a cell that is not wholly free, so almost every sight check is a walk over a byte
+   array.
+2. Greedy shortcutting (each kept vertex to the furthest later vertex in sight).
+3. Vertex polishing, in rounds of finer subdivision: each inner vertex moves toward the segment
+   joining its neighbours as far as its two segments stay free, which pulls the path taut around
+   the obstacles (the rounded corners of obstacles inflated by the radius) and spreads vertices
+   along those arcs.
+
+Every segment of the result is checked exactly (:func:`~octopilot.collision.segment_free_nb`),
+so it passes the checker's verification. The cell levels are computed once per checker and
+shared by every planner built on it.
+"""
+
+from __future__ import annotations
+
+import time
+import weakref
+
+import numpy as np
+
+from ..collision import CollisionChecker
+from ..errors import InputError
+from . import _grid_kernels as K
+from .base import Planner, PlanStatus, RawPlan, register_planner
+
+__all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
+
+#: heap pops per kernel call between two looks at the clock
+_BUDGET = 1 << 15
+
+#: (subdivision spacing m, polish sweeps, smallest move m) per polishing round
+REFINE_SCHEDULE: tuple[tuple[float, int, float], ...] = (
+    (1.0, 30, 2e-3),
+    (0.3, 40, 1e-3),
+)
+
+_LEVELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def cell_levels(checker: CollisionChecker) -> np.ndarray:
+    """The checker's cell levels (0 centre not free, 1 centre free, 2 cube free), cached."""
+    lev = _LEVELS.get(checker)
+    if lev is None:
+        lev = np.empty(checker.map.shape, dtype=np.uint8)
+        K.cell_levels_nb(checker.geom, lev)
+        lev.setflags(write=False)
+        _LEVELS[checker] = lev
+    return lev
+
+
+def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE) -> tuple[np.ndarray, int]:
+    """Shortcut then polish ``path`` (every segment free) in rounds; returns (path, checks).
+
+    Each round subdivides to the round's spacing, polishes, then shortcuts greedily (which
+    drops the vertices a straight stretch no longer needs).
+    """
+    p, q = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, dtype=np.float64))
+    for spacing, sweeps, min_move in schedule:
+        if len(p) < 3 and spacing >= 0:
+            break  # a straight segment: nothing to polish
+        p = K.subdivide_nb(p, spacing)
+        dq, _ = K.polish_nb(geom, p, sweeps, min_move, 1e-4)
+        q += dq
+        p, dq = K.shortcut_greedy_nb(geom, p)
+        q += dq
+    return p, q
+
+
+class _Workspace:
+    """Search arrays sized to one grid, reused from solve to solve (12.6 M cells: ~115 MB)."""
+
+    def __init__(self, n_cells: int) -> None:
+        self.g = np.empty(n_cells + 2, np.float32)
+        self.parent = np.empty(n_cells + 2, np.int32)
+        self.flags = np.zeros(n_cells + 2, np.uint8)
+        self.heap = K.new_heap(1 << 16)
+        self.st = np.zeros(K.ST_LEN, np.int64)
+
+
+_COARSE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def coarse_distances(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray,
+                     factor: int, slack: float = 1.5):
+    """Distances (float32, on blocks of ``factor`` cells) from ``goal`` over the blocks holding
+    a free cell centre, settled up to ``slack`` times the start's; returns (field, block size
+    in metres, settled range)."""
+    cache = _COARSE.setdefault(checker, {})
+    if factor not in cache:
+        levels = cell_levels(checker)
+        shape = tuple(-(-s // factor) for s in levels.shape)
+        cfree = np.empty(shape, np.uint8)
+        K.coarse_free_nb(levels, factor, cfree)
+        cache[factor] = (cfree, np.empty(shape, np.float32), np.empty(cfree.size, np.uint8),
+                         K.new_heap(26 * cfree.size + 1))
+    cfree, dist, done, heap = cache[factor]
+    cres = checker.map.resolution * factor
+    hfloor = K.coarse_dijkstra_nb(cfree, cres, checker.geom[2], goal, start, slack, dist, done,
+                                  *heap)
+    return dist, cres, float(hfloor)
+
+
+def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, *,
+                theta: bool, weight: float, coarse: int = 0, deadline: float = float("inf"),
+                max_iterations: int | None = None, workspace: _Workspace | None = None):
+    """Run :func:`~._grid_kernels.grid_search_nb` to the end (``coarse`` > 0: with the
+    heuristic of :func:`coarse_distances` on blocks of that many cells).
+
+    Returns ``(code, path or None, expansions, exact checks, sight checks)``.
+    """
+    geom = checker.geom
+    levels = cell_levels(checker)
+    n_cells = levels.size
+    if workspace is None:
+        workspace = _Workspace(n_cells)
+    ws = workspace
+    if coarse > 0:
+        hfield, cres, hfloor = coarse_distances(checker, start, goal, coarse)
+    else:
+        hfield, cres, hfloor = np.zeros((1, 1, 1), np.float32), 0.0, np.inf
+    slink = np.zeros((K._LW,) * 3, np.uint8)
+    glink = np.zeros((K._LW,) * 3, np.uint8)
+    *scell, q1 = K.endpoint_links_nb(geom, levels, start[0], start[1], start[2], slink)
+    *gcell, q2 = K.endpoint_links_nb(geom, levels, goal[0], goal[1], goal[2], glink)
+    scell = np.array(scell, np.int64)
+    gcell = np.array(gcell, np.int64)
+    K.grid_search_init_nb(geom, levels, start, goal, slink, scell, ws.g, ws.parent, ws.flags,
+                          *ws.heap, ws.st, weight, hfield, cres, hfloor)
+    max_iter = np.iinfo(np.int64).max if max_iterations is None else int(max_iterations)
+    while True:
+        code = K.grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
+                                weight, hfield, cres, hfloor, ws.g, ws.parent, ws.flags, *ws.heap,
+                                ws.st, _BUDGET, max_iter)
+        if code == K.HEAP_FULL:
+            ws.heap = K.grow_heap(ws.heap, int(ws.st[K.ST_SIZE]))
+        elif code != K.CONTINUE:
+            break
+        elif time.perf_counter() > deadline:
+            code = K.MAX_ITER
+            break
+    st = ws.st
+    path = None
+    if code == K.FOUND:
+        nodes = []
+        n = n_cells + 1
+        while n >= 0:
+            nodes.append(n)
+            n = int(ws.parent[n])
+        cells = np.array(nodes[::-1][1:-1], dtype=np.int64)
+        ijk = np.stack(np.unravel_index(cells, levels.shape), axis=1)
+        path = np.vstack([start, checker.map.cell_centers(ijk), goal])
+    return code, path, int(st[K.ST_ITER]), int(st[K.ST_EXACT]) + q1 + q2, int(st[K.ST_LOS])
+
+
+@register_planner("thetastar")
+class ThetaStar(Planner):
+    """Lazy Theta* on the full-resolution grid, then shortcutting and vertex polishing.
+
+    Parameters
+    ----------
+    checker : CollisionChecker
+    weight : float, heuristic weight (default 1.0; above 1 expands fewer cells for a path the
+        polishing still pulls taut, but it may pick a longer way around an obstacle).
+    refine : bool, shortcut and polish the searched path (default True).
+
+    ``iterations`` are cell expansions; ``map_queries`` count exact checks (endpoint links,
+    sight lines crossing cells that are not wholly free, grid edges, refinement) plus the sight
+    lines read off the cell levels; ``stats`` splits them and gives the searched length.
+
+    Examples
+    --------
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> from octopilot.collision import CollisionChecker
+    >>> m = OccupancyMap.from_boxes([(1, 1.2, -2, 0.5, 0, 2)], resolution=0.1,
+    ...                             bounds=[-1, 3, -2, 2, 0, 2])
+    >>> res = ThetaStar(CollisionChecker(m, 0.3)).solve([0, -1, 1], [2, -1, 1])
+    >>> bool(res), round(res.length, 1)
+    (True, 3.6)
+    """
+
+    def __init__(self, checker: CollisionChecker, *, weight: float = 1.0, coarse: int = 4,
+                 refine: bool = True) -> None:
+        try:
+            weight = float(weight)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"thetastar: weight must be a number, got {weight!r}") from exc
+        if not np.isfinite(weight) or weight < 0:
+            raise InputError(f"thetastar: weight must be >= 0, got {weight:g}")
+        if not isinstance(coarse, int | np.integer) or coarse < 0:
+            raise InputError(f"thetastar: coarse must be an integer >= 0, got {coarse!r}")
+        super().__init__(checker, weight=weight, coarse=int(coarse), refine=bool(refine))
+        self.weight = weight
+        self.coarse = int(coarse)
+        self.refine = bool(refine)
+        self._ws: _Workspace | None = None
+
+    def _solve(self, start, goal, *, rng, deadline, max_iterations) -> RawPlan:
+        chk = self.checker
+        geom = chk.geom
+        # in sight already: the search would return this segment
+        if K.segment_free_nb(geom, *start, *goal):
+            return RawPlan(PlanStatus.SOLVED, np.stack([start, goal]), 0, 1,
+                           stats={"exact_checks": 1, "sight_checks": 0,
+                                  "search_length": float(np.linalg.norm(goal - start))})
+        levels = cell_levels(chk)
+        if self._ws is None:
+            self._ws = _Workspace(levels.size)
+        code, path, iters, exact, los = grid_search(
+            chk, start, goal, theta=True, weight=self.weight, coarse=self.coarse,
+            deadline=deadline,
+            max_iterations=max_iterations, workspace=self._ws)
+        exact += 1
+        stats = {"exact_checks": exact, "sight_checks": los}
+        if code == K.EXHAUSTED:
+            return RawPlan(PlanStatus.NO_PATH, None, iters, exact + los,
+                           f"thetastar: no collision-free path ({iters} cells expanded)", stats)
+        if code != K.FOUND:
+            why = ("iteration limit" if max_iterations is not None and iters >= max_iterations
+                   else "time limit")
+            return RawPlan(PlanStatus.TIMEOUT, None, iters, exact + los,
+                           f"thetastar: {why} reached after {iters} expansions", stats)
+        stats["search_length"] = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        stats["search_vertices"] = len(path)
+        if self.refine:
+            path, q = refine_path(geom, path)
+            exact += q
+            stats["exact_checks"] = exact
+        return RawPlan(PlanStatus.SOLVED, path, iters, exact + los, stats=stats)
