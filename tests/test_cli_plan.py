@@ -240,9 +240,11 @@ def test_plan_bad_option_value_exit_2(maps) -> None:
 def test_plan_no_path_exit_1(capsys, tmp_path, maps, planner) -> None:
     name, extra = planner
     out = tmp_path / "p.json"
+    png = tmp_path / "nopath.png"
     rc, lines, err = _run(capsys, str(maps["sealed"]), "--start", "-1,0,1", "--goal", "2.8,0,1",
-                          "--planner", name, "-o", str(out), *extra)
+                          "--planner", name, "-o", str(out), "--plot", str(png), *extra)
     assert rc == 1
+    assert png.stat().st_size > 0  # the map, start and goal are drawn to show why
     assert lines == []
     assert len(err) == 1
     assert err[0].startswith("octopilot: no path: ") or err[0].startswith(
