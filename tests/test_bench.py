@@ -271,3 +271,55 @@ def test_checker_clearance_agrees_with_metric_on_tiny_map(tiny):
     p = np.array([[1.0, 1.0, 1.0]])
     assert chk.clearance(p)[0] == pytest.approx(0.5, abs=1e-9)
     assert clearance_naive(m, p)[0] == pytest.approx(0.5, abs=1e-9)
+
+
+TINY_WORLD = """<?xml version="1.0" ?>
+<sdf version="1.6"><world name="w">
+  <include><name>b1</name><uri>model://tinybox</uri><pose>1 1 0 0 0 0</pose></include>
+</world></sdf>
+"""
+TINY_MODEL = """<?xml version="1.0" ?>
+<sdf version="1.6"><model name="tinybox"><static>true</static><link name="l">
+  <collision name="c"><pose>0 0 0.5 0 0 0</pose>
+    <geometry><box><size>SIZE</size></box></geometry></collision>
+</link></model></sdf>
+"""
+
+
+def test_converted_map_cache(tmp_path, monkeypatch):
+    pytest.importorskip("octopilot.world.convert", reason="the world converter is not built")
+    from octopilot.bench.cache import cache_dir, converted_map
+
+    monkeypatch.delenv("OCTOPILOT_CACHE", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_dir() == tmp_path / "home" / ".cache" / "octopilot"
+    monkeypatch.setenv("OCTOPILOT_CACHE", str(tmp_path / "cache"))
+    assert cache_dir() == tmp_path / "cache"
+
+    world = tmp_path / "w" / "tiny.world"
+    model = tmp_path / "w" / "models" / "tinybox"
+    model.mkdir(parents=True)
+    world.write_text(TINY_WORLD)
+    (model / "model.sdf").write_text(TINY_MODEL.replace("SIZE", "1 1 1"))
+    (model / "model.config").write_text(
+        '<?xml version="1.0"?><model><name>t</name><sdf version="1.6">model.sdf</sdf></model>')
+
+    first = converted_map(world, resolution=0.1)
+    assert first.parent == tmp_path / "cache" / "maps" and first.suffix == ".bt"
+    m = OccupancyMap.from_octomap(first)
+    assert m.counts()["occupied"] == 1000  # the 1 m cube found through models/ beside the world
+    stamp = first.stat().st_mtime_ns
+    assert converted_map(world, resolution=0.1) == first
+    assert first.stat().st_mtime_ns == stamp  # served from the cache, not converted again
+
+    # anything the conversion depends on gives another entry
+    assert converted_map(world, resolution=0.2) != first
+    assert converted_map(world, resolution=0.1, bounds=[0, 2, 0, 2, 0, 1]) != first
+    (model / "model.sdf").write_text(TINY_MODEL.replace("SIZE", "0.5 0.5 1"))
+    changed_model = converted_map(world, resolution=0.1)
+    assert changed_model != first
+    # 0.75..1.25 m spans 6 cells of 0.1 m in x and y
+    assert OccupancyMap.from_octomap(changed_model).counts()["occupied"] == 6 * 6 * 10
+    world.write_text(TINY_WORLD.replace("1 1 0 0 0 0", "2 1 0 0 0 0"))
+    assert converted_map(world, resolution=0.1) not in (first, changed_model)
+    assert not list((tmp_path / "cache" / "maps").glob("*.part*"))  # no temporary left over
