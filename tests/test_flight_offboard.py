@@ -254,3 +254,22 @@ def test_client_reads_bit_packed_params(sim_factory):
         assert client.get_param("COM_OF_LOSS_T") == pytest.approx(1.0)
         st = client.wait_position()
         assert st.mode == "AUTO.LOITER" and not st.armed
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--bind", "nohost"], "--bind must be HOST:PORT"),
+    (["--target", "127.0.0.1:99999"], "port 0..65535"),
+    (["--speedup", "0"], "speedup must be in (0, 50]"),
+    (["--duration", "-1"], "--duration must be > 0"),
+])
+def test_cli_sim_bad_input(argv, msg, capsys):
+    assert main(["sim", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("octopilot: error:") and msg in err, err
+
+
+def test_cli_sim_runs_for_a_duration(capsys):
+    port = free_port()
+    assert main(["sim", "--bind", f"127.0.0.1:{port}", "--target", "127.0.0.1:9",
+                 "--speedup", "10", "--duration", "1"]) == 0
+    assert f"udp 127.0.0.1:{port}" in capsys.readouterr().out

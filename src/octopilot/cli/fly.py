@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
               f"{float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()):.3f} m")
 
-    from ..flight.mission import fly_path
+    from ..flight.mission import TRACKING_ERROR_BOUND, fly_path
 
     result = fly_path(path, checker, connect=args.connect, origin=origin, speed=args.speed,
                       log_path=args.log, heartbeat_timeout=args.heartbeat_timeout,
@@ -158,6 +158,11 @@ def run(args: argparse.Namespace) -> int:
           f"{args.speed:g} m/s; max distance track to path {result.max_deviation:.3f} m; "
           f"min clearance of the track {result.min_clearance:.3f} m (radius {radius:g} m); "
           f"closest to goal {result.goal_error:.3f} m")
+    if result.min_clearance < radius:
+        print(f"note: the track came {radius - result.min_clearance:.3f} m inside the radius "
+              f"(position-setpoint tracking error, bounded by {TRACKING_ERROR_BOUND:g} m in "
+              f"octopilot's tests); plan with --radius {radius + TRACKING_ERROR_BOUND:g} to keep "
+              "the full radius")
     if args.log:
         print(f"flight log: {args.log} ({len(result.track)} positions in flight)")
     if args.plot:

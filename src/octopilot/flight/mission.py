@@ -119,6 +119,7 @@ class _Flight:
         self.yaw = yaw
         self.phase = "connect"
         self.setpoint: np.ndarray | None = None
+        self.position_gain = 0.95  # what the trajectory's speed limits assume
 
     def record(self, st: VehicleState) -> None:
         if st.position is None:
@@ -227,8 +228,18 @@ def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
 
 def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
          on_step: Callable | None, log_path: Path | None) -> FlightResult:
-    client, tr = fl.client, fl.tr
+    client = fl.client
     st = client.wait_position()
+    # corner speed limits assume the vehicle's own position gain: ask it (PX4 MPC_XY_P)
+    try:
+        gain = float(client.get_param("MPC_XY_P", timeout=1.0))
+    except FlightError:
+        gain = math.nan
+    if math.isfinite(gain) and gain > 0 and abs(gain - fl.position_gain) > 1e-3:
+        fl.tr = build_trajectory(fl.tr.points[fl.tr.path_start:], fl.checker,
+                                 takeoff=fl.tr.points[0], speed=speed, position_gain=gain)
+        fl.position_gain = gain
+    tr = fl.tr
     if st.armed or st.landed_state not in (0, _LANDED_ON_GROUND):
         raise FlightError(f"the vehicle is already {'armed' if st.armed else 'in the air'} "
                           f"(mode {st.mode}); octopilot flies from the ground, disarmed")
