@@ -323,3 +323,40 @@ def test_converted_map_cache(tmp_path, monkeypatch):
     world.write_text(TINY_WORLD.replace("1 1 0 0 0 0", "2 1 0 0 0 0"))
     assert converted_map(world, resolution=0.1) not in (first, changed_model)
     assert not list((tmp_path / "cache" / "maps").glob("*.part*"))  # no temporary left over
+
+
+def test_ompl_planner_with_a_time_limit(tiny):
+    pytest.importorskip("ompl", reason="OMPL is not installed")
+    text = textwrap.dedent(SUITE).replace('name = "rrtstar"\nruns = 2',
+                                          'name = "ompl:RRTstar"\nruns = 1\ntime_limit = 0.3')
+    (tiny / "ompl.toml").write_text(text)
+    res = run_bench(load_suite(tiny / "ompl.toml"), tiny / "o", seed=2, progress=False)
+    recs = read_results(res.results)
+    assert len(recs) == 2
+    for rec in recs:
+        assert rec["planner"] == "ompl:RRTstar" and rec["options"] == {"time_limit": 0.3}
+        assert rec["status"] == "solved", rec["message"]
+        assert isinstance(rec["seed"], int)  # OMPL planners are randomised: seeds derived
+        assert rec["min_clearance"] >= 0.3 - 1e-9
+
+
+def test_demo_planners_and_table():
+    from octopilot.cli.demo import demo_planners, summary_table
+    from octopilot.planners import available_planners
+
+    names = demo_planners()
+    assert set(names) == {n for n in available_planners() if not n.startswith("ompl:")}
+    study = [n for n in ("astar", "thetastar", "rrtstar", "rrtstar-opt") if n in names]
+    assert names[:len(study)] == study
+
+    def rec(planner, status, t, rel, q, c):
+        return {"planner": planner, "status": status, "time_s": t, "rel_length": rel,
+                "map_queries": q, "min_clearance": c}
+
+    records = [rec("a", "solved", 1.0, 0.1, 10, 0.5), rec("a", "solved", 3.0, 0.3, 30, 0.7),
+               rec("a", "timeout", 9.0, None, 99, None), rec("b", "no_path", 0.5, None, 5, None)]
+    lines = summary_table(records, ["a", "b"]).splitlines()
+    assert lines[0].split()[:2] == ["planner", "solved"]
+    # medians over solved runs only: time 2.0, rel. length 0.2, queries 20, clearance 0.6
+    assert lines[2].split() == ["a", "2/3", "2.000", "0.200", "20", "0.600"]
+    assert lines[3].split() == ["b", "0/1", "-", "-", "-", "-"]
