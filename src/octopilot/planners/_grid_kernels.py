@@ -542,12 +542,13 @@ def coarse_free_nb(levels, f, out):
 @nb.njit(cache=True)
 def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
                        hf, ht, hn, hp, hg):
-    """Dijkstra from the goal over the free coarse cells (26-connected, centre to centre),
-    into ``dist`` (float32, ``inf`` where unreached; ``done`` a uint8 scratch of one byte per
-    coarse cell). It stops once it has settled every cell up to ``slack`` times the start's
-    distance (plus two blocks): the search never needs farther ones. The heap must hold 26
-    entries per coarse cell. Returns the distance below which every cell is settled
-    (``inf`` when it ran out of cells: unreached cells cannot reach the goal)."""
+    """A* from the goal toward the start over the free coarse cells (26-connected, centre to
+    centre), into ``dist`` (float32 distances to the goal, ``inf`` where unreached; ``done`` a
+    uint8 scratch of one byte per coarse cell). It stops once every cell with
+    ``dist + |c - start|`` up to ``slack`` times the start's distance (plus two blocks) is
+    settled: the fine search needs no other. The heap must hold 26 entries per coarse cell.
+    Returns that bound (``inf`` when it ran out of cells: unreached cells cannot reach the
+    goal)."""
     cx, cy, cz = cfree.shape
     cyz = cy * cz
     dist[:] = np.inf
@@ -562,18 +563,21 @@ def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
     k = min(max(int(math.floor((goal[2] - origin[2]) / cres)), 0), cz - 1)
     d0 = _dist(goal[0], goal[1], goal[2], origin[0] + (i + 0.5) * cres,
                origin[1] + (j + 0.5) * cres, origin[2] + (k + 0.5) * cres)
-    size = heap_push(hf, ht, hn, hp, hg, 0, d0, 0, i * cyz + j * cz + k, -1, d0)
+    sx, sy, sz = start[0], start[1], start[2]
+    f0 = d0 + _dist(origin[0] + (i + 0.5) * cres, origin[1] + (j + 0.5) * cres,
+                    origin[2] + (k + 0.5) * cres, sx, sy, sz)
+    size = heap_push(hf, ht, hn, hp, hg, 0, f0, 0, i * cyz + j * cz + k, -1, d0)
     tie = 1
     while size > 0:
-        node, d = hn[0], hf[0]
-        if d > limit:
-            return d
+        node, f, d = hn[0], hf[0], hg[0]
+        if f > limit:
+            return limit
         size = heap_pop(hf, ht, hn, hp, hg, size)
         if done[node]:
             continue
         done[node] = 1
         if node == snode:
-            limit = slack * d + 2.0 * cres
+            limit = slack * f + 2.0 * cres
         i = node // cyz
         j = (node // cz) % cy
         k = node % cz
@@ -590,17 +594,20 @@ def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
             d2 = d + cres * OFFLEN26[o]
             if d2 < dist[a, b, c]:
                 dist[a, b, c] = d2
-                size = heap_push(hf, ht, hn, hp, hg, size, d2, tie, n2, -1, d2)
+                f2 = d2 + _dist(origin[0] + (a + 0.5) * cres, origin[1] + (b + 0.5) * cres,
+                                origin[2] + (c + 0.5) * cres, sx, sy, sz)
+                size = heap_push(hf, ht, hn, hp, hg, size, f2, tie, n2, -1, d2)
                 tie += 1
     return np.inf
 
 
 @nb.njit(cache=True, inline="always")
-def _heuristic(hfield, cres, hfloor, origin, x, y, z, gx, gy, gz):
+def _heuristic(hfield, cres, hfloor, origin, x, y, z, gx, gy, gz, sx, sy, sz):
     """Distance to the goal: the Euclidean distance, or with a coarse field (``cres > 0``) the
     least ``field[c] + |p - centre(c)|`` over the 8 coarse centres around p (no plateaus),
-    never below the Euclidean distance. When none of the 8 was reached: ``hfloor`` (the field's
-    settled range; ``inf`` means they cannot reach the goal)."""
+    never below the Euclidean distance. When none of the 8 was reached: ``hfloor - |p - s|``
+    (s the start; the coarse search settled every cell with distance + |c - s| below
+    ``hfloor``); ``inf`` when ``hfloor`` is: then they cannot reach the goal."""
     e = _dist(x, y, z, gx, gy, gz)
     if cres <= 0.0:
         return e
@@ -629,7 +636,7 @@ def _heuristic(hfield, cres, hfloor, origin, x, y, z, gx, gy, gz):
                 if d < best:
                     best = d
     if best == np.inf:
-        best = hfloor
+        best = hfloor - _dist(x, y, z, sx, sy, sz)
     return best if best > e else e
 
 
@@ -687,7 +694,8 @@ def grid_search_init_nb(geom, levels, start, goal, slink, scell, g, parent, flag
                 flags[node] = 1
                 gv = np.float64(g[node])
                 f = gv + weight * _heuristic(hfield, cres, hfloor, geom[2], x, y, z,
-                                             goal[0], goal[1], goal[2])
+                                             goal[0], goal[1], goal[2], start[0], start[1],
+                                             start[2])
                 size = heap_push(hf, ht, hn, hp, hg, size, f, tie, node, root, gv)
                 tie += 1
     st[:] = 0
@@ -873,7 +881,8 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
             if not theta and not _edge_ok(geom, levels, nyz, nz, node, nb_, sx, sy, sz,
                                           x, y, z, st):
                 continue
-            hv = _heuristic(hfield, cres, hfloor, origin, x, y, z, goal[0], goal[1], goal[2])
+            hv = _heuristic(hfield, cres, hfloor, origin, x, y, z, goal[0], goal[1], goal[2],
+                            start[0], start[1], start[2])
             if hv == np.inf:
                 continue  # no coarse way to the goal from here
             g[nb_] = gn
@@ -921,7 +930,7 @@ def grid_search_py(geom, levels, start, goal, theta, weight, max_iter=None, hfie
         hfield = np.zeros((1, 1, 1), np.float32)
 
     def heur(p):
-        return _heuristic(hfield, cres, hfloor, origin, *p, *goal)
+        return _heuristic(hfield, cres, hfloor, origin, *p, *goal, *start)
 
     def xyz(n):
         if n == root:

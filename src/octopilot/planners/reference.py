@@ -3,13 +3,16 @@
 Not a planner for use (it is not registered): it answers "how short can a path be here?" so the
 benchmark can say how far ``thetastar`` is from it.
 
-1. The optimal 26-connected path over the cells whose centre is free, at the map's full
-   resolution (A* with the Euclidean heuristic, which is admissible and consistent here, so
-   the path is the one Dijkstra's algorithm finds), every grid edge checked exactly.
-2. Exhaustive shortcutting: the shortest sub-path of that path's vertices, by dynamic
+1. Two seeds at the map's full resolution, over the cells whose centre is free: the optimal
+   26-connected path (A* with the Euclidean heuristic, admissible and consistent here, so the
+   path is the one Dijkstra's algorithm finds; every grid edge checked exactly), and the
+   Lazy Theta* path with the plain Euclidean heuristic (no coarse guidance, no weight). The
+   grid metric can favour another way around an obstacle than the Euclidean one (it does
+   in the test zone's 3D scenario F), hence two.
+2. Exhaustive shortcutting of each seed: the shortest sub-path of its vertices, by dynamic
    programming over every pair of vertices in sight (O(n^2) exact segment checks).
 3. Heavy vertex polishing in rounds of ever finer subdivision (0.5, 0.2, 0.1 m), hundreds of
-   sweeps each, down to sub-millimetre moves.
+   sweeps each, down to sub-millimetre moves. The shorter polished seed is the answer.
 
 The result is a collision-free path whose length is an upper bound on the true shortest length
 (within the checker's quarter-cell caution), tight to a fraction of a percent when the polished
@@ -47,9 +50,9 @@ class ReferencePath:
     ----------
     path : (n, 3) float64, collision-free, start and goal included.
     length : float, metres.
-    grid_length : float, length of the optimal 26-connected cell path.
+    grid_length : float, length of the chosen seed path (before shortcutting).
     shortcut_length : float, after exhaustive shortcutting (before polishing).
-    expansions : int, cells the grid search expanded.
+    expansions : int, cells the two searches expanded.
     checks : int, exact segment checks made.
     time_s : float.
     """
@@ -98,15 +101,24 @@ def reference_path(checker: CollisionChecker, start: object, goal: object, *,
         p = np.stack([s, g])
         d = _length(p)
         return ReferencePath(p, d, d, d, 0, 1, time.perf_counter() - t0)
-    code, path, iters, checks, _ = grid_search(checker, s, g, theta=False, weight=1.0)
-    if code != K.FOUND:
-        raise NoPathError(f"reference: no path over the free cells ({iters} cells expanded)")
-    grid_len = _length(path)
-    path, q = K.shortcut_optimal_nb(geom, path)
-    checks += q
-    cut_len = _length(path)
-    path, q = refine_path(geom, path, schedule)
-    checks += q
-    path[0], path[-1] = s, g
-    return ReferencePath(path, _length(path), grid_len, cut_len, iters, checks,
+    best = None
+    expansions = checks = 0
+    for theta in (False, True):
+        code, path, iters, q, _ = grid_search(checker, s, g, theta=theta, weight=1.0)
+        expansions += iters
+        checks += q
+        if code != K.FOUND:
+            raise NoPathError(f"reference: no path over the free cells ({iters} cells expanded)")
+        seed_len = _length(path)
+        path, q = K.shortcut_optimal_nb(geom, path)
+        checks += q
+        cut_len = _length(path)
+        path, q = refine_path(geom, path, schedule)
+        checks += q
+        path[0], path[-1] = s, g
+        cand = (_length(path), seed_len, cut_len, path)
+        if best is None or cand[0] < best[0]:
+            best = cand
+    length, seed_len, cut_len, path = best
+    return ReferencePath(path, length, seed_len, cut_len, expansions, checks,
                          time.perf_counter() - t0)

@@ -38,6 +38,7 @@ _BUDGET = 1 << 15
 REFINE_SCHEDULE: tuple[tuple[float, int, float], ...] = (
     (1.0, 30, 2e-3),
     (0.3, 40, 1e-3),
+    (0.12, 40, 5e-4),
 )
 
 _LEVELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
