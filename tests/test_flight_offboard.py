@@ -166,6 +166,16 @@ def _hold(lock, seconds):
         time.sleep(seconds)
 
 
+def test_position_stream_lost_holds_then_lands(door_world, door_path, sim_factory):
+    chk, _ = door_world
+    # the estimator "fails" 12 s of sim time after boot (about 3 s of wall time), mid-path
+    sim = sim_factory("--drop-position-after", "12")
+    with pytest.raises(FlightAbortedError,
+                       match=r"no LOCAL_POSITION_NED.*held, then landed") as err:
+        fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE)
+    assert err.value.landed
+
+
 def test_offboard_rejected(door_world, door_path, sim_factory):
     chk, _ = door_world
     sim = sim_factory("--reject-offboard")

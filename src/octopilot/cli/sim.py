@@ -37,6 +37,8 @@ def register(subparsers: Any) -> None:
                    help="fault injection: refuse OFFBOARD (COMMAND_ACK 1)")
     p.add_argument("--reject-arm", action="store_true",
                    help="fault injection: refuse arming (COMMAND_ACK 1)")
+    p.add_argument("--drop-position-after", type=float, default=None, metavar="S",
+                   help="fault injection: stop sending LOCAL_POSITION_NED after S sim seconds")
     p.set_defaults(func=run)
 
 
@@ -51,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = SimConfig(bind=parse_address(args.bind, "--bind"),
                     target=parse_address(args.target, "--target"), speedup=args.speedup,
                     system_id=args.system_id, reject_offboard=args.reject_offboard,
-                    reject_arm=args.reject_arm)
+                    reject_arm=args.reject_arm,
+                    drop_position_after=args.drop_position_after)
     sim = SimVehicle(cfg)
     host, port = sim.address
     print(f"octopilot sim: PX4-like vehicle {cfg.system_id} on udp {host}:{port}, sending to "

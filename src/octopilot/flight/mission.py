@@ -144,13 +144,16 @@ class _Flight:
 
 
 def _wait(client: OffboardClient, what: str, timeout: float,
-          done: Callable[[VehicleState], bool], *, vehicle_clock: bool = False) -> VehicleState:
-    """Poll until ``done(state)``; link loss raises; ``timeout`` in wall or vehicle seconds."""
+          done: Callable[[VehicleState], bool], *, vehicle_clock: bool = False,
+          require_position: bool = True) -> VehicleState:
+    """Poll until ``done(state)``; link loss raises; ``timeout`` in wall or vehicle seconds
+    (the vehicle's clock comes with its positions, so without them it is wall time)."""
+    vehicle_clock = vehicle_clock and require_position
     t_start = time.monotonic()
-    st = client.check_link()
+    st = client.check_link(require_position=require_position)
     boot0 = st.time_boot_ms
     while True:
-        st = client.check_link()
+        st = client.check_link(require_position=require_position)
         if done(st):
             return st
         elapsed = (st.time_boot_ms - boot0) / 1000.0 if vehicle_clock else \
@@ -272,12 +275,17 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
     fl.phase = "follow"
     budget = 3.0 * tr.length / speed + 30.0  # vehicle seconds before giving up on the goal
     reason = ""
+    positions = True  # whether the position stream is still alive
     last_ms = st.time_boot_ms
     try:
         while True:
             try:
                 st = client.check_link()
             except VehicleTimeoutError as exc:
+                if client.state().heartbeat_age <= client.link_timeout:
+                    # positions stopped but the autopilot still talks: hold and land it
+                    reason, positions = str(exc), False
+                    break
                 client.stop_stream()  # blind: let PX4's offboard-loss failsafe act
                 fl.phase = "lost"
                 raise FlightAbortedError(
@@ -307,7 +315,7 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
         reason = "interrupted (Ctrl-C)"
 
     if reason:
-        _abort(fl, reason, hold_time)
+        _abort(fl, reason, hold_time, positions=positions)
     # 3. land at the goal (PX4 AUTO.LAND, vertical; the column below the goal was verified)
     fl.phase = "land"
     try:
@@ -323,14 +331,17 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
     return _result(fl, t_arm_ms, st.time_boot_ms, speed, log_path)
 
 
-def _abort(fl: _Flight, reason: str, hold_time: float) -> None:
-    """Stop advancing, hold, land; always raises :class:`FlightAbortedError`."""
+def _abort(fl: _Flight, reason: str, hold_time: float, *, positions: bool = True) -> None:
+    """Stop advancing, hold, land; always raises :class:`FlightAbortedError`.
+
+    ``positions`` False: the position stream is gone, only HEARTBEAT and EXTENDED_SYS_STATE
+    tell how the landing goes."""
     client = fl.client
     fl.phase = "abort"
     landed = False
     detail = ""
     try:
-        st = client.check_link()
+        st = client.check_link(require_position=positions)
         if st.custom_mode == OFFBOARD_MODE:  # the frozen setpoint keeps it where it is
             time.sleep(hold_time)
         elif st.custom_mode not in (HOLD_MODE, LAND_MODE):
@@ -343,7 +354,8 @@ def _abort(fl: _Flight, reason: str, hold_time: float) -> None:
             time.sleep(hold_time)
         client.land()
         _wait(client, "touchdown and auto-disarm", 30.0,
-              lambda s: s.landed_state == _LANDED_ON_GROUND and not s.armed, vehicle_clock=True)
+              lambda s: s.landed_state == _LANDED_ON_GROUND and not s.armed, vehicle_clock=True,
+              require_position=positions)
         landed = True
         detail = "held, then landed"
     except KeyboardInterrupt:

@@ -370,14 +370,16 @@ class OffboardClient:
         with self._lock:
             return [t for _, t in self._statustexts]
 
-    def check_link(self) -> VehicleState:
-        """Return the state, or raise :class:`VehicleTimeoutError` if the vehicle went silent."""
+    def check_link(self, *, require_position: bool = True) -> VehicleState:
+        """Return the state, or raise :class:`VehicleTimeoutError` if the vehicle went silent
+        (no HEARTBEAT, or no LOCAL_POSITION_NED when ``require_position``, for
+        ``link_timeout`` seconds)."""
         st = self.state()
         if st.heartbeat_age > self.link_timeout:
             raise VehicleTimeoutError(
                 f"lost the vehicle: no HEARTBEAT for {st.heartbeat_age:.1f} s "
                 f"(limit {self.link_timeout:g} s)")
-        if st.position_age > self.link_timeout:
+        if require_position and st.position_age > self.link_timeout:
             raise VehicleTimeoutError(
                 f"lost the vehicle: no LOCAL_POSITION_NED for {st.position_age:.1f} s "
                 f"(limit {self.link_timeout:g} s)")

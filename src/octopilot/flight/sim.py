@@ -101,6 +101,9 @@ class SimConfig:
     #: fault injection for tests and demos: refuse OFFBOARD / arming (COMMAND_ACK 1)
     reject_offboard: bool = False
     reject_arm: bool = False
+    #: fault injection: stop sending LOCAL_POSITION_NED after this many sim seconds (an
+    #: estimator failure; HEARTBEAT and commands go on)
+    drop_position_after: float | None = None
     params: MulticopterParams = field(default_factory=MulticopterParams)
     offboard_loss_timeout: float = 1.0  # COM_OF_LOSS_T, s
     disarm_land_delay: float = 2.0  # COM_DISARM_LAND, s
@@ -190,6 +193,8 @@ class SimVehicle:
                                              self.custom_mode, status))
 
     def _local_position(self) -> None:
+        if self.cfg.drop_position_after is not None and self.t >= self.cfg.drop_position_after:
+            return
         p, v = self.model.pos, self.model.vel
         self._send(self.mav.local_position_ned_encode(
             self._boot_ms(), float(p[0]), float(p[1]), float(p[2]),
