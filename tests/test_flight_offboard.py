@@ -4,6 +4,8 @@ process, sped up) over loopback UDP on ephemeral ports, and aborts cleanly on fa
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -194,6 +196,21 @@ def test_arming_rejected(door_world, door_path, sim_factory):
         fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE)
 
 
+def test_command_without_ack_retries_then_names_the_command(sim_factory):
+    sim = sim_factory()
+    client = OffboardClient(sim.url, setpoint_rate=RATE, command_timeout=0.2, command_retries=2)
+    with client:
+        os.kill(sim.proc.pid, signal.SIGSTOP)  # the vehicle freezes: no ACK will come
+        try:
+            with pytest.raises(VehicleTimeoutError,
+                               match=r"MAV_CMD_SET_MESSAGE_INTERVAL \(511\): no COMMAND_ACK "
+                                     r"after 2 tries"):
+                client.set_message_interval(32, 20.0)
+        finally:
+            os.kill(sim.proc.pid, signal.SIGCONT)
+        client.set_message_interval(32, 20.0)  # thawed: acknowledged again
+
+
 def test_no_heartbeat_times_out(door_world, door_path):
     chk, _ = door_world
     url = f"udpin:127.0.0.1:{free_port()}"  # nobody sends there
@@ -219,12 +236,14 @@ def test_cli_fly_path_json(door_world, sim_factory, tmp_path, capsys):
     assert json.loads(path_json.read_text())["radius"] == RADIUS
     sim = sim_factory()
     log = tmp_path / "f.csv"
+    png = tmp_path / "flight.png"
     code = main(["fly", str(bt), "--path", str(path_json), "--connect", sim.url,
-                 "--setpoint-rate", str(RATE), "--log", str(log)])
+                 "--setpoint-rate", str(RATE), "--log", str(log), "--plot", str(png)])
     out = capsys.readouterr().out
     assert code == 0, out
     assert "max distance track to path" in out and "min clearance of the track" in out
-    assert log.is_file()
+    assert len(read_flight_log(log)["t"]) > 50
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("argv,msg", [

@@ -61,7 +61,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--setpoint-rate", type=float, default=20.0, metavar="HZ",
                    help="setpoint stream rate, Hz (default 20; PX4 needs more than 2)")
     p.add_argument("--log", metavar="FLIGHT.csv", help="write the flight log (CSV)")
-    p.add_argument("--plot", metavar="FILE.png", help="draw the map, path and flown track")
+    p.add_argument("--plot", metavar="FILE.png|FILE.html",
+                   help="draw the map, the path and the flown track: .png top view or .html "
+                        "interactive 3D view")
     p.set_defaults(func=run)
 
 
@@ -118,11 +120,13 @@ def run(args: argparse.Namespace) -> int:
     bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") \
         if args.bounds else None
     if args.plot:
-        if Path(args.plot).suffix.lower() != ".png":
-            raise InputError(f"--plot must end in .png, got {args.plot!r}")
+        kind = Path(args.plot).suffix.lower()[1:]
+        if kind not in ("png", "html"):
+            raise InputError(f"--plot must end in .png (top view) or .html (3D view), "
+                             f"got {args.plot!r}")
         from ..viz import require_plotting
 
-        require_plotting("png")
+        require_plotting(kind)
     map_path = Path(args.map)
     if not map_path.is_file():
         raise MapFormatError(f"map file not found: {map_path}")
@@ -168,9 +172,9 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         from .. import viz
 
-        viz.plot_top_view(occupancy, {"path": result.path, "flown": result.track},
-                          path[0], path[-1], args.plot,
-                          title=f"{map_path.name}: {planner}, flown at {args.speed:g} m/s")
+        draw = viz.plot_top_view if args.plot.lower().endswith(".png") else viz.plot_3d_html
+        draw(occupancy, {"path": result.path, "flown": result.track}, path[0], path[-1],
+             args.plot, title=f"{map_path.name}: {planner}, flown at {args.speed:g} m/s")
         print(f"plot: {args.plot}")
     return 0
 

@@ -380,11 +380,14 @@ def _result(fl: _Flight, t_arm_ms: int, t_end_ms: int, speed: float,
     if len(track) == 0:
         raise FlightError("the flight log holds no position between arming and touchdown")
     dev = polyline_distance(track, fl.tr.verified_polyline)
+    origin = fl.origin.copy()
+    for arr in (track, times, origin):
+        arr.setflags(write=False)
     return FlightResult(
         flight_time_s=(t_end_ms - t_arm_ms) / 1000.0,
         max_deviation=float(dev.max()),
         min_clearance=float(fl.checker.clearance(track).min()),
         goal_error=float(np.linalg.norm(track - fl.tr.goal, axis=1).min()),
         track=track, track_time=times, path=fl.tr.points[fl.tr.path_start:],
-        trajectory=fl.tr, origin=fl.origin, speed=speed, log_path=log_path,
+        trajectory=fl.tr, origin=origin, speed=speed, log_path=log_path,
         setpoints_sent=fl.client.setpoints_sent)
