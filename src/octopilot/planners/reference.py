@@ -11,7 +11,7 @@ benchmark can say how far ``thetastar`` is from it.
    in the test zone's 3D scenario F), hence two.
 2. Exhaustive shortcutting of each seed: the shortest sub-path of its vertices, by dynamic
    programming over every pair of vertices in sight (O(n^2) exact segment checks).
-3. Heavy vertex polishing in rounds of ever finer subdivision (0.5, 0.2, 0.1 m), hundreds of
+3. Heavy vertex polishing in rounds of ever finer subdivision (0.5 m down to 1.5 cm), hundreds of
    sweeps each, down to sub-millimetre moves. The shorter polished seed is the answer.
 
 The result is a collision-free path whose length is an upper bound on the true shortest length
@@ -38,7 +38,9 @@ __all__ = ["ReferencePath", "reference_path", "REFERENCE_SCHEDULE"]
 REFERENCE_SCHEDULE: tuple[tuple[float, int, float], ...] = (
     (0.5, 300, 1e-4),
     (0.2, 400, 1e-4),
-    (0.1, 600, 5e-5),
+    (0.1, 400, 5e-5),
+    (0.04, 400, 1e-5),
+    (0.015, 400, 5e-6),
 )
 
 
