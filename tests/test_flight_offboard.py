@@ -19,7 +19,7 @@ pytest.importorskip("pymavlink")
 
 from octopilot.cli import main  # noqa: E402
 from octopilot.collision import CollisionChecker  # noqa: E402
-from octopilot.errors import CommandRejectedError, VehicleTimeoutError  # noqa: E402
+from octopilot.errors import CommandRejectedError, FlightError, VehicleTimeoutError  # noqa: E402
 from octopilot.flight import TRACKING_ERROR_BOUND, FlightAbortedError, fly_path  # noqa: E402
 from octopilot.flight.follow import polyline_distance  # noqa: E402
 from octopilot.flight.log import read_flight_log  # noqa: E402
@@ -302,3 +302,14 @@ def test_cli_sim_runs_for_a_duration(capsys):
     assert main(["sim", "--bind", f"127.0.0.1:{port}", "--target", "127.0.0.1:9",
                  "--speedup", "10", "--duration", "1"]) == 0
     assert f"udp 127.0.0.1:{port}" in capsys.readouterr().out
+
+
+def test_clear_error_without_pymavlink(monkeypatch, capsys):
+    # pymavlink is an optional extra: its absence is one clear line, not a traceback
+    monkeypatch.setitem(sys.modules, "pymavlink", None)
+    monkeypatch.setitem(sys.modules, "pymavlink.dialects.v20", None)
+    monkeypatch.setitem(sys.modules, "pymavlink.mavutil", None)
+    assert main(["sim", "--bind", "127.0.0.1:0", "--duration", "1"]) == 2
+    assert "needs pymavlink" in capsys.readouterr().err
+    with pytest.raises(FlightError, match="needs pymavlink"):
+        OffboardClient(f"udpin:127.0.0.1:{free_port()}").connect()

@@ -200,8 +200,8 @@ class OffboardClient:
         os.environ.setdefault("MAVLINK20", "1")  # PX4's offboard link speaks MAVLink 2
         try:
             from pymavlink import mavutil
-        except ImportError as exc:  # pragma: no cover - depends on the install
-            raise FlightError("flying needs pymavlink: pip install 'octopilot[fly]'") from exc
+        except ImportError:
+            raise FlightError("flying needs pymavlink: pip install 'octopilot[fly]'") from None
         try:
             self.conn = mavutil.mavlink_connection(
                 self.url, source_system=self.source_system,

@@ -121,7 +121,11 @@ class SimVehicle:
     """One simulated vehicle bound to a UDP port; :meth:`run` serves until :meth:`stop`."""
 
     def __init__(self, config: SimConfig | None = None) -> None:
-        from pymavlink.dialects.v20 import common as mavlink2
+        try:
+            from pymavlink.dialects.v20 import common as mavlink2
+        except ImportError:
+            raise FlightError("the simulated vehicle needs pymavlink: "
+                              "pip install 'octopilot[fly]'") from None
 
         self.cfg = cfg = config or SimConfig()
         self._ml = mavlink2
