@@ -536,10 +536,9 @@ def _mesh(occ, okey, res, mesh: Mesh, surface_only: bool) -> tuple[int, bool]:
     open_faces = mesh.faces[~closed_face]
     closed_faces = mesh.faces[closed_face]
     verts = mesh.vertices
-    if len(open_faces) or surface_only:
-        faces = mesh.faces if surface_only else open_faces
-        _triangles_nb(sub, okey, res, i0, verts, faces, -TOL)
-    if len(closed_faces) and not surface_only:
+    if len(open_faces):
+        _triangles_nb(sub, okey, res, i0, verts, open_faces, -TOL)
+    if len(closed_faces):
         from scipy import ndimage
 
         barrier = np.zeros_like(sub)
@@ -565,6 +564,8 @@ def _mesh(occ, okey, res, mesh: Mesh, surface_only: bool) -> tuple[int, bool]:
         label_in[rep_labels] = inside[: len(reps)]
         solid = label_in[labels] | (shell == 1)
         solid.ravel()[ambiguous[inside[len(reps):]]] = True
+        if surface_only:  # the solid's cells that touch its surface: a one-cell shell
+            solid &= barrier == 1
         sub |= solid.astype(np.uint8)
     view = occ[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]]
     added = int(np.count_nonzero(sub & (view == 0)))
