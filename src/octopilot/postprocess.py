@@ -8,25 +8,130 @@ gets closely spaced set-points. :func:`oversample` and :func:`shortcut` are thos
 :func:`smooth` adds random partial shortcuts (Geraerts & Overmars' "partial shortcut").
 
 Every function that can change where a path goes checks each new segment with the collision
-checker, in the direction the path runs, so the result is free whenever it returns.
+checker's kernel (:func:`~octopilot.collision.segment_free_nb` on ``checker.geom``), in the
+direction the path runs, so the result is free whenever it returns; the checks are added to the
+checker's ``segment_queries``. They run in small serial numba loops: the checker's batch call is
+multi-threaded, which costs more than it saves on the few dozen segments a path has.
 """
 
 from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
 
 from ._validate import as_points, rng_from_seed
-from .collision import CollisionChecker
+from .collision import CollisionChecker, segment_free_nb
 from .errors import InputError, UnsafePathError
+from .planners._tree_kernels import surely_blocked_nb
 
 __all__ = ["oversample", "shortcut", "smooth"]
 
 #: refuse to over-sample into more points than this (a typo like spacing 1e-9 would exhaust memory)
 MAX_OVERSAMPLED_POINTS = 10_000_000
-#: how many later waypoints :func:`shortcut` checks per batch (furthest first)
-_SHORTCUT_BATCH = 16
+
+
+@nb.njit(cache=True)
+def _segments_free_serial(geom, a, b):  # pragma: no cover - compiled
+    out = np.empty(a.shape[0], dtype=np.bool_)
+    for n in range(a.shape[0]):
+        out[n] = segment_free_nb(geom, a[n, 0], a[n, 1], a[n, 2], b[n, 0], b[n, 1], b[n, 2])
+    return out
+
+
+def _checked(chk: CollisionChecker, a: np.ndarray, b: np.ndarray, count: bool = True):
+    """``(n,) bool``: segments ``a[i] -> b[i]`` free, through the checker's kernel."""
+    a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 3)
+    b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 3)
+    if count:
+        chk.segment_queries += len(a)
+    return _segments_free_serial(chk.geom, a, b)
+
+
+@nb.njit(cache=True, inline="always")
+def _sight(geom, p, i, j):  # pragma: no cover - compiled
+    # the field look-ups settle most blocked candidates before any sphere tracing
+    if surely_blocked_nb(geom, p[i, 0], p[i, 1], p[i, 2], p[j, 0], p[j, 1], p[j, 2]):
+        return False
+    return segment_free_nb(geom, p[i, 0], p[i, 1], p[i, 2], p[j, 0], p[j, 1], p[j, 2])
+
+
+@nb.njit(cache=True)
+def _shortcut_nb(geom, p, reverse):  # pragma: no cover - compiled; agreement is tested
+    """Kept waypoint indices (ascending), line-of-sight checks made, and the waypoint from
+    which nothing was in sight (-1 if none)."""
+    n = p.shape[0]
+    kept = np.empty(n, dtype=np.int64)
+    m = 0
+    checks = 0
+    if not reverse:
+        i = 0
+        kept[m] = 0
+        m += 1
+        while i < n - 1:
+            nxt = -1
+            for j in range(n - 1, i, -1):  # furthest first
+                checks += 1
+                if _sight(geom, p, i, j):
+                    nxt = j
+                    break
+            if nxt < 0:
+                return kept[:m], checks, i
+            kept[m] = nxt
+            m += 1
+            i = nxt
+        return kept[:m], checks, -1
+    i = n - 1
+    kept[m] = i
+    m += 1
+    while i > 0:
+        nxt = -1
+        for j in range(0, i):  # earliest first; segments still run j -> i, the path's way
+            checks += 1
+            if _sight(geom, p, j, i):
+                nxt = j
+                break
+        if nxt < 0:
+            return kept[:m][::-1].copy(), checks, i
+        kept[m] = nxt
+        m += 1
+        i = nxt
+    return kept[:m][::-1].copy(), checks, -1
+
+
+def _shortcut_py(path: np.ndarray, checker: CollisionChecker,
+                 reverse: bool = False) -> tuple[list[int], int, int]:
+    """Plain twin of :func:`_shortcut_nb` through :meth:`CollisionChecker.segment_free`."""
+    n = len(path)
+    checks = 0
+
+    def sight(i: int, j: int) -> bool:
+        return checker.segment_free(path[i], path[j], count=False)
+
+    if not reverse:
+        kept, i = [0], 0
+        while i < n - 1:
+            for j in range(n - 1, i, -1):
+                checks += 1
+                if sight(i, j):
+                    break
+            else:
+                return kept, checks, i
+            kept.append(j)
+            i = j
+        return kept, checks, -1
+    kept, i = [n - 1], n - 1
+    while i > 0:
+        for j in range(i):
+            checks += 1
+            if sight(j, i):
+                break
+        else:
+            return kept[::-1], checks, i
+        kept.append(j)
+        i = j
+    return kept[::-1], checks, -1
 
 
 def _as_path(path: object, name: str = "path") -> np.ndarray:
@@ -60,7 +165,7 @@ def oversample(path: object, max_spacing: float, *,
         When given, a segment is only split if every piece checks free in the checker (the
         checker is a quarter cell over-cautious, so a piece of a free segment can, rarely,
         fail on its own). Such a segment is kept whole, so a path whose segments were free
-        stays free piece by piece. These checks are counted as the checker's queries.
+        stays free piece by piece. These checks are counted in ``checker.segment_queries``.
 
     Returns
     -------
@@ -100,7 +205,7 @@ def oversample(path: object, max_spacing: float, *,
     out[-1] = p[-1]
     if checker is None:
         return out
-    ok = checker.segments_free(out[:-1], out[1:])
+    ok = _checked(checker, out[:-1], out[1:])
     bad = np.unique(seg_of[~ok])
     if len(bad) == 0:
         return out
@@ -110,20 +215,25 @@ def oversample(path: object, max_spacing: float, *,
     return out[keep]
 
 
-def shortcut(path: object, checker: CollisionChecker) -> np.ndarray:
+def shortcut(path: object, checker: CollisionChecker, *, reverse: bool = False) -> np.ndarray:
     """The study's filter: from each kept waypoint go straight to the furthest later waypoint
     in line of sight.
 
-    Starts at the first waypoint; from the current one, the later waypoints are tried from the
-    last backwards (in batches through :meth:`CollisionChecker.segments_free`, counted) and the
-    furthest one whose segment is free becomes the next kept waypoint. The result keeps the
-    first and last waypoints, is a subsequence of ``path``, every one of its segments was
-    checked free, and it is never longer than ``path`` (triangle inequality).
+    Starts at the first waypoint; from the current one the later waypoints are tried from the
+    last backwards and the first whose segment is free becomes the next kept waypoint. The
+    result keeps the first and last waypoints, is a subsequence of ``path``, every one of its
+    segments was checked free, and it is never longer than ``path`` (triangle inequality).
+    Each waypoint tried is one segment query added to ``checker.segment_queries``.
 
     Parameters
     ----------
     path : (n, 3) float, n >= 2.
     checker : CollisionChecker
+    reverse : bool
+        Run the filter from the last waypoint toward the first (from each kept waypoint to the
+        *earliest* one in sight). Segments are still checked in the path's direction. A
+        forward and a reverse pass over a finely over-sampled path straighten both ends of
+        every bend.
 
     Returns
     -------
@@ -132,8 +242,8 @@ def shortcut(path: object, checker: CollisionChecker) -> np.ndarray:
     Raises
     ------
     InputError
-        If from some waypoint no later waypoint (not even the next) is in line of sight:
-        the path given was not collision-free there.
+        If from some waypoint no other waypoint ahead (not even the next) is in line of
+        sight: the path given was not collision-free there.
 
     Examples
     --------
@@ -142,29 +252,18 @@ def shortcut(path: object, checker: CollisionChecker) -> np.ndarray:
     >>> chk = CollisionChecker(m, 0.4)
     >>> shortcut([[1, 1, 1], [2, 1.5, 1], [3, 1, 1]], chk).tolist()
     [[1.0, 1.0, 1.0], [3.0, 1.0, 1.0]]
+    >>> chk.segment_queries
+    1
     """
     p = _as_path(path)
     chk = _as_checker(checker)
-    n = len(p)
-    kept = [0]
-    i = 0
-    while i < n - 1:
-        nxt = -1
-        hi = n  # candidates j in [lo, hi), tried furthest first
-        while hi > i + 1 and nxt < 0:
-            lo = max(i + 1, hi - _SHORTCUT_BATCH)
-            cand = np.arange(hi - 1, lo - 1, -1)
-            ok = chk.segments_free(np.broadcast_to(p[i], (len(cand), 3)), p[cand])
-            if ok.any():
-                nxt = int(cand[int(np.argmax(ok))])
-            hi = lo
-        if nxt < 0:
-            raise InputError(
-                f"path is not collision-free: no later waypoint is in line of sight of waypoint "
-                f"{i} {p[i].round(3).tolist()} for radius {chk.radius:g} m"
-            )
-        kept.append(nxt)
-        i = nxt
+    kept, checks, stuck = _shortcut_nb(chk.geom, p, bool(reverse))
+    chk.segment_queries += int(checks)
+    if stuck >= 0:
+        raise InputError(
+            f"path is not collision-free: no waypoint ahead is in line of sight of waypoint "
+            f"{stuck} {p[stuck].round(3).tolist()} for radius {chk.radius:g} m"
+        )
     return p[kept].copy()
 
 
@@ -201,7 +300,7 @@ def smooth(path: object, checker: CollisionChecker, *, iterations: int = 100,
     if not isinstance(iterations, int | np.integer) or iterations < 0:
         raise InputError(f"iterations must be an integer >= 0, got {iterations!r}")
     rng = rng_from_seed(seed)
-    ok = chk.segments_free(p[:-1], p[1:], count=False)
+    ok = _checked(chk, p[:-1], p[1:], count=False)
     if not ok.all():
         i = int(np.argmin(ok))
         raise InputError(
@@ -228,14 +327,14 @@ def smooth(path: object, checker: CollisionChecker, *, iterations: int = 100,
             continue
         a = np.stack([pts[i], q1, q2])
         b = np.stack([q1, q2, pts[j + 1]])
-        if not chk.segments_free(a, b).all():
+        if not _checked(chk, a, b).all():
             continue
         pts = np.concatenate([pts[:i + 1], [q1, q2], pts[j + 1:]])
     # drop points that coincide with their predecessor (a draw exactly on a vertex)
     keep = np.concatenate(([True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 0.0))
     keep[-1] = True
     pts = pts[keep]
-    final = chk.segments_free(pts[:-1], pts[1:], count=False)
+    final = _checked(chk, pts[:-1], pts[1:], count=False)
     if not final.all():  # pragma: no cover - every segment above was checked
         raise UnsafePathError("smooth produced a segment that does not re-verify (bug)")
     return pts

@@ -9,8 +9,9 @@ bucket) that answers nearest-neighbour and radius queries without a linear scan.
 algorithms for optimal motion planning", Alg. 6) and calls the collision checker's numba
 kernel :func:`~octopilot.collision.segment_free_nb` directly. :func:`grow_py` is the same
 algorithm written plainly (brute-force neighbour search, children found from the parent array);
-both break ties the same way (smallest node index; near sets processed in index order), so
-from the same samples they build the same tree, which the tests check.
+both break ties the same way (nearest: smallest node index; near sets in bucket order, newest
+node first within a bucket), so from the same samples they build the same tree, which the
+tests check.
 
 Every tree edge is collision-checked from parent to child, the direction a path from the root
 runs, so re-verifying a path with the same checker repeats exactly the checks made here.
@@ -23,7 +24,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ..collision import segment_free_nb
+from ..collision import point_free_nb, segment_free_nb
 
 __all__ = ["Tree", "grow_nb", "grow_py", "nearest_nb", "near_nb"]
 
@@ -31,6 +32,8 @@ __all__ = ["Tree", "grow_nb", "grow_py", "nearest_nb", "near_nb"]
 _BRUTE_NODES = 64
 #: the bucket grid never gets more cells than this (huge bounds get coarser buckets)
 _MAX_CELLS = 1 << 21
+#: slack (m^2) when culling buckets by distance, for nodes a rounding error off their bucket
+_CULL_EPS = 1e-9
 
 # indices into the int64 counter array shared by both implementations
 N_NODES, GOAL_IDX, ITER, QUERIES, REWIRES = 0, 1, 2, 3, 4
@@ -51,10 +54,17 @@ def _cell(x, lo, inv, dim):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True)
-def _grid_insert(cell_head, cell_next, glo, inv_cell, gdims, pos, n):  # pragma: no cover
+def _grid_insert(cell_head, cell_next, glo, inv_cell, gdims, bbox, pos,
+                 n):  # pragma: no cover - compiled
     i = _cell(pos[n, 0], glo[0], inv_cell, gdims[0])
     j = _cell(pos[n, 1], glo[1], inv_cell, gdims[1])
     k = _cell(pos[n, 2], glo[2], inv_cell, gdims[2])
+    bbox[0] = min(bbox[0], i)
+    bbox[1] = max(bbox[1], i)
+    bbox[2] = min(bbox[2], j)
+    bbox[3] = max(bbox[3], j)
+    bbox[4] = min(bbox[4], k)
+    bbox[5] = max(bbox[5], k)
     flat = (i * gdims[1] + j) * gdims[2] + k
     cell_next[n] = cell_head[flat]
     cell_head[flat] = n
@@ -76,11 +86,59 @@ def _scan_bucket(pos, cell_head, cell_next, flat, x, y, z, best, bi):  # pragma:
 
 
 @nb.njit(cache=True)
-def nearest_nb(pos, n, cell_head, cell_next, glo, cell, gdims, x, y, z):  # pragma: no cover
+def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
+    """Whether some point of segment a-b is certainly in collision, by field look-ups alone.
+
+    Points spaced at most half the radius apart are tested with the clearance field's upper
+    bound ``D + e - h`` on the true distance (see :mod:`octopilot.collision`): below the radius
+    the vehicle surely touches a blocked cube there. ``True`` is always right (then
+    :func:`~octopilot.collision.segment_free_nb` would say not free too); ``False`` decides
+    nothing. Rejecting a segment through a wall this way takes a few look-ups, where sphere
+    tracing slows to its minimum step as it nears the wall.
+    """
+    field, origin, res, r = geom[0], geom[2], geom[3], geom[6]
+    nx, ny, nz = field.shape
+    dx = bx - ax
+    dy = by - ay
+    dz = bz - az
+    length = math.sqrt(dx * dx + dy * dy + dz * dz)
+    pieces = int(length / max(0.5 * r, res)) + 1
+    h = 0.5 * res
+    for s in range(1, pieces):
+        t = s / pieces
+        fi = (ax + dx * t - origin[0]) / res
+        fj = (ay + dy * t - origin[1]) / res
+        fk = (az + dz * t - origin[2]) / res
+        i = min(max(int(math.floor(fi)), 0), nx - 1)
+        j = min(max(int(math.floor(fj)), 0), ny - 1)
+        k = min(max(int(math.floor(fk)), 0), nz - 1)
+        dcen = field[i, j, k]
+        if dcen == 0.0:
+            return True
+        cx = fi - i - 0.5
+        cy = fj - j - 0.5
+        cz = fk - k - 0.5
+        if dcen + math.sqrt(cx * cx + cy * cy + cz * cz) * res - h < r:
+            return True
+    return False
+
+
+@nb.njit(cache=True, inline="always")
+def _edge_free(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
+    if surely_blocked_nb(geom, ax, ay, az, bx, by, bz):
+        return False
+    return segment_free_nb(geom, ax, ay, az, bx, by, bz)
+
+
+@nb.njit(cache=True)
+def nearest_nb(pos, n, cell_head, cell_next, glo, cell, gdims, bbox, x, y,
+               z):  # pragma: no cover - compiled
     """Index and squared distance of the node nearest (x, y, z); ties go to the smaller index.
 
-    Buckets are visited in shells of growing Chebyshev radius ``k`` around the query's bucket;
-    every node in shell ``k + 1`` or beyond is at least ``k * cell`` away, which stops the walk.
+    Buckets are visited in shells of growing Chebyshev radius ``k`` around the query's bucket,
+    clipped to ``bbox`` (lowest and highest bucket index holding a node, per axis). Once the
+    best distance is below the distance from the query to the faces of the visited cube that
+    still have buckets with nodes beyond them, no unvisited node can be nearer.
     """
     best = np.inf
     bi = -1
@@ -98,39 +156,79 @@ def nearest_nb(pos, n, cell_head, cell_next, glo, cell, gdims, x, y, z):  # prag
     ci = _cell(x, glo[0], inv, gdims[0])
     cj = _cell(y, glo[1], inv, gdims[1])
     ck = _cell(z, glo[2], inv, gdims[2])
-    kmax = max(gdims[0], max(gdims[1], gdims[2]))
-    for k in range(kmax + 1):
-        a0 = max(ci - k, 0)
-        a1 = min(ci + k, gdims[0] - 1)
-        b0 = max(cj - k, 0)
-        b1 = min(cj + k, gdims[1] - 1)
-        for a in range(a0, a1 + 1):
-            for b in range(b0, b1 + 1):
-                base = (a * gdims[1] + b) * gdims[2]
-                if abs(a - ci) == k or abs(b - cj) == k:
-                    for c in range(max(ck - k, 0), min(ck + k, gdims[2] - 1) + 1):
-                        best, bi = _scan_bucket(pos, cell_head, cell_next, base + c,
-                                                x, y, z, best, bi)
-                else:  # inside the shell's x-y square only its z caps are new
-                    c = ck - k
-                    if c >= 0:
-                        best, bi = _scan_bucket(pos, cell_head, cell_next, base + c,
-                                                x, y, z, best, bi)
-                    c = ck + k
-                    if k > 0 and c < gdims[2]:
-                        best, bi = _scan_bucket(pos, cell_head, cell_next, base + c,
-                                                x, y, z, best, bi)
-        lim = k * cell
-        if bi >= 0 and best < lim * lim:
+    lo0, hi0, lo1, hi1, lo2, hi2 = bbox[0], bbox[1], bbox[2], bbox[3], bbox[4], bbox[5]
+    k = 0
+    while True:
+        a0 = max(ci - k, lo0)
+        a1 = min(ci + k, hi0)
+        b0 = max(cj - k, lo1)
+        b1 = min(cj + k, hi1)
+        z0 = max(ck - k, lo2)
+        z1 = min(ck + k, hi2)
+        if a0 <= a1 and b0 <= b1 and z0 <= z1:
+            cap_lo = ck - k >= lo2
+            cap_hi = k > 0 and ck + k <= hi2
+            for a in range(a0, a1 + 1):
+                if abs(a - ci) == k:  # a face of the shell: all of it
+                    for b in range(b0, b1 + 1):
+                        base = (a * gdims[1] + b) * gdims[2]
+                        for c in range(z0, z1 + 1):
+                            best, bi = _scan_bucket(pos, cell_head, cell_next, base + c,
+                                                    x, y, z, best, bi)
+                    continue
+                if not (cap_lo or cap_hi):  # k >= 1 here: only the two y faces are new
+                    for b in (cj - k, cj + k):
+                        if b0 <= b <= b1:
+                            base = (a * gdims[1] + b) * gdims[2]
+                            for c in range(z0, z1 + 1):
+                                best, bi = _scan_bucket(pos, cell_head, cell_next, base + c,
+                                                        x, y, z, best, bi)
+                    continue
+                for b in range(b0, b1 + 1):
+                    base = (a * gdims[1] + b) * gdims[2]
+                    if abs(b - cj) == k:
+                        for c in range(z0, z1 + 1):
+                            best, bi = _scan_bucket(pos, cell_head, cell_next, base + c,
+                                                    x, y, z, best, bi)
+                    else:  # inside the x-y square only the z caps are new
+                        if cap_lo:
+                            best, bi = _scan_bucket(pos, cell_head, cell_next, base + ck - k,
+                                                    x, y, z, best, bi)
+                        if cap_hi:
+                            best, bi = _scan_bucket(pos, cell_head, cell_next, base + ck + k,
+                                                    x, y, z, best, bi)
+        # distance from the query to the nearest face of the visited cube with nodes beyond
+        gap = np.inf
+        if ci - k > lo0:
+            gap = min(gap, x - (glo[0] + (ci - k) * cell))
+        if ci + k < hi0:
+            gap = min(gap, glo[0] + (ci + k + 1) * cell - x)
+        if cj - k > lo1:
+            gap = min(gap, y - (glo[1] + (cj - k) * cell))
+        if cj + k < hi1:
+            gap = min(gap, glo[1] + (cj + k + 1) * cell - y)
+        if ck - k > lo2:
+            gap = min(gap, z - (glo[2] + (ck - k) * cell))
+        if ck + k < hi2:
+            gap = min(gap, glo[2] + (ck + k + 1) * cell - z)
+        if gap == np.inf:
+            break  # every bucket with nodes visited
+        if bi >= 0 and gap > 0.0 and best < gap * gap:
             break
+        k += 1
     return bi, best
 
 
 @nb.njit(cache=True)
 def near_nb(pos, cell_head, cell_next, glo, cell, gdims, x, y, z, r, out_idx,
             out_d2):  # pragma: no cover
-    """Write the nodes within ``r`` of (x, y, z), sorted by index, and their squared
-    distances into ``out_idx`` / ``out_d2``; return how many."""
+    """Write the nodes within ``r`` of (x, y, z) and their squared distances into
+    ``out_idx`` / ``out_d2``; return how many.
+
+    Order (it decides the rewiring order, so the twin reproduces it): buckets by flat index
+    ascending, nodes within a bucket newest first. Buckets whose box is farther than ``r``
+    are skipped.
+    """
     if not r > 0.0:
         return 0
     inv = 1.0 / cell
@@ -143,33 +241,36 @@ def near_nb(pos, cell_head, cell_next, glo, cell, gdims, x, y, z, r, out_idx,
     c1 = _cell(z + r, glo[2], inv, gdims[2])
     m = 0
     for a in range(a0, a1 + 1):
+        ex = max(glo[0] + a * cell - x, 0.0, x - (glo[0] + (a + 1) * cell))
+        ex2 = ex * ex
         for b in range(b0, b1 + 1):
+            ey = max(glo[1] + b * cell - y, 0.0, y - (glo[1] + (b + 1) * cell))
+            exy2 = ex2 + ey * ey
+            if exy2 > r2 + _CULL_EPS:
+                continue
             base = (a * gdims[1] + b) * gdims[2]
             for c in range(c0, c1 + 1):
+                ez = max(glo[2] + c * cell - z, 0.0, z - (glo[2] + (c + 1) * cell))
+                if exy2 + ez * ez > r2 + _CULL_EPS:
+                    continue  # the bucket's box is out of reach
                 q = cell_head[base + c]
                 while q >= 0:
                     dx = pos[q, 0] - x
                     dy = pos[q, 1] - y
                     dz = pos[q, 2] - z
-                    if dx * dx + dy * dy + dz * dz <= r2:
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 <= r2:
                         out_idx[m] = q
+                        out_d2[m] = d2
                         m += 1
                     q = cell_next[q]
-    if m > 1:
-        out_idx[:m] = np.sort(out_idx[:m])
-    for t in range(m):
-        q = out_idx[t]
-        dx = pos[q, 0] - x
-        dy = pos[q, 1] - y
-        dz = pos[q, 2] - z
-        out_d2[t] = dx * dx + dy * dy + dz * dz
     return m
 
 
 @nb.njit(cache=True)
 def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_child,
-            next_sib, prev_sib, cell_head, cell_next, glo, cell, gdims, near_idx, near_d2,
-            near_cc, stack):  # pragma: no cover - compiled; agreement with grow_py is tested
+            next_sib, prev_sib, cell_head, cell_next, glo, cell, gdims, bbox, near_idx,
+            near_d2, near_cc, stack):  # pragma: no cover - compiled; twin agreement is tested
     """Run RRT* iterations, one per row of ``samples``, until the stop rule holds.
 
     Iteration ``it`` (1-based, counted over calls in ``counters[ITER]``) steers toward the goal
@@ -196,7 +297,7 @@ def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_
             tx, ty, tz = goal[0], goal[1], goal[2]
         else:
             tx, ty, tz = samples[row, 0], samples[row, 1], samples[row, 2]
-        j, d2 = nearest_nb(pos, n, cell_head, cell_next, glo, cell, gdims, tx, ty, tz)
+        j, d2 = nearest_nb(pos, n, cell_head, cell_next, glo, cell, gdims, bbox, tx, ty, tz)
         if d2 == 0.0:
             continue
         d = math.sqrt(d2)
@@ -209,8 +310,13 @@ def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_
             nx = px + (tx - px) * f
             ny = py + (ty - py) * f
             nz = pz + (tz - pz) * f
+        # most failed extensions end inside an obstacle: the point test is ~15x cheaper than
+        # tracing the segment up to it
         queries += 1
-        if not segment_free_nb(geom, px, py, pz, nx, ny, nz):
+        if not point_free_nb(geom, nx, ny, nz):
+            continue
+        queries += 1
+        if not _edge_free(geom, px, py, pz, nx, ny, nz):
             continue
         # choose parent: the near node of least cost-to-come whose edge is free, checked lazily
         r = min(r_max, gamma * (math.log(n) / n) ** third)
@@ -234,7 +340,7 @@ def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_
             q = near_idx[tsel]
             near_cc[tsel] = np.inf
             queries += 1
-            if segment_free_nb(geom, pos[q, 0], pos[q, 1], pos[q, 2], nx, ny, nz):
+            if _edge_free(geom, pos[q, 0], pos[q, 1], pos[q, 2], nx, ny, nz):
                 best = q
                 best_cost = csel
                 break
@@ -251,7 +357,7 @@ def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_
         if nxt >= 0:
             prev_sib[nxt] = n
         first_child[best] = n
-        _grid_insert(cell_head, cell_next, glo, inv_cell, gdims, pos, n)
+        _grid_insert(cell_head, cell_next, glo, inv_cell, gdims, bbox, pos, n)
         new = n
         n += 1
         if to_goal and reached:
@@ -265,7 +371,7 @@ def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_
             if not nc < cost[q]:
                 continue
             queries += 1
-            if not segment_free_nb(geom, nx, ny, nz, pos[q, 0], pos[q, 1], pos[q, 2]):
+            if not _edge_free(geom, nx, ny, nz, pos[q, 0], pos[q, 1], pos[q, 2]):
                 continue
             rewires += 1
             delta = cost[q] - nc
@@ -307,15 +413,23 @@ def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_
     counters[REWIRES] = rewires
 
 
-def grow_py(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, *_unused) -> None:
-    """Plain twin of :func:`grow_nb` (same arguments; the linked lists and buckets are unused).
+def grow_py(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_child, next_sib,
+            prev_sib, cell_head, cell_next, glo, cell, gdims, *_unused) -> None:
+    """Plain twin of :func:`grow_nb` (same arguments; the linked lists are left untouched).
 
-    Neighbours come from a brute-force scan over all nodes and a rewired node's descendants
-    from the parent array, so only the algorithm, not its data structures, is shared.
+    Neighbours come from a brute-force scan over all nodes, put in the kernel's bucket order
+    by sorting, and a rewired node's descendants from the parent array, so only the
+    algorithm, not its data structures, is shared.
     """
     step, r_max, gamma = float(fpar[P_STEP]), float(fpar[P_RMAX]), float(fpar[P_GAMMA])
     i_min, i_stop, goal_every = (int(v) for v in ipar[:3])
     n, goal_idx, it, queries, rewires = (int(v) for v in counters[:5])
+    inv = 1.0 / cell
+    dims = np.asarray(gdims, dtype=np.int64)
+
+    def bucket(p: np.ndarray) -> np.ndarray:
+        ijk = np.clip(np.floor((p - glo) * inv).astype(np.int64), 0, dims - 1)
+        return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
 
     def free(a, b) -> bool:
         return bool(segment_free_nb(geom, a[0], a[1], a[2], b[0], b[1], b[2]))
@@ -346,15 +460,21 @@ def grow_py(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, *_unus
             new_p = np.array([p[0] + (target[0] - p[0]) * f, p[1] + (target[1] - p[1]) * f,
                               p[2] + (target[2] - p[2]) * f])
         queries += 1
+        if not point_free_nb(geom, new_p[0], new_p[1], new_p[2]):
+            continue
+        queries += 1
         if not free(p, new_p):
             continue
         r = min(r_max, gamma * (math.log(n) / n) ** (1.0 / 3.0))
         d2near = sqdist(*new_p)
         near = np.nonzero(d2near <= r * r)[0] if r > 0 else np.zeros(0, dtype=np.int64)
+        near = near[np.lexsort((-near, bucket(pos[near])))]  # the kernel's visiting order
         e = new_p - p
         best = j
         best_cost = cost[j] + math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-        cands = sorted((float(cost[q] + math.sqrt(d2near[q])), int(q)) for q in near if q != j)
+        # cheapest first; equal costs keep the near-set order (a stable sort), as the kernel does
+        cands = sorted(((float(cost[q] + math.sqrt(d2near[q])), int(q)) for q in near if q != j),
+                       key=lambda c: c[0])
         for cc, q in cands:
             if not cc < best_cost:
                 break
@@ -431,8 +551,11 @@ class Tree:
         self.pos[0] = root
         self.counters[N_NODES] = 1
         self.counters[GOAL_IDX] = -1
+        # bucket index range holding nodes, (xlo, xhi, ylo, yhi, zlo, zhi); empty to start
+        big = int(dims.max()) + 1
+        self.bbox = np.array([big, -1, big, -1, big, -1], dtype=np.int64)
         _grid_insert(self.cell_head, self.cell_next, self.glo, 1.0 / self.cell, self.gdims,
-                     self.pos, 0)
+                     self.bbox, self.pos, 0)
 
     def _scratch(self, cap: int) -> None:
         self.near_idx = np.zeros(cap, dtype=np.int64)
@@ -489,8 +612,8 @@ class Tree:
         fn = grow_nb if compiled else grow_py
         fn(geom, samples, goal, fpar, ipar, self.counters, self.pos, self.parent, self.cost,
            self.first_child, self.next_sib, self.prev_sib, self.cell_head, self.cell_next,
-           self.glo, self.cell, self.gdims, self.near_idx, self.near_d2, self.near_cc,
-           self.stack)
+           self.glo, self.cell, self.gdims, self.bbox, self.near_idx, self.near_d2,
+           self.near_cc, self.stack)
 
     def path_to(self, idx: int) -> np.ndarray:
         """Waypoints ``(k, 3)`` from the root to node ``idx``."""

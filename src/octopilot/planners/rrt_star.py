@@ -41,6 +41,9 @@ __all__ = ["RRTStar", "RRTStarOpt", "default_gamma"]
 REWIRE_FACTOR = 1.1
 #: iterations per kernel call after the first ``i_min`` (how often the time limit is looked at)
 _BATCH = 1024
+#: bucket edge of the neighbour grid in steps (measured on the test zone: finer buckets scan
+#: fewer far nodes, coarser ones walk fewer empty buckets)
+_BUCKET = 1.0
 
 
 def default_gamma(checker: CollisionChecker) -> float:
@@ -126,8 +129,7 @@ class RRTStar(Planner):
         b = self.checker.map.bounds
         lo = np.ascontiguousarray(b[0], dtype=np.float64)
         span = b[1] - b[0]
-        # buckets about the neighbourhood's size: a near query then visits <= 27 of them
-        tree = Tree(start, b, cell=max(self.rewire_radius, self.step),
+        tree = Tree(start, b, cell=_BUCKET * self.step,
                     capacity=min(i_stop, 4 * _BATCH) + 1)
         fpar = np.array([self.step, self.rewire_radius, self.gamma], dtype=np.float64)
         ipar = np.array([self.i_min, i_stop, self.goal_every], dtype=np.int64)
@@ -166,20 +168,32 @@ class RRTStar(Planner):
 
 @register_planner("rrtstar-opt")
 class RRTStarOpt(RRTStar):
-    """RRT* followed by the study's post-processing (over-sample, filter, over-sample).
+    """RRT* followed by the study's post-processing: over-sample, filter, over-sample.
+
+    The filter (:func:`~octopilot.postprocess.shortcut`) can only keep waypoints of the path
+    it is given, so it is run on a path over-sampled more finely than the study did
+    (``filter_spacing``) and, by default, once forward and once in reverse: the bends then
+    sit where the obstacles are rather than where RRT* happened to put a node. With
+    ``filter_spacing=0.7, filter_passes=1`` it is exactly the study's pipeline.
 
     Parameters
     ----------
-    spacing : float, metres, largest gap between waypoints after over-sampling (0.7).
+    spacing : float, metres, largest gap between waypoints of the returned path (0.7).
+    filter_spacing : float, metres, largest gap between the waypoints the filter may keep (0.1).
+    filter_passes : int >= 1, filter passes, alternately forward and reverse (2).
     **rrt_options
         The options of :class:`RRTStar`.
     """
 
     def __init__(self, checker: CollisionChecker, *, spacing: float = 0.7,
+                 filter_spacing: float = 0.1, filter_passes: int = 2,
                  **rrt_options: Any) -> None:
         super().__init__(checker, **rrt_options)
         self.spacing = _positive("spacing", spacing)
-        self.options["spacing"] = spacing
+        self.filter_spacing = _positive("filter_spacing", filter_spacing)
+        self.filter_passes = _count("filter_passes", filter_passes, 1)
+        self.options.update(spacing=spacing, filter_spacing=filter_spacing,
+                            filter_passes=filter_passes)
 
     def _solve(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
                deadline: float, max_iterations: int | None) -> RawPlan:
@@ -192,10 +206,11 @@ class RRTStarOpt(RRTStar):
         path = raw.path
         raw.stats["raw_length"] = path_length(path)
         raw.stats["raw_waypoints"] = len(path)
-        # each step checks its pieces, so the path stays verified from one step to the next
-        dense = oversample(path, self.spacing, checker=chk)
-        kept = shortcut(dense, chk)
-        raw.stats["filtered_waypoints"] = len(kept)
-        raw.path = oversample(kept, self.spacing, checker=chk)
+        # every step checks what it adds, so the path stays verified from one step to the next
+        for k in range(self.filter_passes):
+            path = shortcut(oversample(path, self.filter_spacing, checker=chk), chk,
+                            reverse=k % 2 == 1)
+        raw.stats["filtered_waypoints"] = len(path)
+        raw.path = oversample(path, self.spacing, checker=chk)
         raw.stats["postprocess_s"] = time.perf_counter() - t0
         return raw
