@@ -180,3 +180,47 @@ def test_warehouse_nested_includes(shared_worlds):
     # pallet pose (0.334986 3.337637 1.63184, yaw -1.57575) <- small box include (0 0 0.172)
     assert np.allclose(small[0].center, [0.334986, 3.337637, 1.63184 + 0.172])
     assert any("shelves 5" in n for n in w.notices)  # shelves without collision
+
+
+def test_include_placement_frame(tmp_path):
+    """SDF 1.8: the include's pose places the named frame of the model, not its origin."""
+    model = tmp_path / "models" / "crate"
+    model.mkdir(parents=True)
+    (model / "model.sdf").write_text(
+        '<sdf version="1.8"><model name="crate">'
+        '<frame name="bottom"><pose>0 0 -0.5 0 0 0</pose></frame>'
+        '<link name="l"><collision name="c"><geometry><box><size>1 1 1</size></box>'
+        "</geometry></collision></link></model></sdf>")
+    world = tmp_path / "w.world"
+    world.write_text(
+        '<sdf version="1.8"><world name="w"><include><uri>model://crate</uri>'
+        "<pose>1 2 0 0 0 1.5707963267948966</pose><placement_frame>bottom</placement_frame>"
+        "</include></world></sdf>")
+    w = read_world(world, model_paths=[tmp_path / "models"], env={})
+    assert np.allclose(shape(w, "crate::l::c").center, [1, 2, 0.5])
+
+
+def test_include_of_a_missing_model_config_target(tmp_path):
+    model = tmp_path / "models" / "broken"
+    model.mkdir(parents=True)
+    (model / "model.config").write_text('<model><sdf version="1.6">nothere.sdf</sdf></model>')
+    world = tmp_path / "w.world"
+    world.write_text('<sdf version="1.6"><world name="w"><include><uri>model://broken</uri>'
+                     "</include></world></sdf>")
+    with pytest.raises(WorldError, match="nothere.sdf"):
+        read_world(world, model_paths=[tmp_path / "models"], env={})
+
+
+def test_two_unnamed_includes_of_one_model_are_both_kept():
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "w.world"
+        f.write_text('<sdf version="1.6"><world name="w">'
+                     "<include><uri>model://cafe_table</uri><pose>0 0 0 0 0 0</pose></include>"
+                     "<include><uri>model://cafe_table</uri><pose>5 0 0 0 0 0</pose></include>"
+                     "</world></sdf>")
+        w = read_world(f, model_paths=[MODELS], env={})
+    assert set(w.models) == {"cafe_table", "cafe_table_1"}
+    assert np.allclose(shape(w, "cafe_table_1::link::surface").center, [5, 0, 0.75])
+    assert any("renamed" in n for n in w.notices)

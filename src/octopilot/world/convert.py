@@ -21,7 +21,7 @@ import numpy as np
 from .._validate import as_bounds
 from ..errors import InputError, WorldError
 from ..occupancy import FREE, OCCUPIED, OccupancyMap
-from .geometry import Box, Plane, Shape
+from .geometry import Box, Mesh, Plane, Shape
 from .sdf import World, read_world
 from .voxelize import voxelize_shape
 
@@ -175,7 +175,7 @@ def world_to_map(world: World | str | os.PathLike[str], *, resolution: float = 0
     try:
         for s in shapes:
             voxelize_shape(occ, okey, res, s, surface_only=surface_only)
-            if s.kind == "mesh" and not surface_only and not np.all(s.watertight):
+            if isinstance(s, Mesh) and not surface_only and not np.all(s.watertight):
                 open_meshes.append(s.source)
             if bar is not None:
                 bar.update(1)

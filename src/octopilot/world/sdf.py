@@ -149,6 +149,7 @@ class _Reader:
         self.notices: list[str] = []
         self.no_collision: list[str] = []
         self.lights: list[str] = []
+        self.renamed: list[str] = []
         self._files: dict[Path, ET.Element] = {}
 
     # files ------------------------------------------------------------------------------
@@ -159,10 +160,9 @@ class _Reader:
         return self._files[key]
 
     def _include(self, inc: ET.Element, base_dir: Path, where: str) -> _ModelSource | None:
-        uri_el = inc.find("uri")
-        if uri_el is None or not (uri_el.text or "").strip():
-            raise WorldError(f"{where}: <include> without <uri>")
-        uri = uri_el.text.strip()
+        uri = (inc.findtext("uri") or "").strip()
+        if not uri:
+            raise WorldError(f"{where or 'world'}: <include> without <uri>")
         target = self.resolver.resolve(uri, base_dir=base_dir,
                                        referrer=f"included in {where or 'the world'}")
         if target.is_dir():
@@ -199,6 +199,12 @@ class _Reader:
                 placement = (pf.text or "").strip() if pf is not None else None
                 if not placement:
                     placement = src.elem.get("placement_frame") or None
+                if src.name in out:  # two unnamed includes of one model: keep both
+                    n = 1
+                    while f"{src.name}_{n}" in out:
+                        n += 1
+                    self.renamed.append(f"{src.name} -> {src.name}_{n}")
+                    src.name = f"{src.name}_{n}"
                 out[src.name] = _Child("model", el, pose, rel, "", src, placement)
             elif tag == "model":
                 name = el.get("name", "")
@@ -331,10 +337,9 @@ class _Reader:
         return 1
 
     def _mesh(self, el: ET.Element, t: np.ndarray, where: str, base_dir: Path) -> Mesh:
-        uri_el = el.find("uri")
-        if uri_el is None or not (uri_el.text or "").strip():
+        uri = (el.findtext("uri") or "").strip()
+        if not uri:
             raise WorldError(f"{where}: mesh without <uri>")
-        uri = uri_el.text.strip()
         path = self.resolver.resolve(uri, base_dir=base_dir, referrer=where)
         scale = _floats(el.find("scale"), 3, f"{where} mesh scale", (1, 1, 1))
         if np.any(scale <= 0):
@@ -408,6 +413,9 @@ def read_world(path: str | os.PathLike[str], *, model_paths: Iterable[str | os.P
     if reader.no_collision:
         notices.insert(0, f"{len(reader.no_collision)} model(s) without collision geometry "
                           f"skipped: {', '.join(reader.no_collision)}")
+    if reader.renamed:
+        renamed = sorted(set(reader.renamed))
+        notices.append(f"duplicate model names renamed: {', '.join(renamed)}")
     if not reader.shapes:
         raise WorldError(f"{p}: the world has no collision geometry"
                          + (f" ({'; '.join(notices)})" if notices else ""))
