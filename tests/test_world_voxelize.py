@@ -392,3 +392,27 @@ def test_read_world_then_map(tmp_path):
     w = read_world(DATA / "primitives.world")
     conv = world_to_map(w, resolution=0.25)
     assert conv.world is w and conv.shapes == 6 and conv.occupied > 0
+
+
+@pytest.mark.parametrize("kind, p, rpy", [
+    (vx._CYL, (0.3, 0.35, 0.0), (0.3, 0.4, 0.5)),
+    (vx._CYL, (0.22, 0.1, 0.0), (1.2, -0.3, 2.0)),
+    (vx._CAP, (0.2, 0.3, 0.0), (-0.7, 0.9, 0.1)),
+    (vx._ELL, (0.45, 0.25, 0.15), (0.2, -1.1, 0.6)),
+])
+@pytest.mark.parametrize("surface", [False, True])
+def test_convex_kernel_equals_minimisation_twin(kind, p, rpy, surface):
+    """GJK against L-BFGS-B on the solid's distance (or gauge), cell by cell."""
+    occ, okey, _m = grid([-0.75, 0.75, -0.75, 0.75, -0.75, 0.75], res=0.125)
+    p = np.array(p)
+    c = np.array([0.013, -0.021, 0.034])
+    r = rot(*rpy)
+    i0, i1 = np.zeros(3, np.int64), np.array(occ.shape, np.int64)
+    vx._convex_nb(occ, okey, RES, i0, i1, kind, p, c, r, TOL, surface)
+    twin = np.zeros_like(occ)
+    gaps: dict = {}
+    vx._convex_py(twin, okey, RES, i0, i1, kind, p, c, r, TOL, surface, margin=gaps)
+    differ = np.argwhere(occ != twin)
+    # the optimiser decides every cell it is not within 1e-7 of the threshold on
+    assert all(abs(gaps.get(tuple(d), 1.0)) < 1e-7 for d in differ), differ
+    assert occ.sum() > 0 and len(differ) <= 2

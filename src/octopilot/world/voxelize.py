@@ -400,6 +400,63 @@ def _convex_nb(occ, okey, res, i0, i1, kind, p, c, rot, shrink, surface_only):
     return count
 
 
+def _convex_py(occ, okey, res, i0, i1, kind, p, c, rot, shrink, surface_only, *,
+               margin=None):
+    """Plain twin of :func:`_convex_nb` by another route: convex minimisation, not GJK.
+
+    A cell overlaps the solid when the least value over the (shrunk) cell of a convex
+    function of the solid reaches its threshold: the exact Euclidean distance (0) for
+    cylinders and capsules, the ellipsoid's quadratic gauge (1) for ellipsoids; L-BFGS-B finds
+    it. Returns the cells' decisions and, per cell, how far the minimum is from the threshold
+    (``margin``, so a test can skip cells the optimiser cannot decide).
+    """
+    from scipy.optimize import minimize
+
+    def local(x):
+        return (np.asarray(x) - c) @ rot
+
+    def value(x):
+        u = local(x)
+        if kind == _CYL:
+            a = max(math.hypot(u[0], u[1]) - p[0], 0.0)
+            b = max(abs(u[2]) - p[1], 0.0)
+            return math.hypot(a, b)
+        if kind == _CAP:
+            zz = min(max(u[2], -p[1]), p[1])
+            return max(math.sqrt(u[0] ** 2 + u[1] ** 2 + (u[2] - zz) ** 2) - p[0], 0.0)
+        return float(((u / p[:3]) ** 2).sum())
+
+    threshold = 1.0 if kind == _ELL else 0.0
+    e = res / 2.0 - shrink
+    gaps = {}
+    for i in range(i0[0], i1[0]):
+        for j in range(i0[1], i1[1]):
+            for k in range(i0[2], i1[2]):
+                q = (okey + np.array([i, j, k]) - _KEY + 0.5) * res
+                rho = e * math.sqrt(3.0) + 1e-9  # cells farther than this are clear
+                if kind == _ELL:
+                    if value(q) > (1.0 + rho / float(np.min(p))) ** 2:
+                        continue
+                elif value(q) > rho:
+                    continue
+                best = minimize(value, q, method="L-BFGS-B",
+                                bounds=list(zip(q - e, q + e, strict=True)),
+                                options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 500})
+                v = min(float(best.fun), value(q))
+                hit = v <= threshold + 1e-12
+                gaps[(i, j, k)] = v - threshold
+                if hit and surface_only:
+                    corners = [q + np.array([a, b, cc]) * res / 2
+                               for a in (-1, 1) for b in (-1, 1) for cc in (-1, 1)]
+                    u = [local(x) for x in corners]
+                    if all(_inside_local(kind, p, *uu, TOL) for uu in u):
+                        hit = False
+                if hit:
+                    occ[i, j, k] = 1
+    if margin is not None:
+        margin.update(gaps)
+
+
 # -- meshes ----------------------------------------------------------------------------------
 
 @nb.njit(cache=True, inline="always")
