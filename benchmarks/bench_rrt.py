@@ -4,7 +4,9 @@ For every scenario and seed ``0 .. N-1`` both planners solve the study's query o
 zone (0.068 m, vehicle radius 0.4 m); the script prints the success rate, median planning time,
 median relative length (length / straight line - 1) and median map queries next to the study's
 medians (``/work/shared/TEST_ZONE.md``). Times are measured after one warm-up solve per planner,
-so numba's compilation (or loading from its cache) is not counted.
+so numba's compilation (or loading from its cache) is not counted. Besides the wall time the
+planner reports, the CPU time of the process is shown: on a shared machine it is the steadier
+figure (the planners are single-threaded).
 
 Usage::
 
@@ -41,7 +43,8 @@ def _median(values: list[float]) -> float:
     return statistics.median(values) if values else float("nan")
 
 
-def run(seeds: int, scenarios: list[str], resolution: float, radius: float) -> int:
+def run(seeds: int, scenarios: list[str], resolution: float, radius: float,
+        options: dict[str, float] | None = None) -> int:
     checkers: dict[tuple, CollisionChecker] = {}
     rows = []
     worst = {p: 1.0 for p in PLANNERS}
@@ -54,13 +57,15 @@ def run(seeds: int, scenarios: list[str], resolution: float, radius: float) -> i
         chk = checkers[sc.bounds]
         straight = float(np.linalg.norm(np.subtract(sc.goal, sc.start)))
         for name in PLANNERS:
-            planner = make_planner(name, chk)
+            planner = make_planner(name, chk, **(options or {}))
             if not warmed:
                 planner.solve(sc.start, sc.goal, seed=10_000)  # JIT (or cache load)
-            ok, times, rel, queries, iters = 0, [], [], [], []
+            ok, times, cpu, rel, queries, iters = 0, [], [], [], [], []
             t_all = time.perf_counter()
             for seed in range(seeds):
+                c0 = time.process_time()
                 res = planner.solve(sc.start, sc.goal, seed=seed)
+                cpu.append(time.process_time() - c0)
                 times.append(res.time_s)
                 queries.append(res.map_queries)
                 iters.append(res.iterations)
@@ -69,21 +74,22 @@ def run(seeds: int, scenarios: list[str], resolution: float, radius: float) -> i
                     rel.append(res.length / straight - 1.0)
             rate = ok / seeds
             worst[name] = min(worst[name], rate)
-            rows.append((sid, name, rate, _median(times), max(times), _median(rel),
+            rows.append((sid, name, rate, _median(times), _median(cpu), max(times), _median(rel),
                          _median(queries), _median(iters), STUDY[sid][name],
                          time.perf_counter() - t_all))
         warmed = True
 
-    head = (f"{'scn':3} {'planner':11} {'success':>7} {'med ms':>7} {'max ms':>7} "
+    head = (f"{'scn':3} {'planner':11} {'success':>7} {'med ms':>7} {'cpu ms':>7} {'max ms':>7} "
             f"{'med rel':>7} {'med queries':>11} {'med iter':>8} | {'study s':>7} "
             f"{'study rel':>9} {'study checks':>12}")
     print(f"RRT* on the test zone ({resolution:g} m, radius {radius:g} m), {seeds} seeds "
-          "per scenario, times after warm-up")
+          f"per scenario, times after warm-up, options {options or 'default'}")
     print(head)
     print("-" * len(head))
-    for sid, name, rate, tmed, tmax, rmed, qmed, imed, study, _wall in rows:
+    for sid, name, rate, tmed, cmed, tmax, rmed, qmed, imed, study, _wall in rows:
         st, sr, sq = study
-        print(f"{sid:3} {name:11} {100 * rate:6.0f}% {1e3 * tmed:7.1f} {1e3 * tmax:7.0f} "
+        print(f"{sid:3} {name:11} {100 * rate:6.0f}% {1e3 * tmed:7.1f} {1e3 * cmed:7.1f} "
+              f"{1e3 * tmax:7.0f} "
               f"{rmed:7.3f} {qmed:11.0f} {imed:8.0f} | {st:7.2f} {sr:9.3f} "
               f"{'' if sq is None else f'{sq:,}':>12}")
     print()
@@ -98,12 +104,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", default="A,B,C,D,E,F", help="comma-separated ids")
     ap.add_argument("--resolution", type=float, default=0.068)
     ap.add_argument("--radius", type=float, default=0.4)
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="planner option for both planners, e.g. --set i_min=10000")
     args = ap.parse_args(argv)
+    options: dict[str, float] = {}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        try:
+            options[name.strip()] = int(value) if value.strip().lstrip("-").isdigit() \
+                else float(value)
+        except ValueError:
+            ap.error(f"--set {item!r}: expected NAME=NUMBER")
     ids = [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
     unknown = [s for s in ids if s not in SCENARIOS]
     if unknown or args.seeds < 1:
         ap.error(f"unknown scenario(s) {unknown}" if unknown else "--seeds must be >= 1")
-    return run(args.seeds, ids, args.resolution, args.radius)
+    return run(args.seeds, ids, args.resolution, args.radius, options)
 
 
 if __name__ == "__main__":

@@ -335,3 +335,9 @@ def test_test_zone_room_1_through_its_door(test_zone_checker):
         assert abs(res.path[i, 1] - dy) < 0.52 and res.path[i, 2] < 2.05
         assert res.map_queries >= res.iterations  # kernel queries are reported
         assert res.length < res.stats["raw_length"] + 1e-9
+
+
+@pytest.mark.parametrize("name", ["rrtstar", "rrtstar-opt"])
+def test_start_equal_to_goal_is_solved_at_once(empty_checker, name):
+    res = make_planner(name, empty_checker).solve([1, 2, 1], [1, 2, 1], seed=0)
+    assert res and res.length == 0.0 and res.path.shape == (2, 3)

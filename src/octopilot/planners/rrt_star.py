@@ -31,7 +31,7 @@ import numpy as np
 
 from ..collision import CollisionChecker
 from ..errors import InputError
-from ..postprocess import oversample, shortcut
+from ..postprocess import _segments_free_serial, oversample, shortcut
 from ._tree_kernels import Tree
 from .base import Planner, PlanStatus, RawPlan, path_length, register_planner
 
@@ -122,6 +122,20 @@ class RRTStar(Planner):
         self.i_max = _count("i_max", i_max, 1)
         self.goal_every = _count("goal_every", goal_every, 1)
 
+    def verify(self, path: np.ndarray) -> None:
+        """:meth:`Planner.verify` with the same kernel run serially.
+
+        The checker's batch call is multi-threaded; on a busy machine waking its thread pool
+        took ~10 ms per call here, more than the whole RRT* search on most scenarios. A path
+        that does not pass goes to the base class, which raises its usual error.
+        """
+        p = np.asarray(path)
+        if (p.ndim == 2 and p.shape[1] == 3 and len(p) >= 2 and np.isfinite(p).all()
+                and _segments_free_serial(self.checker.geom, np.ascontiguousarray(p[:-1]),
+                                          np.ascontiguousarray(p[1:])).all()):
+            return
+        super().verify(path)
+
     def _grow(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
               deadline: float, max_iterations: int | None) -> tuple[Tree, str]:
         """Grow the tree until the stop rule; return it and why it stopped."""
@@ -151,6 +165,10 @@ class RRTStar(Planner):
 
     def _solve(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
                deadline: float, max_iterations: int | None) -> RawPlan:
+        if np.array_equal(start, goal):  # the tree would never add a zero-length edge
+            return RawPlan(PlanStatus.SOLVED, path=np.stack([start, goal]),
+                           stats={"nodes": 1, "rewires": 0, "stop": "start is the goal",
+                                  "gamma": self.gamma, "tree_cost": 0.0})
         tree, why = self._grow(start, goal, rng=rng, deadline=deadline,
                                max_iterations=max_iterations)
         stats: dict[str, Any] = {"nodes": tree.n, "rewires": tree.rewires, "stop": why,
