@@ -307,8 +307,11 @@ def test_cli_bad_options(tmp_path, capsys):
     assert main(["convert", w, "-o", str(tmp_path / "x.bt"), "--bounds", "0,1,2"]) == 2
     assert main(["convert", w, "-o", str(tmp_path / "x.bt"), "--bounds", "1,0,0,1,0,1"]) == 2
     assert main(["convert", w, "-o", str(tmp_path / "nope" / "x.bt")]) == 2
+    assert main(["convert", w, "-o", str(tmp_path / "x.bt"), "--bounds",
+                 "-1000,1000,-1000,1000,0,10"]) == 2  # refused, not a MemoryError
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 5 and all(e.startswith("octopilot: error: ") for e in err)
+    assert len(err) == 6 and all(e.startswith("octopilot: error: ") for e in err)
+    assert "coarser --resolution" in err[-1]
 
 
 def test_cli_npz_and_summary(tmp_path, capsys):
@@ -321,3 +324,26 @@ def test_cli_npz_and_summary(tmp_path, capsys):
     assert m.resolution == 0.125 and (m.state == OCCUPIED).sum() > 0
     with np.load(out) as z:
         assert set(z.files) == {"state", "resolution", "origin_key", "bounds"}
+    full, hollow = tmp_path / "full.npz", tmp_path / "hollow.npz"
+    for out, extra in ((full, []), (hollow, ["--surface-only"])):
+        assert main(["convert", str(DATA / "primitives.world"), "-o", str(out),
+                     "--resolution", "0.125", "-q", *extra]) == 0
+    f, h = OccupancyMap.load(full), OccupancyMap.load(hollow)
+    assert 0 < (h.state == OCCUPIED).sum() < (f.state == OCCUPIED).sum()
+    assert np.all(f.state[h.state == OCCUPIED] == OCCUPIED)
+
+
+def test_warehouse_bt_read_back(warehouse, tmp_path, octomap_tools):
+    m = warehouse.map
+    p = m.save(tmp_path / "warehouse.bt")
+    t = octomap.OcTree(0.1)
+    assert t.readBinary(os.fsencode(p))
+    rng = np.random.default_rng(5)
+    occ_idx = np.argwhere(m.state == OCCUPIED)
+    idx = np.vstack([np.stack([rng.integers(0, n, 2000) for n in m.shape], axis=1),
+                     occ_idx[rng.choice(len(occ_idx), 2000)]])
+    for c, s in zip(m.cell_centers(idx), m.state[tuple(idx.T)], strict=True):
+        assert t.isNodeOccupied(t.search(c)) == (s == OCCUPIED)
+    r = subprocess.run([octomap_tools["convert_octree"], str(p), str(tmp_path / "w.ot")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

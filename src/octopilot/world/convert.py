@@ -20,7 +20,7 @@ import numpy as np
 
 from .._validate import as_bounds
 from ..errors import InputError, WorldError
-from ..occupancy import FREE, OCCUPIED, OccupancyMap
+from ..occupancy import FREE, OCCUPIED, OccupancyMap, _keys_for_bounds
 from .geometry import Box, Mesh, Plane, Shape
 from .sdf import World, read_world
 from .voxelize import voxelize_shape
@@ -82,6 +82,23 @@ def _ground_like(shapes: list[Shape]) -> list[bool]:
         if np.all(lo[:2] <= olo[:2]) and np.all(hi[:2] >= ohi[:2]):
             flags[i] = True
     return flags
+
+
+MAX_CELLS = 400_000_000
+"""Largest grid converted (a byte per cell, about three copies while writing a ``.bt``)."""
+
+
+def _grid(bounds: np.ndarray, res: float) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """First key and shape of the map grid over ``bounds``; refuses grids too big to hold."""
+    # the map's own rule for snapping bounds to cells, so both agree on the grid
+    okey, shape = _keys_for_bounds(bounds, res)
+    cells = float(np.prod(shape.astype(float)))
+    if cells > MAX_CELLS:
+        ext = bounds[1] - bounds[0]
+        raise InputError(
+            f"a {ext[0]:g} x {ext[1]:g} x {ext[2]:g} m grid at {res:g} m has {cells:.3g} cells "
+            f"(limit {MAX_CELLS:.3g}): use a coarser --resolution or smaller --bounds")
+    return np.asarray(okey, dtype=np.int64), tuple(int(n) for n in shape)  # type: ignore
 
 
 def scene_bounds(shapes: Iterable[Shape], *, margin: float = 0.5) -> np.ndarray:
@@ -163,9 +180,8 @@ def world_to_map(world: World | str | os.PathLike[str], *, resolution: float = 0
         raise WorldError(f"{world.path}: the world has no collision geometry besides "
                          "ground planes (use --ground to keep them as a floor)")
     b = scene_bounds(shapes, margin=margin) if bounds is None else as_bounds(bounds)
-    empty = OccupancyMap.empty(b, resolution=res)
-    okey = np.asarray(empty.origin_key, dtype=np.int64)
-    occ = np.zeros(empty.shape, dtype=np.uint8)
+    okey, shape = _grid(b, res)
+    occ = np.zeros(shape, dtype=np.uint8)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -185,9 +201,10 @@ def world_to_map(world: World | str | os.PathLike[str], *, resolution: float = 0
     if open_meshes:
         notices.append(f"{len(open_meshes)} mesh(es) not watertight, voxelised as surfaces "
                        f"where open: {', '.join(sorted(set(open_meshes)))}")
-    state = np.where(occ > 0, OCCUPIED, FREE).astype(np.uint8)
+    # the voxeliser writes 1 where occupied and leaves 0 elsewhere: already the map's codes
+    assert OCCUPIED == 1 and FREE == 0
     occupied = int(np.count_nonzero(occ))
-    m = OccupancyMap(state, resolution=res, origin_key=okey, bounds=b)
+    m = OccupancyMap(occ, resolution=res, origin_key=okey, bounds=b)
     models = len({s.source.split("::")[0] for s in shapes})
     return Conversion(map=m, world=world, models=models, shapes=len(shapes), occupied=occupied,
                       seconds=time.perf_counter() - t0, notices=tuple(notices))
