@@ -309,7 +309,7 @@ def test_paths_are_free_and_no_shorter_than_the_straight_line(boxes, s, g, seed,
         assert res.length == pytest.approx(_length(res.path))
         if name == "rrtstar-opt":
             assert res.length <= res.stats["raw_length"] + 1e-9
-        assert res.map_queries > 0
+        assert res.map_queries > 0 or res.length == 0.0  # start == goal needs no search
 
 
 # -- the test zone --------------------------------------------------------------------------
