@@ -224,3 +224,17 @@ def test_two_unnamed_includes_of_one_model_are_both_kept():
     assert set(w.models) == {"cafe_table", "cafe_table_1"}
     assert np.allclose(shape(w, "cafe_table_1::link::surface").center, [5, 0, 0.75])
     assert any("renamed" in n for n in w.notices)
+
+
+def test_saved_world_state_moves_models_and_population_is_reported(tmp_path):
+    f = tmp_path / "saved.world"
+    f.write_text(
+        '<sdf version="1.6"><world name="w">'
+        '<model name="crate"><pose>0 0 0.5 0 0 0</pose><link name="l"><collision name="c">'
+        "<geometry><box><size>1 1 1</size></box></geometry></collision></link></model>"
+        '<population name="crowd"><model name="tree"><link name="l"/></model></population>'
+        '<state world_name="w"><model name="crate"><pose>4 5 0.5 0 0 0</pose></model></state>'
+        "</world></sdf>")
+    w = read_world(f)
+    assert np.allclose(shape(w, "crate::l::c").center, [4, 5, 0.5])
+    assert any("population" in n and "tree" in n for n in w.notices)

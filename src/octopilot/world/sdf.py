@@ -6,7 +6,8 @@ Gazebo does: a model file's own ``<pose>`` only applies when the include gives n
 ``<pose relative_to=...>`` (SDF 1.7+) is resolved against the frames of the enclosing scope:
 links, nested models and includes, ``<frame>`` elements (through their ``attached_to``),
 joints, ``__model__`` and, at world level, ``world``; ``A::B`` reaches into nested models.
-``<include><placement_frame>`` (SDF 1.8) is honoured.
+``<include><placement_frame>`` (SDF 1.8) is honoured, and so are the model poses of a saved
+world's ``<state>`` (Gazebo moves the models there when it loads the world).
 """
 
 from __future__ import annotations
@@ -261,6 +262,8 @@ class _Reader:
             raise WorldError(f"{where}: models nested more than {_MAX_DEPTH} deep "
                              "(an include cycle?)")
         children = self._children(elem, base_dir, where)
+        if elem.tag == "world":
+            self._world_extras(elem, children)
         added = 0
         for name, child in children.items():
             if child.kind == "link":
@@ -284,6 +287,28 @@ class _Reader:
                     self.no_collision.append(src.name)
                 added += n
         return added
+
+    def _world_extras(self, world: ET.Element, children: dict[str, _Child]) -> None:
+        """Apply a saved world's ``<state>`` model poses (as Gazebo does when it loads one);
+        report what is not converted (``<population>``, ``<actor>``)."""
+        for state in world.findall("state"):
+            for ms in state.findall("model"):
+                child = children.get(ms.get("name", ""))
+                pose_el = ms.find("pose")
+                if child is None or child.kind != "model" or pose_el is None:
+                    continue
+                child.pose, _ = _pose(pose_el, f"<state> of {ms.get('name')}")
+                child.relative_to = None  # state poses are in the world frame
+                child.placement = None
+                if ms.find("link") is not None:
+                    self.notices.append(f"<state> link poses of {ms.get('name')!r} ignored "
+                                        "(the model's own link poses are used)")
+        for pop in world.findall("population"):
+            names = ", ".join(m.get("name", "?") for m in pop.iter("model")) or "?"
+            self.notices.append(f"<population> {pop.get('name', '')!r} not supported: "
+                                f"model {names} skipped")
+        for actor in world.findall("actor"):
+            self.notices.append(f"<actor> {actor.get('name', '')!r} skipped (animated)")
 
     def _geometry(self, geom: ET.Element | None, t: np.ndarray, where: str,
                   base_dir: Path) -> int:
