@@ -145,3 +145,21 @@ def test_unreadable_collada(tmp_path):
     bad.write_text("<COLLADA><library_geometries><geometry></COLLADA>")
     with pytest.raises(WorldError, match="cannot be read"):
         load_mesh(bad)
+
+
+@pytest.mark.parametrize("up, expect_lo, expect_hi", [
+    ("Z_UP", [0, 0, 0], [1, 0.5, 0.25]),
+    ("Y_UP", [0, -0.25, 0], [1, 0, 0.5]),
+    ("X_UP", [-0.5, -0.25, 0], [0, 0, 1]),
+])
+def test_up_axes_are_proper_rotations(tmp_path, up, expect_lo, expect_hi):
+    from octopilot.world import meshes
+
+    assert np.isclose(np.linalg.det(meshes._UP_AXIS[up]), 1.0)
+    text = (MESHES / "box_yup_cm.dae").read_text().replace("<up_axis>Y_UP", f"<up_axis>{up}")
+    text = text.replace('<unit name="centimeter" meter="0.01"/>', '<unit meter="0.01"/>')
+    f = tmp_path / f"box_{up}.dae"
+    f.write_text(text)
+    d = load_mesh(f, submesh="a")
+    assert np.allclose(d.vertices.min(axis=0), expect_lo)
+    assert np.allclose(d.vertices.max(axis=0), expect_hi)

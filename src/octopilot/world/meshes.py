@@ -20,11 +20,13 @@ from ..errors import WorldError
 
 __all__ = ["MeshData", "load_mesh", "mesh_parts"]
 
-# Y_UP -> Z_UP is +90 degrees about X: (x, y, z) -> (x, -z, y); X_UP -> Z_UP is -90 about Y.
+# COLLADA 1.4 spec, <up_axis>: Y_UP has right +X, up +Y, in +Z; X_UP has right -Y, up +X,
+# in +Z; Z_UP has right +X, up +Z, in -Y. Mapping right, up and in onto Z_UP's gives
+# Y_UP: (x, y, z) -> (x, -z, y), a quarter turn about X; X_UP: (x, y, z) -> (-y, -z, x).
 _UP_AXIS = {
     "Z_UP": np.eye(3),
     "Y_UP": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
-    "X_UP": np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]]),
+    "X_UP": np.array([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]]),
 }
 
 
