@@ -489,8 +489,7 @@ def grow_py(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_
         n += 1
         if to_goal and reached:
             goal_idx = new
-        for q in near:
-            q = int(q)
+        for q in near.tolist():
             if q == best:
                 continue
             nc = best_cost + math.sqrt(d2near[q])
