@@ -309,9 +309,11 @@ def test_cli_bad_options(tmp_path, capsys):
     assert main(["convert", w, "-o", str(tmp_path / "nope" / "x.bt")]) == 2
     assert main(["convert", w, "-o", str(tmp_path / "x.bt"), "--bounds",
                  "-1000,1000,-1000,1000,0,10"]) == 2  # refused, not a MemoryError
+    (tmp_path / "dir.bt").mkdir()
+    assert main(["convert", w, "-o", str(tmp_path / "dir.bt")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 6 and all(e.startswith("octopilot: error: ") for e in err)
-    assert "coarser --resolution" in err[-1]
+    assert len(err) == 7 and all(e.startswith("octopilot: error: ") for e in err)
+    assert "coarser --resolution" in err[-2] and "is a folder" in err[-1]
 
 
 def test_cli_npz_and_summary(tmp_path, capsys):

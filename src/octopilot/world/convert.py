@@ -216,8 +216,13 @@ def convert_world(world: str | os.PathLike[str], output: str | os.PathLike[str],
     out = Path(output)
     if out.suffix.lower() not in (".bt", ".npz"):
         raise InputError(f"output must end in .bt or .npz, got {out.name!r}")
-    if not out.parent.exists():
+    if not out.parent.is_dir():
         raise InputError(f"output folder does not exist: {out.parent}")
+    if out.is_dir():
+        raise InputError(f"output {out} is a folder, not a file")
     conv = world_to_map(world, **options)
-    conv.map.save(out)
+    try:
+        conv.map.save(out)
+    except OSError as exc:  # read-only folder, full disk: one line, not a traceback
+        raise InputError(f"cannot write {out}: {exc.strerror or exc}") from exc
     return conv
