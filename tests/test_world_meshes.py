@@ -131,6 +131,13 @@ def test_mesh_parts_and_watertightness():
     two = np.vstack([f, f + 8])
     part, ok = mesh_parts(two, 16)
     assert ok.tolist() == [True, True] and len(set(part[:12])) == 1 and part[0] != part[12]
+    # two cubes sharing an edge: one part, each edge walked equally both ways, still closed
+    v = np.asarray(box.vertices)
+    other = trimesh.creation.box(transform=trimesh.transformations.translation_matrix([1, 1, 0]))
+    vv = np.vstack([v, np.asarray(other.vertices)])
+    merged = trimesh.Trimesh(vv, np.vstack([f, np.asarray(other.faces) + 8]), process=True)
+    part, ok = mesh_parts(np.asarray(merged.faces), len(merged.vertices))
+    assert len(merged.vertices) == 14 and ok.tolist() == [True] and np.all(part == 0)
 
 
 def test_surface_only_hollows_meshes():
@@ -163,3 +170,23 @@ def test_up_axes_are_proper_rotations(tmp_path, up, expect_lo, expect_hi):
     d = load_mesh(f, submesh="a")
     assert np.allclose(d.vertices.min(axis=0), expect_lo)
     assert np.allclose(d.vertices.max(axis=0), expect_hi)
+
+
+def test_cubes_sharing_an_edge_are_both_filled():
+    import trimesh
+
+    from octopilot.world import Mesh, voxelize_shape
+    from octopilot.world.geometry import pose_matrix
+
+    a = trimesh.creation.box(transform=trimesh.transformations.translation_matrix([0.5, 0.5, 0.5]))
+    b = trimesh.creation.box(transform=trimesh.transformations.translation_matrix([1.5, 1.5, 0.5]))
+    both = trimesh.Trimesh(np.vstack([a.vertices, b.vertices]),
+                           np.vstack([a.faces, b.faces + 8]), process=True)
+    v, f = np.asarray(both.vertices), np.asarray(both.faces, np.int64)
+    part, closed = mesh_parts(f, len(v))
+    mesh = Mesh(pose=pose_matrix(), source="two", vertices=v, faces=f, part=part,
+                watertight=closed)
+    m = OccupancyMap.empty([-0.5, 2.5, -0.5, 2.5, -0.5, 1.5], resolution=RES)
+    occ = np.zeros(m.shape, np.uint8)
+    voxelize_shape(occ, m.origin_key, RES, mesh)
+    assert np.array_equal(occ == 1, expected_boxes(m, [(0, 1, 0, 1, 0, 1), (1, 2, 1, 2, 0, 1)]))

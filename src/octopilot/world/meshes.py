@@ -75,8 +75,10 @@ def _collada_asset(path: Path) -> tuple[float, str]:
 def mesh_parts(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     """Connected parts of a triangle set and whether each is closed.
 
-    A part is watertight when every edge is used by exactly two of its faces, once in each
-    direction (closed and consistently oriented, so inside and outside are defined).
+    A part is closed ("watertight") when every edge is walked as often in one direction as in
+    the other by its faces: a closed, consistently oriented surface, so inside and outside are
+    defined. Parts that touch along edges (boxes stacked on shared vertices) stay closed, which
+    a "two faces per edge" test would call open.
 
     Returns
     -------
@@ -91,22 +93,18 @@ def mesh_parts(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarr
     b = np.roll(faces, -1, axis=1).ravel()
     graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_vertices, n_vertices))
     _, vlabel = connected_components(graph, directed=False)
-    part_of_face = vlabel[faces[:, 0]]
-    _, part = np.unique(part_of_face, return_inverse=True)
+    _, part = np.unique(vlabel[faces[:, 0]], return_inverse=True)
     p = int(part.max()) + 1
-    # directed edges: a closed oriented surface uses each exactly once and its reverse once
-    directed = np.stack([a, b], axis=1)
     fpart = np.repeat(part, 3)
-    key = directed[:, 0] * n_vertices + directed[:, 1]
-    rkey = directed[:, 1] * n_vertices + directed[:, 0]
+    key = a * n_vertices + b
+    rkey = b * n_vertices + a
     uniq, counts = np.unique(key, return_counts=True)
+    forward = counts[np.searchsorted(uniq, key)]
+    pos = np.minimum(np.searchsorted(uniq, rkey), len(uniq) - 1)
+    backward = np.where(uniq[pos] == rkey, counts[pos], 0)
+    bad = (forward != backward) | (a == b)
     ok = np.ones(p, bool)
-    dup = np.isin(key, uniq[counts > 1])
-    ok[np.unique(fpart[dup])] = False
-    missing = ~np.isin(rkey, uniq)
-    ok[np.unique(fpart[missing])] = False
-    degenerate = (a == b)
-    ok[np.unique(fpart[degenerate])] = False
+    ok[np.unique(fpart[bad])] = False
     return part.astype(np.int64), ok
 
 
