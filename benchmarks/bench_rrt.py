@@ -44,7 +44,8 @@ def _median(values: list[float]) -> float:
 
 
 def run(seeds: int, scenarios: list[str], resolution: float, radius: float,
-        options: dict[str, float] | None = None) -> int:
+        options: dict[str, float] | None = None,
+        opt_options: dict[str, float] | None = None) -> int:
     checkers: dict[tuple, CollisionChecker] = {}
     rows = []
     worst = {p: 1.0 for p in PLANNERS}
@@ -57,7 +58,8 @@ def run(seeds: int, scenarios: list[str], resolution: float, radius: float,
         chk = checkers[sc.bounds]
         straight = float(np.linalg.norm(np.subtract(sc.goal, sc.start)))
         for name in PLANNERS:
-            planner = make_planner(name, chk, **(options or {}))
+            extra = (opt_options or {}) if name == "rrtstar-opt" else {}
+            planner = make_planner(name, chk, **(options or {}), **extra)
             if not warmed:
                 planner.solve(sc.start, sc.goal, seed=10_000)  # JIT (or cache load)
             ok, times, cpu, rel, queries, iters = 0, [], [], [], [], []
@@ -83,7 +85,8 @@ def run(seeds: int, scenarios: list[str], resolution: float, radius: float,
             f"{'med rel':>7} {'med queries':>11} {'med iter':>8} | {'study s':>7} "
             f"{'study rel':>9} {'study checks':>12}")
     print(f"RRT* on the test zone ({resolution:g} m, radius {radius:g} m), {seeds} seeds "
-          f"per scenario, times after warm-up, options {options or 'default'}")
+          f"per scenario, times after warm-up, options {options or 'default'}"
+          f"{f', rrtstar-opt {opt_options}' if opt_options else ''}")
     print(head)
     print("-" * len(head))
     for sid, name, rate, tmed, cmed, tmax, rmed, qmed, imed, study, _wall in rows:
@@ -106,20 +109,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--radius", type=float, default=0.4)
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="planner option for both planners, e.g. --set i_min=10000")
+    ap.add_argument("--opt-set", action="append", default=[], metavar="NAME=VALUE",
+                    help="option for rrtstar-opt only, e.g. --opt-set filter_spacing=0.7")
     args = ap.parse_args(argv)
-    options: dict[str, float] = {}
-    for item in args.set:
-        name, _, value = item.partition("=")
-        try:
-            options[name.strip()] = int(value) if value.strip().lstrip("-").isdigit() \
-                else float(value)
-        except ValueError:
-            ap.error(f"--set {item!r}: expected NAME=NUMBER")
+
+    def parse(items: list[str]) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for item in items:
+            name, _, value = item.partition("=")
+            try:
+                out[name.strip()] = int(value) if value.strip().lstrip("-").isdigit() \
+                    else float(value)
+            except ValueError:
+                ap.error(f"{item!r}: expected NAME=NUMBER")
+        return out
+
+    options, opt_options = parse(args.set), parse(args.opt_set)
     ids = [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
     unknown = [s for s in ids if s not in SCENARIOS]
     if unknown or args.seeds < 1:
         ap.error(f"unknown scenario(s) {unknown}" if unknown else "--seeds must be >= 1")
-    return run(args.seeds, ids, args.resolution, args.radius, options)
+    return run(args.seeds, ids, args.resolution, args.radius, options, opt_options)
 
 
 if __name__ == "__main__":
