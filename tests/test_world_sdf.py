@@ -223,7 +223,7 @@ def test_two_unnamed_includes_of_one_model_are_both_kept():
         w = read_world(f, model_paths=[MODELS], env={})
     assert set(w.models) == {"cafe_table", "cafe_table_1"}
     assert np.allclose(shape(w, "cafe_table_1::link::surface").center, [5, 0, 0.75])
-    assert any("renamed" in n for n in w.notices)
+    assert any("renaming" in n and "cafe_table_1" in n for n in w.notices)
 
 
 def test_saved_world_state_moves_models_and_population_is_reported(tmp_path):
@@ -238,3 +238,25 @@ def test_saved_world_state_moves_models_and_population_is_reported(tmp_path):
     w = read_world(f)
     assert np.allclose(shape(w, "crate::l::c").center, [4, 5, 0.5])
     assert any("population" in n and "tree" in n for n in w.notices)
+
+
+def test_warehouse_pallets_with_repeated_names_are_all_kept(shared_worlds):
+    """PX4's warehouse names two pairs of pallets twice; all four stay in the map."""
+    w = read_world(shared_worlds / "warehouse" / "warehouse.world",
+                   model_paths=[shared_worlds / "models"], env={})
+    tops = [s for s in w.shapes if s.source.split("::")[0].startswith("pallet B-1-2 support")
+            and s.source.endswith("::top")]
+    assert sorted(round(float(s.center[2]), 4) for s in tops) == [
+        round(1.60 + 0.0625, 4), round(3.27 + 0.0625, 4)]
+    assert any("pallet B-1-2 support_1" in n for n in w.notices)
+
+
+def test_repeated_link_names_keep_both_links(tmp_path):
+    f = tmp_path / "w.world"
+    coll = '<collision name="c"><geometry><box><size>1 1 1</size></box></geometry></collision>'
+    f.write_text(f'<sdf version="1.6"><world name="w"><model name="m">'
+                 f'<link name="l"><pose>0 0 0 0 0 0</pose>{coll}</link>'
+                 f'<link name="l"><pose>3 0 0 0 0 0</pose>{coll}</link>'
+                 "</model></world></sdf>")
+    w = read_world(f)
+    assert sorted(float(s.center[0]) for s in w.shapes) == [0.0, 3.0]

@@ -200,21 +200,16 @@ class _Reader:
                 placement = (pf.text or "").strip() if pf is not None else None
                 if not placement:
                     placement = src.elem.get("placement_frame") or None
-                if src.name in out:  # two unnamed includes of one model: keep both
-                    n = 1
-                    while f"{src.name}_{n}" in out:
-                        n += 1
-                    self.renamed.append(f"{src.name} -> {src.name}_{n}")
-                    src.name = f"{src.name}_{n}"
+                src.name = self._unique(out, src.name, where)
                 out[src.name] = _Child("model", el, pose, rel, "", src, placement)
             elif tag == "model":
-                name = el.get("name", "")
+                name = self._unique(out, el.get("name", ""), where)
                 pose, rel = _pose(el.find("pose"), f"{where}::{name}")
                 src = _ModelSource(elem=el, base_dir=base_dir, name=name, file=Path(where))
                 out[name] = _Child("model", el, pose, rel, "", src,
                                    el.get("placement_frame") or None)
             elif tag in ("link", "frame", "joint"):
-                name = el.get("name", "")
+                name = self._unique(out, el.get("name", ""), where)
                 pose, rel = _pose(el.find("pose"), f"{where}::{name}")
                 default = ""
                 if tag == "frame":
@@ -224,6 +219,20 @@ class _Reader:
                     default = (child.text or "").strip() if child is not None else ""
                 out[name] = _Child(tag, el, pose, rel, default)
         return out
+
+    def _unique(self, taken: dict[str, _Child], name: str, where: str) -> str:
+        """``name``, or ``name_1``, ``name_2``... when the scope already has it.
+
+        Real worlds repeat names (PX4's warehouse has two pairs of pallets with one name
+        each); the SDF author meant both objects, and a map that dropped one would be unsafe.
+        """
+        if name not in taken:
+            return name
+        n = 1
+        while f"{name}_{n}" in taken:
+            n += 1
+        self.renamed.append(f"{where + '::' if where else ''}{name} -> {name}_{n}")
+        return f"{name}_{n}"
 
     def _frame(self, children: dict[str, _Child], name: str, where: str,
                root_names: tuple[str, ...], stack: tuple[str, ...] = ()) -> np.ndarray:
@@ -440,7 +449,7 @@ def read_world(path: str | os.PathLike[str], *, model_paths: Iterable[str | os.P
                           f"skipped: {', '.join(reader.no_collision)}")
     if reader.renamed:
         renamed = sorted(set(reader.renamed))
-        notices.append(f"duplicate model names renamed: {', '.join(renamed)}")
+        notices.append(f"duplicate names kept apart by renaming: {', '.join(renamed)}")
     if not reader.shapes:
         raise WorldError(f"{p}: the world has no collision geometry"
                          + (f" ({'; '.join(notices)})" if notices else ""))
