@@ -360,3 +360,35 @@ def test_demo_planners_and_table():
     # medians over solved runs only: time 2.0, rel. length 0.2, queries 20, clearance 0.6
     assert lines[2].split() == ["a", "2/3", "2.000", "0.200", "20", "0.600"]
     assert lines[3].split() == ["b", "0/1", "-", "-", "-", "-"]
+
+
+def test_suite_on_a_real_gazebo_world(tmp_path, monkeypatch, shared_worlds):
+    """A suite naming a real world (the maze, models from the shared model folder): converted
+    through the cache with the suite's model_paths, planned on, every path clear of the walls."""
+    pytest.importorskip("octopilot.world.convert", reason="the world converter is not built")
+    monkeypatch.setenv("OCTOPILOT_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "maze.toml").write_text(textwrap.dedent(f"""
+        name = "maze"
+        world = "{shared_worlds / 'maze' / 'maze.world'}"
+        model_paths = ["{shared_worlds / 'models'}"]
+        resolution = 0.2
+        radius = 0.3
+        bounds = [-4, 12, -15, 4, 0, 2.5]
+        [[scenarios]]
+        id = "corridor"
+        start = [0, 0, 1]
+        goal = [7, -4, 1]
+        [[planners]]
+        name = "rrtstar-opt"
+        runs = 2
+    """))
+    suite = load_suite(tmp_path / "maze.toml")
+    assert suite.model_paths == ((shared_worlds / "models").resolve(),)
+    res = run_bench(suite, tmp_path / "o", seed=0, progress=False)
+    assert res.map_path.parent == tmp_path / "cache" / "maps"
+    m = OccupancyMap.from_octomap(res.map_path)
+    assert m.counts()["occupied"] > 1000  # the maze's walls, found through model_paths
+    for rec in read_results(res.results):
+        assert rec["status"] == "solved", rec["message"]
+        assert rec["min_clearance"] >= 0.3 - 1e-9
+        assert rec["rel_length"] > 0.01  # the straight line crosses the end of a wall

@@ -112,6 +112,7 @@ def test_scenario_bounds_override(tiny_dir):
         (("runs = 2", "speed = 3"), "unknown field(s) speed"),
         (("radius = 0.3", 'radius = 0.3\nunknown = "maybe"'), "unknown must be"),
         (("radius = 0.3", "radius = 0.3\nresolution = 0.1"), "resolution applies to a world"),
+        (("radius = 0.3", "radius = 0.3\nmodel_paths = [\".\"]"), "model_paths applies to a world"),
         (("radius = 0.3", "radius = 0.3\ncolour = 1"), "unknown field(s) colour"),
         (('id = "A"', 'id = ""'), "id must be a non-empty string"),
     ],

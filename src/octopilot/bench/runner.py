@@ -18,6 +18,7 @@ import json
 import multiprocessing as mp
 import os
 import platform
+import signal
 import socket
 import sys
 import time
@@ -192,6 +193,17 @@ def _warmup_map(radius: float, resolution: float) -> Any:
     return OccupancyMap.from_boxes([wall], resolution=resolution, bounds=bounds)
 
 
+def _nearby_free(checker: Any, start: np.ndarray) -> np.ndarray | None:
+    """A point about a metre from ``start`` in free sight of it, or ``None``."""
+    for d in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1),
+              (0.5, 0, 0), (-0.5, 0, 0), (0, 0.5, 0), (0, -0.5, 0)):
+        goal = np.asarray(start, dtype=np.float64) + d
+        if (checker.map.contains(goal) and checker.point_free(goal, count=False)
+                and checker.segment_free(start, goal, count=False)):
+            return goal
+    return None
+
+
 class _Context:
     """Maps, checkers and planners of one process, built once and reused for every run."""
 
@@ -209,7 +221,9 @@ class _Context:
             k = _bounds_key(sc.bounds)
             if k not in self.checkers:
                 same = np.array_equal(sc.bounds, whole_bounds)
-                m = whole if same else whole.cropped(sc.bounds)
+                # a writable copy: numba compiles every kernel taking the checker's geometry
+                # again for read-only arrays (the suite's are), which would land in a timed run
+                m = whole if same else whole.cropped(np.array(sc.bounds))
                 m.clearance_field  # noqa: B018 - build the lazy field now, not in the first run
                 self.checkers[k] = CollisionChecker(m, suite.radius)
         self.resolution = next(iter(self.checkers.values())).map.resolution
@@ -233,23 +247,47 @@ class _Context:
         return self.planners[key]
 
     def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) everything a timed run will call.
+
+        Every planner solves a query around a wall on a small map, then a short query near a
+        scenario's start on each real map (whose arrays may differ in type from the small
+        one's), then one iteration of every scenario's query with the planner the runs use.
+        """
         from ..collision import CollisionChecker
         from ..planners import make_planner
 
         radius = self.job.suite.radius
         chk = CollisionChecker(_warmup_map(radius, self.resolution), radius)
-        start = np.array([1.5, 1.5, 3.0]) * radius
-        goal = np.array([8.5, 1.5, 3.0]) * radius
+        queries = [(chk, np.array([1.5, 1.5, 3.0]) * radius, np.array([8.5, 1.5, 3.0]) * radius)]
+        seen = set()
+        for sc in self.job.suite.scenarios:
+            real = self.checker(sc)
+            if id(real) not in seen:
+                seen.add(id(real))
+                goal = _nearby_free(real, sc.start)
+                if goal is not None:
+                    queries.append((real, np.array(sc.start), goal))
         for spec in self.specs.values():
-            p = make_planner(spec.name, chk, **dict(spec.options))
-            limit = spec.time_limit if spec.time_limit is None else min(spec.time_limit, 2.0)
-            res = p.solve(start, goal, seed=0, time_limit=limit,
-                          max_iterations=spec.max_iterations)
-            if len(res.path):
-                min_clearance(res.path, chk)
-        # the metrics' clearance kernel on the real maps too
-        for chk in self.checkers.values():
-            chk.clearance(chk.map.bounds.mean(axis=0).reshape(1, 3))
+            limit = spec.time_limit if spec.time_limit is None else min(spec.time_limit, 1.0)
+            for c, start, goal in queries:
+                p = make_planner(spec.name, c, **dict(spec.options))
+                # fresh writable copies each time, like the timed runs (solve() marks the
+                # arrays it is given read-only, and numba compiles read-only arrays separately)
+                res = p.solve(start.copy(), goal.copy(), seed=0, time_limit=limit,
+                              max_iterations=spec.max_iterations)
+                if len(res.path):
+                    min_clearance(res.path, c)
+            # one iteration of every scenario's query (on its real map): builds what a planner
+            # prepares lazily per map (cell levels, workspaces) before timing, and stops at once;
+            # every scenario, as a query in sight of its goal may skip the search altogether
+            for sc in self.job.suite.scenarios:
+                p = self.planner(spec.name, sc)
+                try:
+                    p.solve(np.array(sc.start), np.array(sc.goal), seed=0, max_iterations=1)
+                except OctopilotError:
+                    pass  # e.g. a planner whose minimum iterations exceed 1: nothing to prepare
+        for c in self.checkers.values():  # the metrics' clearance kernel on the real maps too
+            c.clearance(np.array([c.map.bounds.mean(axis=0)]))
 
     def run(self, task: Task) -> dict[str, Any]:
         suite = self.job.suite
@@ -266,14 +304,19 @@ class _Context:
             "options": options, "run": task.run, "seed": task.seed,
         }
         path = np.zeros((0, 3))
+        t0 = time.perf_counter()
+        q0 = chk.queries
         try:
             planner = self.planner(task.planner, sc)
-            res = planner.solve(sc.start, sc.goal, seed=task.seed, time_limit=spec.time_limit,
-                                max_iterations=spec.max_iterations)
+            # writable copies: numba compiles separately for read-only arrays (the suite's are),
+            # and the warm-up compiled the writable variant
+            res = planner.solve(sc.start.copy(), sc.goal.copy(), seed=task.seed,
+                                time_limit=spec.time_limit, max_iterations=spec.max_iterations)
         except Exception as exc:  # noqa: BLE001 - a crashing planner is a result, not the end
-            t = float("nan")
-            rec.update(status="error", message=f"{type(exc).__name__}: {exc}", time_s=t,
-                       map_queries=0, iterations=0)
+            rec.update(status="error", message=f"{type(exc).__name__}: {exc}",
+                       time_s=time.perf_counter() - t0,
+                       map_queries=int(chk.queries - q0),
+                       iterations=0)
         else:
             path = np.asarray(res.path, dtype=np.float64)
             rec.update(status=res.status.value, message=res.message, time_s=float(res.time_s),
@@ -295,8 +338,6 @@ class _Context:
             machine=self.machine,
             timestamp=datetime.now(UTC).isoformat(timespec="seconds"),
         )
-        if rec["time_s"] != rec["time_s"]:  # NaN is not JSON
-            rec["time_s"] = None
         return {k: rec[k] for k in RECORD_KEYS}
 
 
@@ -306,6 +347,9 @@ _WORKER: _Context | None = None
 
 def _worker_init(job: _Job) -> None:
     global _WORKER
+    # Ctrl-C reaches the whole process group: only the parent handles it (it terminates the
+    # pool), so workers do not print a traceback each
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER = _Context(job)
 
 
@@ -367,7 +411,8 @@ def resolve_map(suite: Suite, *, progress: bool = False) -> Path:
     assert suite.world is not None and suite.resolution is not None
     # convert the union of the scenarios' bounds, so every cell a planner can reach is known
     return converted_map(suite.world, resolution=suite.resolution,
-                         bounds=_union_bounds(suite.scenarios), progress=progress)
+                         model_paths=suite.model_paths, bounds=_union_bounds(suite.scenarios),
+                         progress=progress)
 
 
 def run_bench(

@@ -6,6 +6,8 @@ times each. The format (read with the standard library's :mod:`tomllib`)::
     name = "test-zone"
     world = "test_zone.world"     # or: map = "path.bt"
     resolution = 0.068            # metres per voxel when converting a world
+    model_paths = ["../models"]   # optional: folders of model:// models (besides models/
+                                  # next to the world and GAZEBO_MODEL_PATH)
     radius = 0.4                  # vehicle radius, metres
     unknown = "free"              # how unknown space counts: "free" or "occupied"
     bounds = [-20, 20, -10, 10, 0, 3]     # xmin, xmax, ymin, ymax, zmin, zmax
@@ -25,7 +27,8 @@ times each. The format (read with the standard library's :mod:`tomllib`)::
     max_iterations = 100000       # optional
 
 Relative ``world`` and ``map`` paths resolve against the suite file's folder first, then against
-the package data folder (where the embedded test zone lives). Every malformed field raises one
+the package data folder (where the embedded test zone lives); relative ``model_paths`` against
+the suite file's folder. Every malformed field raises one
 :class:`~octopilot.errors.SuiteError` that names the file, the field and what was expected.
 """
 
@@ -56,7 +59,7 @@ __all__ = [
 ]
 
 _TOP_KEYS = {"name", "world", "map", "resolution", "radius", "unknown", "bounds", "description",
-             "scenarios", "planners"}
+             "model_paths", "scenarios", "planners"}
 _SCENARIO_KEYS = {"id", "start", "goal", "description", "bounds"}
 _PLANNER_KEYS = {"name", "runs", "options", "time_limit", "max_iterations"}
 
@@ -137,6 +140,7 @@ class Suite:
     map: Path | None = None
     source: Path | None = None
     description: str = ""
+    model_paths: tuple[Path, ...] = ()
 
     def scenario(self, scenario_id: str) -> Scenario:
         for s in self.scenarios:
@@ -153,6 +157,7 @@ class Suite:
             "world": str(self.world) if self.world else None,
             "map": str(self.map) if self.map else None,
             "resolution": self.resolution,
+            "model_paths": [str(p) for p in self.model_paths],
             "radius": self.radius,
             "unknown": self.unknown,
             "bounds": _bounds_list(self.bounds),
@@ -231,13 +236,16 @@ def parse_suite(data: Mapping[str, Any], *, base_dir: str | Path | None = None,
     base = Path(base_dir) if base_dir is not None else Path.cwd()
     world = map_path = None
     resolution = None
+    model_paths: tuple[Path, ...] = ()
     if has_world:
         world = _find_file(_string(data, "world", where), base, where, "world")
         resolution = _positive(data, "resolution", where)
+        model_paths = _folders(data.get("model_paths", []), base, where)
     else:
         map_path = _find_file(_string(data, "map", where), base, where, "map")
-        if "resolution" in data:
-            raise SuiteError(f"{where}: resolution applies to a world; a map file has its own")
+        for key in ("resolution", "model_paths"):
+            if key in data:
+                raise SuiteError(f"{where}: {key} applies to a world; a map file needs none")
 
     scenarios = tuple(_scenario(s, i, bounds, where) for i, s in
                       enumerate(_table_list(data, "scenarios", where)))
@@ -253,7 +261,7 @@ def parse_suite(data: Mapping[str, Any], *, base_dir: str | Path | None = None,
         raise SuiteError(f"{where}: each planner may appear once, repeated: {', '.join(dupes)}")
     return Suite(name=name, scenarios=scenarios, planners=planners, radius=radius, bounds=bounds,
                  resolution=resolution, unknown=unknown, world=world, map=map_path,
-                 source=source, description=description)
+                 source=source, description=description, model_paths=model_paths)
 
 
 def check_planners(names: list[str] | tuple[str, ...], where: str = "suite") -> None:
@@ -400,6 +408,19 @@ def _planner(t: Mapping[str, Any], i: int, where: str) -> PlannerSpec:
     return PlannerSpec(name=name, runs=runs, options=dict(options),
                        time_limit=float(time_limit) if time_limit is not None else None,
                        max_iterations=max_it)
+
+
+def _folders(v: Any, base: Path, where: str) -> tuple[Path, ...]:
+    if not isinstance(v, list) or not all(isinstance(p, str) and p for p in v):
+        raise SuiteError(f"{where}: model_paths must be a list of folder names, got {v!r}")
+    out = []
+    for p in v:
+        d = Path(p).expanduser()
+        d = d if d.is_absolute() else base / d
+        if not d.is_dir():
+            raise SuiteError(f"{where}: model_paths folder {p!r} not found (looked for {d})")
+        out.append(d.resolve())
+    return tuple(out)
 
 
 def _find_file(rel: str, base: Path, where: str, what: str) -> Path:
