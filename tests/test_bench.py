@@ -201,6 +201,35 @@ def test_resume_after_a_killed_run(tiny):
         check_record(rec, suite)
 
 
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_ctrl_c_stops_cleanly(tiny, jobs):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) ends the study with
+    one line and exit code 130, no worker traceback, and every finished record intact."""
+    out = tiny / f"ctrl-c-{jobs}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "octopilot", "bench", "tiny.toml", "-o", str(out), "--runs",
+         "5000", "--jobs", jobs, "-q", "--no-report"],
+        cwd=tiny, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    results = out / "results.jsonl"
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if results.exists() and results.read_bytes().count(b"\n") >= 2:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130
+    assert err.decode().strip().splitlines() == ["octopilot: interrupted"]
+    recs = read_results(results)
+    assert len(recs) >= 2 and results.read_bytes().endswith(b"\n")
+
+
 def test_parallel_jobs_give_the_same_records(tiny):
     suite = load_suite(tiny / "tiny.toml")
     one = run_bench(suite, tiny / "one", seed=5, jobs=1, progress=False)
