@@ -349,3 +349,20 @@ def test_warehouse_bt_read_back(warehouse, tmp_path, octomap_tools):
     r = subprocess.run([octomap_tools["convert_octree"], str(p), str(tmp_path / "w.ot")],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_maze_ground_slab_only_when_asked(shared_worlds, maze):
+    _, plain, _ = maze
+    conv = world_to_map(shared_worlds / "maze" / "maze.world", resolution=RES,
+                        model_paths=[shared_worlds / "models"], env={}, ground=True)
+    m = conv.map
+    # the 100 m ground plane is ground: it does not stretch the bounds sideways
+    assert m.shape[:2] == plain.shape[:2] and np.allclose(m.origin[:2], plain.origin[:2])
+    below = m.index_of([[0.0, -5.0, -0.01]])[0]
+    above = m.index_of([[0.0, -5.0, 0.01]])[0]
+    assert np.all(m.state[:, :, below[2]] == OCCUPIED)  # one full floor layer under z = 0
+    assert plain.state[tuple(below)] == FREE and m.state[tuple(above)] == FREE
+    n_layer = m.shape[0] * m.shape[1]
+    assert conv.occupied == int((plain.state == OCCUPIED).sum()) + n_layer
+    with pytest.raises(AttributeError):
+        conv.occupied = 0  # results are frozen
