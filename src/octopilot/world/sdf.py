@@ -169,7 +169,7 @@ class _Reader:
         if target.is_dir():
             target = self.resolver.model_sdf(target)
         elif not target.is_file():
-            raise WorldError(f"{where}: included file not found: {target} ({uri})")
+            raise WorldError(f"{where or 'world'}: included file not found: {target} ({uri})")
         root = self._root(target)
         model = root.find("model") if root.tag == "sdf" else (root if root.tag == "model" else None)
         if model is None:
