@@ -421,3 +421,37 @@ def test_suite_on_a_real_gazebo_world(tmp_path, monkeypatch, shared_worlds):
         assert rec["status"] == "solved", rec["message"]
         assert rec["min_clearance"] >= 0.3 - 1e-9
         assert rec["rel_length"] > 0.01  # the straight line crosses the end of a wall
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path):
+    """``octopilot demo``: converts the embedded world, runs the test-zone suite with every
+    non-OMPL planner, writes the report, prints the table and where the report is."""
+    from octopilot.cli.demo import demo_planners
+
+    env = dict(os.environ, OCTOPILOT_CACHE=str(tmp_path / "cache"))
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "octopilot", "demo", "-o", str(out), "-q"],
+                       env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    planners = demo_planners()
+    recs = read_results(out / "results.jsonl")
+    runs = {"rrtstar": 10, "rrtstar-opt": 10}
+    assert len(recs) == 6 * sum(runs.get(p, 1) for p in planners)
+    assert {x["planner"] for x in recs} == set(planners)
+    assert all(x["suite"] == "test-zone" for x in recs)
+    solved = [x for x in recs if x["status"] == "solved"]
+    assert len(solved) >= 0.9 * len(recs)  # the study's planners solve its scenarios
+    assert all(x["min_clearance"] >= 0.4 - 1e-9 for x in solved)
+    lines = r.stdout.splitlines()
+    assert lines[0].split()[:2] == ["planner", "solved"]
+    assert [line.split()[0] for line in lines[2:2 + len(planners)]] == planners
+    assert list((tmp_path / "cache" / "maps").glob("test_zone-0.068m-*.bt"))
+    try:
+        import octopilot.bench.report  # noqa: F401
+    except ImportError:
+        assert "report unavailable" in r.stderr
+    else:
+        assert f"report: {out / 'report.md'}" in r.stdout
+        check_report_files = [out / "report.md", out / "report.html"]
+        assert all(p.is_file() for p in check_report_files)
