@@ -10,7 +10,8 @@ kernel and its plain twin (``heapq`` on tuples) pop exactly the same sequence.
 
 Cell levels (:func:`cell_levels_nb`) classify each map cell for a ball of radius ``r``:
 ``0`` the centre is not free (or outside the bounds), ``1`` the centre is free, ``2`` the whole
-cube is free (the centre's exact clearance is at least ``r + h*sqrt(3)``, ``h`` half a cell).
+cube is free with the checker's margin to spare (the centre's exact clearance is at least
+``r + tol + h*sqrt(3)``, ``h`` half a cell, ``tol`` the segment check's caution).
 A segment whose cells are all level 2 is free without asking the checker; one that crosses a
 level-1 cell is asked exactly (:func:`~octopilot.collision.segment_free_nb`); one that crosses a
 level-0 cell is taken as blocked (conservative: it only costs the search a little optimality).
@@ -43,9 +44,10 @@ ST_LEN = 8
 OFFS26 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
                    if (i, j, k) != (0, 0, 0)], dtype=np.int64)
 OFFLEN26 = np.sqrt((OFFS26.astype(np.float64) ** 2).sum(axis=1))
-#: how far (in cells, per axis) the start and goal points look for cells to link to
+#: how far (in cells, per axis) the start and goal points look for cells to link to, first and
+#: at most (an end point in a tight pocket may see no free centre close by)
 LINK = 2
-_LW = 2 * LINK + 1
+MAX_LINK = 8
 
 
 # -- heap -------------------------------------------------------------------------------------
@@ -306,7 +308,9 @@ def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None):
 
 @nb.njit(cache=True)
 def cell_levels_nb(geom, levels):
-    """Fill ``levels`` (the map's shape, uint8) with 0 / 1 / 2 (see the module docstring).
+    """Fill ``levels`` (the map's shape, uint8) with 0 / 1 / 2 (see the module docstring;
+    level 2 asks for ``r + tol + h*sqrt(3)``, so that :func:`segment_free_nb`, a quarter cell
+    cautious, also accepts every segment through level-2 cells).
 
     The clearance field settles most cells (``D - h*sqrt(3) <= d <= D - h`` at a centre);
     the band in between, and every cell near the grid's faces when outside counts as
@@ -317,7 +321,7 @@ def cell_levels_nb(geom, levels):
     nx, ny, nz = field.shape
     h = 0.5 * res
     h3 = h * SQRT3
-    r2 = r + h3
+    r2 = r + geom[7] + h3  # + tol: the checker's sphere tracing then accepts every point
     edge = int(math.ceil((r2 + h3) / res)) + 1  # cells this close to a face: ask exactly
     exact = 0
     for i in range(nx):
@@ -347,7 +351,7 @@ def cell_levels_nb(geom, levels):
     return exact
 
 
-def cell_levels_py(occupancy, radius: float) -> np.ndarray:
+def cell_levels_py(occupancy, radius: float, tol: float) -> np.ndarray:
     """Plain twin of :func:`cell_levels_nb` by brute force over every blocked cube.
 
     Only for maps whose outside is free (``unknown="free"``), as
@@ -360,7 +364,7 @@ def cell_levels_py(occupancy, radius: float) -> np.ndarray:
     d = clearance_naive(occupancy, centres)
     inside = np.all((centres >= occupancy.bounds[0]) & (centres <= occupancy.bounds[1]), axis=1)
     h3 = 0.5 * occupancy.resolution * SQRT3
-    lev = np.where(d >= radius + h3, 2, np.where(d >= radius, 1, 0))
+    lev = np.where(d >= radius + tol + h3, 2, np.where(d >= radius, 1, 0))
     lev[~inside] = 0
     return lev.reshape(occupancy.shape).astype(np.uint8)
 
@@ -463,21 +467,41 @@ def _end_pieces_free(geom, ax, ay, az, bx, by, bz, a_cell, b_cell):
     return 2
 
 
-def los_py(geom, levels, a, b, a_cell, b_cell, strict):
-    """Plain twin of :func:`los_nb`: the cells a segment touches, found by dense sampling
-    (every ``res / 1000``), then the same classification. Slow; for tests on tiny maps."""
+def los_py(geom, levels, a, b, a_cell, b_cell, strict, grow=0.0):
+    """Plain twin of :func:`los_nb`: the cells whose cube, grown by ``grow`` metres (shrunk
+    when negative), the segment meets, by a slab test over every cell of its bounding box,
+    then the same classification. The kernel's walk meets every cell the segment passes
+    through (``grow < 0``) and no cell it does not touch (``grow > 0``)."""
     origin, res = geom[2], geom[3]
     a = np.asarray(a, float)
     b = np.asarray(b, float)
-    n = max(2, int(np.linalg.norm(b - a) / (res * 1e-3)) + 2)
-    t = np.linspace(0.0, 1.0, n)[:, None]
-    cells = np.floor((a + t * (b - a) - origin) / res).astype(np.int64)
-    cells = np.clip(cells, 0, np.array(levels.shape) - 1)
-    first = tuple(cells[0])
-    last = tuple(cells[-1])
+    shape = np.array(levels.shape)
+    first = tuple(np.clip(np.floor((a - origin) / res).astype(np.int64), 0, shape - 1))
+    last = tuple(np.clip(np.floor((b - origin) / res).astype(np.int64), 0, shape - 1))
+    lo = np.minimum(first, last)
+    hi = np.maximum(first, last)
+    cells = []
+    d = b - a
+    for c in np.ndindex(*(hi - lo + 1)):
+        c = tuple(int(v) for v in lo + np.array(c))
+        t0, t1 = 0.0, 1.0
+        for ax in range(3):
+            c_lo = origin[ax] + c[ax] * res - grow
+            c_hi = c_lo + res + 2 * grow
+            if d[ax] == 0.0:
+                if not c_lo <= a[ax] <= c_hi:
+                    t0, t1 = 1.0, 0.0
+                continue
+            u0, u1 = sorted(((c_lo - a[ax]) / d[ax], (c_hi - a[ax]) / d[ax]))
+            t0, t1 = max(t0, u0), min(t1, u1)
+        if t0 <= t1:
+            cells.append(c)
+    cells.extend([first, last])
     need_mid = False
-    for c in {tuple(c) for c in cells}:
-        if (c == first and not a_cell) or (c == last and not b_cell):
+    for c in set(cells):
+        if c == first and a_cell:
+            pass  # a centre's own cell counts, even when the other end shares it
+        elif (c == first and not a_cell) or (c == last and not b_cell):
             continue
         lev = levels[c]
         if lev == 0 or (lev == 1 and strict):
@@ -494,22 +518,26 @@ def los_py(geom, levels, a, b, a_cell, b_cell, strict):
 # -- links from the start and goal points to nearby cells -----------------------------------
 
 @nb.njit(cache=True)
-def endpoint_links_nb(geom, levels, px, py, pz, out):
-    """``out[5, 5, 5]`` (uint8): which cells within LINK of the cell holding p (per axis) have a
-    free centre joined to p by a free segment. Returns (cell i, j, k, segment checks)."""
+def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
+    """``out[w, w, w]`` (uint8, ``w = 2 L + 1``): which cells within L of the cell holding p (per
+    axis) have a free centre joined to p by a free segment, checked in the direction the path
+    runs (``to_p``: centre to p, for the goal): the checker's sphere tracing is not symmetric
+    near an end whose clearance is within its caution. Returns (cell i, j, k, checks)."""
     origin, res = geom[2], geom[3]
     nx, ny, nz = levels.shape
     ci = min(max(int(math.floor((px - origin[0]) / res)), 0), nx - 1)
     cj = min(max(int(math.floor((py - origin[1]) / res)), 0), ny - 1)
     ck = min(max(int(math.floor((pz - origin[2]) / res)), 0), nz - 1)
+    lw = out.shape[0]
+    link = lw // 2
     q = 0
-    for a in range(_LW):
-        for b in range(_LW):
-            for c in range(_LW):
+    for a in range(lw):
+        for b in range(lw):
+            for c in range(lw):
                 out[a, b, c] = 0
-                i = ci + a - LINK
-                j = cj + b - LINK
-                k = ck + c - LINK
+                i = ci + a - link
+                j = cj + b - link
+                k = ck + c - link
                 if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
                     continue
                 if levels[i, j, k] == 0:
@@ -518,7 +546,11 @@ def endpoint_links_nb(geom, levels, px, py, pz, out):
                 y = origin[1] + (j + 0.5) * res
                 z = origin[2] + (k + 0.5) * res
                 q += 1
-                if segment_free_nb(geom, px, py, pz, x, y, z):
+                if to_p:
+                    ok = segment_free_nb(geom, x, y, z, px, py, pz)
+                else:
+                    ok = segment_free_nb(geom, px, py, pz, x, y, z)
+                if ok:
                     out[a, b, c] = 1
     return ci, cj, ck, q
 
@@ -677,14 +709,16 @@ def grid_search_init_nb(geom, levels, start, goal, slink, scell, g, parent, flag
     flags[root] = 2
     size = 0
     tie = 0
-    for a in range(_LW):
-        for b in range(_LW):
-            for c in range(_LW):
+    lw = slink.shape[0]
+    link = lw // 2
+    for a in range(lw):
+        for b in range(lw):
+            for c in range(lw):
                 if not slink[a, b, c]:
                     continue
-                i = scell[0] + a - LINK
-                j = scell[1] + b - LINK
-                k = scell[2] + c - LINK
+                i = scell[0] + a - link
+                j = scell[1] + b - link
+                k = scell[2] + c - link
                 node = i * nyz + j * nz + k
                 x = geom[2][0] + (i + 0.5) * geom[3]
                 y = geom[2][1] + (j + 0.5) * geom[3]
@@ -745,8 +779,12 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
     cap = hf.shape[0]
     code = CONTINUE
     pops = 0
-    cand_n = np.empty(_LW * _LW * _LW + 1, np.int64)
-    cand_c = np.empty(_LW * _LW * _LW + 1, np.float64)
+    slw = slink.shape[0]
+    slk = slw // 2
+    glw = glink.shape[0]
+    glk = glw // 2
+    cand_n = np.empty(max(glw * glw * glw, 26) + 1, np.int64)
+    cand_c = np.empty(max(glw * glw * glw, 26) + 1, np.float64)
     while True:
         if size == 0:
             code = EXHAUSTED
@@ -783,14 +821,14 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
                 # path 1: the best closed neighbour whose edge is free
                 m = 0
                 if node == gnode:
-                    for a in range(_LW):
-                        for b in range(_LW):
-                            for c in range(_LW):
+                    for a in range(glw):
+                        for b in range(glw):
+                            for c in range(glw):
                                 if not glink[a, b, c]:
                                     continue
-                                i = gcell[0] + a - LINK
-                                j = gcell[1] + b - LINK
-                                k = gcell[2] + c - LINK
+                                i = gcell[0] + a - glk
+                                j = gcell[1] + b - glk
+                                k = gcell[2] + c - glk
                                 nb_ = i * nyz + j * nz + k
                                 if flags[nb_] != 2:
                                     continue
@@ -812,10 +850,10 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
                         cand_n[m] = nb_
                         cand_c[m] = g[nb_] + res * OFFLEN26[o]
                         m += 1
-                    a = si - scell[0] + LINK
-                    b = sj - scell[1] + LINK
-                    c = sk - scell[2] + LINK
-                    if 0 <= a < _LW and 0 <= b < _LW and 0 <= c < _LW and slink[a, b, c]:
+                    a = si - scell[0] + slk
+                    b = sj - scell[1] + slk
+                    c = sk - scell[2] + slk
+                    if 0 <= a < slw and 0 <= b < slw and 0 <= c < slw and slink[a, b, c]:
                         cand_n[m] = root
                         cand_c[m] = _dist(start[0], start[1], start[2], sx, sy, sz)
                         m += 1
@@ -891,10 +929,10 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
             f = gv + weight * hv
             size = heap_push(hf, ht, hn, hp, hg, size, f, tie, nb_, p, gv)
             tie += 1
-        a = si - gcell[0] + LINK
-        b = sj - gcell[1] + LINK
-        c = sk - gcell[2] + LINK
-        if node < n_cells and 0 <= a < _LW and 0 <= b < _LW and 0 <= c < _LW \
+        a = si - gcell[0] + glk
+        b = sj - gcell[1] + glk
+        c = sk - gcell[2] + glk
+        if node < n_cells and 0 <= a < glw and 0 <= b < glw and 0 <= c < glw \
                 and glink[a, b, c] and flags[gnode] != 2:
             if flags[gnode] == 0:
                 g[gnode] = np.inf
@@ -947,19 +985,27 @@ def grid_search_py(geom, levels, start, goal, theta, weight, max_iter=None, hfie
         return tuple(min(max(int(math.floor((p[d] - origin[d]) / res)), 0), shape[d] - 1)
                      for d in range(3))
 
-    def links(p):
+    def links(p, to_p):
         c0 = cell_of(p)
+        for link in range(LINK, MAX_LINK + 1, LINK):
+            out = links_within(p, c0, link, to_p)
+            if out:
+                return out, link
+        return out, MAX_LINK
+
+    def links_within(p, c0, link, to_p):
         out = set()
-        for off in np.ndindex(_LW, _LW, _LW):
-            c = tuple(c0[d] + off[d] - LINK for d in range(3))
+        lw = 2 * link + 1
+        for off in np.ndindex(lw, lw, lw):
+            c = tuple(c0[d] + off[d] - link for d in range(3))
             if any(c[d] < 0 or c[d] >= shape[d] for d in range(3)) or levels[c] == 0:
                 continue
             counts["exact"] += 1
-            if segment_free_nb(geom, *p, *xyz(c)):
+            if segment_free_nb(geom, *xyz(c), *p) if to_p else segment_free_nb(geom, *p, *xyz(c)):
                 out.add(c)
         return out
 
-    slinks, glinks = links(start), links(goal)
+    (slinks, slk), (glinks, _) = links(start, False), links(goal, True)
 
     def edge_ok(a, b):
         if levels[a] == 2 and levels[b] == 2:
@@ -972,9 +1018,9 @@ def grid_search_py(geom, levels, start, goal, theta, weight, max_iter=None, hfie
     closed = {root}
     openl = []
     tie = 0
-    for off in np.ndindex(_LW, _LW, _LW):  # the same order as the kernel
+    for off in np.ndindex(2 * slk + 1, 2 * slk + 1, 2 * slk + 1):  # the kernel's order
         c0 = cell_of(start)
-        c = tuple(c0[d] + off[d] - LINK for d in range(3))
+        c = tuple(c0[d] + off[d] - slk for d in range(3))
         if c in slinks:
             g[c] = f32(dist(start, xyz(c)))
             parent[c] = root
@@ -1126,26 +1172,97 @@ def shortcut_optimal_nb(geom, path):
 
 
 @nb.njit(cache=True)
-def subdivide_nb(path, spacing):
-    """Split every segment into equal pieces no longer than ``spacing``."""
+def subdivide_nb(geom, path, spacing):
+    """Split every segment into equal pieces no longer than ``spacing`` when every piece checks
+    free (the checker is a quarter cell cautious, so a piece of a free segment can fail on its
+    own); otherwise keep the segment whole. Returns (path, segment checks)."""
     n = path.shape[0]
-    pieces = np.empty(n - 1, np.int64)
-    total = 1
+    out = np.empty((n, 3))
+    m = 0
+    q = 0
     for s in range(n - 1):
         d = _dist(path[s, 0], path[s, 1], path[s, 2], path[s + 1, 0], path[s + 1, 1],
                   path[s + 1, 2])
-        pieces[s] = max(1, int(math.ceil(d / spacing - 1e-9)))
-        total += pieces[s]
-    out = np.empty((total, 3))
-    m = 0
-    for s in range(n - 1):
-        for t in range(pieces[s]):
-            u = t / pieces[s]
-            for d in range(3):
-                out[m, d] = path[s, d] + u * (path[s + 1, d] - path[s, d])
+        k = max(1, int(math.ceil(d / spacing - 1e-9)))
+        ok = True
+        if k > 1:
+            for t in range(k):
+                u0 = t / k
+                u1 = (t + 1) / k
+                q += 1
+                if not segment_free_nb(
+                        geom, path[s, 0] + u0 * (path[s + 1, 0] - path[s, 0]),
+                        path[s, 1] + u0 * (path[s + 1, 1] - path[s, 1]),
+                        path[s, 2] + u0 * (path[s + 1, 2] - path[s, 2]),
+                        path[s, 0] + u1 * (path[s + 1, 0] - path[s, 0]),
+                        path[s, 1] + u1 * (path[s + 1, 1] - path[s, 1]),
+                        path[s, 2] + u1 * (path[s + 1, 2] - path[s, 2])):
+                    ok = False
+                    break
+        if not ok:
+            k = 1
+        if m + k + 1 > out.shape[0]:
+            grown = np.empty((2 * (m + k + 1), 3))
+            grown[:m] = out[:m]
+            out = grown
+        for t in range(k):
+            u = t / k
+            for c in range(3):
+                out[m, c] = path[s, c] + u * (path[s + 1, c] - path[s, c])
             m += 1
     out[m] = path[n - 1]
-    return out
+    return out[:m + 1].copy(), q
+
+
+@nb.njit(cache=True)
+def make_checked_nb(geom, path, max_depth):
+    """The same path with every segment passing :func:`segment_free_nb`: a segment known free
+    by other means (the cell levels) that the cautious checker rejects is split in halves,
+    recursively, up to ``max_depth`` times. Returns (path, segment checks, ok)."""
+    n = path.shape[0]
+    out = np.empty((n, 3))
+    m = 0
+    q = 0
+    stack_a = np.empty((max_depth + 2, 3))
+    stack_b = np.empty((max_depth + 2, 3))
+    stack_d = np.empty(max_depth + 2, np.int64)
+    for s in range(n - 1):
+        top = 0
+        stack_a[0] = path[s]
+        stack_b[0] = path[s + 1]
+        stack_d[0] = 0
+        top = 1
+        while top > 0:
+            top -= 1
+            a = stack_a[top].copy()
+            b = stack_b[top].copy()
+            depth = stack_d[top]
+            q += 1
+            if segment_free_nb(geom, a[0], a[1], a[2], b[0], b[1], b[2]):
+                if m + 2 > out.shape[0]:
+                    grown = np.empty((2 * out.shape[0] + 2, 3))
+                    grown[:m] = out[:m]
+                    out = grown
+                out[m] = a
+                m += 1
+                continue
+            if depth >= max_depth:
+                return path, q, False
+            mid = 0.5 * (a + b)
+            # second half below the first so the first is handled first
+            stack_a[top] = mid
+            stack_b[top] = b
+            stack_d[top] = depth + 1
+            stack_a[top + 1] = a
+            stack_b[top + 1] = mid
+            stack_d[top + 1] = depth + 1
+            top += 2
+    if m + 1 > out.shape[0]:
+        grown = np.empty((m + 1, 3))
+        grown[:m] = out[:m]
+        out = grown
+    out[m] = path[n - 1]
+    return out[:m + 1].copy(), q, True
 
 
 @nb.njit(cache=True)

@@ -63,9 +63,10 @@ def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE) -> tuple[np.nd
     """
     p, q = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, dtype=np.float64))
     for spacing, sweeps, min_move in schedule:
-        if len(p) < 3 and spacing >= 0:
+        if len(p) < 3:
             break  # a straight segment: nothing to polish
-        p = K.subdivide_nb(p, spacing)
+        p, dq = K.subdivide_nb(geom, p, spacing)
+        q += dq
         dq, _ = K.polish_nb(geom, p, sweeps, min_move, 1e-4)
         q += dq
         p, dq = K.shortcut_greedy_nb(geom, p)
@@ -107,11 +108,24 @@ def coarse_distances(checker: CollisionChecker, start: np.ndarray, goal: np.ndar
     return dist, cres, float(hfloor)
 
 
+def _links(geom, levels, p, to_p):
+    """Cells the point ``p`` links to: within LINK cells, or twice, ... up to MAX_LINK."""
+    q = 0
+    for link in range(K.LINK, K.MAX_LINK + 1, K.LINK):
+        out = np.zeros((2 * link + 1,) * 3, np.uint8)
+        *cell, dq = K.endpoint_links_nb(geom, levels, p[0], p[1], p[2], to_p, out)
+        q += dq
+        if out.any():
+            break
+    return out, np.array(cell, np.int64), q
+
+
 def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, *,
                 theta: bool, weight: float, coarse: int = 0, deadline: float = float("inf"),
                 max_iterations: int | None = None, workspace: _Workspace | None = None):
     """Run :func:`~._grid_kernels.grid_search_nb` to the end (``coarse`` > 0: with the
-    heuristic of :func:`coarse_distances` on blocks of that many cells).
+    heuristic of :func:`coarse_distances` on blocks of that many cells). Every segment of the
+    returned path passes :func:`~octopilot.collision.segment_free_nb`.
 
     Returns ``(code, path or None, expansions, exact checks, sight checks)``.
     """
@@ -125,12 +139,8 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
         hfield, cres, hfloor = coarse_distances(checker, start, goal, coarse)
     else:
         hfield, cres, hfloor = np.zeros((1, 1, 1), np.float32), 0.0, np.inf
-    slink = np.zeros((K._LW,) * 3, np.uint8)
-    glink = np.zeros((K._LW,) * 3, np.uint8)
-    *scell, q1 = K.endpoint_links_nb(geom, levels, start[0], start[1], start[2], slink)
-    *gcell, q2 = K.endpoint_links_nb(geom, levels, goal[0], goal[1], goal[2], glink)
-    scell = np.array(scell, np.int64)
-    gcell = np.array(gcell, np.int64)
+    slink, scell, q1 = _links(geom, levels, start, False)
+    glink, gcell, q2 = _links(geom, levels, goal, True)
     K.grid_search_init_nb(geom, levels, start, goal, slink, scell, ws.g, ws.parent, ws.flags,
                           *ws.heap, ws.st, weight, hfield, cres, hfloor)
     max_iter = np.iinfo(np.int64).max if max_iterations is None else int(max_iterations)
@@ -156,6 +166,11 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
         cells = np.array(nodes[::-1][1:-1], dtype=np.int64)
         ijk = np.stack(np.unravel_index(cells, levels.shape), axis=1)
         path = np.vstack([start, checker.map.cell_centers(ijk), goal])
+        # segments the levels proved free, made to pass the (cautious) checker as well
+        path, q3, ok = K.make_checked_nb(geom, path, 8)
+        q2 += q3
+        if not ok:  # pragma: no cover - a free segment the checker keeps rejecting
+            code, path = K.EXHAUSTED, None
     return code, path, int(st[K.ST_ITER]), int(st[K.ST_EXACT]) + q1 + q2, int(st[K.ST_LOS])
 
 

@@ -1,0 +1,262 @@
+"""``thetastar``: tiny maps with known answers, each kernel against its plain twin, and
+properties over random maps (free paths, never longer than ``astar``'s)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import ConvexHull
+
+from octopilot.collision import CollisionChecker
+from octopilot.errors import InputError
+from octopilot.occupancy import OccupancyMap
+from octopilot.planners import PlanStatus, make_planner
+from octopilot.planners import _grid_kernels as K
+from octopilot.planners.thetastar import cell_levels, coarse_distances, grid_search
+
+RES = 0.0625  # exact in binary: box faces fall on cell faces
+R = 0.2
+
+
+def door_map() -> OccupancyMap:
+    """A full-height wall across x = 1.875..2.125, one door at y = 1.25..1.75; 4 x 3 x 1 m."""
+    boxes = [(1.875, 2.125, 0, 1.25, 0, 1), (1.875, 2.125, 1.75, 3, 0, 1)]
+    return OccupancyMap.from_boxes(boxes, resolution=RES, bounds=[0, 4, 0, 3, 0, 1])
+
+
+def around_jambs(radius: float) -> float:
+    """Shortest length from (1, 0.5) to (3, 0.5) through the door for a disc of ``radius``:
+    the upper hull of the two endpoints and the discs around the lower jamb's top edges."""
+    th = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
+    ring = radius * np.c_[np.cos(th), np.sin(th)]
+    pts = np.vstack([[1, 0.5], [3, 0.5], ring + [1.875, 1.25], ring + [2.125, 1.25]])
+    return ConvexHull(pts).area - 2.0  # a 2D hull's "area" is its perimeter
+
+
+def test_empty_box_is_the_straight_segment():
+    m = OccupancyMap.empty([0, 3, 0, 2, 0, 1], resolution=RES)
+    res = make_planner("thetastar", CollisionChecker(m, R)).solve([0.3, 0.4, 0.5],
+                                                                  [2.6, 1.7, 0.4])
+    assert res.status is PlanStatus.SOLVED
+    assert len(res.path) == 2
+    assert res.length == pytest.approx(np.linalg.norm([2.3, 1.3, -0.1]))
+
+
+def test_wall_with_one_door_wraps_the_jambs_within_one_percent():
+    chk = CollisionChecker(door_map(), R)
+    res = make_planner("thetastar", chk).solve([1, 0.5, 0.5], [3, 0.5, 0.5])
+    assert res.status is PlanStatus.SOLVED
+    assert chk.segments_free(res.path[:-1], res.path[1:], count=False).all()
+    # never shorter than the true shortest path for the radius; within 1% of the shortest one
+    # the checker can accept (it may be a quarter cell cautious)
+    assert around_jambs(R) - 1e-6 <= res.length <= 1.01 * around_jambs(R + chk.tol)
+    assert res.stats["search_length"] >= res.length - 1e-9  # refinement only shortens
+
+
+def test_enclosed_goal_is_no_path_and_start_in_collision_is_invalid_start():
+    boxes = [(2.25, 3.75, 0.75, 1.0, 0, 1), (2.25, 3.75, 2.0, 2.25, 0, 1),
+             (2.25, 2.5, 0.75, 2.25, 0, 1), (3.5, 3.75, 0.75, 2.25, 0, 1)]
+    m = OccupancyMap.from_boxes(boxes, resolution=RES, bounds=[0, 4, 0, 3, 0, 1])
+    chk = CollisionChecker(m, R)
+    res = make_planner("thetastar", chk).solve([0.5, 1.5, 0.5], [3.0, 1.5, 0.5])
+    assert res.status is PlanStatus.NO_PATH
+    res = make_planner("thetastar", chk).solve([2.4, 1.5, 0.5], [0.5, 0.5, 0.5])
+    assert res.status is PlanStatus.INVALID_START
+
+
+def test_iteration_limit_is_a_timeout():
+    chk = CollisionChecker(door_map(), R)
+    res = make_planner("thetastar", chk).solve([1, 0.5, 0.5], [3, 0.5, 0.5], max_iterations=5)
+    assert res.status is PlanStatus.TIMEOUT and res.iterations == 5
+
+
+@pytest.mark.parametrize("opts", [{"weight": -1}, {"weight": "a"}, {"coarse": 1.5},
+                                  {"coarse": -2}])
+def test_bad_options_are_one_clear_error(opts):
+    with pytest.raises(InputError, match="thetastar"):
+        make_planner("thetastar", CollisionChecker(door_map(), R), **opts)
+
+
+def test_levels_are_cached_per_checker():
+    chk = CollisionChecker(door_map(), R)
+    assert cell_levels(chk) is cell_levels(chk)
+    assert cell_levels(CollisionChecker(door_map(), R)) is not cell_levels(chk)
+
+
+# -- random maps ------------------------------------------------------------------------------
+
+@st.composite
+def random_query(draw):
+    res = 0.1
+    shape = (draw(st.integers(10, 18)), draw(st.integers(8, 14)), draw(st.integers(3, 5)))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
+    state = np.zeros(shape, np.uint8)
+    for _ in range(draw(st.integers(0, 5))):
+        lo = rng.integers(0, shape)
+        hi = lo + rng.integers(1, [6, 6, shape[2] + 1])
+        state[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = 1
+    m = OccupancyMap.from_array(state, resolution=res, origin=(-0.5, 0.2, 0.0))
+    chk = CollisionChecker(m, draw(st.sampled_from([0.1, 0.15, 0.2])))
+    pts = m.origin + rng.uniform(0, np.array(shape) * res, size=(40, 3))
+    free = pts[chk.points_free(pts, count=False)]
+    return chk, (free[:2] if len(free) >= 2 else None), rng
+
+
+SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@SETTINGS
+@given(random_query())
+def test_levels_kernel_equals_brute_force_twin(q):
+    chk, _, _ = q
+    np.testing.assert_array_equal(cell_levels(chk),
+                                  K.cell_levels_py(chk.map, chk.radius, chk.tol))
+
+
+@SETTINGS
+@given(random_query())
+def test_line_of_sight_kernel_equals_sampling_twin(q):
+    chk, ends, rng = q
+    lev = cell_levels(chk)
+    m = chk.map
+    free_idx = np.argwhere(lev > 0)
+    if len(free_idx) < 2:
+        return
+    for _ in range(10):
+        a, b = m.cell_centers(free_idx[rng.integers(0, len(free_idx), 2)])
+        a_cell, b_cell = bool(rng.integers(0, 2)), bool(rng.integers(0, 2))
+        if not a_cell and ends is not None:
+            a = ends[0]
+        if not b_cell and ends is not None:
+            b = ends[1]
+        a_cell = a_cell or ends is None
+        b_cell = b_cell or ends is None
+        for strict in (False, True):
+            got = K.los_nb(chk.geom, lev, *a, *b, a_cell, b_cell, strict)
+            # the walk's cells lie between those the segment passes through and those it
+            # touches: where both sets say the same, so does the kernel
+            inner = K.los_py(chk.geom, lev, a, b, a_cell, b_cell, strict, grow=-1e-9)
+            outer = K.los_py(chk.geom, lev, a, b, a_cell, b_cell, strict, grow=1e-9)
+            if inner == outer:
+                assert got == inner
+            if got in (1, 2):  # "in sight" is never wrong
+                assert chk.segment_free(a, b, count=False)
+
+
+@SETTINGS
+@given(random_query(), st.booleans(), st.sampled_from([0, 2]))
+def test_search_kernel_equals_heapq_twin(q, theta, coarse):
+    chk, ends, _ = q
+    if ends is None:
+        return
+    s, g = ends
+    code, path, iters, exact, los = grid_search(chk, s, g, theta=theta, weight=1.0,
+                                                coarse=coarse)
+    hfield, cres, hfloor = (coarse_distances(chk, s, g, coarse) if coarse
+                            else (None, 0.0, np.inf))
+    code2, path2, iters2, exact2, los2 = K.grid_search_py(
+        chk.geom, cell_levels(chk), s, g, theta, 1.0, hfield=hfield, cres=cres, hfloor=hfloor)
+    if code2 == K.FOUND:  # the wrapper also makes the path pass the cautious checker
+        path2, q, _ = K.make_checked_nb(chk.geom, path2, 8)
+        exact2 += q
+    assert (code, iters, exact, los) == (code2, iters2, exact2, los2)
+    if code == K.FOUND:
+        np.testing.assert_array_equal(path, path2)
+        assert chk.segments_free(path[:-1], path[1:], count=False).all()
+
+
+@SETTINGS
+@given(random_query())
+def test_coarse_distances_equal_scipy_dijkstra(q):
+    chk, ends, _ = q
+    if ends is None:
+        return
+    s, g = ends
+    dist, cres, hfloor = coarse_distances(chk, s, g, 2, slack=1e9)  # settle everything
+    assert hfloor == np.inf
+    cfree = np.zeros(dist.shape, bool)
+    lev = cell_levels(chk)
+    for ijk in np.argwhere(lev > 0):
+        cfree[tuple(ijk // 2)] = True
+    idx = np.arange(cfree.size).reshape(cfree.shape)
+    rows, cols, w = [], [], []
+    for off in K.OFFS26:
+        lo = np.maximum(-off, 0)
+        hi = np.array(cfree.shape) - np.maximum(off, 0)
+        a = idx[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        b = idx[lo[0] + off[0]:hi[0] + off[0], lo[1] + off[1]:hi[1] + off[1],
+                lo[2] + off[2]:hi[2] + off[2]]
+        ok = cfree.ravel()[a.ravel()] & cfree.ravel()[b.ravel()]
+        rows += a.ravel()[ok].tolist()
+        cols += b.ravel()[ok].tolist()
+        w += [cres * np.linalg.norm(off)] * int(ok.sum())
+    graph = coo_matrix((w, (rows, cols)), shape=(cfree.size, cfree.size)).tocsr()
+    gc = np.clip(np.floor((g - chk.map.origin) / cres).astype(int), 0, np.array(cfree.shape) - 1)
+    d0 = np.linalg.norm(g - (chk.map.origin + (gc + 0.5) * cres))
+    want = d0 + dijkstra(graph, indices=idx[tuple(gc)])
+    np.testing.assert_allclose(dist.ravel(), want, rtol=1e-5)
+
+
+@SETTINGS
+@given(random_query())
+def test_refinement_kernels_equal_twins(q):
+    chk, ends, _ = q
+    if ends is None:
+        return
+    code, path, *_ = grid_search(chk, *ends, theta=False, weight=1.0)
+    if code != K.FOUND:
+        return
+    cut, _ = K.shortcut_greedy_nb(chk.geom, path)
+    np.testing.assert_array_equal(cut, K.shortcut_greedy_py(chk.geom, path)[0])
+    opt, _ = K.shortcut_optimal_nb(chk.geom, path)
+    opt2 = K.shortcut_optimal_py(chk.geom, path)
+
+    def length(p):
+        return np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
+
+    # the same shortest length (ties between sub-paths may be broken apart)
+    assert length(opt) == pytest.approx(length(opt2), rel=1e-12)
+    assert length(opt) <= length(cut) + 1e-12
+    fine, _ = K.subdivide_nb(chk.geom, cut, 0.15)
+    assert chk.segments_free(fine[:-1], fine[1:], count=False).all()
+    want = K.polish_py(chk.geom, fine, 20, 1e-3, 1e-5)
+    K.polish_nb(chk.geom, fine, 20, 1e-3, 1e-5)
+    np.testing.assert_array_equal(fine, want)
+    assert chk.segments_free(fine[:-1], fine[1:], count=False).all()
+
+
+@st.composite
+def block_query(draw):
+    """Random 0.4 m blocks on a 0.4 m layout at 0.05 m resolution: every gap between blocks is
+    a whole block wide, so a 0.15 m ball has two cells of play in it."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
+    layout = rng.random((6, 5, 2)) < draw(st.sampled_from([0.15, 0.3]))
+    state = np.kron(layout, np.ones((8, 8, 8), bool))
+    m = OccupancyMap.from_array(state, resolution=0.05)
+    chk = CollisionChecker(m, 0.15)
+    pts = rng.uniform(0, np.array(state.shape) * 0.05, size=(60, 3))
+    free = pts[chk.points_free(pts, count=False)]
+    return chk, (free[:2] if len(free) >= 2 else None)
+
+
+@SETTINGS
+@given(block_query())
+def test_paths_are_free_and_no_longer_than_astar(q):
+    chk, ends = q
+    if ends is None:
+        return
+    s, g = ends
+    th = make_planner("thetastar", chk).solve(s, g)
+    a = make_planner("astar", chk).solve(s, g)
+    if a.status is PlanStatus.SOLVED:  # a free path exists
+        assert th.status is PlanStatus.SOLVED
+        assert th.length <= a.length + 1e-9
+    if th.status is PlanStatus.SOLVED:
+        assert chk.segments_free(th.path[:-1], th.path[1:], count=False).all()
+        assert th.length >= np.linalg.norm(g - s) - 1e-9
+    else:
+        assert th.status is PlanStatus.NO_PATH
