@@ -341,3 +341,17 @@ def test_test_zone_room_1_through_its_door(test_zone_checker):
 def test_start_equal_to_goal_is_solved_at_once(empty_checker, name):
     res = make_planner(name, empty_checker).solve([1, 2, 1], [1, 2, 1], seed=0)
     assert res and res.length == 0.0 and res.path.shape == (2, 3)
+
+
+def test_read_only_inputs_reuse_the_compiled_kernels(door_checker):
+    from octopilot.planners._tree_kernels import grow_nb
+    from octopilot.postprocess import _shortcut_nb, shortcut
+
+    first = make_planner("rrtstar-opt", door_checker).solve([0.8, 3.4, 1.0], [3.2, 0.6, 1.0],
+                                                            seed=0)
+    assert not first.path.flags.writeable and not first.goal.flags.writeable
+    again = make_planner("rrtstar-opt", door_checker).solve(first.start, first.goal, seed=0)
+    shortcut(first.path, door_checker)
+    assert np.array_equal(first.path, again.path)
+    # one machine-code version each: read-only arrays would have compiled another
+    assert len(grow_nb.signatures) == 1 and len(_shortcut_nb.signatures) == 1

@@ -42,8 +42,8 @@ def _segments_free_serial(geom, a, b):  # pragma: no cover - compiled
 
 def _checked(chk: CollisionChecker, a: np.ndarray, b: np.ndarray, count: bool = True):
     """``(n,) bool``: segments ``a[i] -> b[i]`` free, through the checker's kernel."""
-    a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 3)
-    b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 3)
+    a = _writable(np.asarray(a, dtype=np.float64).reshape(-1, 3))
+    b = _writable(np.asarray(b, dtype=np.float64).reshape(-1, 3))
     if count:
         chk.segment_queries += len(a)
     return _segments_free_serial(chk.geom, a, b)
@@ -134,11 +134,17 @@ def _shortcut_py(path: np.ndarray, checker: CollisionChecker,
     return kept[::-1], checks, -1
 
 
+def _writable(a: np.ndarray) -> np.ndarray:
+    # numba compiles read-only arrays (a PlanResult's path is one) as a separate type: copy
+    # them rather than pay a second compilation
+    return np.require(a, dtype=np.float64, requirements=["C", "W"])
+
+
 def _as_path(path: object, name: str = "path") -> np.ndarray:
     p = as_points(path, name)
     if len(p) < 2:
         raise InputError(f"{name} needs at least 2 points (start and goal), got {len(p)}")
-    return p
+    return _writable(p)
 
 
 def _as_checker(checker: object) -> CollisionChecker:

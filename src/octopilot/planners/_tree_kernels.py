@@ -533,7 +533,7 @@ class Tree:
             if int(np.prod(dims)) <= _MAX_CELLS:
                 break
             cell *= 1.5
-        self.glo = np.ascontiguousarray(lo)
+        self.glo = np.array(lo)  # writable: numba types read-only arrays apart
         self.cell = cell
         self.gdims = dims
         self.cell_head = np.full(int(np.prod(dims)), -1, dtype=np.int64)

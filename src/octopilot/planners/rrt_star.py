@@ -131,8 +131,8 @@ class RRTStar(Planner):
         """
         p = np.asarray(path)
         if (p.ndim == 2 and p.shape[1] == 3 and len(p) >= 2 and np.isfinite(p).all()
-                and _segments_free_serial(self.checker.geom, np.ascontiguousarray(p[:-1]),
-                                          np.ascontiguousarray(p[1:])).all()):
+                and _segments_free_serial(self.checker.geom, np.array(p[:-1], dtype=np.float64),
+                                          np.array(p[1:], dtype=np.float64)).all()):
             return
         super().verify(path)
 
@@ -148,7 +148,8 @@ class RRTStar(Planner):
         fpar = np.array([self.step, self.rewire_radius, self.gamma], dtype=np.float64)
         ipar = np.array([self.i_min, i_stop, self.goal_every], dtype=np.int64)
         geom = self.checker.geom
-        goal = np.ascontiguousarray(goal, dtype=np.float64)
+        # writable copies: numba compiles read-only arrays as another type
+        goal = np.array(goal, dtype=np.float64)
         batch = max(1, min(self.i_min, i_stop))  # the first call runs the compulsory i_min
         while True:
             it = tree.iterations
