@@ -108,14 +108,36 @@ def test_maze_every_wall_is_solid_and_nothing_else_is(maze):
         assert res.status in (0, 2)
         return res.status == 0
 
-    # the cells near a wall's faces: occupied exactly when some wall overlaps them
+    def meets_2d(cells, c, yaw):
+        """The walls only turn about z: a rotated rectangle against the cells' squares
+        (separating axes x, y and the rectangle's two sides), and an interval in z."""
+        q = m.origin + (np.stack(np.unravel_index(cells, m.shape), axis=1) + 0.5) * RES
+        d = q - c
+        es = e - TOL
+        co, si = abs(np.cos(yaw)), abs(np.sin(yaw))
+        du = d[:, 0] * np.cos(yaw) + d[:, 1] * np.sin(yaw)
+        dv = -d[:, 0] * np.sin(yaw) + d[:, 1] * np.cos(yaw)
+        return ((np.abs(d[:, 0]) <= es + HALF[0] * co + HALF[1] * si)
+                & (np.abs(d[:, 1]) <= es + HALF[0] * si + HALF[1] * co)
+                & (np.abs(du) <= HALF[0] + es * (co + si))
+                & (np.abs(dv) <= HALF[1] + es * (co + si))
+                & (np.abs(d[:, 2]) <= HALF[2] + es))
+
+    # every cell near a wall's faces: occupied exactly when some wall overlaps it
+    band_all = np.unique(np.concatenate(bands))
+    want = np.zeros(len(band_all), bool)
+    for (c, yaw) in walls:
+        want |= meets_2d(band_all, c, yaw)
+    got = occ.ravel()[band_all]
+    assert np.array_equal(got, want), np.unravel_index(band_all[got != want][:5], m.shape)
+    # and the 2D test itself agrees with a linear programme on a sample of those cells
     rng = np.random.default_rng(0)
     for band in bands:
-        for cell in rng.choice(band, size=40, replace=False):
+        for cell in rng.choice(band, size=8, replace=False):
             owners = [w for w, cells in enumerate(near_cells)
                       if cells[min(np.searchsorted(cells, cell), len(cells) - 1)] == cell]
-            want = any(meets(cell, *frames[w]) for w in owners)
-            assert bool(occ.ravel()[cell]) == want, np.unravel_index(cell, m.shape)
+            lp = any(meets(cell, *frames[w]) for w in owners)
+            assert lp == bool(want[np.searchsorted(band_all, cell)])
 
 
 def test_maze_bt_reads_back_in_octomap_python(maze):
