@@ -23,6 +23,7 @@ from octopilot.bench.metrics import sample_path
 from octopilot.bench.runner import RECORD_KEYS, BenchError, read_results, run_bench, run_seed
 from octopilot.bench.suite import load_suite
 from octopilot.collision import CollisionChecker, clearance_naive
+from octopilot.errors import SuiteError
 from octopilot.occupancy import OccupancyMap
 
 SUITE = """
@@ -265,6 +266,28 @@ def test_cannot_resume_another_study(tiny):
     run_bench(suite, tiny / "o", runs=1, seed=1, progress=False)
     with pytest.raises(BenchError, match="was run with --seed 1, not 2"):
         run_bench(suite, tiny / "o", runs=1, seed=2, resume=True, progress=False)
+    other = textwrap.dedent(SUITE).replace("runs = 2", "runs = 2\noptions = { step = 0.5 }")
+    (tiny / "other.toml").write_text(other)
+    with pytest.raises(BenchError, match="planner rrtstar ran with other settings"):
+        run_bench(load_suite(tiny / "other.toml"), tiny / "o", runs=1, seed=1, resume=True,
+                  progress=False)
+    moved = textwrap.dedent(SUITE).replace("goal = [3.5, 0.5, 1]", "goal = [3.5, 0.6, 1]")
+    (tiny / "moved.toml").write_text(moved)
+    with pytest.raises(BenchError, match="scenario wall has changed"):
+        run_bench(load_suite(tiny / "moved.toml"), tiny / "o", runs=1, seed=1, resume=True,
+                  progress=False)
+    # starting afresh with a suite that cannot run keeps the earlier records
+    bad = textwrap.dedent(SUITE).replace("start = [0.5, 0.5, 1]", "start = [1.6, 0.5, 1]")
+    (tiny / "bad.toml").write_text(bad)
+    with pytest.raises(SuiteError, match="in collision"):
+        run_bench(load_suite(tiny / "bad.toml"), tiny / "o", runs=1, seed=1, overwrite=True,
+                  progress=False)
+    assert len(read_results(tiny / "o" / "results.jsonl")) == 2
+    # resuming with a subset of planners keeps the others in suite.json
+    run_bench(suite, tiny / "o", runs=1, planners=["rrtstar-opt"], seed=1, resume=True,
+              progress=False)
+    meta = json.loads((tiny / "o" / "suite.json").read_text())
+    assert [p["name"] for p in meta["planners"]] == ["rrtstar-opt", "rrtstar"]
 
 
 @pytest.mark.parametrize(

@@ -469,14 +469,16 @@ def run_bench(
     if out.exists() and not out.is_dir():
         raise BenchError(f"output {out} exists and is not a folder")
     done_keys: set[tuple[str, str, int]] = set()
+    discard = False
+    previous: dict[str, Any] | None = None
     if results.exists() and results.stat().st_size > 0:
         if overwrite:
-            results.unlink()
+            discard = True  # once the suite is known to be runnable
         elif not resume:
             raise BenchError(f"{out} already holds benchmark results; pass --resume to go on "
                              f"with them or choose another output folder")
         else:
-            _check_same_study(suite_json, suite, seed)
+            previous = _check_same_study(suite_json, suite, specs, seed)
             recs = read_results(results, repair=True)
             done_keys = {(str(r.get("scenario")), str(r.get("planner")), int(r.get("run", -1)))
                          for r in recs}
@@ -493,7 +495,9 @@ def run_bench(
         check_endpoints(sc, ctx.checker(sc), f"suite {suite.name}")
 
     out.mkdir(parents=True, exist_ok=True)
-    _write_suite_json(suite_json, suite, specs, mpath, seed)
+    if discard:
+        results.unlink()
+    _write_suite_json(suite_json, suite, specs, mpath, seed, previous)
     completed = 0
     bar = _progress_bar(total, total - len(tasks), suite.name, progress)
     try:
@@ -542,26 +546,50 @@ def _progress_bar(total: int, initial: int, name: str, enabled: bool) -> Any:
                            "ETA {remaining}")
 
 
-def _check_same_study(suite_json: Path, suite: Suite, seed: int) -> None:
+def _check_same_study(suite_json: Path, suite: Suite, specs: Sequence[PlannerSpec],
+                      seed: int) -> dict[str, Any] | None:
+    """The earlier ``suite.json`` if resuming with ``suite`` cannot mix incomparable runs."""
     if not suite_json.exists():
-        return
+        return None
     try:
         old = json.loads(suite_json.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         raise BenchError(f"{suite_json}: cannot read ({exc})") from None
+    where = f"cannot resume: {suite_json.parent}"
     if old.get("name") != suite.name:
-        raise BenchError(f"cannot resume: {suite_json.parent} holds results of suite "
-                         f"{old.get('name')!r}, not {suite.name!r}")
+        raise BenchError(f"{where} holds results of suite {old.get('name')!r}, "
+                         f"not {suite.name!r}")
     if old.get("seed") != seed:
-        raise BenchError(f"cannot resume: {suite_json.parent} was run with --seed "
-                         f"{old.get('seed')}, not {seed}")
+        raise BenchError(f"{where} was run with --seed {old.get('seed')}, not {seed}")
+    old_sc = {s.get("id"): s for s in old.get("scenarios", [])}
+    for sc in suite.scenarios:
+        o = old_sc.get(sc.id)
+        if o is not None and (o.get("start") != sc.start.tolist()
+                              or o.get("goal") != sc.goal.tolist()
+                              or o.get("bounds") != sc.to_dict()["bounds"]):
+            raise BenchError(f"{where}: scenario {sc.id} has changed since (start, goal or "
+                             "bounds)")
+    old_pl = {p.get("name"): p for p in old.get("planners", [])}
+    for spec in specs:
+        o = old_pl.get(spec.name)
+        d = spec.to_dict()
+        if o is not None and any(o.get(k) != d[k] for k in ("options", "time_limit",
+                                                            "max_iterations")):
+            raise BenchError(f"{where}: planner {spec.name} ran with other settings "
+                             f"({o.get('options')}, time_limit {o.get('time_limit')}, "
+                             f"max_iterations {o.get('max_iterations')})")
+    return old
 
 
 def _write_suite_json(path: Path, suite: Suite, specs: Sequence[PlannerSpec], map_path: Path,
-                      seed: int) -> None:
+                      seed: int, previous: Mapping[str, Any] | None = None) -> None:
     d = suite.to_dict()
     d["map"] = str(map_path)
-    d["planners"] = [s.to_dict() for s in specs]
+    planners = [s.to_dict() for s in specs]
+    if previous:  # resumed with fewer planners: the folder still holds the others' records
+        names = {p["name"] for p in planners}
+        planners += [p for p in previous.get("planners", []) if p.get("name") not in names]
+    d["planners"] = planners
     d["seed"] = seed
     d["octopilot_version"] = _version()
     tmp = path.with_name(path.name + ".part")
