@@ -416,3 +416,67 @@ def test_convex_kernel_equals_minimisation_twin(kind, p, rpy, surface):
     # the optimiser decides every cell it is not within 1e-7 of the threshold on
     assert all(abs(gaps.get(tuple(d), 1.0)) < 1e-7 for d in differ), differ
     assert occ.sum() > 0 and len(differ) <= 2
+
+
+def _inside_fn(shape):
+    """Exact membership test of a shape, written from its definition (local coordinates)."""
+    r, c = shape.rotation, shape.center
+
+    def inside(p):
+        u = (p - c) @ r
+        if isinstance(shape, Box):
+            return np.all(np.abs(u) < np.asarray(shape.size) / 2, axis=-1)
+        if isinstance(shape, Sphere):
+            return np.linalg.norm(u, axis=-1) < shape.radius
+        if isinstance(shape, Cylinder):
+            return ((np.hypot(u[..., 0], u[..., 1]) < shape.radius)
+                    & (np.abs(u[..., 2]) < shape.length / 2))
+        if isinstance(shape, Capsule):
+            z = np.clip(u[..., 2], -shape.length / 2, shape.length / 2)
+            return np.sqrt(u[..., 0] ** 2 + u[..., 1] ** 2 + (u[..., 2] - z) ** 2) < shape.radius
+        return (((u / np.asarray(shape.radii)) ** 2).sum(-1)) < 1
+
+    return inside
+
+
+shapes = st.builds(
+    lambda kind, rpy, a, b, cc, off: {
+        "box": lambda: Box(pose=pose_matrix(off, rot(*rpy)), source="s", size=np.array([a, b, cc])),
+        "sphere": lambda: Sphere(pose=pose_matrix(off), source="s", radius=a / 2),
+        "cylinder": lambda: Cylinder(pose=pose_matrix(off, rot(*rpy)), source="s", radius=a / 2,
+                                     length=b),
+        "capsule": lambda: Capsule(pose=pose_matrix(off, rot(*rpy)), source="s", radius=a / 3,
+                                   length=b),
+        "ellipsoid": lambda: Ellipsoid(pose=pose_matrix(off, rot(*rpy)), source="s",
+                                       radii=np.array([a, b, cc]) / 2),
+    }[kind](),
+    st.sampled_from(["box", "sphere", "cylinder", "capsule", "ellipsoid"]),
+    rotations, st.floats(0.05, 0.9), st.floats(0.05, 0.9), st.floats(0.05, 0.9),
+    st.tuples(*[st.floats(-0.15, 0.15)] * 3),
+)
+
+
+@settings(max_examples=30, deadline=None)
+@given(shape=shapes)
+def test_any_primitive_covers_its_points_and_its_shell_is_inside_it(shape):
+    occ, okey, m = grid([-1, 1, -1, 1, -1, 1])
+    voxelize_shape(occ, okey, RES, shape)
+    inside = _inside_fn(shape)
+    c, _ = centres(m)
+    t = (np.arange(3) + 0.5) / 3 - 0.5
+    hit = np.zeros(m.shape, bool)
+    for o in np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3) * RES:
+        hit |= inside(c + o)
+    assert np.all(occ[hit] == 1)  # a cell holding a point of the solid is occupied
+    lo, hi = shape.aabb()
+    outside_box = np.any((c + RES / 2 <= lo) | (c - RES / 2 >= hi), axis=-1)
+    assert not np.any(occ[outside_box])  # nothing beyond the exact bounding box
+    shell = np.zeros_like(occ)
+    voxelize_shape(shell, okey, RES, shape, surface_only=True)
+    assert np.all(occ[shell == 1] == 1) and shell.sum() > 0
+    # the shell encloses: no occupied cell of the solid is 6-connected to the outside
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(shell == 0)
+    outside = labels == labels[0, 0, 0]
+    assert not np.any(outside & (occ == 1))
