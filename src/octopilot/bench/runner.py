@@ -5,11 +5,14 @@ flushed and fsync'ed before the next run starts, so a crash or Ctrl-C loses at m
 flight. ``resume=True`` skips the ``(scenario, planner, run)`` triples already recorded and
 drops a truncated last line (a run killed while its record was being written).
 
-Fairness: each process loads the map once per distinct scenario bounds, builds its planners
-before timing, and solves one tiny query with every planner first, so numba's compilation (or
-loading from its cache) is never timed. Seeds come from one base seed through
+Fairness: each process reads the map once, builds its planners before timing and warms every
+planner up first (a tiny query around a wall, a short query on each real map, one iteration of
+every scenario), so neither numba's compilation (or loading from its cache) nor a planner's
+lazy per-map set-up is timed. Seeds come from one base seed through
 :class:`numpy.random.SeedSequence` keyed by (planner, scenario, run), so a run's seed does not
-depend on which other planners or scenarios are in the study.
+depend on which other planners or scenarios are in the study; deterministic planners get
+``seed = null``. A record's ``options`` are the planner's keyword options plus ``time_limit``
+and ``max_iterations`` when the suite sets them.
 """
 
 from __future__ import annotations
@@ -32,7 +35,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import OctopilotError, SuiteError
-from .metrics import min_clearance, relative_length, turn_angles_deg, waypoint_distances
+from .metrics import (
+    min_clearance,
+    path_length,
+    relative_length,
+    turn_angles_deg,
+    waypoint_distances,
+)
 from .suite import PlannerSpec, Scenario, Suite, check_endpoints, check_planners
 
 __all__ = ["BenchError", "BenchRun", "Task", "run_bench", "read_results", "run_seed",
@@ -322,9 +331,8 @@ class _Context:
             rec.update(status=res.status.value, message=res.message, time_s=float(res.time_s),
                        map_queries=int(res.map_queries), iterations=int(res.iterations))
         solved = rec["status"] == "solved" and len(path) >= 2
-        length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if solved else None
         rec.update(
-            length=length,
+            length=path_length(path) if solved else None,
             straight=sc.straight,
             rel_length=relative_length(path) if solved else None,
             turn_angles_deg=turn_angles_deg(path) if solved else [],
