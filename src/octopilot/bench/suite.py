@@ -222,9 +222,9 @@ def parse_suite(data: Mapping[str, Any], *, base_dir: str | Path | None = None,
         raise SuiteError(f"{where}: a suite must be a TOML table, got {type(data).__name__}")
     _no_unknown_keys(data, _TOP_KEYS, where)
     name = _string(data, "name", where)
-    description = _string(data, "description", where, required=False) or ""
+    description = _optional_string(data, "description", where) or ""
     radius = _positive(data, "radius", where)
-    unknown = _string(data, "unknown", where, required=False) or "free"
+    unknown = _optional_string(data, "unknown", where) or "free"
     if unknown not in ("free", "occupied"):
         raise SuiteError(f"{where}: unknown must be \"free\" or \"occupied\", got {unknown!r}")
     bounds = _bounds(data.get("bounds"), f"{where}: bounds")
@@ -302,14 +302,22 @@ def _no_unknown_keys(table: Mapping[str, Any], allowed: set[str], where: str) ->
                          f"allowed: {', '.join(sorted(allowed))}")
 
 
-def _string(table: Mapping[str, Any], key: str, where: str, *, required: bool = True) -> str | None:
+def _string(table: Mapping[str, Any], key: str, where: str) -> str:
+    """A required, non-empty string field."""
     if key not in table:
-        if required:
-            raise SuiteError(f"{where}: missing field {key!r}")
+        raise SuiteError(f"{where}: missing field {key!r}")
+    v = table[key]
+    if not isinstance(v, str) or not v.strip():
+        raise SuiteError(f"{where}: {key} must be a non-empty string, got {v!r}")
+    return v
+
+
+def _optional_string(table: Mapping[str, Any], key: str, where: str) -> str | None:
+    if key not in table:
         return None
     v = table[key]
-    if not isinstance(v, str) or (required and not v.strip()):
-        raise SuiteError(f"{where}: {key} must be a non-empty string, got {v!r}")
+    if not isinstance(v, str):
+        raise SuiteError(f"{where}: {key} must be a string, got {v!r}")
     return v
 
 
@@ -441,7 +449,7 @@ def resolve_planner_names(suite: Suite, planners: list[str] | None) -> tuple[Pla
     if not planners:
         return suite.planners
     by_name = {p.name: p for p in suite.planners}
-    out = []
+    out: list[PlannerSpec] = []
     for n in planners:
         if n in [p.name for p in out]:
             continue
