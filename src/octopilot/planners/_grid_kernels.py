@@ -1172,10 +1172,23 @@ def shortcut_optimal_nb(geom, path):
 
 
 @nb.njit(cache=True)
+def _piece_free(geom, path, s, u0, u1):
+    ax = path[s, 0] + u0 * (path[s + 1, 0] - path[s, 0])
+    ay = path[s, 1] + u0 * (path[s + 1, 1] - path[s, 1])
+    az = path[s, 2] + u0 * (path[s + 1, 2] - path[s, 2])
+    bx = path[s, 0] + u1 * (path[s + 1, 0] - path[s, 0])
+    by = path[s, 1] + u1 * (path[s + 1, 1] - path[s, 1])
+    bz = path[s, 2] + u1 * (path[s + 1, 2] - path[s, 2])
+    return segment_free_nb(geom, ax, ay, az, bx, by, bz)
+
+
+@nb.njit(cache=True)
 def subdivide_nb(geom, path, spacing):
-    """Split every segment into equal pieces no longer than ``spacing`` when every piece checks
-    free (the checker is a quarter cell cautious, so a piece of a free segment can fail on its
-    own); otherwise keep the segment whole. Returns (path, segment checks)."""
+    """Split every segment into pieces no longer than ``spacing`` (about), keeping only cuts
+    whose pieces check free: the checker is a quarter cell cautious, so a piece of a free
+    segment that grazes an obstacle can fail on its own. Each cut is tried at its even place,
+    then nudged along the segment (by a quarter, then an eighth of a piece) when the piece
+    after it fails. Returns (path, segment checks)."""
     n = path.shape[0]
     out = np.empty((n, 3))
     m = 0
@@ -1184,32 +1197,34 @@ def subdivide_nb(geom, path, spacing):
         d = _dist(path[s, 0], path[s, 1], path[s, 2], path[s + 1, 0], path[s + 1, 1],
                   path[s + 1, 2])
         k = max(1, int(math.ceil(d / spacing - 1e-9)))
-        ok = True
-        if k > 1:
-            for t in range(k):
-                u0 = t / k
-                u1 = (t + 1) / k
-                q += 1
-                if not segment_free_nb(
-                        geom, path[s, 0] + u0 * (path[s + 1, 0] - path[s, 0]),
-                        path[s, 1] + u0 * (path[s + 1, 1] - path[s, 1]),
-                        path[s, 2] + u0 * (path[s + 1, 2] - path[s, 2]),
-                        path[s, 0] + u1 * (path[s + 1, 0] - path[s, 0]),
-                        path[s, 1] + u1 * (path[s + 1, 1] - path[s, 1]),
-                        path[s, 2] + u1 * (path[s + 1, 2] - path[s, 2])):
-                    ok = False
-                    break
-        if not ok:
-            k = 1
         if m + k + 1 > out.shape[0]:
             grown = np.empty((2 * (m + k + 1), 3))
             grown[:m] = out[:m]
             out = grown
-        for t in range(k):
-            u = t / k
+        for c in range(3):
+            out[m, c] = path[s, c]
+        m += 1
+        u_prev = 0.0
+        for t in range(1, k):
+            placed = False
+            for nudge in (0.0, -0.25, 0.25, -0.125, 0.125):
+                u = (t + nudge) / k
+                if u <= u_prev:
+                    continue
+                q += 1
+                if not _piece_free(geom, path, s, u_prev, u):
+                    continue
+                q += 1
+                if not _piece_free(geom, path, s, u, 1.0):
+                    continue
+                placed = True
+                break
+            if not placed:
+                continue
             for c in range(3):
                 out[m, c] = path[s, c] + u * (path[s + 1, c] - path[s, c])
             m += 1
+            u_prev = u
     out[m] = path[n - 1]
     return out[:m + 1].copy(), q
 
