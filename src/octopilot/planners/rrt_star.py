@@ -195,6 +195,12 @@ class RRTStarOpt(RRTStar):
     sit where the obstacles are rather than where RRT* happened to put a node. With
     ``filter_spacing=0.7, filter_passes=1`` it is exactly the study's pipeline.
 
+    The filter cannot change which way round the obstacles the path goes. With the study's
+    ``i_min=500`` the search stops at the first path once 500 samples are drawn; on the test
+    zone's scenario F that path runs along the corridor behind room 2 rather than over its
+    walls (within 0.23 of the straight line at best, the study reports 0.196). ``i_min=5000``
+    finds the way over the walls (median 0.10, about 30 ms; ``benchmarks/bench_rrt.py``).
+
     Parameters
     ----------
     spacing : float, metres, largest gap between waypoints of the returned path (0.7).
