@@ -121,10 +121,14 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
         + f"size {n_nodes}\nres {float(resolution)!r}\ndata\n".encode()
     )
     tmp = Path(f"{os.fspath(path)}.part")
-    with open(tmp, "wb") as fh:
-        fh.write(header)
-        fh.write(body)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(header)
+            fh.write(body)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise MapFormatError(f"cannot write {os.fspath(path)}: {exc.strerror or exc}") from exc
     return n_nodes
 
 

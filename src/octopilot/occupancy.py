@@ -166,6 +166,16 @@ class OccupancyMap:
         return cls(arr, resolution=res, origin_key=np.round(k).astype(np.int64) + KEY_CENTER,
                    bounds=bounds, unknown=unknown)
 
+    @staticmethod
+    def grid_for(bounds: object, resolution: float) -> tuple[np.ndarray, tuple[int, int, int]]:
+        """The octree key of cell (0, 0, 0) and the grid shape that cover ``bounds``.
+
+        Bounds are snapped outward to whole cells of the key grid (a face lying on a cell face,
+        to 1e-9 of a cell, does not add a layer). Every constructor uses this rule.
+        """
+        okey, shape = _keys_for_bounds(as_bounds(bounds), _check_resolution(resolution))
+        return okey, (int(shape[0]), int(shape[1]), int(shape[2]))
+
     @classmethod
     def empty(cls, bounds: object, *, resolution: float, fill: int = FREE,
               unknown: str = "free") -> OccupancyMap:

@@ -20,7 +20,7 @@ import numpy as np
 
 from .._validate import as_bounds
 from ..errors import InputError, WorldError
-from ..occupancy import FREE, OCCUPIED, OccupancyMap, _keys_for_bounds
+from ..occupancy import FREE, OCCUPIED, OccupancyMap
 from .geometry import Box, Mesh, Plane, Shape
 from .sdf import World, read_world
 from .voxelize import voxelize_shape
@@ -91,8 +91,8 @@ MAX_CELLS = 400_000_000
 def _grid(bounds: np.ndarray, res: float) -> tuple[np.ndarray, tuple[int, int, int]]:
     """First key and shape of the map grid over ``bounds``; refuses grids too big to hold."""
     # the map's own rule for snapping bounds to cells, so both agree on the grid
-    okey, shape = _keys_for_bounds(bounds, res)
-    cells = float(np.prod(shape.astype(float)))
+    okey, shape = OccupancyMap.grid_for(bounds, res)
+    cells = float(np.prod(np.asarray(shape, dtype=float)))
     if cells > MAX_CELLS:
         ext = bounds[1] - bounds[0]
         raise InputError(
