@@ -464,7 +464,10 @@ def test_demo_end_to_end(tmp_path):
     assert {x["planner"] for x in recs} == set(planners)
     assert all(x["suite"] == "test-zone" for x in recs)
     solved = [x for x in recs if x["status"] == "solved"]
-    assert len(solved) >= 0.9 * len(recs)  # the study's planners solve its scenarios
+    for name in planners:  # every planner solves the study's scenarios (nearly) every time
+        mine = [x for x in recs if x["planner"] == name]
+        ok = [x for x in mine if x["status"] == "solved"]
+        assert len(ok) >= 0.9 * len(mine), (name, {x["status"] for x in mine})
     assert all(x["min_clearance"] >= 0.4 - 1e-9 for x in solved)
     lines = r.stdout.splitlines()
     assert lines[0].split()[:2] == ["planner", "solved"]
