@@ -7,7 +7,11 @@ bucket) that answers nearest-neighbour and radius queries without a linear scan.
 
 :func:`grow_nb` runs a batch of RRT* iterations (Karaman & Frazzoli 2011, "Sampling-based
 algorithms for optimal motion planning", Alg. 6) and calls the collision checker's numba
-kernel :func:`~octopilot.collision.segment_free_nb` directly. :func:`grow_py` is the same
+kernels :func:`~octopilot.collision.point_free_nb` (the extension's end first: most failed
+extensions end inside an obstacle) and :func:`~octopilot.collision.segment_free_nb` directly,
+after :func:`surely_blocked_nb`, a few field look-ups that reject most edges through a wall
+before any sphere tracing. Each test of a point or an edge counts as one map query.
+:func:`grow_py` is the same
 algorithm written plainly (brute-force neighbour search, children found from the parent array);
 both break ties the same way (nearest: smallest node index; near sets in bucket order, newest
 node first within a bucket), so from the same samples they build the same tree, which the
@@ -26,7 +30,7 @@ import numpy as np
 
 from ..collision import point_free_nb, segment_free_nb
 
-__all__ = ["Tree", "grow_nb", "grow_py", "nearest_nb", "near_nb"]
+__all__ = ["Tree", "grow_nb", "grow_py", "nearest_nb", "near_nb", "surely_blocked_nb"]
 
 #: below this many nodes a brute-force scan beats walking empty buckets
 _BRUTE_NODES = 64

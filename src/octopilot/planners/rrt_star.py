@@ -11,14 +11,16 @@
     that no path exists).
 ``rrtstar-opt``
     ``rrtstar`` followed by the study's post-processing (:mod:`octopilot.postprocess`):
-    over-sample to at most ``spacing`` metres, keep from each waypoint the furthest later one
-    in line of sight, over-sample again. Planning time and map queries include it.
+    over-sample, keep from each waypoint the furthest later one in line of sight (by default
+    on a 0.1 m over-sampling, forward then in reverse, see :class:`RRTStarOpt`), over-sample
+    again to at most ``spacing`` metres. Planning time and map queries include it.
 
 The iterations run in the compiled kernel :func:`~octopilot.planners._tree_kernels.grow_nb`
 (bucket-grid nearest neighbours, lazy choose-parent, rewiring with cost propagation), which
-calls the collision checker's numba kernel itself; its segment checks are reported in
-``map_queries``. Samples come from the solve's seeded generator in batches, so the same seed
-gives the same path however the batches fall (unless a time limit cuts the search short).
+calls the collision checker's numba kernels itself; its point and segment checks are
+reported in ``map_queries``. Samples come from the solve's seeded generator in batches, so
+the same seed gives the same path however the batches fall (unless a time limit cuts the
+search short).
 """
 
 from __future__ import annotations
