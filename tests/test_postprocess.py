@@ -176,3 +176,8 @@ def test_smooth_refuses_a_colliding_path_and_bad_iterations(door_checker, door_p
     with pytest.raises(InputError):
         smooth(door_paths[0], door_checker, iterations=-1)
     assert np.array_equal(smooth(door_paths[0], door_checker, iterations=0), door_paths[0])
+
+
+def test_oversample_of_a_huge_path_is_an_input_error_not_an_overflow():
+    with pytest.raises(InputError, match="max_spacing"):
+        oversample([[0, 0, 0], [1e300, 0, 0]], 0.7)

@@ -193,13 +193,14 @@ def oversample(path: object, max_spacing: float, *,
         _as_checker(checker)
     seg = np.diff(p, axis=0)
     length = np.linalg.norm(seg, axis=1)
+    estimate = float(np.ceil(length / s).sum()) + 1.0  # in floats: no int64 overflow
+    if not estimate <= MAX_OVERSAMPLED_POINTS:
+        raise InputError(
+            f"over-sampling a {length.sum():.4g} m path at {s:g} m would make {estimate:.3g} "
+            f"points (more than {MAX_OVERSAMPLED_POINTS}); use a larger max_spacing"
+        )
     k = _pieces(length, s)
     total = int(k.sum()) + 1
-    if total > MAX_OVERSAMPLED_POINTS:
-        raise InputError(
-            f"over-sampling a {length.sum():.1f} m path at {s:g} m would make {total} points "
-            f"(more than {MAX_OVERSAMPLED_POINTS}); use a larger max_spacing"
-        )
     # point j of segment i is p[i] + (j / k[i]) * seg[i], j = 0..k[i]-1; then the last vertex
     seg_of = np.repeat(np.arange(len(seg)), k)
     first = np.concatenate(([0], np.cumsum(k)[:-1]))
