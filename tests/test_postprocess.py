@@ -180,4 +180,6 @@ def test_smooth_refuses_a_colliding_path_and_bad_iterations(door_checker, door_p
 
 def test_oversample_of_a_huge_path_is_an_input_error_not_an_overflow():
     with pytest.raises(InputError, match="max_spacing"):
-        oversample([[0, 0, 0], [1e300, 0, 0]], 0.7)
+        oversample([[0, 0, 0], [1e150, 0, 0]], 0.7)
+    with pytest.raises(InputError, match="max_spacing"):
+        oversample([[-1e308, 0, 0], [1e308, 0, 0]], 0.7)

@@ -191,8 +191,9 @@ def oversample(path: object, max_spacing: float, *,
         raise InputError(f"max_spacing must be > 0 and finite, got {s:g}")
     if checker is not None:
         _as_checker(checker)
-    seg = np.diff(p, axis=0)
-    length = np.linalg.norm(seg, axis=1)
+    with np.errstate(over="ignore"):  # absurd coordinates give inf lengths, refused below
+        seg = np.diff(p, axis=0)
+        length = np.linalg.norm(seg, axis=1)
     estimate = float(np.ceil(length / s).sum()) + 1.0  # in floats: no int64 overflow
     if not estimate <= MAX_OVERSAMPLED_POINTS:
         raise InputError(
