@@ -578,9 +578,9 @@ def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
     centre), into ``dist`` (float32 distances to the goal, ``inf`` where unreached; ``done`` a
     uint8 scratch of one byte per coarse cell). It stops once every cell with
     ``dist + |c - start|`` up to ``slack`` times the start's distance (plus two blocks) is
-    settled: the fine search needs no other. The heap must hold 26 entries per coarse cell.
-    Returns that bound (``inf`` when it ran out of cells: unreached cells cannot reach the
-    goal)."""
+    settled: the fine search needs no other. Returns that bound (``inf`` when it ran out of
+    cells: unreached cells cannot reach the goal), or -1 when the heap filled up (grow it and
+    call again)."""
     cx, cy, cz = cfree.shape
     cyz = cy * cz
     dist[:] = np.inf
@@ -600,7 +600,10 @@ def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
                     origin[2] + (k + 0.5) * cres, sx, sy, sz)
     size = heap_push(hf, ht, hn, hp, hg, 0, f0, 0, i * cyz + j * cz + k, -1, d0)
     tie = 1
+    cap = hf.shape[0]
     while size > 0:
+        if size + 27 > cap:
+            return -1.0
         node, f, d = hn[0], hf[0], hg[0]
         if f > limit:
             return limit

@@ -2,10 +2,14 @@
 
 1. Lazy Theta* (Nash, Koenig & Tovey 2010, "Lazy Theta*: any-angle path planning and path
    length analysis in 3D") over the cells whose centre is free for the vehicle's radius,
-   26-connected, from the start point to the goal point. Line of sight is first read off the
-   cell levels (see :mod:`._grid_kernels`) and asked of the exact checker only where a segment
-   passes a cell that is not wholly free, so almost every sight check is a walk over a byte
-   array.
+   26-connected, from the start point to the goal point. Line of sight is read off the cell
+   levels (see :mod:`._grid_kernels`): a walk over a byte array through cells that are wholly
+   free, the exact checker being asked only for the pieces inside the start's and goal's own
+   cells; where sight is blocked, Lazy Theta* falls back to grid edges, checked exactly. The
+   heuristic is the distance to the goal over 4-cell blocks (an A* on the coarse grid of
+   blocks holding a free centre, from the goal toward the start), interpolated without
+   plateaus: it knows walls and dead ends (test zone, scenario B: 3,240 cells expanded instead
+   of 273,441 with the Euclidean heuristic; E: about 20,000 instead of 378,097).
 2. Greedy shortcutting (each kept vertex to the furthest later vertex in sight).
 3. Vertex polishing, in rounds of finer subdivision: each inner vertex moves toward the segment
    joining its neighbours as far as its two segments stay free, which pulls the path taut around
@@ -75,7 +79,8 @@ def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE) -> tuple[np.nd
 
 
 class _Workspace:
-    """Search arrays sized to one grid, reused from solve to solve (12.6 M cells: ~115 MB)."""
+    """Search arrays sized to one grid, reused from solve to solve (9 bytes a cell: 12.9 M
+    cells, the test zone up to z = 5 m, take 116 MB)."""
 
     def __init__(self, n_cells: int) -> None:
         self.g = np.empty(n_cells + 2, np.float32)
@@ -99,13 +104,17 @@ def coarse_distances(checker: CollisionChecker, start: np.ndarray, goal: np.ndar
         shape = tuple(-(-s // factor) for s in levels.shape)
         cfree = np.empty(shape, np.uint8)
         K.coarse_free_nb(levels, factor, cfree)
-        cache[factor] = (cfree, np.empty(shape, np.float32), np.empty(cfree.size, np.uint8),
-                         K.new_heap(26 * cfree.size + 1))
-    cfree, dist, done, heap = cache[factor]
+        cache[factor] = [cfree, np.empty(shape, np.float32), np.empty(cfree.size, np.uint8),
+                         K.new_heap(2 * cfree.size + 32)]
+    entry = cache[factor]
+    cfree, dist, done = entry[:3]
     cres = checker.map.resolution * factor
-    hfloor = K.coarse_dijkstra_nb(cfree, cres, checker.geom[2], goal, start, slack, dist, done,
-                                  *heap)
-    return dist, cres, float(hfloor)
+    while True:
+        hfloor = K.coarse_dijkstra_nb(cfree, cres, checker.geom[2], goal, start, slack, dist,
+                                      done, *entry[3])
+        if hfloor >= 0:
+            return dist, cres, float(hfloor)
+        entry[3] = K.new_heap(2 * len(entry[3][0]))  # rare: start again with twice the room
 
 
 def _links(geom, levels, p, to_p):
@@ -183,6 +192,8 @@ class ThetaStar(Planner):
     checker : CollisionChecker
     weight : float, heuristic weight (default 1.0; above 1 expands fewer cells for a path the
         polishing still pulls taut, but it may pick a longer way around an obstacle).
+    coarse : int, block size in cells of the coarse-grid heuristic (default 4; 0 for the plain
+        Euclidean heuristic, admissible but blind to walls).
     refine : bool, shortcut and polish the searched path (default True).
 
     ``iterations`` are cell expansions; ``map_queries`` count exact checks (endpoint links,
