@@ -58,8 +58,12 @@ def test_world_solids_are_the_box_model():
     assert w.notices == ()
     assert {"cafe_table_1", "cafe_table_2", "cube", "pillar_1", "pillar_2",
             "room1_bench"} <= set(w.models)
-    aabbs = [s.aabb() for s in w.shapes]
-    assert all(s.kind == "box" for s in w.shapes)
+    planes = [s for s in w.shapes if s.kind == "plane"]
+    assert [s.source.split("::")[0] for s in planes] == ["ground"]  # Gazebo's floor at z = 0
+    assert np.allclose(planes[0].center, 0.0)
+    solids = [s for s in w.shapes if s.kind != "plane"]
+    assert all(s.kind == "box" for s in solids)
+    aabbs = [s.aabb() for s in solids]
     boxes = [(a[0, 0], a[1, 0], a[0, 1], a[1, 1], a[0, 2], a[1, 2]) for a in aabbs]
     bounds = (-9.0, 8.0, -9.0, 9.5, 0.0, 3.2)
     ours = OccupancyMap.from_boxes(shrunk(boxes), resolution=0.05, bounds=bounds)
