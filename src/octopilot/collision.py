@@ -226,6 +226,32 @@ def segment_free_nb(geom, ax, ay, az, bx, by, bz):
             return True
 
 
+#: batches smaller than this run on one thread: waking the thread pool costs more than it saves
+PARALLEL_MIN_BATCH = 4096
+
+
+@nb.njit(cache=True)
+def _points_free_serial(geom, pts):
+    out = np.empty(pts.shape[0], dtype=np.bool_)
+    for n in range(pts.shape[0]):
+        out[n] = point_free_nb(geom, pts[n, 0], pts[n, 1], pts[n, 2])
+    return out
+
+
+@nb.njit(cache=True)
+def _segments_free_serial(geom, a, b):
+    out = np.empty(a.shape[0], dtype=np.bool_)
+    for n in range(a.shape[0]):
+        out[n] = segment_free_nb(geom, a[n, 0], a[n, 1], a[n, 2], b[n, 0], b[n, 1], b[n, 2])
+    return out
+
+
+def _kernel_input(arr: np.ndarray) -> np.ndarray:
+    # numba compiles a second specialisation for read-only arrays (frozen results are):
+    # hand it a writable copy instead of paying seconds of compilation
+    return arr if arr.flags.writeable else arr.copy()
+
+
 @nb.njit(cache=True, parallel=True)
 def _points_free_batch(geom, pts):
     out = np.empty(pts.shape[0], dtype=np.bool_)
@@ -346,9 +372,11 @@ class CollisionChecker:
 
     def points_free(self, points: object, *, count: bool = True) -> np.ndarray:
         """``(n,) bool`` for ``points`` ``(n, 3)``."""
-        p = as_points(points)
+        p = _kernel_input(as_points(points))
         if count:
             self.point_queries += len(p)
+        if len(p) < PARALLEL_MIN_BATCH:
+            return _points_free_serial(self.geom, p)
         return _points_free_batch(self.geom, p)
 
     def segment_free(self, a: object, b: object, *, count: bool = True) -> bool:
@@ -361,14 +389,16 @@ class CollisionChecker:
 
     def segments_free(self, a: object, b: object, *, count: bool = True) -> np.ndarray:
         """``(n,) bool`` for segments ``a[i]``-``b[i]``, ``a``, ``b`` ``(n, 3)``."""
-        pa = as_points(a, "a")
-        pb = as_points(b, "b")
+        pa = _kernel_input(as_points(a, "a"))
+        pb = _kernel_input(as_points(b, "b"))
         if pa.shape != pb.shape:
             from .errors import InputError
 
             raise InputError(f"a and b must have the same shape, got {pa.shape} and {pb.shape}")
         if count:
             self.segment_queries += len(pa)
+        if len(pa) < PARALLEL_MIN_BATCH:
+            return _segments_free_serial(self.geom, pa, pb)
         return _segments_free_batch(self.geom, pa, pb)
 
     def clearance(self, points: object) -> np.ndarray:
@@ -377,7 +407,7 @@ class CollisionChecker:
         Exact below :attr:`clearance_range`; beyond it a lower bound of at least that range.
         0 for points outside the grid or inside a blocked cell. Not counted as queries.
         """
-        p = as_points(points)
+        p = _kernel_input(as_points(points))
         return _clearance_batch(self.geom, p, np.inf)
 
     def __repr__(self) -> str:

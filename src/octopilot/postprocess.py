@@ -32,21 +32,10 @@ __all__ = ["oversample", "shortcut", "smooth"]
 MAX_OVERSAMPLED_POINTS = 10_000_000
 
 
-@nb.njit(cache=True)
-def _segments_free_serial(geom, a, b):  # pragma: no cover - compiled
-    out = np.empty(a.shape[0], dtype=np.bool_)
-    for n in range(a.shape[0]):
-        out[n] = segment_free_nb(geom, a[n, 0], a[n, 1], a[n, 2], b[n, 0], b[n, 1], b[n, 2])
-    return out
-
-
 def _checked(chk: CollisionChecker, a: np.ndarray, b: np.ndarray, count: bool = True):
-    """``(n,) bool``: segments ``a[i] -> b[i]`` free, through the checker's kernel."""
-    a = _writable(np.asarray(a, dtype=np.float64).reshape(-1, 3))
-    b = _writable(np.asarray(b, dtype=np.float64).reshape(-1, 3))
-    if count:
-        chk.segment_queries += len(a)
-    return _segments_free_serial(chk.geom, a, b)
+    """``(n,) bool``: segments ``a[i] -> b[i]`` free, through the checker."""
+    return chk.segments_free(np.asarray(a, dtype=np.float64).reshape(-1, 3),
+                             np.asarray(b, dtype=np.float64).reshape(-1, 3), count=count)
 
 
 @nb.njit(cache=True, inline="always")

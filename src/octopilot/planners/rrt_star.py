@@ -33,7 +33,7 @@ import numpy as np
 
 from ..collision import CollisionChecker
 from ..errors import InputError
-from ..postprocess import _segments_free_serial, oversample, shortcut
+from ..postprocess import oversample, shortcut
 from ._tree_kernels import Tree
 from .base import Planner, PlanStatus, RawPlan, path_length, register_planner
 
@@ -124,20 +124,6 @@ class RRTStar(Planner):
         self.i_max = _count("i_max", i_max, 1)
         self.goal_every = _count("goal_every", goal_every, 1)
 
-    def verify(self, path: np.ndarray) -> None:
-        """:meth:`Planner.verify` with the same kernel run serially.
-
-        The checker's batch call is multi-threaded; on a busy machine waking its thread pool
-        took ~10 ms per call here, more than the whole RRT* search on most scenarios. A path
-        that does not pass goes to the base class, which raises its usual error.
-        """
-        p = np.asarray(path)
-        if (p.ndim == 2 and p.shape[1] == 3 and len(p) >= 2 and np.isfinite(p).all()
-                and _segments_free_serial(self.checker.geom, np.array(p[:-1], dtype=np.float64),
-                                          np.array(p[1:], dtype=np.float64)).all()):
-            return
-        super().verify(path)
-
     def _grow(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
               deadline: float, max_iterations: int | None) -> tuple[Tree, str]:
         """Grow the tree until the stop rule; return it and why it stopped."""
@@ -200,8 +186,9 @@ class RRTStarOpt(RRTStar):
     The filter cannot change which way round the obstacles the path goes. With the study's
     ``i_min=500`` the search stops at the first path once 500 samples are drawn; on the test
     zone's scenario F that path runs along the corridor behind room 2 rather than over its
-    walls (within 0.23 of the straight line at best, the study reports 0.196). ``i_min=5000``
-    finds the way over the walls (median 0.10, about 30 ms; ``benchmarks/bench_rrt.py``).
+    walls (within 0.23 of the straight line at best, the study reports 0.196). So this planner
+    defaults to ``i_min=5000``, which finds the way over the walls (median 0.10, about 30 ms;
+    ``benchmarks/bench_rrt.py``); pass ``i_min=500`` for the study's setting.
 
     Parameters
     ----------
@@ -215,6 +202,7 @@ class RRTStarOpt(RRTStar):
     def __init__(self, checker: CollisionChecker, *, spacing: float = 0.7,
                  filter_spacing: float = 0.1, filter_passes: int = 2,
                  **rrt_options: Any) -> None:
+        rrt_options.setdefault("i_min", 5000)  # see the class docstring (scenario F)
         super().__init__(checker, **rrt_options)
         self.spacing = _positive("spacing", spacing)
         self.filter_spacing = _positive("filter_spacing", filter_spacing)
