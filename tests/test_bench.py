@@ -481,3 +481,10 @@ def test_demo_end_to_end(tmp_path):
         assert f"report: {out / 'report.md'}" in r.stdout
         check_report_files = [out / "report.md", out / "report.html"]
         assert all(p.is_file() for p in check_report_files)
+
+
+def test_progress_bar_shows_runs_elapsed_and_eta(tiny, capsys):
+    run_bench(load_suite(tiny / "tiny.toml"), tiny / "o", runs=2, seed=0, progress=True)
+    err = capsys.readouterr().err
+    assert "tiny: 4/4 runs" in err
+    assert "elapsed" in err and "ETA" in err
