@@ -109,19 +109,31 @@ def random_query(draw):
 SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
+def full_levels(chk):
+    lev = np.empty(chk.map.shape, np.uint8)
+    K.cell_levels_nb(chk.geom, lev)
+    return lev
+
+
 @SETTINGS
 @given(random_query())
 def test_levels_kernel_equals_brute_force_twin(q):
-    chk, _, _ = q
-    np.testing.assert_array_equal(cell_levels(chk),
-                                  K.cell_levels_py(chk.map, chk.radius, chk.tol))
+    chk, ends, _ = q
+    full = full_levels(chk)
+    np.testing.assert_array_equal(full, K.cell_levels_py(chk.map, chk.radius, chk.tol))
+    if ends is not None:  # the levels a search fills on its way are the same
+        grid_search(chk, *ends, theta=True, weight=1.0, coarse=2)
+        lazy = cell_levels(chk)
+        seen = lazy != K.UNSET
+        assert seen.any()
+        np.testing.assert_array_equal(lazy[seen], full[seen])
 
 
 @SETTINGS
 @given(random_query())
 def test_line_of_sight_kernel_equals_sampling_twin(q):
     chk, ends, rng = q
-    lev = cell_levels(chk)
+    lev = full_levels(chk)
     m = chk.map
     free_idx = np.argwhere(lev > 0)
     if len(free_idx) < 2:
@@ -159,7 +171,7 @@ def test_search_kernel_equals_heapq_twin(q, theta, coarse):
     hfield, cres, hfloor = (coarse_distances(chk, s, g, coarse) if coarse
                             else (None, 0.0, np.inf))
     code2, path2, iters2, exact2, los2 = K.grid_search_py(
-        chk.geom, cell_levels(chk), s, g, theta, 1.0, hfield=hfield, cres=cres, hfloor=hfloor)
+        chk.geom, full_levels(chk), s, g, theta, 1.0, hfield=hfield, cres=cres, hfloor=hfloor)
     if code2 == K.FOUND:  # the wrapper also makes the path pass the cautious checker
         path2, q, _ = K.make_checked_nb(chk.geom, path2, 8)
         exact2 += q
@@ -179,9 +191,13 @@ def test_coarse_distances_equal_scipy_dijkstra(q):
     dist, cres, hfloor = coarse_distances(chk, s, g, 2, slack=1e9)  # settle everything
     assert hfloor == np.inf
     cfree = np.zeros(dist.shape, bool)
-    lev = cell_levels(chk)
-    for ijk in np.argwhere(lev > 0):
+    m = chk.map
+    centres = m.cell_centers(np.indices(m.shape).reshape(3, -1).T).reshape(*m.shape, 3)
+    inside = np.all((centres >= m.bounds[0]) & (centres <= m.bounds[1]), axis=-1)
+    maybe = inside & (m.clearance_field - m.resolution / 2 >= chk.radius)
+    for ijk in np.argwhere(maybe):
         cfree[tuple(ijk // 2)] = True
+    assert np.all(cfree[tuple((np.argwhere(full_levels(chk) > 0) // 2).T)])  # optimistic
     idx = np.arange(cfree.size).reshape(cfree.shape)
     rows, cols, w = [], [], []
     for off in K.OFFS26:

@@ -8,7 +8,8 @@ The open lists are binary heaps held in five parallel arrays (key ``f``, a tie c
 parent, ``g``) and ordered by ``(f, tie)``: the tie counter is the push order, so the compiled
 kernel and its plain twin (``heapq`` on tuples) pop exactly the same sequence.
 
-Cell levels (:func:`cell_levels_nb`) classify each map cell for a ball of radius ``r``:
+Cell levels (:func:`_classify`, filled lazily by the kernels through :func:`_level`, or all at
+once by :func:`cell_levels_nb`) classify each map cell for a ball of radius ``r``:
 ``0`` the centre is not free (or outside the bounds), ``1`` the centre is free, ``2`` the whole
 cube is free with the checker's margin to spare (the centre's exact clearance is at least
 ``r + tol + h*sqrt(3)``, ``h`` half a cell, ``tol`` the segment check's caution).
@@ -306,49 +307,59 @@ def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None):
 
 # -- cell levels ----------------------------------------------------------------------------
 
+UNSET = 255  #: a cell level not computed yet (levels are filled on first use)
+
+
 @nb.njit(cache=True)
-def cell_levels_nb(geom, levels):
-    """Fill ``levels`` (the map's shape, uint8) with 0 / 1 / 2 (see the module docstring;
-    level 2 asks for ``r + tol + h*sqrt(3)``, so that :func:`segment_free_nb`, a quarter cell
-    cautious, also accepts every segment through level-2 cells).
+def _classify(geom, i, j, k):
+    """The level of cell (i, j, k) (see the module docstring; level 2 asks for
+    ``r + tol + h*sqrt(3)``, so that :func:`segment_free_nb`, a quarter cell cautious, also
+    accepts every segment through level-2 cells).
 
     The clearance field settles most cells (``D - h*sqrt(3) <= d <= D - h`` at a centre);
     the band in between, and every cell near the grid's faces when outside counts as
-    blocked, gets the exact distance. Returns how many cells needed it.
-    """
+    blocked, gets the exact distance."""
     field, origin, res, bmin, bmax, r = geom[0], geom[2], geom[3], geom[4], geom[5], geom[6]
-    outside_blocked = geom[8]
     nx, ny, nz = field.shape
     h = 0.5 * res
     h3 = h * SQRT3
     r2 = r + geom[7] + h3  # + tol: the checker's sphere tracing then accepts every point
+    x = origin[0] + (i + 0.5) * res
+    y = origin[1] + (j + 0.5) * res
+    z = origin[2] + (k + 0.5) * res
+    if not (bmin[0] <= x <= bmax[0] and bmin[1] <= y <= bmax[1] and bmin[2] <= z <= bmax[2]):
+        return 0
+    d = field[i, j, k]
     edge = int(math.ceil((r2 + h3) / res)) + 1  # cells this close to a face: ask exactly
-    exact = 0
+    near_face = geom[8] and (i < edge or j < edge or k < edge
+                             or i >= nx - edge or j >= ny - edge or k >= nz - edge)
+    if not near_face:
+        if d - h3 >= r2:
+            return 2
+        if d - h < r:
+            return 0
+    c = clearance_nb(geom, x, y, z, r2 + res)
+    return 2 if c >= r2 else (1 if c >= r else 0)
+
+
+@nb.njit(cache=True, inline="always")
+def _level(geom, levels, i, j, k):
+    """``levels[i, j, k]``, computed and kept on first use."""
+    v = levels[i, j, k]
+    if v == UNSET:
+        v = _classify(geom, i, j, k)
+        levels[i, j, k] = v
+    return v
+
+
+@nb.njit(cache=True)
+def cell_levels_nb(geom, levels):
+    """Fill ``levels`` (the map's shape, uint8) with every cell's level at once."""
+    nx, ny, nz = levels.shape
     for i in range(nx):
-        x = origin[0] + (i + 0.5) * res
         for j in range(ny):
-            y = origin[1] + (j + 0.5) * res
             for k in range(nz):
-                z = origin[2] + (k + 0.5) * res
-                if not (bmin[0] <= x <= bmax[0] and bmin[1] <= y <= bmax[1]
-                        and bmin[2] <= z <= bmax[2]):
-                    levels[i, j, k] = 0
-                    continue
-                d = field[i, j, k]
-                near_face = outside_blocked and (
-                    i < edge or j < edge or k < edge
-                    or i >= nx - edge or j >= ny - edge or k >= nz - edge)
-                if not near_face:
-                    if d - h3 >= r2:
-                        levels[i, j, k] = 2
-                        continue
-                    if d - h < r:
-                        levels[i, j, k] = 0
-                        continue
-                exact += 1
-                c = clearance_nb(geom, x, y, z, r2 + res)
-                levels[i, j, k] = 2 if c >= r2 else (1 if c >= r else 0)
-    return exact
+                levels[i, j, k] = _classify(geom, i, j, k)
 
 
 def cell_levels_py(occupancy, radius: float, tol: float) -> np.ndarray:
@@ -409,7 +420,7 @@ def los_nb(geom, levels, ax, ay, az, bx, by, bz, a_cell, b_cell, strict):
     dj = 1.0 / abs(dy) if j1 != j else inf
     dk = 1.0 / abs(dz) if k1 != k else inf
     n = abs(i1 - i) + abs(j1 - j) + abs(k1 - k)
-    lev = levels[i, j, k]
+    lev = _level(geom, levels, i, j, k)
     need_mid = False
     if a_cell and lev == 0:
         return 0
@@ -435,7 +446,7 @@ def los_nb(geom, levels, ax, ay, az, bx, by, bz, a_cell, b_cell, strict):
                 tk = inf
         if s == n - 1 and not b_cell:
             break
-        lev = levels[i, j, k]
+        lev = _level(geom, levels, i, j, k)
         if lev == 0:
             return 0
         if lev == 1:
@@ -540,7 +551,7 @@ def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
                 k = ck + c - link
                 if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
                     continue
-                if levels[i, j, k] == 0:
+                if _level(geom, levels, i, j, k) == 0:
                     continue
                 x = origin[0] + (i + 0.5) * res
                 y = origin[1] + (j + 0.5) * res
@@ -558,16 +569,26 @@ def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
 # -- an obstacle-aware heuristic: distances to the goal on a coarse grid --------------------
 
 @nb.njit(cache=True)
-def coarse_free_nb(levels, f, out):
-    """``out`` (coarse shape, uint8): 1 where any of the ``f**3`` cells has a free centre.
+def coarse_free_nb(geom, f, out):
+    """``out`` (coarse shape, uint8): 1 where any of the ``f**3`` cells may have a free centre
+    (in the bounds, clearance field ``D - h >= r``, an upper bound of the exact clearance).
 
     Optimistic on purpose: every free path of cells maps to a path of such coarse cells."""
-    nx, ny, nz = levels.shape
+    field, origin, res, bmin, bmax, r = geom[0], geom[2], geom[3], geom[4], geom[5], geom[6]
+    nx, ny, nz = field.shape
+    h = 0.5 * res
     out[:] = 0
     for i in range(nx):
+        x = origin[0] + (i + 0.5) * res
+        if not bmin[0] <= x <= bmax[0]:
+            continue
         for j in range(ny):
+            y = origin[1] + (j + 0.5) * res
+            if not bmin[1] <= y <= bmax[1]:
+                continue
             for k in range(nz):
-                if levels[i, j, k] > 0:
+                z = origin[2] + (k + 0.5) * res
+                if bmin[2] <= z <= bmax[2] and field[i, j, k] - h >= r:
                     out[i // f, j // f, k // f] = 1
 
 
@@ -743,10 +764,9 @@ def grid_search_init_nb(geom, levels, start, goal, slink, scell, g, parent, flag
 @nb.njit(cache=True)
 def _edge_ok(geom, levels, nyz, nz, a, b, ax, ay, az, bx, by, bz, st):
     """Whether the grid edge between neighbouring cells a and b is free."""
-    ia = a // nyz
-    ib = b // nyz
-    la = levels[ia, (a // nz) % (nyz // nz), a % nz]
-    lb = levels[ib, (b // nz) % (nyz // nz), b % nz]
+    ny = nyz // nz
+    la = _level(geom, levels, a // nyz, (a // nz) % ny, a % nz)
+    lb = _level(geom, levels, b // nyz, (b // nz) % ny, b % nz)
     if la == 2 and lb == 2:
         return True
     st[ST_EXACT] += 1
@@ -901,7 +921,7 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
             k = sk + OFFS26[o, 2]
             if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
                 continue
-            if levels[i, j, k] == 0:
+            if _level(geom, levels, i, j, k) == 0:
                 continue
             nb_ = i * nyz + j * nz + k
             fl = flags[nb_]

@@ -17,8 +17,8 @@
    along those arcs.
 
 Every segment of the result is checked exactly (:func:`~octopilot.collision.segment_free_nb`),
-so it passes the checker's verification. The cell levels are computed once per checker and
-shared by every planner built on it.
+so it passes the checker's verification. The cell levels are kept per checker and
+shared by every planner built on it (the levels are filled as searches meet cells).
 """
 
 from __future__ import annotations
@@ -49,12 +49,13 @@ _LEVELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def cell_levels(checker: CollisionChecker) -> np.ndarray:
-    """The checker's cell levels (0 centre not free, 1 centre free, 2 cube free), cached."""
+    """The checker's cell levels (0 centre not free, 1 centre free, 2 cube free), one array
+    per checker, filled by the kernels as they meet cells (:data:`~._grid_kernels.UNSET`
+    where none has yet): a search touches a small part of a 13 M-cell grid, and classifying
+    all of it up front cost a second."""
     lev = _LEVELS.get(checker)
     if lev is None:
-        lev = np.empty(checker.map.shape, dtype=np.uint8)
-        K.cell_levels_nb(checker.geom, lev)
-        lev.setflags(write=False)
+        lev = np.full(checker.map.shape, K.UNSET, dtype=np.uint8)
         _LEVELS[checker] = lev
     return lev
 
@@ -100,10 +101,9 @@ def coarse_distances(checker: CollisionChecker, start: np.ndarray, goal: np.ndar
     in metres, settled range)."""
     cache = _COARSE.setdefault(checker, {})
     if factor not in cache:
-        levels = cell_levels(checker)
-        shape = tuple(-(-s // factor) for s in levels.shape)
+        shape = tuple(-(-s // factor) for s in checker.map.shape)
         cfree = np.empty(shape, np.uint8)
-        K.coarse_free_nb(levels, factor, cfree)
+        K.coarse_free_nb(checker.geom, factor, cfree)
         cache[factor] = [cfree, np.empty(shape, np.float32), np.empty(cfree.size, np.uint8),
                          K.new_heap(2 * cfree.size + 32)]
     entry = cache[factor]
