@@ -268,3 +268,20 @@ def test_result_to_json_round_trip(tmp_path, maps, planner) -> None:
     written = write_result_json(tmp_path / "deep" / "r.json", res, 0.3)
     assert json.loads(written.read_text()) == d
     assert not list((tmp_path / "deep").glob("*.part"))
+
+
+def test_plan_passes_planner_options(capsys, tmp_path, maps) -> None:
+    out = tmp_path / "p.json"
+    rc, _, err = _run(capsys, str(maps["ours"]), "--start", START, "--goal", GOAL,
+                      "--planner", "rrtstar", "--bounds", BOUNDS, "--seed", "2",
+                      "--option", "i_min=700", "--option", "step=0.5", "-o", str(out))
+    assert rc == 0, err
+    data = json.loads(out.read_text())
+    assert data["options"]["i_min"] == 700 and data["options"]["step"] == 0.5
+    assert data["iterations"] >= 700
+    rc, _, err = _run(capsys, str(maps["ours"]), "--start", START, "--goal", GOAL,
+                      "--planner", "rrtstar", "--bounds", BOUNDS, "--option", "no_such=1")
+    assert rc == 2 and len(err) == 1 and "no_such" in err[0]
+    rc, _, err = _run(capsys, str(maps["ours"]), "--start", START, "--goal", GOAL,
+                      "--option", "i_min")
+    assert rc == 2 and err == ["octopilot: error: --option must be NAME=VALUE, got 'i_min'"]

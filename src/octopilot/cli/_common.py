@@ -43,3 +43,35 @@ def radius_arg(text: str) -> float:
     if not np.isfinite(r) or r <= 0:
         raise InputError(f"--radius must be > 0, got {text}")
     return r
+
+
+def add_option_arg(p: argparse.ArgumentParser) -> None:
+    """``--option NAME=VALUE`` (repeatable): a planner option, as the Python API takes it."""
+    p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                   help="planner option, repeatable (e.g. --option i_min=5000)")
+
+
+def parse_options(items: list[str]) -> dict[str, object]:
+    """``["i_min=5000", "reverse=true"]`` -> ``{"i_min": 5000, "reverse": True}``."""
+    out: dict[str, object] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or not name.isidentifier():
+            raise InputError(f"--option must be NAME=VALUE, got {item!r}")
+        out[name] = _option_value(text.strip())
+    return out
+
+
+def _option_value(text: str) -> object:
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("none", "null"):
+        return None
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text

@@ -14,6 +14,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+from ._common import add_option_arg, parse_options
+
 __all__ = ["register", "run", "read_path_json"]
 
 _DEFAULT_PLANNER = "thetastar"
@@ -48,6 +50,7 @@ def register(subparsers: Any) -> None:
                    help="seed of randomised planners")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="stop the planner after S seconds")
+    add_option_arg(p)
     p.add_argument("--speed", type=float, default=1.0, metavar="V",
                    help="commanded speed along the path, m/s (default 1.0)")
     p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
@@ -193,8 +196,8 @@ def _plan(args: argparse.Namespace, checker: Any, start: Any, goal: Any) -> tupl
         raise InputError(f"--seed must be >= 0, got {args.seed}")
     if args.time_limit is not None and not args.time_limit > 0:
         raise InputError(f"--time-limit must be seconds > 0, got {args.time_limit:g}")
-    res = make_planner(name, checker).solve(start, goal, seed=args.seed,
-                                            time_limit=args.time_limit)
+    res = make_planner(name, checker, **parse_options(args.option)).solve(
+        start, goal, seed=args.seed, time_limit=args.time_limit)
     if res.status is PlanStatus.INVALID_START:
         raise InvalidStartError(res.message)
     if res.status is PlanStatus.INVALID_GOAL:

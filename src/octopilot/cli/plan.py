@@ -17,6 +17,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ._common import add_option_arg, parse_options
+
 __all__ = ["register", "result_to_json", "write_result_json", "parse_point", "run"]
 
 _PLOT_SUFFIXES = (".png", ".html")
@@ -49,6 +51,7 @@ def register(subparsers: Any) -> None:
                    help="seed of randomised planners (same seed, same path)")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="stop the planner after S seconds")
+    add_option_arg(p)
     p.add_argument("-o", "--output", metavar="PATH.json", help="write the result as JSON")
     p.add_argument("--plot", action="append", default=[], metavar="FILE.png|FILE.html",
                    help="draw the map with the path: .png top view coloured by height, .html "
@@ -206,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
     names = available_planners()
     if args.planner not in names:
         raise InputError(f"unknown planner {args.planner!r}; available: {', '.join(names)}")
+    options = parse_options(args.option)
     plots = _check_plot_targets(args.plot)
     map_path = Path(args.map)
     if not map_path.is_file():
@@ -215,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
 
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
     checker = CollisionChecker(occupancy, radius)
-    planner = make_planner(args.planner, checker)
+    planner = make_planner(args.planner, checker, **options)
     result = planner.solve(start, goal, seed=args.seed, time_limit=args.time_limit)
 
     if result.status is PlanStatus.INVALID_START:
