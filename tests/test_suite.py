@@ -105,6 +105,7 @@ def test_scenario_bounds_override(tiny_dir):
         (("start = [0.5, 0.5, 1]", 'start = [0.5, "a", 1]'), "start must be 3 numbers"),
         (("start = [0.5, 0.5, 1]", ""), "missing field 'start'"),
         (("goal = [3.5, 0.5, 1]", "goal = [3.5, 0.5, 9]"), "goal [3.5, 0.5, 9.0] is outside"),
+        (('name = "rrtstar"', 'name = "warp-drive"'), "unknown planner 'warp-drive'; available:"),
         (("runs = 2", "runs = 0"), "runs must be an integer >= 1"),
         (("runs = 2", "runs = 1.5"), "runs must be an integer >= 1"),
         (("runs = 2", 'options = "fast"'), "options must be a table"),

@@ -259,6 +259,7 @@ def parse_suite(data: Mapping[str, Any], *, base_dir: str | Path | None = None,
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise SuiteError(f"{where}: each planner may appear once, repeated: {', '.join(dupes)}")
+    check_planners(names, where)
     return Suite(name=name, scenarios=scenarios, planners=planners, radius=radius, bounds=bounds,
                  resolution=resolution, unknown=unknown, world=world, map=map_path,
                  source=source, description=description, model_paths=model_paths)
