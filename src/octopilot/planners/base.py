@@ -167,8 +167,9 @@ class Planner:
         planner's own default. The same ``seed`` gives the same path.
         """
         t0 = time.perf_counter()
-        s = as_point(start, "start")
-        g = as_point(goal, "goal")
+        # copies: the result freezes its start and goal, never the caller's own arrays
+        s = as_point(start, "start").copy()
+        g = as_point(goal, "goal").copy()
         if time_limit is not None and not (float(time_limit) > 0):
             raise InputError(f"time_limit must be > 0 seconds, got {time_limit!r}")
         if max_iterations is not None and int(max_iterations) < 1:
