@@ -67,11 +67,12 @@ def test_a_door_between_lattice_rows_needs_the_finer_lattice():
     # 1.9, the 0.2 m rows include 1.7
     chk = CollisionChecker(door_map((1.25, 2.0)), 0.25)
     start, goal = [1.0, 0.3, 0.5], [3.0, 0.3, 0.5]
-    study = make_planner("astar", chk, min_step=None).solve(start, goal)
+    study = make_planner("astar", chk, retry_step=None).solve(start, goal)
     assert study.status is PlanStatus.NO_PATH
-    res = make_planner("astar", chk).solve(start, goal)
+    res = make_planner("astar", chk, retry_step=0.2).solve(start, goal)
     assert res.status is PlanStatus.SOLVED
     assert res.stats["steps_tried"] == [0.4, 0.2]
+    assert res.iterations > study.iterations  # both searches counted
 
 
 def test_enclosed_goal_is_no_path_and_start_in_collision_is_invalid_start():
@@ -90,10 +91,11 @@ def test_iteration_limit_is_a_timeout():
 
 
 @pytest.mark.parametrize("bad", [0, -1, float("nan"), "x"])
-def test_bad_step_is_one_clear_error(bad):
+@pytest.mark.parametrize("option", ["step", "retry_step"])
+def test_bad_step_is_one_clear_error(bad, option):
     chk = CollisionChecker(door_map(), 0.2)
-    with pytest.raises(InputError, match="step"):
-        make_planner("astar", chk, step=bad)
+    with pytest.raises(InputError, match=option):
+        make_planner("astar", chk, **{option: bad})
 
 
 def test_heap_pops_in_key_then_push_order():
@@ -143,7 +145,7 @@ def test_kernel_equals_plain_twin(q, step):
     b = chk.map.bounds
     imin, dims = lattice_extent(s, b[0], b[1], step)
     status, path, iters, segs, points = K.lattice_astar_py(chk.geom, s, g, step, imin, dims)
-    res = make_planner("astar", chk, step=step, min_step=None).solve(s, g)
+    res = make_planner("astar", chk, step=step, retry_step=None).solve(s, g)
     if status == K.FOUND:
         assert res.status is PlanStatus.SOLVED
         np.testing.assert_array_equal(res.path, path)

@@ -47,13 +47,16 @@ class AStar(Planner):
     ----------
     checker : CollisionChecker
     step : float, lattice step in metres (default 0.4, the study's).
-    min_step : float or None
+    retry_step : float or None
         Not in the study: when the lattice is exhausted without reaching the goal (a passage
-        narrower than the step lets no lattice line through, like the test zone's room-1 door
-        from (0, 0, 1)), search again on the lattice of half the step, anchored at the same
-        start, down to ``min_step`` (default 0.1 m). ``None`` keeps the study's single lattice.
+        whose free band falls between two lattice rows lets no lattice line through, like the
+        test zone's room-1 door from (0, 0, 1)), search once more on a lattice of this step
+        (default 0.1 m), anchored at the same start. Straight to the fine lattice, not by
+        halving: exhausting an intermediate lattice costs more than the fine search (scenario D:
+        0.2 m lattice exhausted in 0.9 s, 0.1 m lattice solved in 22 ms). ``None`` keeps the
+        study's single lattice.
 
-    ``iterations`` in the result are node expansions (all lattices tried); ``map_queries`` the
+    ``iterations`` in the result are node expansions (both lattices); ``map_queries`` the
     checks made: one point check per lattice node touched, and the segment checks (edges, and
     the final link to the goal). ``stats["steps_tried"]`` lists the lattice steps searched.
 
@@ -69,33 +72,29 @@ class AStar(Planner):
     """
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.4,
-                 min_step: float | None = 0.1) -> None:
+                 retry_step: float | None = 0.1) -> None:
         step = _positive(step, "step")
-        if min_step is not None:
-            min_step = min(_positive(min_step, "min_step"), step)
-        super().__init__(checker, step=step, min_step=min_step)
+        if retry_step is not None:
+            retry_step = _positive(retry_step, "retry_step")
+        super().__init__(checker, step=step, retry_step=retry_step)
         self.step = step
-        self.min_step = min_step
+        self.retry_step = retry_step
 
     def _solve(self, start, goal, *, rng, deadline, max_iterations) -> RawPlan:
-        step = self.step
-        iters = queries = 0
-        tried = []
-        while True:
-            raw = self._search(start, goal, step, deadline,
-                               None if max_iterations is None else max_iterations - iters)
-            iters += raw.iterations
-            queries += raw.kernel_queries
-            tried.append(step)
-            if (raw.status is not PlanStatus.NO_PATH or self.min_step is None
-                    or step / 2 < self.min_step * (1 - 1e-9)):
-                break
-            step /= 2
-        raw.iterations, raw.kernel_queries = iters, queries
+        raw = self._search(start, goal, self.step, deadline, max_iterations)
+        tried = [self.step]
+        if (raw.status is PlanStatus.NO_PATH and self.retry_step is not None
+                and self.retry_step < self.step):
+            first = raw
+            left = None if max_iterations is None else max_iterations - first.iterations
+            raw = self._search(start, goal, self.retry_step, deadline, left)
+            tried.append(self.retry_step)
+            raw.iterations += first.iterations
+            raw.kernel_queries += first.kernel_queries
+            if raw.status is PlanStatus.NO_PATH:
+                raw.message = (f"astar: no collision-free path on the {self.step:g} m nor the "
+                               f"{self.retry_step:g} m lattice ({raw.iterations} nodes expanded)")
         raw.stats["steps_tried"] = tried
-        if raw.status is PlanStatus.NO_PATH and len(tried) > 1:
-            raw.message = (f"astar: no collision-free path on lattices of step "
-                           f"{', '.join(f'{s:g}' for s in tried)} m ({iters} nodes expanded)")
         return raw
 
     def _search(self, start, goal, step, deadline, max_iterations) -> RawPlan:
