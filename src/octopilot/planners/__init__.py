@@ -28,7 +28,7 @@ __all__ = [
     "register_planner",
 ]
 
-# Modules whose import registers planners. Optional ones (OMPL) register only when importable.
+# Modules whose import registers planners (ompl_planners registers nothing without OMPL).
 _PLANNER_MODULES = ("astar", "thetastar", "rrt_star", "ompl_planners")
 _loaded = False
 
@@ -39,8 +39,4 @@ def _load_all() -> None:
         return
     _loaded = True
     for mod in _PLANNER_MODULES:
-        try:
-            importlib.import_module(f"{__name__}.{mod}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__name__}.{mod}":
-                raise
+        importlib.import_module(f"{__name__}.{mod}")
