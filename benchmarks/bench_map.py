@@ -72,7 +72,8 @@ def main() -> None:
     print(f"clearance field         {t_field:6.2f} s   (target <= 1 s)")
     print(f"points free             {args.points / t_pts / 1e6:6.2f} M/s ({free.mean():.0%} free) "
           "(target >= 5 M/s)")
-    print(f"1 m segments free       {args.segments / t_seg / 1e6:6.2f} M/s ({sfree.mean():.0%} free)"
+    print(f"1 m segments free       {args.segments / t_seg / 1e6:6.2f} M/s "
+          f"({sfree.mean():.0%} free)"
           " (target >= 1 M/s)")
     print(f"map + field memory      {mem_map:6.1f} MB  (target <= 200 MB; RSS growth over load)")
     print(f"process peak RSS        {peak:6.1f} MB  (includes benchmark inputs)")

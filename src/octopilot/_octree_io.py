@@ -116,7 +116,8 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
     pairs = np.unpackbits(data.reshape(-1, 1), axis=1, bitorder="little").reshape(-1, 8, 2)
     n_nodes = 1 + int(pairs.any(axis=2).sum())
     header = (
-        BT_HEADER + b"\n# (feel free to add / change comments, but leave the first line as it is!)\n"
+        BT_HEADER
+        + b"\n# (feel free to add / change comments, but leave the first line as it is!)\n"
         + b"#\nid OcTree\n"
         + f"size {n_nodes}\nres {float(resolution)!r}\ndata\n".encode()
     )
@@ -153,7 +154,8 @@ def read_octree(path: str | os.PathLike[str]):
         tree = octomap.OcTree(0.1)
         ok = tree.readBinary(os.fspath(p).encode())
         if not ok:
-            raise MapFormatError(f"{p}: OctoMap could not read this .bt file (corrupt or truncated)")
+            raise MapFormatError(
+                f"{p}: OctoMap could not read this .bt file (corrupt or truncated)")
         _check_tree_complete(p, head, tree)
         return tree
     if first.startswith(b"# Octomap OcTree file"):
@@ -168,7 +170,8 @@ def read_octree(path: str | os.PathLike[str]):
         except Exception as exc:  # octomap-python raises plain exceptions
             raise MapFormatError(f"{p}: OctoMap could not read this .ot file: {exc}") from exc
         if tree is None or not isinstance(tree, octomap.OcTree):
-            raise MapFormatError(f"{p}: OctoMap could not read this .ot file (corrupt or truncated)")
+            raise MapFormatError(
+                f"{p}: OctoMap could not read this .ot file (corrupt or truncated)")
         _check_tree_complete(p, head, tree)
         return tree
     raise MapFormatError(

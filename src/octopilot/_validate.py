@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from .errors import InputError
@@ -79,7 +78,8 @@ def parse_floats(text: str, count: int, name: str) -> list[float]:
     """Parse ``"1,2,3"`` into ``count`` finite floats (CLI helper)."""
     parts = [p for p in text.replace(" ", "").split(",") if p != ""]
     if len(parts) != count:
-        raise InputError(f"{name} needs {count} comma-separated numbers, got {len(parts)}: {text!r}")
+        raise InputError(
+            f"{name} needs {count} comma-separated numbers, got {len(parts)}: {text!r}")
     try:
         vals = [float(p) for p in parts]
     except ValueError as exc:

@@ -3,7 +3,8 @@
 A cell of an :class:`OccupancyMap` is exactly one finest-level voxel of an OctoMap octree of the
 same resolution: the cell with index ``i`` along an axis covers
 ``[(origin_key + i - 32768) * res, (origin_key + i - 32767) * res)``, the cube OctoMap's key
-``origin_key + i`` covers. That alignment is what lets a map round-trip through ``.bt`` cell for cell.
+``origin_key + i`` covers. That alignment is what lets a map round-trip through ``.bt`` cell for
+cell.
 """
 
 from __future__ import annotations

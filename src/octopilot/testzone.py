@@ -45,7 +45,8 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("B", (0, 0, 1), (-5, -7.5, 1), STUDY_BOUNDS, "goal in the corner behind room 2"),
         Scenario("C", (1, 7, 1), (6, -7.5, 1), STUDY_BOUNDS,
                  "long diagonal in line of sight, small obstacles"),
-        Scenario("D", (0, 0, 1), (-4, 5.5, 1), STUDY_BOUNDS, "goal inside room 1, through its door"),
+        Scenario("D", (0, 0, 1), (-4, 5.5, 1), STUDY_BOUNDS,
+                 "goal inside room 1, through its door"),
         Scenario("E", (-5, -7.5, 1), (-4, 5.5, 1), STUDY_BOUNDS,
                  "from behind room 2 into room 1: two narrow passages"),
         Scenario("F", (-5, -7.5, 1), (1.83, 6.83, 4), STUDY_BOUNDS_F, "3D: to the top of pillar 1"),
@@ -96,7 +97,8 @@ def _build_boxes() -> tuple[tuple[float, ...], ...]:
     rx0, rx1, ry0, ry1 = -6.37, -0.16, 0.73, 6.95
     boxes += _wall_x(rx0, rx1, ry0, ry0 + WALL) + _wall_x(rx0, rx1, ry1 - WALL, ry1)
     boxes += _swap_xy(_wall_x(ry0 + WALL, ry1 - WALL, rx0, rx0 + WALL))
-    boxes += _swap_xy(_wall_x(ry0 + WALL, ry1 - WALL, rx1 - WALL, rx1, ((1.62, 2.65, 0.0, DOOR_TOP),)))
+    boxes += _swap_xy(_wall_x(ry0 + WALL, ry1 - WALL, rx1 - WALL, rx1,
+                              ((1.62, 2.65, 0.0, DOOR_TOP),)))
     boxes.append((-6.10, -5.00, 1.00, 6.70, 0.0, 0.75))  # bench
     # room 2 (south-west), door in its north wall
     sx0, sx1, sy0, sy1 = -6.37, 0.39, -6.57, -0.97

@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from ..errors import OctopilotError
 
@@ -21,7 +22,7 @@ _COMMANDS = ("demo", "convert", "info", "check", "plan", "bench", "report", "fly
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2, like every other bad input
+    def error(self, message: str) -> NoReturn:  # one line, exit 2, like every other bad input
         self.exit(2, f"octopilot: error: {message}\n")
 
 
