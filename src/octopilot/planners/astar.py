@@ -67,8 +67,8 @@ class AStar(Planner):
     >>> m = OccupancyMap.from_boxes([(1, 1.2, -2, 0.5, 0, 2)], resolution=0.1,
     ...                             bounds=[-1, 3, -2, 2, 0, 2])
     >>> res = AStar(CollisionChecker(m, 0.3)).solve([0, -1, 1], [2, -1, 1])
-    >>> bool(res), res.length > 2.0
-    (True, True)
+    >>> bool(res), round(res.length, 2)  # around the wall's end at y = 0.5
+    (True, 5.06)
     """
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.4,

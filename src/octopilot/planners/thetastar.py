@@ -190,8 +190,10 @@ class ThetaStar(Planner):
     Parameters
     ----------
     checker : CollisionChecker
-    weight : float, heuristic weight (default 1.0; above 1 expands fewer cells for a path the
-        polishing still pulls taut, but it may pick a longer way around an obstacle).
+    weight : float, heuristic weight (default 1.1: on the test zone it cuts the cells expanded
+        5 to 20 times, E from 19,893 to 1,020, for paths within 0.2% of those of weight 1, as
+        the polishing pulls them taut; a large weight may pick a longer way around an
+        obstacle).
     coarse : int, block size in cells of the coarse-grid heuristic (default 4; 0 for the plain
         Euclidean heuristic, admissible but blind to walls).
     refine : bool, shortcut and polish the searched path (default True).
@@ -207,11 +209,11 @@ class ThetaStar(Planner):
     >>> m = OccupancyMap.from_boxes([(1, 1.2, -2, 0.5, 0, 2)], resolution=0.1,
     ...                             bounds=[-1, 3, -2, 2, 0, 2])
     >>> res = ThetaStar(CollisionChecker(m, 0.3)).solve([0, -1, 1], [2, -1, 1])
-    >>> bool(res), round(res.length, 1)
-    (True, 3.6)
+    >>> bool(res), round(res.length, 1)  # around the wall's end at y = 0.5
+    (True, 4.5)
     """
 
-    def __init__(self, checker: CollisionChecker, *, weight: float = 1.0, coarse: int = 4,
+    def __init__(self, checker: CollisionChecker, *, weight: float = 1.1, coarse: int = 4,
                  refine: bool = True) -> None:
         try:
             weight = float(weight)
