@@ -276,3 +276,14 @@ def test_paths_are_free_and_no_longer_than_astar(q):
         assert th.length >= np.linalg.norm(g - s) - 1e-9
     else:
         assert th.status is PlanStatus.NO_PATH
+
+
+def test_make_checked_keeps_free_paths_and_refuses_blocked_ones():
+    chk = CollisionChecker(door_map(), R)
+    free = np.array([[1, 1.5, 0.5], [3, 1.5, 0.5], [3, 0.5, 0.5]])
+    out, q, ok = K.make_checked_nb(chk.geom, free, 8)
+    assert ok and q == 2
+    np.testing.assert_array_equal(out, free)
+    through_wall = np.array([[1, 0.5, 0.5], [3, 0.5, 0.5]])
+    _, _, ok = K.make_checked_nb(chk.geom, through_wall, 3)
+    assert not ok

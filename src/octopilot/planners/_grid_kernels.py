@@ -13,9 +13,12 @@ once by :func:`cell_levels_nb`) classify each map cell for a ball of radius ``r`
 ``0`` the centre is not free (or outside the bounds), ``1`` the centre is free, ``2`` the whole
 cube is free with the checker's margin to spare (the centre's exact clearance is at least
 ``r + tol + h*sqrt(3)``, ``h`` half a cell, ``tol`` the segment check's caution).
-A segment whose cells are all level 2 is free without asking the checker; one that crosses a
-level-1 cell is asked exactly (:func:`~octopilot.collision.segment_free_nb`); one that crosses a
-level-0 cell is taken as blocked (conservative: it only costs the search a little optimality).
+A segment whose cells are all level 2 is free without asking the checker (who would agree);
+one that crosses a level-0 cell is taken as blocked (conservative: it only costs the search a
+little optimality); one that crosses a level-1 cell is asked exactly
+(:func:`~octopilot.collision.segment_free_nb`), or, in the searches' *strict* sight, taken as
+blocked too: the exact check of a long segment grazing an obstacle costs hundreds of distance
+evaluations, and the polishing that follows the search pulls the path close anyway.
 """
 
 from __future__ import annotations
@@ -1265,7 +1268,6 @@ def make_checked_nb(geom, path, max_depth):
     stack_b = np.empty((max_depth + 2, 3))
     stack_d = np.empty(max_depth + 2, np.int64)
     for s in range(n - 1):
-        top = 0
         stack_a[0] = path[s]
         stack_b[0] = path[s + 1]
         stack_d[0] = 0
