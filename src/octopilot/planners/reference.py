@@ -30,7 +30,7 @@ from .._validate import as_point
 from ..collision import CollisionChecker
 from ..errors import InputError, InvalidGoalError, InvalidStartError, NoPathError
 from . import _grid_kernels as K
-from .thetastar import grid_search, refine_path
+from .thetastar import _Workspace, grid_search, refine_path
 
 __all__ = ["ReferencePath", "reference_path", "REFERENCE_SCHEDULE"]
 
@@ -105,8 +105,10 @@ def reference_path(checker: CollisionChecker, start: object, goal: object, *,
         return ReferencePath(p, d, d, d, 0, 1, time.perf_counter() - t0)
     best = None
     expansions = checks = 0
+    ws = _Workspace(checker.map.state.size)  # one set of search arrays for both seeds
     for theta in (False, True):
-        code, path, iters, q, _ = grid_search(checker, s, g, theta=theta, weight=1.0)
+        code, path, iters, q, _ = grid_search(checker, s, g, theta=theta, weight=1.0,
+                                              workspace=ws)
         expansions += iters
         checks += q
         if code != K.FOUND:
