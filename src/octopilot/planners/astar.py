@@ -12,11 +12,11 @@ A*): the path is the same optimal lattice path, for far fewer segment checks.
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 
+from .._validate import as_radius
 from ..collision import CollisionChecker
 from ..errors import InputError
 from . import _grid_kernels as K
@@ -73,9 +73,9 @@ class AStar(Planner):
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.4,
                  retry_step: float | None = 0.1) -> None:
-        step = _positive(step, "step")
+        step = as_radius(step, "astar: step")
         if retry_step is not None:
-            retry_step = _positive(retry_step, "retry_step")
+            retry_step = as_radius(retry_step, "astar: retry_step")
         super().__init__(checker, step=step, retry_step=retry_step)
         self.step = step
         self.retry_step = retry_step
@@ -153,12 +153,3 @@ class AStar(Planner):
         return RawPlan(PlanStatus.TIMEOUT, None, iters, queries,
                        f"astar: {why} reached after {iters} expansions", stats)
 
-
-def _positive(value: object, name: str) -> float:
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"astar: {name} must be a number, got {value!r}") from exc
-    if not math.isfinite(v) or v <= 0:
-        raise InputError(f"astar: {name} must be > 0 metres, got {v:g}")
-    return v
