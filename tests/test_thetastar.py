@@ -287,3 +287,11 @@ def test_make_checked_keeps_free_paths_and_refuses_blocked_ones():
     through_wall = np.array([[1, 0.5, 0.5], [3, 0.5, 0.5]])
     _, _, ok = K.make_checked_nb(chk.geom, through_wall, 3)
     assert not ok
+
+
+def test_without_refinement_the_searched_path_is_returned():
+    chk = CollisionChecker(door_map(), R)
+    raw = make_planner("thetastar", chk, refine=False).solve([1, 0.5, 0.5], [3, 0.5, 0.5])
+    polished = make_planner("thetastar", chk).solve([1, 0.5, 0.5], [3, 0.5, 0.5])
+    assert raw.length == pytest.approx(raw.stats["search_length"])
+    assert polished.length < raw.length
