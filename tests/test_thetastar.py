@@ -295,3 +295,18 @@ def test_without_refinement_the_searched_path_is_returned():
     polished = make_planner("thetastar", chk).solve([1, 0.5, 0.5], [3, 0.5, 0.5])
     assert raw.length == pytest.approx(raw.stats["search_length"])
     assert polished.length < raw.length
+
+
+@SETTINGS
+@given(random_query())
+def test_levels_with_outside_blocked_follow_the_exact_clearance(q):
+    chk, _, _ = q
+    m = chk.map.with_unknown("occupied")  # cells outside the grid count as blocked
+    chk = CollisionChecker(m, chk.radius)
+    centres = m.cell_centers(np.indices(m.shape).reshape(3, -1).T)
+    c = chk.clearance(centres)  # exact well beyond the thresholds (clearance_range 1 m)
+    inside = np.all((centres >= m.bounds[0]) & (centres <= m.bounds[1]), axis=1)
+    r2 = chk.radius + chk.tol + 0.5 * m.resolution * np.sqrt(3)
+    want = np.where(c >= r2, 2, np.where(c >= chk.radius, 1, 0))
+    want[~inside] = 0
+    np.testing.assert_array_equal(full_levels(chk).ravel(), want)

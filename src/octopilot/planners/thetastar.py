@@ -36,7 +36,7 @@ from .base import Planner, PlanStatus, RawPlan, register_planner
 __all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
 
 #: heap pops per kernel call between two looks at the clock
-_BUDGET = 1 << 15
+_BUDGET = 1 << 13
 
 #: (subdivision spacing m, polish sweeps, smallest move m) per polishing round
 REFINE_SCHEDULE: tuple[tuple[float, int, float], ...] = (
