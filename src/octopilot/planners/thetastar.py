@@ -191,7 +191,7 @@ class ThetaStar(Planner):
     ----------
     checker : CollisionChecker
     weight : float, heuristic weight (default 1.1: on the test zone it cuts the cells expanded
-        5 to 20 times, E from 19,893 to 1,020, for paths within 0.2% of those of weight 1, as
+        3 to 20 times, E from 19,893 to 1,020, for paths within 0.2% of those of weight 1, as
         the polishing pulls them taut; a large weight may pick a longer way around an
         obstacle).
     coarse : int, block size in cells of the coarse-grid heuristic (default 4; 0 for the plain
