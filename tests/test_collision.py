@@ -26,10 +26,12 @@ def wall_with_door(door=(1.0, 2.03)):
 def test_known_point_answers():
     m = OccupancyMap.from_boxes([(1, 2, -1, 1, 0, 2)], resolution=RES, bounds=[-2, 4, -2, 2, 0, 2])
     chk = CollisionChecker(m, 0.4)
-    assert chk.point_free([0.6, 0, 1])  # exactly r from the face
-    assert not chk.point_free([0.61, 0, 1])
+    need = 0.4 + chk.tol  # free points keep the quarter-cell margin
+    assert chk.point_free([1 - need - 1e-6, 0, 1])
+    assert not chk.point_free([1 - need + 1e-6, 0, 1])
+    assert chk.clearance([[0.6, 0, 1]])[0] == pytest.approx(0.4)  # exact distance
     # the corner edge of the box at (1, 1): distance along the diagonal
-    d = 0.4 / np.sqrt(2)
+    d = need / np.sqrt(2)
     assert chk.point_free([1 - d - 1e-6, 1 + d + 1e-6, 1])
     assert not chk.point_free([1 - d + 1e-3, 1 + d - 1e-3, 1])
     assert not chk.point_free([1.5, 0, 1])  # inside
@@ -69,6 +71,17 @@ def test_segment_tolerance_is_a_quarter_cell():
     assert chk.segment_free([x, -1.8, 1], [x, 1.8, 1])
     x = 1 - 0.4 + 1e-3
     assert not chk.segment_free([x, -1.8, 1], [x, 1.8, 1])
+
+
+def test_every_free_point_can_start_a_segment():
+    """A start just outside r + tol is free and segments leave it in every direction that
+    moves away; the reverse direction agrees (no start is free but unable to move)."""
+    m = OccupancyMap.from_boxes([(1, 2, -1, 1, 0, 2)], resolution=RES, bounds=[-2, 4, -2, 2, 0, 2])
+    chk = CollisionChecker(m, 0.4)
+    a = np.array([1 - 0.4 - chk.tol - 1e-4, 0, 1])
+    assert chk.point_free(a)
+    for b in ([-1, 0, 1], [-1, 1.5, 1], [0.5, -1.8, 1.5]):
+        assert chk.segment_free(a, b) and chk.segment_free(b, a)
 
 
 def test_counts_queries():
@@ -141,7 +154,7 @@ def test_points_agree_with_brute_force(args):
     pts = rng.random((300, 3)) * hi
     free = chk.points_free(pts)
     d = clearance_naive(m, pts)
-    np.testing.assert_array_equal(free, d >= radius)
+    np.testing.assert_array_equal(free, d >= radius + chk.tol)
     exact = chk.clearance(pts)
     small = d < chk.clearance_range
     np.testing.assert_allclose(exact[small], d[small], atol=1e-9)
@@ -200,4 +213,4 @@ def test_interior_fast_path_agrees_with_brute_force(seed):
     small = d < chk.clearance_range
     assert small.sum() > 300
     np.testing.assert_allclose(got[small], d[small], atol=1e-9)
-    np.testing.assert_array_equal(chk.points_free(pts), d >= 0.15)
+    np.testing.assert_array_equal(chk.points_free(pts), d >= 0.15 + chk.tol)

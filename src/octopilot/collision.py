@@ -1,8 +1,8 @@
 """Exact, conservative collision checking for a spherical vehicle of radius r.
 
 A point is *free* when it lies inside the map's bounds and the ball of radius ``r`` around it
-touches no blocked cell's cube: its exact distance to the union of blocked cubes is ``>= r``.
-A segment is free when every point on it is.
+touches no blocked cell's cube: its exact distance to the union of blocked cubes is ``>= r``
+(with the quarter-cell margin below). A segment is free when every point on it is.
 
 How it stays exact and fast
 ---------------------------
@@ -20,10 +20,13 @@ at distance ``d >= r + tol`` the next ``d - r`` metres are safe, so we step that
 
 Margins (state them, the planners rely on them)
 -----------------------------------------------
-* ``point_free``: exact, no margin (up to float rounding).
+* ``point_free``: free exactly when the distance to every blocked cube is ``>= r + tol``,
+  ``tol = res / 4`` (0.017 m at 0.068 m): at most a quarter cell over-cautious. The margin is
+  what lets every free point start a segment: sphere tracing must step at least ``tol``.
 * ``segment_free``: never calls free a segment any point of which is closer than ``r``; may call
-  non-free a segment whose closest approach is in ``[r, r + tol)``, ``tol = res / 4``
-  (0.017 m at 0.068 m): at most a quarter cell over-cautious.
+  non-free a segment whose closest approach is in ``[r, r + tol)``: at most a quarter cell
+  over-cautious. From a free point, ``segment_free(a, b)`` and ``segment_free(b, a)`` can only
+  differ in that quarter-cell band.
 * Cells outside the grid count as blocked only when the map's ``unknown`` policy is
   ``"occupied"``; points outside the map's bounds are never free.
 """
@@ -146,10 +149,11 @@ def _in_bounds(geom, x, y, z):
 
 @nb.njit(cache=True)
 def point_free_nb(geom, x, y, z):
-    """Whether the vehicle's ball at (x, y, z) is inside the bounds and touches no blocked cube."""
+    """Whether (x, y, z) is inside the bounds and at least ``r + tol`` from every blocked cube."""
     if not _in_bounds(geom, x, y, z):
         return False
-    field, origin, res, r = geom[0], geom[2], geom[3], geom[6]
+    field, origin, res = geom[0], geom[2], geom[3]
+    r = geom[6] + geom[7]  # r + tol: every free point can start a free segment
     fi = (x - origin[0]) / res
     fj = (y - origin[1]) / res
     fk = (z - origin[2]) / res
@@ -307,7 +311,7 @@ class CollisionChecker:
     >>> m = OccupancyMap.from_boxes([(1, 2, -1, 1, 0, 2)], resolution=0.1,
     ...                             bounds=[-2, 4, -2, 2, 0, 2])
     >>> chk = CollisionChecker(m, 0.4)
-    >>> chk.point_free([0.6, 0, 1]), chk.point_free([0.61, 0, 1])
+    >>> chk.point_free([0.57, 0, 1]), chk.point_free([0.59, 0, 1])  # margin tol = 0.025
     (True, False)
     >>> chk.segment_free([0, -1.5, 1], [3, -1.5, 1])
     True
@@ -364,7 +368,7 @@ class CollisionChecker:
         self.segment_queries = 0
 
     def point_free(self, point: object, *, count: bool = True) -> bool:
-        """Whether the vehicle at ``point`` (3,) is collision-free (exact)."""
+        """Whether the vehicle at ``point`` (3,) is collision-free (margin ``tol``, see module)."""
         p = as_point(point)
         if count:
             self.point_queries += 1
