@@ -54,17 +54,22 @@ def main() -> None:
     rng = np.random.default_rng(0)
     lo, hi = m.bounds
     pts = lo + rng.random((args.points, 3)) * (hi - lo)
-    chk.points_free(pts[:1000])  # compile / load cache
-    t = time.perf_counter()
-    free = chk.points_free(pts)
-    t_pts = time.perf_counter() - t
+    # warm up the parallel kernels (small batches take the serial ones), then best of 3
+    chk.points_free(pts[:20_000])
+    t_pts = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        free = chk.points_free(pts)
+        t_pts = min(t_pts, time.perf_counter() - t)
     a = lo + 0.5 + rng.random((args.segments, 3)) * (hi - lo - 1.0)
     d = rng.normal(size=(args.segments, 3))
     b = a + d / np.linalg.norm(d, axis=1, keepdims=True)  # 1 m segments
-    chk.segments_free(a[:1000], b[:1000])
-    t = time.perf_counter()
-    sfree = chk.segments_free(a, b)
-    t_seg = time.perf_counter() - t
+    chk.segments_free(a[:20_000], b[:20_000])
+    t_seg = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        sfree = chk.segments_free(a, b)
+        t_seg = min(t_seg, time.perf_counter() - t)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"map: {m.shape} = {np.prod(m.shape) / 1e6:.1f} M cells at {m.resolution} m")
     print(f"save .bt                {t_save:6.2f} s")
