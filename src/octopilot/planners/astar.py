@@ -115,12 +115,12 @@ class AStar(Planner):
         s_node = int((s_idx[0] * dims[1] + s_idx[1]) * dims[2] + s_idx[2])
         node_ok[s_node] = 1  # the base class checked the start
         f0 = float(np.linalg.norm(start - goal))
-        st[K.ST_SIZE] = K.heap_push(*heap, 0, f0, 0, s_node, -1, 0.0)
+        st[K.ST_SIZE] = K.heap_push(*heap, 0, f0, 0, s_node, -1, 0.0)  # type: ignore[call-arg]
         st[K.ST_TIE] = 1
         max_iter = np.iinfo(np.int64).max if max_iterations is None else int(max_iterations)
         geom = self.checker.geom
         while True:
-            code = K.lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent,
+            code = K.lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent,  # type: ignore[call-arg]
                                       closed, node_ok, *heap, st, _BUDGET, max_iter)
             if code == K.HEAP_FULL:
                 heap = K.grow_heap(heap, int(st[K.ST_SIZE]))

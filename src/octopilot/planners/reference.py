@@ -123,6 +123,7 @@ def reference_path(checker: CollisionChecker, start: object, goal: object, *,
         cand = (_length(path), seed_len, cut_len, path)
         if best is None or cand[0] < best[0]:
             best = cand
+    assert best is not None  # at least one seed path was refined above
     length, seed_len, cut_len, path = best
     return ReferencePath(path, length, seed_len, cut_len, expansions, checks,
                          time.perf_counter() - t0)

@@ -150,11 +150,11 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
         hfield, cres, hfloor = np.zeros((1, 1, 1), np.float32), 0.0, np.inf
     slink, scell, q1 = _links(geom, levels, start, False)
     glink, gcell, q2 = _links(geom, levels, goal, True)
-    K.grid_search_init_nb(geom, levels, start, goal, slink, scell, ws.g, ws.parent, ws.flags,
+    K.grid_search_init_nb(geom, levels, start, goal, slink, scell, ws.g, ws.parent, ws.flags,  # type: ignore[call-arg]
                           *ws.heap, ws.st, weight, hfield, cres, hfloor)
     max_iter = np.iinfo(np.int64).max if max_iterations is None else int(max_iterations)
     while True:
-        code = K.grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
+        code = K.grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,  # type: ignore[call-arg]
                                 weight, hfield, cres, hfloor, ws.g, ws.parent, ws.flags, *ws.heap,
                                 ws.st, _BUDGET, max_iter)
         if code == K.HEAP_FULL:
