@@ -147,36 +147,41 @@ def _in_bounds(geom, x, y, z):
     return (bmin[0] <= x <= bmax[0]) and (bmin[1] <= y <= bmax[1]) and (bmin[2] <= z <= bmax[2])
 
 
+@nb.njit(cache=True, inline="always")
+def _field_bounds(geom, x, y, z):
+    """Lower and upper bounds on the distance from (x, y, z) to the nearest blocked cube, from
+    the field at the point's cell (``-1, -1`` inside a blocked cell). The point must be inside
+    the bounds; indices are clamped because the bounds' top faces may be the grid's end."""
+    field, origin, res = geom[0], geom[2], geom[3]
+    nx, ny, nz = field.shape
+    fi = (x - origin[0]) / res
+    fj = (y - origin[1]) / res
+    fk = (z - origin[2]) / res
+    i = min(max(int(math.floor(fi)), 0), nx - 1)
+    j = min(max(int(math.floor(fj)), 0), ny - 1)
+    k = min(max(int(math.floor(fk)), 0), nz - 1)
+    dcen = float(field[i, j, k])
+    if dcen == 0.0:
+        return -1.0, -1.0
+    cx = fi - i - 0.5
+    cy = fj - j - 0.5
+    cz = fk - k - 0.5
+    e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
+    return dcen * FIELD_LO - e - 0.5 * res * SQRT3, dcen * FIELD_HI + e - 0.5 * res
+
+
 @nb.njit(cache=True)
 def point_free_nb(geom, x, y, z):
     """Whether (x, y, z) is inside the bounds and at least ``r + tol`` from every blocked cube."""
     if not _in_bounds(geom, x, y, z):
         return False
-    field, origin, res = geom[0], geom[2], geom[3]
-    r = geom[6] + geom[7]  # r + tol: every free point can start a free segment
-    fi = (x - origin[0]) / res
-    fj = (y - origin[1]) / res
-    fk = (z - origin[2]) / res
-    i = int(math.floor(fi))
-    j = int(math.floor(fj))
-    k = int(math.floor(fk))
-    nx, ny, nz = field.shape
-    # the top faces of the bounds may coincide with the grid's end
-    i = min(max(i, 0), nx - 1)
-    j = min(max(j, 0), ny - 1)
-    k = min(max(k, 0), nz - 1)
-    dcen = float(field[i, j, k])
-    if dcen == 0.0:
-        return False
-    cx = fi - i - 0.5
-    cy = fj - j - 0.5
-    cz = fk - k - 0.5
-    e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
-    if dcen * FIELD_LO - e - 0.5 * res * SQRT3 >= r:
+    need = geom[6] + geom[7]  # r + tol: every free point can start a free segment
+    lower, upper = _field_bounds(geom, x, y, z)
+    if lower >= need:
         return True
-    if dcen * FIELD_HI + e - 0.5 * res < r:
+    if upper < need:
         return False
-    return clearance_nb(geom, x, y, z, r) >= r
+    return clearance_nb(geom, x, y, z, need) >= need
 
 
 @nb.njit(cache=True)
@@ -184,8 +189,7 @@ def segment_free_nb(geom, ax, ay, az, bx, by, bz):
     """Whether every point of segment a-b is free (at most ``tol`` over-cautious)."""
     if not (_in_bounds(geom, ax, ay, az) and _in_bounds(geom, bx, by, bz)):
         return False  # bounds are a box: both ends inside means the whole segment is
-    field, origin, res, r, tol = geom[0], geom[2], geom[3], geom[6], geom[7]
-    nx, ny, nz = field.shape
+    r, tol = geom[6], geom[7]
     dx = bx - ax
     dy = by - ay
     dz = bz - az
@@ -195,30 +199,16 @@ def segment_free_nb(geom, ax, ay, az, bx, by, bz):
         dy /= length
         dz /= length
     need = r + tol
-    h3 = 0.5 * res * SQRT3
     t = 0.0
     while True:
         x = ax + t * dx
         y = ay + t * dy
         z = az + t * dz
-        fi = (x - origin[0]) / res
-        fj = (y - origin[1]) / res
-        fk = (z - origin[2]) / res
-        i = min(max(int(math.floor(fi)), 0), nx - 1)
-        j = min(max(int(math.floor(fj)), 0), ny - 1)
-        k = min(max(int(math.floor(fk)), 0), nz - 1)
-        dcen = float(field[i, j, k])
-        if dcen == 0.0:
-            return False
-        cx = fi - i - 0.5
-        cy = fj - j - 0.5
-        cz = fk - k - 0.5
-        e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
-        lower = dcen * FIELD_LO - e - h3
+        lower, upper = _field_bounds(geom, x, y, z)
         if lower >= need:
             step = lower - r
         else:
-            if dcen * FIELD_HI + e - 0.5 * res < r:
+            if upper < r:
                 return False
             # exact distance; a larger cap buys longer steps for a few more table entries
             d = clearance_nb(geom, x, y, z, need + 4.0 * tol)
