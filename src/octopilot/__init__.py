@@ -12,8 +12,12 @@ from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
-from .collision import CollisionChecker
-from .errors import (
+from ._numba_cache import configure as _configure_numba_cache
+
+_configure_numba_cache()  # before any module decorates a kernel
+
+from .collision import CollisionChecker  # noqa: E402 - after the cache is configured
+from .errors import (  # noqa: E402
     InputError,
     InvalidGoalError,
     InvalidStartError,
@@ -24,8 +28,14 @@ from .errors import (
     PlanningTimeoutError,
     UnsafePathError,
 )
-from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
-from .planners import PlanResult, PlanStatus, available_planners, make_planner, plan
+from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap  # noqa: E402
+from .planners import (  # noqa: E402
+    PlanResult,
+    PlanStatus,
+    available_planners,
+    make_planner,
+    plan,
+)
 
 try:
     __version__ = version("octopilot")
