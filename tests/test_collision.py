@@ -214,3 +214,19 @@ def test_interior_fast_path_agrees_with_brute_force(seed):
     assert small.sum() > 300
     np.testing.assert_allclose(got[small], d[small], atol=1e-9)
     np.testing.assert_array_equal(chk.points_free(pts), d >= 0.15 + chk.tol)
+
+
+def test_points_on_the_top_faces_of_the_bounds():
+    """A point on the bounds' top face belongs to the last cell, not outside the grid."""
+    m = OccupancyMap.from_boxes([(1.5, 2, 0, 0.5, 0, 2)], resolution=0.1, bounds=[0, 2, 0, 2, 0, 2])
+    chk = CollisionChecker(m, 0.3)
+    p = np.array([[2.0, 0.86, 1.0], [1.0, 2.0, 2.0], [2.0, 2.0, 2.0]])
+    d = clearance_naive(m, p)
+    got = chk.clearance(p)
+    near = d < chk.clearance_range
+    assert near[0] and not near[1:].any()
+    np.testing.assert_allclose(got[near], d[near], atol=1e-9)  # exact in range
+    assert np.all(got[~near] >= chk.clearance_range) and np.all(got <= d + 1e-9)  # lower bound
+    np.testing.assert_array_equal(chk.points_free(p), d >= 0.3 + chk.tol)
+    assert chk.point_free([2.0, 0.86, 1.0])  # 0.36 m from the box
+    assert chk.segment_free([2.0, 0.9, 1.0], [2.0, 1.9, 1.0])  # along the face

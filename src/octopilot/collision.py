@@ -90,6 +90,13 @@ def clearance_nb(geom, x, y, z, cap):
     i = int(math.floor(fi))
     j = int(math.floor(fj))
     k = int(math.floor(fk))
+    # a point on the grid's top face (the bounds' top face, often) belongs to the last cell
+    if i == nx and fi <= nx + 1e-9:
+        i = nx - 1
+    if j == ny and fj <= ny + 1e-9:
+        j = ny - 1
+    if k == nz and fk <= nz + 1e-9:
+        k = nz - 1
     if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
         return 0.0
     dcen = float(field[i, j, k]) * FIELD_LO
