@@ -145,7 +145,11 @@ def test_kernel_equals_plain_twin(q, step):
     b = chk.map.bounds
     imin, dims = lattice_extent(s, b[0], b[1], step)
     status, path, iters, segs, points = K.lattice_astar_py(chk.geom, s, g, step, imin, dims)
-    res = make_planner("astar", chk, step=step, retry_step=None).solve(s, g)
+    res = make_planner("astar", chk, step=step, retry_step=None, goal_probe=False).solve(s, g)
+    probed = make_planner("astar", chk, step=step, retry_step=None).solve(s, g)
+    # the goal-side probe may only skip a doomed search: same status, same path
+    assert probed.status is res.status
+    np.testing.assert_array_equal(probed.path, res.path)
     if status == K.FOUND:
         assert res.status is PlanStatus.SOLVED
         np.testing.assert_array_equal(res.path, path)
@@ -157,3 +161,33 @@ def test_kernel_equals_plain_twin(q, step):
     else:
         assert res.status is PlanStatus.NO_PATH
         assert res.iterations == iters
+
+
+def test_lattice_nodes_on_the_faces_stay_inside_the_bounds():
+    """0 + 3 * 0.1 rounds past 0.3: the node on the face must still count as inside."""
+    m = OccupancyMap.empty([0, 0.3, 0, 0.3, 0, 0.3], resolution=0.1)
+    res = make_planner("astar", CollisionChecker(m, 0.01), step=0.1,
+                       retry_step=None).solve([0, 0, 0], [0.3, 0.3, 0.3])
+    assert res.status is PlanStatus.SOLVED
+
+
+def test_too_large_retry_lattice_is_skipped_not_raised():
+    enc = [(40, 45, 40, 40.5, 0, 10), (40, 45, 44.5, 45, 0, 10), (40, 40.5, 40, 45, 0, 10),
+           (44.5, 45, 40, 45, 0, 10), (40, 45, 40, 45, 9.5, 10), (40, 45, 40, 45, 0, 0.5)]
+    m = OccupancyMap.from_boxes(enc, resolution=0.5, bounds=[0, 60, 0, 60, 0, 15])
+    res = make_planner("astar", CollisionChecker(m, 0.4)).solve([5, 5, 5], [42.5, 42.5, 5])
+    assert res.status is PlanStatus.NO_PATH and "not tried" in res.message
+
+
+def test_goal_probe_ends_a_doomed_search_early():
+    """The goal sealed in a box: the reverse probe proves it from inside, in few expansions."""
+    box = [(2.0, 3.6, -0.8, 0.8, 0.0, 0.2), (2.0, 3.6, -0.8, 0.8, 1.8, 2.0),
+           (2.0, 2.2, -0.8, 0.8, 0.0, 2.0), (3.4, 3.6, -0.8, 0.8, 0.0, 2.0),
+           (2.0, 3.6, -0.8, -0.6, 0.0, 2.0), (2.0, 3.6, 0.6, 0.8, 0.0, 2.0)]
+    m = OccupancyMap.from_boxes(box, resolution=0.1, bounds=[-2, 4, -2, 2, 0, 2])
+    chk = CollisionChecker(m, 0.2)
+    probed = make_planner("astar", chk, retry_step=None).solve([-1, 0, 1], [2.8, 0, 1])
+    plain = make_planner("astar", chk, retry_step=None, goal_probe=False).solve(
+        [-1, 0, 1], [2.8, 0, 1])
+    assert probed.status is plain.status is PlanStatus.NO_PATH
+    assert probed.stats["goal_side_sealed"] and probed.iterations < plain.iterations

@@ -39,7 +39,7 @@ import numba as nb
 import numpy as np
 
 from ._validate import as_point, as_points, as_radius
-from .occupancy import OccupancyMap
+from .occupancy import BOUNDS_SLACK, OccupancyMap
 
 __all__ = [
     "CollisionChecker",
@@ -150,8 +150,12 @@ def clearance_nb(geom, x, y, z, cap):
 
 @nb.njit(cache=True)
 def _in_bounds(geom, x, y, z):
+    # a nanometre of slack: 0 + 3 * 0.1 is 0.30000000000000004, and a lattice node on the face
+    # of bounds [0, 0.3] must not count as outside
     bmin, bmax = geom[4], geom[5]
-    return (bmin[0] <= x <= bmax[0]) and (bmin[1] <= y <= bmax[1]) and (bmin[2] <= z <= bmax[2])
+    t = BOUNDS_SLACK
+    return ((bmin[0] - t <= x <= bmax[0] + t) and (bmin[1] - t <= y <= bmax[1] + t)
+            and (bmin[2] - t <= z <= bmax[2] + t))
 
 
 @nb.njit(cache=True, inline="always")

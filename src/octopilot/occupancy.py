@@ -30,6 +30,10 @@ UNKNOWN: int = 2
 
 UnknownPolicy = Literal["free", "occupied"]
 
+#: metres a point may sit outside the bounds' faces and still count as inside (float rounding:
+#: 0 + 3 * 0.1 is 0.30000000000000004)
+BOUNDS_SLACK = 1e-9
+
 
 def _check_unknown(unknown: str) -> str:
     if unknown not in ("free", "occupied"):
@@ -303,7 +307,8 @@ class OccupancyMap:
     def contains(self, point: object) -> bool:
         """Whether ``point`` (3,) lies inside :attr:`bounds` (faces included)."""
         p = as_point(point)
-        return bool(np.all(p >= self.bounds[0]) and np.all(p <= self.bounds[1]))
+        return bool(np.all(p >= self.bounds[0] - BOUNDS_SLACK)
+                    and np.all(p <= self.bounds[1] + BOUNDS_SLACK))
 
     def index_of(self, points: object) -> np.ndarray:
         """Cell indices ``(n, 3) int64`` of ``points`` (may be outside the grid)."""

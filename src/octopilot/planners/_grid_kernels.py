@@ -137,7 +137,7 @@ def _dist_py(p, q):
 
 @nb.njit(cache=True)
 def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, node_ok,
-                     hf, ht, hn, hp, hg, st, budget, max_iter):
+                     hf, ht, hn, hp, hg, st, budget, max_iter, reverse):
     """Lazy A* on the lattice ``start + step * (imin + idx)``, ``0 <= idx < dims``.
 
     Entries carry their parent; the edge parent -> node is checked when the entry is popped,
@@ -147,6 +147,8 @@ def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, nod
     asked yet, 1 free, 2 not free), so a node in collision costs one point check, not one
     failed edge per neighbour. The goal is a virtual node ``N`` linked to every lattice node
     within one step of it. ``st`` holds size, tie, expansions, segment and point checks.
+    With ``reverse`` every edge is checked node -> parent: a search from the goal's side then
+    checks each edge in the direction a forward path would fly it.
     """
     nx, ny, nz = dims[0], dims[1], dims[2]
     nyz = ny * nz
@@ -191,7 +193,11 @@ def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, nod
                 by = start[1] + (imin[1] + b) * step
                 bz = start[2] + (imin[2] + c) * step
             queries += 1
-            if not segment_free_nb(geom, ax, ay, az, bx, by, bz):
+            if reverse:
+                ok = segment_free_nb(geom, bx, by, bz, ax, ay, az)
+            else:
+                ok = segment_free_nb(geom, ax, ay, az, bx, by, bz)
+            if not ok:
                 continue
         closed[node] = 1
         g[node] = gv
