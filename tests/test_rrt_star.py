@@ -160,6 +160,15 @@ def test_time_limit_stops_the_search():
     assert res.iterations < 10_000_000
 
 
+def test_time_limit_caps_the_compulsory_i_min(empty_checker):
+    """A limit shorter than one batch stops after that batch, not after i_min = 5000."""
+    p = make_planner("rrtstar-opt", empty_checker)
+    full = p.solve([1, 1, 1], [1.5, 1.2, 1.0], seed=1)
+    capped = p.solve([1, 1, 1], [1.5, 1.2, 1.0], seed=1, time_limit=1e-4)
+    assert full.iterations >= 5000
+    assert capped and capped.iterations < full.iterations
+
+
 def test_max_iterations_below_i_min_still_returns_a_found_path(empty_checker):
     res = make_planner("rrtstar", empty_checker).solve([1, 1, 1], [1.5, 1.2, 1.0], seed=1,
                                                        max_iterations=60)

@@ -138,7 +138,9 @@ class RRTStar(Planner):
         geom = self.checker.geom
         # writable copies: numba compiles read-only arrays as another type
         goal = np.array(goal, dtype=np.float64)
-        batch = max(1, min(self.i_min, i_stop))  # the first call runs the compulsory i_min
+        # batches, with a look at the clock between them (the compulsory i_min too: a time
+        # limit caps it); the random stream is the same however it is cut into batches
+        batch = _BATCH
         while True:
             it = tree.iterations
             if tree.goal_index >= 0 and it >= self.i_min:
@@ -150,7 +152,6 @@ class RRTStar(Planner):
             k = min(batch, i_stop - it)
             samples = lo + rng.random((k, 3)) * span
             tree.grow(geom, samples, goal, fpar, ipar)
-            batch = _BATCH
 
     def _solve(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
                deadline: float, max_iterations: int | None) -> RawPlan:
