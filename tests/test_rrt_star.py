@@ -166,7 +166,9 @@ def test_time_limit_caps_the_compulsory_i_min(empty_checker):
     full = p.solve([1, 1, 1], [1.5, 1.2, 1.0], seed=1)
     capped = p.solve([1, 1, 1], [1.5, 1.2, 1.0], seed=1, time_limit=1e-4)
     assert full.iterations >= 5000
-    assert capped and capped.iterations < full.iterations
+    # stopped at the first look at the clock: before any batch, or after the first one
+    assert capped.status in (PlanStatus.SOLVED, PlanStatus.TIMEOUT)
+    assert capped.iterations <= 1024 < full.iterations
 
 
 def test_max_iterations_below_i_min_still_returns_a_found_path(empty_checker):
