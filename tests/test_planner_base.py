@@ -38,6 +38,7 @@ def test_every_registered_planner_has_the_same_call_shape(checker):
                                                         time_limit=5.0)
         assert res.planner == name
         assert res.path.shape[1] == 3
+        assert res or name.startswith("ompl:"), (name, res.status, res.message)
         if res:
             assert res.path[0].tolist() == [0, 0, 1] and res.path[-1].tolist() == [2, 0, 1]
             assert res.length >= 2.0 and res.map_queries > 0
@@ -48,3 +49,13 @@ def test_plan_raises_and_registry_errors(checker):
         plan(checker, [1.1, 0, 1], [2, 0, 1], planner="astar")
     with pytest.raises(UnknownPlannerError, match="available"):
         make_planner("dijkstra-but-misspelt", checker)
+
+
+@pytest.mark.parametrize("kw", [{"time_limit": 0}, {"time_limit": float("nan")},
+                                {"time_limit": "1"}, {"max_iterations": 2.7},
+                                {"max_iterations": True}, {"max_iterations": 0}])
+def test_stopping_conditions_are_validated(checker, kw):
+    from octopilot.errors import InputError
+
+    with pytest.raises(InputError, match=next(iter(kw))):
+        make_planner("astar", checker).solve([0, 0, 1], [2, 0, 1], **kw)

@@ -170,10 +170,15 @@ class Planner:
         # copies: the result freezes its start and goal, never the caller's own arrays
         s = as_point(start, "start").copy()
         g = as_point(goal, "goal").copy()
-        if time_limit is not None and not (float(time_limit) > 0):
-            raise InputError(f"time_limit must be > 0 seconds, got {time_limit!r}")
-        if max_iterations is not None and int(max_iterations) < 1:
-            raise InputError(f"max_iterations must be >= 1, got {max_iterations!r}")
+        if time_limit is not None:
+            if isinstance(time_limit, bool) or not isinstance(time_limit, int | float) or not (
+                    time_limit > 0):  # NaN fails this too
+                raise InputError(f"time_limit must be a number of seconds > 0, got "
+                                 f"{time_limit!r}")
+        if max_iterations is not None and (
+                isinstance(max_iterations, bool) or not isinstance(max_iterations, int | np.integer)
+                or max_iterations < 1):
+            raise InputError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
         rng = rng_from_seed(seed)
         chk = self.checker
         q0 = chk.queries

@@ -256,7 +256,9 @@ class ThetaStar(Planner):
                            f"thetastar: {why} reached after {iters} expansions", stats)
         stats["search_length"] = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
         stats["search_vertices"] = len(path)
-        if self.refine:
+        if self.refine and time.perf_counter() >= deadline:
+            stats["refined"] = False  # anytime: the searched path is verified and returned
+        elif self.refine:
             path, q = refine_path(geom, path)
             exact += q
             stats["exact_checks"] = exact
