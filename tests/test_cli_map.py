@@ -108,3 +108,33 @@ def test_real_subprocess_has_no_traceback(tmp_path):
                        text=True)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and r.stderr.startswith("octopilot: error:")
+
+
+@pytest.mark.parametrize("case", ["huge-bounds", "huge-radius", "empty-npz", "junk-npz",
+                                  "plot-unwritable", "suite-not-utf8", "astar-tiny-step"])
+def test_review_cases_one_line_exit_2(case, map_bt, tmp_path, capsys):
+    """Inputs found in review that used to end in a traceback or a memory blow-up."""
+    if case == "huge-bounds":
+        args, expect = ["check", map_bt, "--point", "0,0,1",
+                        "--bounds", "-1000,1000,-1000,1000,0,2"], "would have"
+    elif case == "huge-radius":
+        args, expect = ["check", map_bt, "--point", "0,0,1", "--radius", "50"], "too large"
+    elif case == "empty-npz":
+        args, expect = ["info", _bad(tmp_path, "e.npz", b"")], "not an octopilot .npz map"
+    elif case == "junk-npz":
+        args, expect = ["info", _bad(tmp_path, "j.npz", b"PK\x03\x04junk")], ".npz map"
+    elif case == "plot-unwritable":
+        args = ["plan", map_bt, "--start", "0,-1.8,1", "--goal", "3,-1.8,1", "--planner",
+                "astar", "--plot", "/proc/octopilot-test.png"]
+        expect = "/proc/octopilot-test.png"
+    elif case == "suite-not-utf8":
+        args = ["bench", _bad(tmp_path, "s.toml", bytes(range(128, 256))), "-o", tmp_path / "o"]
+        expect = "not UTF-8"
+    else:
+        args = ["plan", map_bt, "--start", "0,-1.8,1", "--goal", "3,-1.8,1", "--planner",
+                "astar", "--option", "step=1e-7"]
+        expect = "use a larger step"
+    code, _, err = run(args, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, err
+    assert lines[0].startswith("octopilot: error: ") and expect in lines[0], lines[0]

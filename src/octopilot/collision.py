@@ -54,6 +54,8 @@ SQRT3 = math.sqrt(3.0)
 #: the clearance field is float32: bound its relative rounding error (a few ulp) from both sides
 FIELD_LO = 1.0 - 1e-6
 FIELD_HI = 1.0 + 1e-6
+#: largest neighbour table, in cells of radius (1.1 M offsets, 44 MB at 64)
+MAX_TABLE_CELLS = 64.0
 #: segment over-caution as a fraction of the resolution (one place for the tolerance)
 SEGMENT_TOL_CELLS = 0.25
 
@@ -334,6 +336,13 @@ class CollisionChecker:
             clearance_range, "clearance_range")
         # table reach: the largest cap plus the bound's slack (e + h*sqrt(3) <= res*sqrt(3))
         reach = max(rng, self.radius + 5.0 * self.tol) + SQRT3 * res
+        if reach / res + 1.0 > MAX_TABLE_CELLS:
+            from .errors import InputError
+
+            most = (MAX_TABLE_CELLS - 1.0) * res - SQRT3 * res - 5.0 * self.tol
+            raise InputError(
+                f"radius {self.radius:g} m (clearance range {rng:g} m) is too large for a "
+                f"{res:g} m map: at most {most:.2f} m (use a coarser map)")
         offsets, offdist_cells = _offset_table(reach / res + 1.0)
         offdist = offdist_cells * res
         cap_max = float(offdist[-1] - SQRT3 * res)

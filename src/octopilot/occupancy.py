@@ -30,6 +30,9 @@ UNKNOWN: int = 2
 
 UnknownPolicy = Literal["free", "occupied"]
 
+#: largest grid built (a byte of state, a byte of blocked and 4 of clearance per cell)
+MAX_GRID_CELLS = 400_000_000
+
 #: metres a point may sit outside the bounds' faces and still count as inside (float rounding:
 #: 0 + 3 * 0.1 is 0.30000000000000004)
 BOUNDS_SLACK = 1e-9
@@ -57,6 +60,13 @@ def _keys_for_bounds(bounds: np.ndarray, res: float) -> tuple[np.ndarray, np.nda
     lo = np.floor(bounds[0] / res + 1e-9).astype(np.int64)
     hi = np.ceil(bounds[1] / res - 1e-9).astype(np.int64)
     hi = np.maximum(hi, lo + 1)
+    cells = float(np.prod((hi - lo).astype(np.float64)))
+    if cells > MAX_GRID_CELLS:
+        ext = bounds[1] - bounds[0]
+        raise InputError(
+            f"a {ext[0]:g} x {ext[1]:g} x {ext[2]:g} m map at {res:g} m would have {cells:.3g} "
+            f"cells (limit {MAX_GRID_CELLS:.3g}, about 6 bytes each): use a coarser --resolution "
+            "or smaller --bounds")
     okey = lo + KEY_CENTER
     if np.any(okey < 0) or np.any(hi + KEY_CENTER > (1 << TREE_DEPTH)):
         raise InputError(
@@ -251,15 +261,20 @@ class OccupancyMap:
     def _from_npz(cls, p: Path, *, bounds: object, unknown: str) -> OccupancyMap:
         if not p.exists():
             raise MapFormatError(f"map file not found: {p}")
+        import zipfile
+
         try:
             with np.load(p, allow_pickle=False) as z:
                 state = z["state"]
                 res = float(z["resolution"])
                 okey = z["origin_key"]
                 saved_bounds = z["bounds"]
-        except (OSError, KeyError, ValueError) as exc:
+            if np.asarray(okey).size != 3:
+                raise ValueError(f"origin_key has {np.asarray(okey).size} values, not 3")
+            m = cls(state, resolution=res, origin_key=okey, bounds=saved_bounds,
+                    unknown=unknown)
+        except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as exc:
             raise MapFormatError(f"{p}: not an octopilot .npz map ({exc})") from exc
-        m = cls(state, resolution=res, origin_key=okey, bounds=saved_bounds, unknown=unknown)
         return m if bounds is None else m.cropped(bounds)
 
     def cropped(self, bounds: object) -> OccupancyMap:

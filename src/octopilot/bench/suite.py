@@ -205,6 +205,8 @@ def load_suite(suite: str | Path) -> Suite:
             data = tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise SuiteError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise SuiteError(f"{path}: not valid TOML (not UTF-8 text)") from None
     except OSError as exc:
         raise SuiteError(f"{path}: cannot read suite: {exc.strerror}") from None
     return parse_suite(data, base_dir=path.parent, source=path.resolve())

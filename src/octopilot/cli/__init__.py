@@ -68,6 +68,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OctopilotError as exc:
         print(f"octopilot: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a file system refusal not anticipated by a command
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"octopilot: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("octopilot: error: out of memory (use smaller bounds, a coarser resolution or "
+              "fewer runs)", file=sys.stderr)
+        return 2
+    except UnicodeDecodeError as exc:
+        print(f"octopilot: error: a file that should be text is not UTF-8 ({exc.reason})",
+              file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("octopilot: interrupted", file=sys.stderr)
         return 130

@@ -12,6 +12,7 @@ A*): the path is the same optimal lattice path, for far fewer segment checks.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -101,7 +102,8 @@ class AStar(Planner):
         first = raw
         left = None if max_iterations is None else max_iterations - first.iterations
         b = self.checker.map.bounds
-        n_fine = int(np.prod(lattice_extent(start, b[0], b[1], self.retry_step)[1]))
+        n_fine = math.prod(int(d) for d in lattice_extent(start, b[0], b[1],
+                                                          self.retry_step)[1])
         if n_fine > MAX_LATTICE_NODES:
             first.message += (f"; the {self.retry_step:g} m retry lattice would have "
                               f"{n_fine:,} nodes, not tried")
@@ -220,7 +222,7 @@ class _LatticeSearch:
         self.geom = checker.geom
         self.start, self.goal, self.step = start, goal, step
         self.imin, self.dims = lattice_extent(start, b[0], b[1], step)
-        self.n_nodes = n = int(np.prod(self.dims))
+        self.n_nodes = n = math.prod(int(d) for d in self.dims)  # Python ints: no overflow
         if n > MAX_LATTICE_NODES:
             raise InputError(
                 f"astar: a {step:g} m lattice over these bounds has {n:,} nodes "

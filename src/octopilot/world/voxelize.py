@@ -39,9 +39,12 @@ _CYL, _CAP, _ELL = 0, 1, 2
 def cell_range(lo: np.ndarray, hi: np.ndarray, okey: np.ndarray, res: float,
                shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Index range ``[i0, i1)`` of the cells a world AABB may touch, clipped to the grid."""
-    i0 = np.floor(np.asarray(lo) / res).astype(np.int64) - (okey - _KEY) - 1
-    i1 = np.floor(np.asarray(hi) / res).astype(np.int64) - (okey - _KEY) + 2
-    return np.clip(i0, 0, shape), np.clip(i1, 0, shape)
+    # clip in floating point first: a huge solid (1e19 m) would overflow the int64 cast
+    base = (okey - _KEY).astype(np.float64)
+    n = np.asarray(shape, dtype=np.float64)
+    i0 = np.clip(np.floor(np.asarray(lo, dtype=np.float64) / res) - base - 1, 0, n)
+    i1 = np.clip(np.floor(np.asarray(hi, dtype=np.float64) / res) - base + 2, 0, n)
+    return i0.astype(np.int64), i1.astype(np.int64)
 
 
 # -- boxes -----------------------------------------------------------------------------------
