@@ -6,7 +6,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["as_point", "as_points", "as_bounds", "as_radius", "parse_floats", "rng_from_seed"]
+__all__ = ["as_point", "as_points", "as_bounds", "as_radius", "as_positive", "parse_floats",
+           "rng_from_seed"]
 
 
 def as_point(value: object, name: str = "point") -> np.ndarray:
@@ -65,13 +66,18 @@ def as_bounds(value: object, name: str = "bounds") -> np.ndarray:
 
 def as_radius(value: object, name: str = "radius") -> float:
     """Return a finite radius > 0 as float."""
+    return as_positive(value, name)
+
+
+def as_positive(value: object, name: str) -> float:
+    """Return a finite number > 0 as float (radii, resolutions, steps, times)."""
     try:
-        r = float(value)  # type: ignore[arg-type]
+        v = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError) as exc:
         raise InputError(f"{name} must be a number, got {value!r}") from exc
-    if not np.isfinite(r) or r <= 0:
-        raise InputError(f"{name} must be > 0 and finite, got {r:g}")
-    return r
+    if not np.isfinite(v) or v <= 0:
+        raise InputError(f"{name} must be > 0 and finite, got {v:g}")
+    return v
 
 
 def parse_floats(text: str, count: int, name: str) -> list[float]:

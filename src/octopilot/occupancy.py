@@ -19,7 +19,7 @@ import numba as nb
 import numpy as np
 
 from ._octree_io import KEY_CENTER, TREE_DEPTH, read_octree, write_bt
-from ._validate import as_bounds, as_point, as_points
+from ._validate import as_bounds, as_point, as_points, as_positive
 from .errors import InputError, MapFormatError
 
 __all__ = ["OccupancyMap", "FREE", "OCCUPIED", "UNKNOWN"]
@@ -45,13 +45,7 @@ def _check_unknown(unknown: str) -> str:
 
 
 def _check_resolution(resolution: object) -> float:
-    try:
-        res = float(resolution)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"resolution must be a number, got {resolution!r}") from exc
-    if not np.isfinite(res) or res <= 0:
-        raise InputError(f"resolution must be > 0, got {res:g}")
-    return res
+    return as_positive(resolution, "resolution")
 
 
 def _keys_for_bounds(bounds: np.ndarray, res: float) -> tuple[np.ndarray, np.ndarray]:

@@ -63,13 +63,13 @@ changed after the first random number was drawn; the re-seeding still takes effe
 from __future__ import annotations
 
 import contextlib
-import math
 import time
 from collections.abc import Iterator
 from typing import Any, ClassVar
 
 import numpy as np
 
+from .._validate import as_positive
 from ..collision import CollisionChecker
 from ..errors import InputError
 from .base import Planner, PlanStatus, RawPlan, register_planner
@@ -142,13 +142,7 @@ def _motion_validator_class() -> type:
 
 
 def _positive_float(value: object, name: str, planner: str) -> float:
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{planner}: {name} must be a number, got {value!r}") from exc
-    if not math.isfinite(v) or v <= 0:
-        raise InputError(f"{planner}: {name} must be > 0 and finite, got {value!r}")
-    return v
+    return as_positive(value, f"{planner}: {name}")
 
 
 class OmplPlanner(Planner):

@@ -31,6 +31,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from .._validate import as_positive
 from ..collision import CollisionChecker
 from ..errors import InputError
 from ..postprocess import oversample, shortcut
@@ -67,13 +68,7 @@ def default_gamma(checker: CollisionChecker) -> float:
 
 
 def _positive(name: str, value: object) -> float:
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name} must be a number, got {value!r}") from exc
-    if not math.isfinite(v) or v <= 0:
-        raise InputError(f"{name} must be > 0 and finite, got {value!r}")
-    return v
+    return as_positive(value, name)
 
 
 def _count(name: str, value: object, minimum: int) -> int:
