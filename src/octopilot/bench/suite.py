@@ -61,6 +61,9 @@ __all__ = [
 _TOP_KEYS = {"name", "world", "map", "resolution", "radius", "unknown", "bounds", "description",
              "model_paths", "scenarios", "planners"}
 _SCENARIO_KEYS = {"id", "start", "goal", "description", "bounds"}
+#: runs per planner and scenario at most (the run list is built before the first run)
+MAX_RUNS = 100_000
+
 _PLANNER_KEYS = {"name", "runs", "options", "time_limit", "max_iterations"}
 
 
@@ -402,8 +405,9 @@ def _planner(t: Mapping[str, Any], i: int, where: str) -> PlannerSpec:
         raise SuiteError(f"{label}: name must be a planner name (string), got {name!r}")
     label = f"{where}: planner {name}"
     runs = t.get("runs", 1)
-    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
-        raise SuiteError(f"{label}: runs must be an integer >= 1, got {runs!r}")
+    if isinstance(runs, bool) or not isinstance(runs, int) or not 1 <= runs <= MAX_RUNS:
+        raise SuiteError(f"{label}: runs must be an integer from 1 to {MAX_RUNS:,}, "
+                         f"got {runs!r}")
     options = t.get("options", {})
     if not isinstance(options, Mapping):
         raise SuiteError(f"{label}: options must be a table, got {options!r}")

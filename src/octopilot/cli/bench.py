@@ -28,7 +28,7 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("suite", metavar="SUITE", help="suite file (.toml) or shipped suite name")
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--runs", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--runs", type=_run_count, default=None, metavar="N",
                    help="runs per planner and scenario, for every planner (default: the suite's)")
     p.add_argument("--planners", default=None, metavar="A,B",
                    help="comma-separated planners to run (default: the suite's)")
@@ -50,6 +50,15 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return v
+
+
+def _run_count(text: str) -> int:
+    from ..bench.suite import MAX_RUNS
+
+    v = _positive_int(text)
+    if v > MAX_RUNS:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_RUNS:,}, got {text!r}")
     return v
 
 
