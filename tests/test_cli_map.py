@@ -138,3 +138,12 @@ def test_review_cases_one_line_exit_2(case, map_bt, tmp_path, capsys):
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1, err
     assert lines[0].startswith("octopilot: error: ") and expect in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("out, expect", [("", "-o needs a file name"),
+                                         ("/nonexistent-octopilot/x.json",
+                                          "output folder does not exist")])
+def test_plan_refuses_unwritable_outputs_before_planning(out, expect, map_bt, capsys):
+    code, stdout, err = run(["plan", map_bt, "--start", "0,-1.8,1", "--goal", "3,-1.8,1",
+                             "--planner", "astar", "-o", out], capsys)
+    assert code == 2 and stdout == "" and expect in err.strip(), err

@@ -75,3 +75,21 @@ def _option_value(text: str) -> object:
         except ValueError:
             pass
     return text
+
+
+def check_output_path(text: str, flag: str) -> None:
+    """Refuse, before any work, an output path that cannot be written: empty, a folder, in a
+    folder that does not exist or is not writable (every command follows ``convert`` here)."""
+    import os
+    from pathlib import Path
+
+    if not text:
+        raise InputError(f"{flag} needs a file name")
+    p = Path(text)
+    if p.is_dir():
+        raise InputError(f"{flag} {text} is a folder, not a file")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{flag}: output folder does not exist: {parent}")
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise InputError(f"{flag}: cannot write {text} (permission denied)")

@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from ._common import add_option_arg, parse_options
+from ._common import add_option_arg, check_output_path, parse_options
 
 __all__ = ["register", "run", "read_path_json"]
 
@@ -122,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     origin = np.array(parse_floats(args.origin, 3, "--origin")) if args.origin else None
     bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") \
         if args.bounds else None
-    if args.plot:
+    if args.plot is not None:
+        check_output_path(args.plot, "--plot")
         kind = Path(args.plot).suffix.lower()[1:]
         if kind not in ("png", "html"):
             raise InputError(f"--plot must end in .png (top view) or .html (3D view), "

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ._common import add_option_arg, parse_options
+from ._common import add_option_arg, check_output_path, parse_options
 
 __all__ = ["register", "result_to_json", "write_result_json", "parse_point", "run"]
 
@@ -140,7 +140,7 @@ def write_result_json(path: str | os.PathLike[str], result: Any, radius: float) 
     out = Path(path)
     tmp = out.with_name(out.name + ".part")
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
+        out.parent.mkdir(parents=True, exist_ok=True)  # the CLI refuses missing folders first
         tmp.write_text(_dumps(result_to_json(result, radius)))
         os.replace(tmp, out)
     except OSError as exc:
@@ -211,6 +211,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"unknown planner {args.planner!r}; available: {', '.join(names)}")
     options = parse_options(args.option)
     plots = _check_plot_targets(args.plot)
+    for target in [*args.plot, *([args.output] if args.output is not None else [])]:
+        check_output_path(target, "--plot" if target in args.plot else "-o")
     map_path = Path(args.map)
     if not map_path.is_file():
         raise MapFormatError(f"map file not found: {map_path}")
@@ -226,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidStartError(result.message + _unknown_hint(occupancy, start))
     if result.status is PlanStatus.INVALID_GOAL:
         raise InvalidGoalError(result.message + _unknown_hint(occupancy, goal))
-    if args.output:
+    if args.output is not None:
         write_result_json(args.output, result, radius)
     if plots:
         _draw(plots, occupancy, result, map_path)
