@@ -40,9 +40,9 @@ def cache_root() -> Path:
 
 def configure() -> None:
     """Point numba's cache at the digest folder, before any kernel is decorated."""
-    import numba
+    from numba.core import config
 
-    if numba.config.CACHE_DIR:  # the user's NUMBA_CACHE_DIR wins
+    if getattr(config, "CACHE_DIR", ""):  # the user's NUMBA_CACHE_DIR wins (set at import)
         return
     root = cache_root()
     target = root / _digest()
@@ -50,7 +50,7 @@ def configure() -> None:
         target.mkdir(parents=True, exist_ok=True)
     except OSError:
         return  # no writable home: numba's default (beside the sources) still works
-    numba.config.CACHE_DIR = str(target)
+    setattr(config, "CACHE_DIR", str(target))  # noqa: B010 - numba sets it dynamically
     try:
         now = time.time()
         for old in root.iterdir():

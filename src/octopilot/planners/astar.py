@@ -161,7 +161,9 @@ class AStar(Planner):
         """
         limit = np.iinfo(np.int64).max if max_iterations is None else int(max_iterations)
         fwd = _LatticeSearch(self.checker, start, goal, step)
-        rev, terminals, extra = None, [], 0
+        rev: _LatticeSearch | None = None
+        terminals: list[np.ndarray] = []
+        extra = 0
         if probe:
             terminals, extra = self._terminals(start, goal, step)
             if not terminals:
