@@ -35,16 +35,6 @@ def load_map(args: argparse.Namespace):
     return OccupancyMap.load(args.map, bounds=bounds_arg(args.bounds), unknown=args.unknown)
 
 
-def radius_arg(text: str) -> float:
-    try:
-        r = float(text)
-    except ValueError:
-        raise InputError(f"--radius must be a number, got {text!r}") from None
-    if not np.isfinite(r) or r <= 0:
-        raise InputError(f"--radius must be > 0, got {text}")
-    return r
-
-
 def add_option_arg(p: argparse.ArgumentParser) -> None:
     """``--option NAME=VALUE`` (repeatable): a planner option, as the Python API takes it."""
     p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import add_map_args, load_map, point_arg, radius_arg
+from .._validate import as_radius
+from ._common import add_map_args, load_map, point_arg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
     from ..collision import CollisionChecker
 
     point = point_arg(args.point, "--point")
-    radius = radius_arg(args.radius)
+    radius = as_radius(args.radius, "--radius")
     m = load_map(args)
     chk = CollisionChecker(m, radius, clearance_range=max(2.0, 2 * radius))
     inside = m.contains(point)

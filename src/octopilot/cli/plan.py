@@ -17,9 +17,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ._common import add_option_arg, check_output_path, parse_options
+from ._common import add_option_arg, check_output_path, parse_options, point_arg
 
-__all__ = ["register", "result_to_json", "write_result_json", "parse_point", "run"]
+__all__ = ["register", "result_to_json", "write_result_json", "run"]
 
 _PLOT_SUFFIXES = (".png", ".html")
 
@@ -57,15 +57,6 @@ def register(subparsers: Any) -> None:
                    help="draw the map with the path: .png top view coloured by height, .html "
                         "interactive 3D view (self-contained); may be given twice for both")
     p.set_defaults(func=run)
-
-
-def parse_point(text: str, name: str) -> Any:
-    """``"x,y,z"`` -> finite ``(3,) float64`` (raises :class:`~octopilot.errors.InputError`)."""
-    import numpy as np
-
-    from .._validate import parse_floats
-
-    return np.asarray(parse_floats(text, 3, name), dtype=np.float64)
 
 
 def _json_value(v: Any) -> Any:
@@ -197,8 +188,8 @@ def run(args: argparse.Namespace) -> int:
     from ..planners import PlanStatus, available_planners, make_planner
 
     # all the cheap checks first, so a typo fails before a big map is read
-    start = parse_point(args.start, "--start")
-    goal = parse_point(args.goal, "--goal")
+    start = point_arg(args.start, "--start")
+    goal = point_arg(args.goal, "--goal")
     radius = as_radius(args.radius, "--radius")
     bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") if args.bounds \
         else None
