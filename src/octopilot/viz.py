@@ -22,6 +22,7 @@ import numpy as np
 
 from ._validate import as_point, as_points
 from .errors import InputError, OctopilotError
+from .planners.base import path_length
 
 __all__ = ["plot_top_view", "plot_3d_html", "planner_colors", "column_heights", "column_fill",
            "surface_mesh", "require_plotting", "PlotDependencyError"]
@@ -248,7 +249,7 @@ def plot_top_view(
         cb.solids.set_alpha(1.0)
     n_paths = len(cleaned)
     for i, (lab, p) in enumerate(cleaned.items()):
-        length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+        length = path_length(p)
         # earlier paths wider, so a path drawn over an identical one still shows both colours
         lw = 1.6 + 2.4 * (n_paths - 1 - i) / max(n_paths - 1, 1)
         ax.plot(p[:, 0], p[:, 1], "-", color=cmap_colors[lab], lw=lw,

@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 from .._validate import as_points
+from ..planners.base import path_length as _path_length
 
 __all__ = ["path_length", "turn_angles_deg", "waypoint_distances", "relative_length",
            "min_clearance", "sample_path"]
@@ -32,10 +33,7 @@ _MIN_SEGMENT = 1e-9
 
 def path_length(path: object) -> float:
     """Sum of the segment lengths of ``path`` (0 for fewer than two waypoints)."""
-    p = as_points(path, "path")
-    if len(p) < 2:
-        return 0.0
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    return _path_length(as_points(path, "path"))
 
 
 def waypoint_distances(path: object) -> list[float]:

@@ -154,8 +154,10 @@ def run(args: argparse.Namespace) -> int:
         if path is None:
             return 1
     else:
+        from ..planners.base import path_length
+
         print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
-              f"{float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()):.3f} m")
+              f"{path_length(path):.3f} m")
 
     from ..flight.mission import TRACKING_ERROR_BOUND, fly_path
 

@@ -30,6 +30,7 @@ from .._validate import as_point
 from ..collision import CollisionChecker
 from ..errors import InputError, InvalidGoalError, InvalidStartError, NoPathError
 from . import _grid_kernels as K
+from .base import path_length as _length
 from .thetastar import _Workspace, grid_search, refine_path
 
 __all__ = ["ReferencePath", "reference_path", "REFERENCE_SCHEDULE"]
@@ -68,8 +69,6 @@ class ReferencePath:
     time_s: float
 
 
-def _length(p: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
 def reference_path(checker: CollisionChecker, start: object, goal: object, *,

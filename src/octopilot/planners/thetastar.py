@@ -31,7 +31,7 @@ import numpy as np
 from ..collision import CollisionChecker
 from ..errors import InputError
 from . import _grid_kernels as K
-from .base import Planner, PlanStatus, RawPlan, register_planner
+from .base import Planner, PlanStatus, RawPlan, path_length, register_planner
 
 __all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
 
@@ -254,7 +254,7 @@ class ThetaStar(Planner):
                    else "time limit")
             return RawPlan(PlanStatus.TIMEOUT, None, iters, exact + los,
                            f"thetastar: {why} reached after {iters} expansions", stats)
-        stats["search_length"] = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        stats["search_length"] = path_length(path)
         stats["search_vertices"] = len(path)
         if self.refine and time.perf_counter() >= deadline:
             stats["refined"] = False  # anytime: the searched path is verified and returned
