@@ -15,7 +15,8 @@ from octopilot.errors import InputError
 from octopilot.occupancy import OccupancyMap
 from octopilot.planners import PlanStatus, make_planner
 from octopilot.planners import _grid_kernels as K
-from octopilot.planners.astar import lattice_extent
+from octopilot.planners.astar import _LatticeSearch, lattice_extent
+from octopilot.planners.base import path_length as _length
 
 RES = 0.125  # exact in binary: box faces fall on cell faces
 
@@ -161,6 +162,15 @@ def test_kernel_equals_plain_twin(q, step):
     else:
         assert res.status is PlanStatus.NO_PATH
         assert res.iterations == iters
+    # the retry lattice's tighter heuristic, kernel against twin
+    status, path, iters, segs, points = K.lattice_astar_py(chk.geom, s, g, step, imin, dims,
+                                                           octile=True)
+    fine = _LatticeSearch(chk, s, g, step, octile=True)
+    assert fine.advance(10**9, 10**9) == status
+    assert (fine.iterations, fine.queries) == (iters, segs + points)
+    if status == K.FOUND:
+        np.testing.assert_array_equal(fine.path(), path)
+        assert _length(path) == pytest.approx(res.length, abs=1e-9)  # both optimal
 
 
 def test_lattice_nodes_on_the_faces_stay_inside_the_bounds():
@@ -191,3 +201,71 @@ def test_goal_probe_ends_a_doomed_search_early():
         [-1, 0, 1], [2.8, 0, 1])
     assert probed.status is plain.status is PlanStatus.NO_PATH
     assert probed.stats["goal_side_sealed"] and probed.iterations < plain.iterations
+
+
+def _eager_lattice_cost(chk, s, g, step):
+    """The optimal lattice cost by Dijkstra over every edge, each checked up front (scipy)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    b = chk.map.bounds
+    imin, dims = lattice_extent(s, b[0], b[1], step)
+    ijk = np.stack(np.meshgrid(*[np.arange(d) for d in dims], indexing="ij"), -1).reshape(-1, 3)
+    pts = s + (imin + ijk) * step
+    free = chk.points_free(pts, count=False)
+    flat = np.ravel_multi_index(ijk.T, dims)
+    rows, cols, w = [], [], []
+    for off, length in zip(K.OFFS26, K.OFFLEN26, strict=True):
+        nb = ijk + off
+        ok = free & np.all((nb >= 0) & (nb < dims), axis=1)
+        src = np.flatnonzero(ok)
+        dst = np.ravel_multi_index(nb[src].T, dims)
+        keep = free[dst]
+        src, dst = src[keep], dst[keep]
+        good = chk.segments_free(pts[src], pts[dst], count=False)
+        rows += [flat[src[good]]]
+        cols += [dst[good]]
+        w += [np.full(good.sum(), step * length)]
+    n = len(pts)
+    near = free & (np.linalg.norm(pts - g, axis=1) <= step * (1 + 1e-9))
+    near &= chk.segments_free(pts, np.broadcast_to(g, pts.shape), count=False)
+    rows += [np.flatnonzero(near)]
+    cols += [np.full(near.sum(), n)]
+    w += [np.linalg.norm(pts[near] - g, axis=1)]
+    graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(n + 1, n + 1)).tocsr()
+    s_flat = int(np.ravel_multi_index(-imin, dims))
+    return float(dijkstra(graph, indices=s_flat)[n])
+
+
+def test_lazy_offers_keep_the_optimal_lattice_cost_when_edges_fail():
+    """One live offer per node, repaired when its edge fails, must still find the optimum.
+
+    Slabs 0.3 m thick at random between lattice rows: nodes are free but many diagonal edges
+    clip a slab's edge, so offers fail and get repaired. Checked against Dijkstra over every
+    edge, and the test asserts that failures did happen."""
+    failures = 0
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        boxes = []
+        for _ in range(6):
+            x, y = rng.uniform(0.5, 3.0), rng.uniform(0.0, 2.5)
+            boxes.append((x, x + 0.3, y, y + rng.uniform(0.4, 1.5), 0, 1))
+        m = OccupancyMap.from_boxes(boxes, resolution=RES, bounds=[0, 4, 0, 3, 0, 1])
+        chk = CollisionChecker(m, 0.15)
+        s, g = np.array([0.2, 0.2, 0.5]), np.array([3.8, 2.8, 0.5])
+        if not (chk.point_free(s, count=False) and chk.point_free(g, count=False)):
+            continue
+        res = make_planner("astar", chk, step=0.25, retry_step=None,
+                           goal_probe=False).solve(s, g)
+        tight = _LatticeSearch(chk, s, g, 0.25, octile=True)
+        code = tight.advance(10**9, 10**9)
+        best = _eager_lattice_cost(chk, s, g, 0.25)
+        if math.isinf(best):
+            assert res.status is PlanStatus.NO_PATH and code == K.EXHAUSTED
+            continue
+        assert res.status is PlanStatus.SOLVED and code == K.FOUND
+        assert res.length == pytest.approx(best, abs=1e-9)
+        assert _length(tight.path()) == pytest.approx(best, abs=1e-9)
+        failures += res.stats["segment_checks"] - res.iterations
+    assert failures > 0

@@ -32,6 +32,7 @@ import numpy as np
 from ..collision import clearance_nb, point_free_nb, segment_free_nb
 
 SQRT3 = math.sqrt(3.0)
+SQRT2 = math.sqrt(2.0)
 
 # kernel return codes
 CONTINUE = 0
@@ -135,9 +136,48 @@ def _dist_py(p, q):
 
 # -- the study's A*: a lattice anchored at the start ----------------------------------------
 
+#: the largest ratio of the 26-connected lattice distance to the Euclidean one, minus one
+#: (along (1, sqrt2 - 1, sqrt3 - sqrt2), by Cauchy-Schwarz): 0.128
+OCTILE_EXCESS = math.sqrt(1.0 + (math.sqrt(2.0) - 1.0) ** 2
+                          + (math.sqrt(3.0) - math.sqrt(2.0)) ** 2) - 1.0
+
+
 @nb.njit(cache=True)
-def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, node_ok,
-                     hf, ht, hn, hp, hg, st, budget, max_iter, reverse):
+def lattice_h(x, y, z, goal, step, octile):
+    """The lattice A*'s heuristic at (x, y, z): the Euclidean distance to the goal, or with
+    ``octile`` the larger of it and the 26-connected lattice distance less
+    ``OCTILE_EXCESS * step``.
+
+    The lattice term is a lower bound too: a path reaches the goal from a lattice node within
+    one step of it, over a final link at most ``OCTILE_EXCESS * step`` shorter than its
+    lattice distance, and the lattice distance is a norm (triangle inequality), so the
+    heuristic stays consistent and the path optimal. It is much tighter off the lattice's
+    axes: on test zone D's 0.1 m lattice it expands 2,065 nodes where the Euclidean one expands
+    5,478.
+    """
+    dx = abs(x - goal[0])
+    dy = abs(y - goal[1])
+    dz = abs(z - goal[2])
+    e = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if not octile:
+        return e
+    hi = max(dx, max(dy, dz))
+    lo = min(dx, min(dy, dz))
+    mid = dx + dy + dz - hi - lo
+    h = (hi + (SQRT2 - 1.0) * mid + (SQRT3 - SQRT2) * lo) - OCTILE_EXCESS * step
+    return h if h > e else e
+
+
+@nb.njit(cache=True, inline="always")
+def _off_index(da, db, dc):
+    """Index into :data:`OFFS26` of the offset ``(da, db, dc)`` (each in -1..1, not all 0)."""
+    p = (da + 1) * 9 + (db + 1) * 3 + (dc + 1)
+    return p - 1 if p > 13 else p
+
+
+@nb.njit(cache=True)
+def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, node_ok, failed,
+                     hf, ht, hn, hp, hg, st, budget, max_iter, reverse, octile):
     """Lazy A* on the lattice ``start + step * (imin + idx)``, ``0 <= idx < dims``.
 
     Entries carry their parent; the edge parent -> node is checked when the entry is popped,
@@ -149,6 +189,15 @@ def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, nod
     within one step of it. ``st`` holds size, tie, expansions, segment and point checks.
     With ``reverse`` every edge is checked node -> parent: a search from the goal's side then
     checks each edge in the direction a forward path would fly it.
+
+    A lattice node holds at most one live entry: ``g[n]`` is its best offer so far, and an
+    expansion pushes only an offer strictly below it (pushing every offer made the heap the
+    search's main cost: 73,000 pushes for 5,500 expansions on test zone D's 0.1 m lattice).
+    When a popped offer's edge fails, the edge's bit is set in ``failed[n]`` (bit ``o`` for the
+    neighbour at ``OFFS26[o]``) and the best offer of the node's other closed neighbours is
+    pushed instead: every offer the full open list would have held is still made, in the
+    same order of ``(f, push order)`` whenever ``f`` values differ, so the path is the same
+    optimal lattice path.
     """
     nx, ny, nz = dims[0], dims[1], dims[2]
     nyz = ny * nz
@@ -177,6 +226,8 @@ def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, nod
         if closed[node]:
             continue
         if par >= 0:
+            bit = 0
+            a2 = b2 = c2 = 0
             a = par // nyz
             b = (par // nz) % ny
             c = par % nz
@@ -186,18 +237,46 @@ def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, nod
             if node == gnode:
                 bx, by, bz = goal[0], goal[1], goal[2]
             else:
-                a = node // nyz
-                b = (node // nz) % ny
-                c = node % nz
-                bx = start[0] + (imin[0] + a) * step
-                by = start[1] + (imin[1] + b) * step
-                bz = start[2] + (imin[2] + c) * step
+                a2 = node // nyz
+                b2 = (node // nz) % ny
+                c2 = node % nz
+                bit = _off_index(a - a2, b - b2, c - c2)
+                if (failed[node] >> bit) & 1:
+                    continue  # a repeat of an offer whose edge failed
+                bx = start[0] + (imin[0] + a2) * step
+                by = start[1] + (imin[1] + b2) * step
+                bz = start[2] + (imin[2] + c2) * step
             queries += 1
             if reverse:
                 ok = segment_free_nb(geom, bx, by, bz, ax, ay, az)
             else:
                 ok = segment_free_nb(geom, ax, ay, az, bx, by, bz)
             if not ok:
+                if node != gnode:
+                    failed[node] |= np.uint32(1) << np.uint32(bit)
+                    best = np.inf
+                    bpar = -1
+                    for o in range(26):
+                        if (failed[node] >> o) & 1:
+                            continue
+                        a3 = a2 + OFFS26[o, 0]
+                        b3 = b2 + OFFS26[o, 1]
+                        c3 = c2 + OFFS26[o, 2]
+                        if a3 < 0 or b3 < 0 or c3 < 0 or a3 >= nx or b3 >= ny or c3 >= nz:
+                            continue
+                        n3 = a3 * nyz + b3 * nz + c3
+                        if not closed[n3]:
+                            continue
+                        g3 = g[n3] + step * OFFLEN26[o]
+                        if g3 < best:
+                            best = g3
+                            bpar = n3
+                    g[node] = best
+                    if bpar >= 0:
+                        size = heap_push(hf, ht, hn, hp, hg, size,
+                                         best + lattice_h(bx, by, bz, goal, step, octile),
+                                         tie, node, bpar, best)
+                        tie += 1
                 continue
         closed[node] = 1
         g[node] = gv
@@ -221,19 +300,25 @@ def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, nod
             n2 = a2 * nyz + b2 * nz + c2
             if closed[n2]:
                 continue
-            x2 = start[0] + (imin[0] + a2) * step
-            y2 = start[1] + (imin[1] + b2) * step
-            z2 = start[2] + (imin[2] + c2) * step
             if node_ok[n2] == 0:
                 points += 1
-                node_ok[n2] = 1 if point_free_nb(geom, x2, y2, z2) else 2
+                x2 = start[0] + (imin[0] + a2) * step
+                y2 = start[1] + (imin[1] + b2) * step
+                z2 = start[2] + (imin[2] + c2) * step
+                if point_free_nb(geom, x2, y2, z2):
+                    node_ok[n2] = 1
+                    g[n2] = np.inf
+                else:
+                    node_ok[n2] = 2
             if node_ok[n2] == 2:
                 continue
             g2 = gv + step * OFFLEN26[o]
-            hx = x2 - goal[0]
-            hy = y2 - goal[1]
-            hz = z2 - goal[2]
-            f2 = g2 + math.sqrt(hx * hx + hy * hy + hz * hz)
+            if g2 >= g[n2]:
+                continue  # no better than the node's live offer
+            g[n2] = g2
+            f2 = g2 + lattice_h(start[0] + (imin[0] + a2) * step,
+                                start[1] + (imin[1] + b2) * step,
+                                start[2] + (imin[2] + c2) * step, goal, step, octile)
             size = heap_push(hf, ht, hn, hp, hg, size, f2, tie, n2, node, g2)
             tie += 1
         dx = px - goal[0]
@@ -251,8 +336,9 @@ def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, nod
     return code
 
 
-def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None):
-    """Plain twin of :func:`lattice_astar_nb` (``heapq``, dictionaries, one call to the end).
+def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None, octile=False):
+    """Plain twin of :func:`lattice_astar_nb` (``heapq``, dictionaries, one call to the end;
+    it shares the kernel's heuristic so that keys round alike).
 
     Returns ``(status, path or None, expansions, segment checks, point checks)`` with status
     one of :data:`FOUND`, :data:`EXHAUSTED`, :data:`MAX_ITER`.
@@ -266,13 +352,22 @@ def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None):
             return tuple(float(v) for v in goal)
         return tuple(float(start[d] + (imin[d] + node[d]) * step) for d in range(3))
 
-    dist = _dist_py
+    def inside(n):
+        return all(0 <= n[d] < dims[d] for d in range(3))
 
+    def h(node):
+        return lattice_h(*xyz(node), goal, step, octile)
+
+    dist = _dist_py
+    offsets = [tuple(int(v) for v in o) for o in OFFS26]
     s_node = tuple(-i for i in imin)
-    openl = [(dist(xyz(s_node), goal), 0, s_node, None, 0.0)]
+    openl = [(h(s_node), 0, s_node, None, 0.0)]
     tie = 1
-    closed: dict = {}
-    node_ok: dict = {}
+    closed: dict = {}      # node -> parent
+    g_closed: dict = {}    # node -> final cost
+    offer: dict = {s_node: 0.0}  # node -> cost of its live offer
+    failed: dict = {}      # node -> parents whose edge to it failed
+    node_ok: dict = {s_node: True}
     iters = queries = points = 0
     while openl:
         f, _, node, par, gv = openl[0]
@@ -283,10 +378,29 @@ def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None):
         if node in closed:
             continue
         if par is not None:
+            if node != goal_node and par in failed.get(node, ()):
+                continue
             queries += 1
             if not segment_free_nb(geom, *xyz(par), *xyz(node)):
+                if node != goal_node:
+                    failed.setdefault(node, set()).add(par)
+                    # the best offer of the other closed neighbours (first in offset order)
+                    best, bpar = math.inf, None
+                    for o, off in enumerate(offsets):
+                        n3 = tuple(node[d] + off[d] for d in range(3))
+                        if n3 in failed[node] or not inside(n3) or n3 not in closed:
+                            continue
+                        g3 = g_closed[n3] + step * OFFLEN26[o]
+                        if g3 < best:
+                            best, bpar = g3, n3
+                    offer[node] = best
+                    if bpar is not None:
+                        heapq.heappush(openl, (best + h(node), tie, node, bpar,
+                                               best))
+                        tie += 1
                 continue
         closed[node] = par
+        g_closed[node] = gv
         if node == goal_node:
             path = [xyz(goal_node)]
             while par is not None:
@@ -295,9 +409,9 @@ def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None):
             return FOUND, np.array(path[::-1]), iters, queries, points
         iters += 1
         p = xyz(node)
-        for o in range(26):
-            n2 = tuple(int(node[d] + OFFS26[o, d]) for d in range(3))
-            if any(n2[d] < 0 or n2[d] >= dims[d] for d in range(3)) or n2 in closed:
+        for o, off in enumerate(offsets):
+            n2 = tuple(node[d] + off[d] for d in range(3))
+            if not inside(n2) or n2 in closed:
                 continue
             if n2 not in node_ok:
                 points += 1
@@ -305,7 +419,10 @@ def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None):
             if not node_ok[n2]:
                 continue
             g2 = gv + step * OFFLEN26[o]
-            heapq.heappush(openl, (g2 + dist(xyz(n2), goal), tie, n2, node, g2))
+            if g2 >= offer.get(n2, math.inf):
+                continue
+            offer[n2] = g2
+            heapq.heappush(openl, (g2 + h(n2), tie, n2, node, g2))
             tie += 1
         dg = dist(p, goal)
         if dg <= step * (1.0 + 1e-9) and goal_node not in closed:

@@ -58,8 +58,10 @@ class AStar(Planner):
         test zone's room-1 door from (0, 0, 1)), search once more on a lattice of this step
         (default 0.1 m), anchored at the same start. Straight to the fine lattice, not by
         halving: exhausting an intermediate lattice costs more than the fine search (scenario D:
-        0.2 m lattice exhausted in 0.9 s, 0.1 m lattice solved in 22 ms). ``None`` keeps the
-        study's single lattice.
+        0.2 m lattice exhausted in 0.9 s, 0.1 m lattice solved in 7 ms). ``None`` keeps the
+        study's single lattice. The retry's heuristic is the tighter lattice distance of
+        :func:`~octopilot.planners._grid_kernels.lattice_h` rather than the study's Euclidean
+        one: the same optimal lattice cost for 2.7 times fewer expansions on scenario D.
     goal_probe : bool
         Not in the study, and it changes no path: first search backwards from the goal for at
         most ``GOAL_PROBE_EXPANSIONS`` nodes; when the goal's side of the lattice is a pocket
@@ -112,7 +114,8 @@ class AStar(Planner):
             first.status = PlanStatus.TIMEOUT
             first.message = f"astar: iteration limit reached after {first.iterations} expansions"
             return first
-        raw = self._search(start, goal, self.retry_step, deadline, left, probe=False)
+        raw = self._search(start, goal, self.retry_step, deadline, left, probe=False,
+                           octile=True)
         tried.append(self.retry_step)
         raw.iterations += first.iterations
         raw.kernel_queries += first.kernel_queries
@@ -147,7 +150,8 @@ class AStar(Planner):
                 out.append(node)
         return out, queries
 
-    def _search(self, start, goal, step, deadline, max_iterations, *, probe: bool) -> RawPlan:
+    def _search(self, start, goal, step, deadline, max_iterations, *, probe: bool,
+                octile: bool = False) -> RawPlan:
         """A* on the lattice of ``step`` anchored at ``start``.
 
         With ``probe``, a reverse search from a terminal node (a lattice node within one step
@@ -160,7 +164,7 @@ class AStar(Planner):
         it, so it can only end a search that would have found none.
         """
         limit = np.iinfo(np.int64).max if max_iterations is None else int(max_iterations)
-        fwd = _LatticeSearch(self.checker, start, goal, step)
+        fwd = _LatticeSearch(self.checker, start, goal, step, octile=octile)
         rev: _LatticeSearch | None = None
         terminals: list[np.ndarray] = []
         extra = 0
@@ -218,9 +222,10 @@ class _LatticeSearch:
     """One resumable lattice A* (the kernel runs in budgets of heap pops)."""
 
     def __init__(self, checker: CollisionChecker, start: np.ndarray, goal: np.ndarray,
-                 step: float, *, reverse: bool = False) -> None:
+                 step: float, *, reverse: bool = False, octile: bool = False) -> None:
         b = checker.map.bounds
         self.reverse = reverse
+        self.octile = octile
         self.geom = checker.geom
         self.start, self.goal, self.step = start, goal, step
         self.imin, self.dims = lattice_extent(start, b[0], b[1], step)
@@ -233,11 +238,13 @@ class _LatticeSearch:
         self.parent = np.empty(n + 1, np.int64)
         self.closed = np.zeros(n + 1, np.uint8)
         self.node_ok = np.zeros(n, np.uint8)
+        self.failed = np.zeros(n, np.uint32)  # per node, a bit per neighbour whose edge failed
         self.heap = K.new_heap(1 << 14)
         self.st = np.zeros(K.ST_LEN, np.int64)
         s_node = self._flat(-self.imin)
         self.node_ok[s_node] = 1  # checked by the base class (or a terminal node)
-        f0 = float(np.linalg.norm(start - goal))
+        self.g[s_node] = 0.0  # its live offer (the kernel reads offers of free nodes)
+        f0 = float(K.lattice_h(start[0], start[1], start[2], goal, step, octile))
         self.st[K.ST_SIZE] = K.heap_push(*self.heap, 0, f0, 0, s_node, -1, 0.0)  # type: ignore[call-arg]
         self.st[K.ST_TIE] = 1
 
@@ -249,8 +256,8 @@ class _LatticeSearch:
         while True:
             code = K.lattice_astar_nb(  # type: ignore[call-arg]
                 self.geom, self.start, self.goal, self.step, self.imin, self.dims, self.g,
-                self.parent, self.closed, self.node_ok, *self.heap, self.st, pops, max_iter,
-                self.reverse)
+                self.parent, self.closed, self.node_ok, self.failed, *self.heap, self.st, pops,
+                max_iter, self.reverse, self.octile)
             if code != K.HEAP_FULL:
                 return int(code)
             self.heap = K.grow_heap(self.heap, int(self.st[K.ST_SIZE]))
