@@ -287,7 +287,7 @@ def test_client_reads_bit_packed_params(sim_factory):
 
 @pytest.mark.parametrize("argv,msg", [
     (["--bind", "nohost"], "--bind must be HOST:PORT"),
-    (["--target", "127.0.0.1:99999"], "port 0..65535"),
+    (["--target", "127.0.0.1:99999"], "port must be a number 1..65535"),
     (["--speedup", "0"], "speedup must be in (0, 50]"),
     (["--duration", "-1"], "--duration must be > 0"),
 ])

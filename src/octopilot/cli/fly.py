@@ -54,8 +54,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--speed", type=float, default=1.0, metavar="V",
                    help="commanded speed along the path, m/s (default 1.0)")
     p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
-                   help="pymavlink connection string (default udpin:0.0.0.0:14540, where "
-                        "PX4 SITL's offboard link sends)")
+                   help="MAVLink link: udpin:HOST:PORT (listen), udpout:HOST:PORT, "
+                        "tcp:HOST:PORT, tcpin:HOST:PORT or a serial device such as "
+                        "/dev/ttyACM0 or COM3, optionally DEVICE,BAUD (needs pyserial); "
+                        "default udpin:0.0.0.0:14540, where PX4 SITL's offboard link sends")
     p.add_argument("--origin", metavar="X,Y,Z",
                    help="world position of the vehicle's local origin, where it started "
                         "(default: the ground point below the path start)")
@@ -107,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .._validate import as_bounds, as_radius, parse_floats
     from ..errors import InputError, MapFormatError
+    from ..flight.connection import parse_connection
 
     # every cheap check before reading the map or touching the vehicle
     if args.path is None and (args.start is None or args.goal is None):
@@ -119,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--setpoint-rate must be > 2 Hz, got {args.setpoint_rate:g}")
     if not (args.heartbeat_timeout > 0):
         raise InputError(f"--heartbeat-timeout must be > 0 s, got {args.heartbeat_timeout:g}")
+    parse_connection(args.connect, "--connect")
     origin = np.array(parse_floats(args.origin, 3, "--origin")) if args.origin else None
     bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") \
         if args.bounds else None

@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--duration must be > 0 seconds, got {args.duration:g}")
     if not 1 <= args.system_id <= 255:
         raise InputError(f"--system-id must be 1..255, got {args.system_id}")
-    cfg = SimConfig(bind=parse_address(args.bind, "--bind"),
+    cfg = SimConfig(bind=parse_address(args.bind, "--bind", bind=True),
                     target=parse_address(args.target, "--target"), speedup=args.speedup,
                     system_id=args.system_id, reject_offboard=args.reject_offboard,
                     reject_arm=args.reject_arm,

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CommandRejectedError, FlightError, InputError, VehicleTimeoutError
+from .connection import parse_connection
 from .frames import (
     MAV_FRAME_LOCAL_NED,
     TYPE_MASK_POSITION_YAW,
@@ -127,7 +128,8 @@ class OffboardClient:
     ----------
     connect : str
         pymavlink connection string (default ``udpin:0.0.0.0:14540``, where PX4 SITL's
-        offboard link sends).
+        offboard link sends); checked by
+        :func:`~octopilot.flight.connection.parse_connection`.
     heartbeat_timeout : float
         Seconds :meth:`connect` waits for the autopilot's first HEARTBEAT.
     link_timeout : float
@@ -159,7 +161,8 @@ class OffboardClient:
             raise InputError(f"setpoint_rate must be > 2 Hz for PX4 Offboard, got {setpoint_rate}")
         if int(command_retries) < 1:
             raise InputError(f"command_retries must be >= 1, got {command_retries!r}")
-        self.url = str(connect)
+        self.connection = parse_connection(connect, "connect")
+        self.url = self.connection.text
         self.heartbeat_timeout = float(heartbeat_timeout)
         self.link_timeout = float(link_timeout)
         self.setpoint_rate = float(setpoint_rate)
@@ -202,10 +205,11 @@ class OffboardClient:
             from pymavlink import mavutil
         except ImportError:
             raise FlightError("flying needs pymavlink: pip install 'octopilot[fly]'") from None
+        baud = {} if self.connection.baud is None else {"baud": self.connection.baud}
         try:
             self.conn = mavutil.mavlink_connection(
-                self.url, source_system=self.source_system,
-                source_component=_MAV_COMP_ID_ONBOARD_COMPUTER, dialect="common")
+                self.connection.device_arg, source_system=self.source_system,
+                source_component=_MAV_COMP_ID_ONBOARD_COMPUTER, dialect="common", **baud)
         except Exception as exc:  # pymavlink raises anything from bad strings and sockets
             raise FlightError(f"cannot open MAVLink connection {self.url!r}: {exc}") from None
         self._wait_first_heartbeat()

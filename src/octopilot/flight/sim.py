@@ -41,6 +41,7 @@ import numpy as np
 
 from ..errors import FlightError, InputError
 from ._model import MulticopterModel, MulticopterParams
+from .connection import _check_host, _check_port
 from .frames import (
     HOLD_MODE,
     LAND_MODE,
@@ -77,16 +78,18 @@ _PHYSICS_DT = 1.0 / 250.0  # s of sim time per physics step
 _MAX_CATCH_UP = 0.1  # s of sim time per loop wake-up
 
 
-def parse_address(text: str, name: str) -> tuple[str, int]:
-    """``"host:port"`` -> ``(host, port)``; raises :class:`InputError`."""
-    host, _, port = str(text).rpartition(":")
-    try:
-        p = int(port)
-    except ValueError:
-        raise InputError(f"{name} must be HOST:PORT, got {text!r}") from None
-    if not host or not 0 <= p <= 65535:
-        raise InputError(f"{name} must be HOST:PORT with a port 0..65535, got {text!r}")
-    return host, p
+def parse_address(text: str, name: str, *, bind: bool = False) -> tuple[str, int]:
+    """``"host:port"`` -> ``(host, port)``; raises :class:`InputError`.
+
+    The host is an IPv4 address or a name that resolves to one; the port is 1..65535, or
+    0..65535 for an address to ``bind`` (0: any free port).
+    """
+    s = str(text)
+    host, sep, port = s.rpartition(":")
+    if not sep or ":" in host:
+        raise InputError(f"{name} must be HOST:PORT, got {s!r}")
+    where = f"{name} {s!r}"
+    return _check_host(host, where), _check_port(port, where, lowest=0 if bind else 1)
 
 
 @dataclass(frozen=True)
