@@ -16,7 +16,14 @@ from octopilot.errors import InputError
 from octopilot.occupancy import OccupancyMap
 from octopilot.planners import PlanStatus, make_planner
 from octopilot.planners import _grid_kernels as K
-from octopilot.planners.thetastar import cell_levels, coarse_distances, grid_search
+from octopilot.planners.base import path_length
+from octopilot.planners.thetastar import (
+    REFINE_SCHEDULE,
+    cell_levels,
+    coarse_distances,
+    grid_search,
+    refine_path,
+)
 
 RES = 0.0625  # exact in binary: box faces fall on cell faces
 R = 0.2
@@ -310,3 +317,32 @@ def test_levels_with_outside_blocked_follow_the_exact_clearance(q):
     want = np.where(c >= r2, 2, np.where(c >= chk.radius, 1, 0))
     want[~inside] = 0
     np.testing.assert_array_equal(full_levels(chk).ravel(), want)
+
+
+def test_refinement_cut_into_calls_equals_one_call_per_round_and_stops_at_the_deadline():
+    chk = CollisionChecker(door_map(), R)
+    raw = make_planner("thetastar", chk, refine=False).solve([1, 0.5, 0.5], [3, 0.5, 0.5])
+    # one polish call per round, as before the rounds were cut for the clock
+    p, q = K.shortcut_greedy_nb(chk.geom, raw.path.copy())
+    for spacing, sweeps, min_move in REFINE_SCHEDULE:
+        p, dq = K.subdivide_nb(chk.geom, p, spacing)
+        q += dq
+        dq, _ = K.polish_nb(chk.geom, p, sweeps, min_move, 1e-4)
+        q += dq
+        p, dq = K.shortcut_greedy_nb(chk.geom, p)
+        q += dq
+    out, q2, complete = refine_path(chk.geom, raw.path)
+    assert complete
+    np.testing.assert_array_equal(out, p)
+    assert q2 == q
+    # a deadline already past: the shortcut path, flagged incomplete, every segment free
+    early, _, complete = refine_path(chk.geom, raw.path, deadline=0.0)
+    assert not complete
+    assert chk.segments_free(early[:-1], early[1:], count=False).all()
+    assert path_length(out) < path_length(early) <= raw.length + 1e-9
+
+
+def test_a_time_limit_shorter_than_the_search_is_a_timeout_not_a_late_path():
+    chk = CollisionChecker(door_map(), R)
+    res = make_planner("thetastar", chk).solve([1, 0.5, 0.5], [3, 0.5, 0.5], time_limit=1e-9)
+    assert res.status is PlanStatus.TIMEOUT and "time limit" in res.message

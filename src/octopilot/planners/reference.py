@@ -116,7 +116,7 @@ def reference_path(checker: CollisionChecker, start: object, goal: object, *,
         path, q = K.shortcut_optimal_nb(geom, path)
         checks += q
         cut_len = _length(path)
-        path, q = refine_path(geom, path, schedule)
+        path, q, _ = refine_path(geom, path, schedule)
         checks += q
         path[0], path[-1] = s, g
         cand = (_length(path), seed_len, cut_len, path)

@@ -36,7 +36,7 @@ from .base import Planner, PlanStatus, RawPlan, path_length, register_planner
 __all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
 
 #: heap pops per kernel call between two looks at the clock
-_BUDGET = 1 << 13
+_BUDGET = 1 << 11
 
 #: (subdivision spacing m, polish sweeps, smallest move m) per polishing round
 REFINE_SCHEDULE: tuple[tuple[float, int, float], ...] = (
@@ -60,23 +60,40 @@ def cell_levels(checker: CollisionChecker) -> np.ndarray:
     return lev
 
 
-def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE) -> tuple[np.ndarray, int]:
-    """Shortcut then polish ``path`` (every segment free) in rounds; returns (path, checks).
+#: polish sweeps per kernel call between two looks at the clock (sweeps are independent, so
+#: cutting a round into calls changes no result)
+_SWEEP_CHUNK = 5
+
+
+def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE, *,
+                deadline: float = float("inf")) -> tuple[np.ndarray, int, bool]:
+    """Shortcut then polish ``path`` (every segment free) in rounds; returns (path, checks,
+    whether every round ran).
 
     Each round subdivides to the round's spacing, polishes, then shortcuts greedily (which
-    drops the vertices a straight stretch no longer needs).
+    drops the vertices a straight stretch no longer needs). Anytime: every step keeps every
+    segment free, so past ``deadline`` (``time.perf_counter()`` seconds) it stops between
+    polish calls and returns the path so far.
     """
     p, q = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, dtype=np.float64))
     for spacing, sweeps, min_move in schedule:
         if len(p) < 3:
             break  # a straight segment: nothing to polish
+        if time.perf_counter() >= deadline:
+            return p, q, False
         p, dq = K.subdivide_nb(geom, p, spacing)
         q += dq
-        dq, _ = K.polish_nb(geom, p, sweeps, min_move, 1e-4)
-        q += dq
+        left = sweeps
+        while left > 0 and time.perf_counter() < deadline:
+            chunk = min(_SWEEP_CHUNK, left)
+            dq, done = K.polish_nb(geom, p, chunk, min_move, 1e-4)
+            q += dq
+            left = 0 if done < chunk else left - chunk  # fewer sweeps done: converged
+        if left > 0 and time.perf_counter() >= deadline:
+            return p, q, False  # subdivided, partly polished: longer lists, still free
         p, dq = K.shortcut_greedy_nb(geom, p)
         q += dq
-    return p, q
+    return p, q, True
 
 
 class _Workspace:
@@ -153,7 +170,8 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
     K.grid_search_init_nb(geom, levels, start, goal, slink, scell, ws.g, ws.parent, ws.flags,  # type: ignore[call-arg]
                           *ws.heap, ws.st, weight, hfield, cres, hfloor)
     max_iter = np.iinfo(np.int64).max if max_iterations is None else int(max_iterations)
-    while True:
+    code = K.MAX_ITER  # the heuristic may have used the time up already
+    while time.perf_counter() <= deadline:
         code = K.grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,  # type: ignore[call-arg]
                                 weight, hfield, cres, hfloor, ws.g, ws.parent, ws.flags, *ws.heap,
                                 ws.st, _BUDGET, max_iter)
@@ -201,6 +219,12 @@ class ThetaStar(Planner):
     ``iterations`` are cell expansions; ``map_queries`` count exact checks (endpoint links,
     sight lines crossing cells that are not wholly free, grid edges, refinement) plus the sight
     lines read off the cell levels; ``stats`` splits them and gives the searched length.
+
+    A time limit is checked after the coarse heuristic, between search batches of 2,048 heap
+    pops and between refinement kernel calls: a limit the search cannot meet is a timeout;
+    one that falls in the refinement returns the searched path refined so far
+    (``stats["refined"]`` False). A limit is overrun by at most one kernel call (the coarse
+    heuristic's Dijkstra, about 14 ms on the test zone, is the longest).
 
     Examples
     --------
@@ -259,7 +283,8 @@ class ThetaStar(Planner):
         if self.refine and time.perf_counter() >= deadline:
             stats["refined"] = False  # anytime: the searched path is verified and returned
         elif self.refine:
-            path, q = refine_path(geom, path)
+            path, q, complete = refine_path(geom, path, deadline=deadline)
             exact += q
             stats["exact_checks"] = exact
+            stats["refined"] = complete
         return RawPlan(PlanStatus.SOLVED, path, iters, exact + los, stats=stats)
