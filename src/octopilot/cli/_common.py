@@ -29,6 +29,35 @@ def add_map_args(p: argparse.ArgumentParser) -> None:
                    help="how unknown space counts (default free, as in the study)")
 
 
+def allow_negative_values(p: argparse.ArgumentParser) -> None:
+    """Let coordinates like ``-1,2,0.5`` be option values rather than unknown options."""
+    import re
+
+    p._negative_number_matcher = re.compile(r"^-[0-9.]")  # type: ignore[attr-defined]
+
+
+def add_planning_args(p: argparse.ArgumentParser, *, points_required: bool,
+                      planner_default: str | None, planner_help: str,
+                      radius_default: str | None, radius_help: str) -> None:
+    """What ``plan`` and ``fly`` both take to plan: MAP, --bounds, --unknown, --start, --goal,
+    --planner, --radius, --seed, --time-limit and --option (one declaration, so the two
+    commands cannot drift apart; ``fly`` may read its path from a file instead, so there the
+    points are optional and the defaults come from that file)."""
+    allow_negative_values(p)
+    add_map_args(p)
+    p.add_argument("--start", required=points_required, metavar="X,Y,Z",
+                   help="start point, metres (world frame)")
+    p.add_argument("--goal", required=points_required, metavar="X,Y,Z",
+                   help="goal point, metres")
+    p.add_argument("--planner", default=planner_default, metavar="NAME", help=planner_help)
+    p.add_argument("--radius", default=radius_default, metavar="R", help=radius_help)
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="seed of randomised planners (same seed, same path)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="stop the planner after S seconds")
+    add_option_arg(p)
+
+
 def load_map(args: argparse.Namespace):
     from ..occupancy import OccupancyMap
 

@@ -10,11 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 from pathlib import Path
 from typing import Any
 
-from ._common import add_option_arg, check_output_path, parse_options
+from ._common import add_planning_args, check_output_path, parse_options
 
 __all__ = ["register", "run", "read_path_json"]
 
@@ -32,25 +31,13 @@ def register(subparsers: Any) -> None:
             "distance and the smallest clearance of the flown track."
         ),
     )
-    p._negative_number_matcher = re.compile(r"^-[0-9.]")  # type: ignore[attr-defined]
-    p.add_argument("map", metavar="MAP", help="map file: .bt or .ot (OctoMap) or .npz")
-    p.add_argument("--start", metavar="X,Y,Z", help="start point, metres (world ENU)")
-    p.add_argument("--goal", metavar="X,Y,Z", help="goal point, metres")
+    add_planning_args(
+        p, points_required=False, planner_default=None,
+        planner_help=f"planner registry name (default: {_DEFAULT_PLANNER})",
+        radius_default=None, radius_help="vehicle radius in metres (default: 0.4, or the "
+                                         "radius in --path)")
     p.add_argument("--path", metavar="PATH.json",
                    help="fly a path written by `octopilot plan -o` instead of planning")
-    p.add_argument("--planner", default=None, metavar="NAME",
-                   help=f"planner registry name (default: {_DEFAULT_PLANNER})")
-    p.add_argument("--radius", default=None, metavar="R",
-                   help="vehicle radius in metres (default: 0.4, or the radius in --path)")
-    p.add_argument("--bounds", metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
-                   help="planning bounds (default: the map's extent)")
-    p.add_argument("--unknown", choices=("free", "occupied"), default="free",
-                   help="how unknown space counts (default: free, as in the study)")
-    p.add_argument("--seed", type=int, default=None, metavar="N",
-                   help="seed of randomised planners")
-    p.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="stop the planner after S seconds")
-    add_option_arg(p)
     p.add_argument("--speed", type=float, default=1.0, metavar="V",
                    help="commanded speed along the path, m/s (default 1.0)")
     p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",

@@ -12,12 +12,11 @@ import argparse
 import json
 import math
 import os
-import re
 import sys
 from pathlib import Path
 from typing import Any
 
-from ._common import add_option_arg, check_output_path, parse_options, point_arg
+from ._common import add_planning_args, check_output_path, parse_options, point_arg
 
 __all__ = ["register", "result_to_json", "write_result_json", "run"]
 
@@ -34,24 +33,10 @@ def register(subparsers: Any) -> None:
             "path is found, 1 when there is none, 2 on bad input."
         ),
     )
-    # Coordinates like "-1,2,0.5" start with "-": let them be option values, not options.
-    p._negative_number_matcher = re.compile(r"^-[0-9.]")  # type: ignore[attr-defined]
-    p.add_argument("map", metavar="MAP", help="map file: .bt or .ot (OctoMap) or .npz")
-    p.add_argument("--start", required=True, metavar="X,Y,Z", help="start point, metres")
-    p.add_argument("--goal", required=True, metavar="X,Y,Z", help="goal point, metres")
-    p.add_argument("--planner", default="thetastar", metavar="NAME",
-                   help="planner registry name (default: thetastar; an unknown name lists them)")
-    p.add_argument("--radius", default="0.4", metavar="R",
-                   help="vehicle radius in metres (default: 0.4)")
-    p.add_argument("--bounds", metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
-                   help="planning bounds (default: the map's extent)")
-    p.add_argument("--unknown", choices=("free", "occupied"), default="free",
-                   help="how unknown space counts (default: free, as in the study)")
-    p.add_argument("--seed", type=int, default=None, metavar="N",
-                   help="seed of randomised planners (same seed, same path)")
-    p.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="stop the planner after S seconds")
-    add_option_arg(p)
+    add_planning_args(
+        p, points_required=True, planner_default="thetastar",
+        planner_help="planner registry name (default: thetastar; an unknown name lists them)",
+        radius_default="0.4", radius_help="vehicle radius in metres (default: 0.4)")
     p.add_argument("-o", "--output", metavar="PATH.json", help="write the result as JSON")
     p.add_argument("--plot", action="append", default=[], metavar="FILE.png|FILE.html",
                    help="draw the map with the path: .png top view coloured by height, .html "
