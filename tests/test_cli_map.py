@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
 import numpy as np
+import octomap
 import pytest
 
 from octopilot import OccupancyMap
@@ -108,6 +110,98 @@ def test_real_subprocess_has_no_traceback(tmp_path):
                        text=True)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and r.stderr.startswith("octopilot: error:")
+
+
+def _octopilot(*args) -> subprocess.CompletedProcess:
+    """The real CLI in its own process: its stderr is fd 2, where OctoMap's C++ code prints."""
+    return subprocess.run([sys.executable, "-m", "octopilot", *(str(a) for a in args)],
+                          capture_output=True, text=True)
+
+
+def _header_edit(data: bytes, old: bytes, new: bytes) -> bytes:
+    at = data.index(b"\ndata\n")
+    assert old in data[:at]
+    return data[:at].replace(old, new) + data[at:]
+
+
+def _octomap_bt(tmp_path):
+    """A .bt written by OctoMap itself (octomap-python), not by octopilot's writer."""
+    t = octomap.OcTree(0.1)
+    for i, c in enumerate(np.random.default_rng(4).uniform(-1, 1, (300, 3))):
+        t.updateNode(c, i % 3 != 0)
+    p = tmp_path / "octomap.bt"
+    assert t.writeBinary(os.fsencode(p))
+    return p
+
+
+BAD_BT = [
+    ("empty", "map file is empty"),
+    ("wrong-first-line", "not an OctoMap file"),
+    ("garbage", "not an OctoMap file"),
+    ("ot-color", "unsupported octree type 'ColorOcTree' in an .ot file"),
+    ("res-0", "res '0' is not a resolution"),
+    ("res-nan", "res 'nan' is not a resolution"),
+    ("size-text", "size 'many' is not a node count"),
+    ("no-data-line", "truncated .bt header (no 'data' line)"),
+    ("half", "truncated .bt: the tree data stops after"),
+    ("octomap-half", "truncated .bt: the tree data stops after"),
+    ("one-byte-short", "truncated .bt"),
+    ("size-mismatch", "corrupt .bt: the header says"),
+]
+
+
+@pytest.mark.parametrize("command", ["info", "plan"])
+@pytest.mark.parametrize("case, expect", BAD_BT, ids=[b[0] for b in BAD_BT])
+def test_bad_bt_in_a_real_process_is_one_line_exit_2(case, expect, command, map_bt, tmp_path):
+    data = map_bt.read_bytes()
+    content = {
+        "empty": b"",
+        "wrong-first-line": b"# Octomap OcTree\n" + data.split(b"\n", 1)[1],
+        "garbage": bytes(np.random.default_rng(3).integers(0, 256, 3000, dtype=np.uint8)),
+        "ot-color": b"# Octomap OcTree file\nid ColorOcTree\nsize 1\nres 0.1\ndata\n" + bytes(8),
+        "res-0": _header_edit(data, b"res 0.1", b"res 0"),
+        "res-nan": _header_edit(data, b"res 0.1", b"res nan"),
+        "size-text": _header_edit(data, b"size ", b"size many # "),
+        "no-data-line": data[: data.index(b"\ndata\n") + 1],
+        "half": data[: len(data) // 2],
+        "one-byte-short": data[:-1],
+        "size-mismatch": _header_edit(data, b"size ", b"size 1"),  # 1045 -> 11045
+    }.get(case)
+    if content is None:  # octomap-half
+        content = _octomap_bt(tmp_path).read_bytes()
+        content = content[: len(content) // 2]
+        assert b"\ndata\n" in content  # cut in the tree data, not in the header
+    p = tmp_path / "bad.bt"
+    p.write_bytes(content)
+    args = ["info", p] if command == "info" else [
+        "plan", p, "--start", "0,-1.8,1", "--goal", "3,-1.8,1", "--planner", "astar"]
+    r = _octopilot(*args)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.splitlines()
+    assert len(lines) == 1, r.stderr  # nothing from OctoMap before or after our line
+    assert lines[0].startswith(f"octopilot: error: {p}: ") or lines[0].startswith(
+        f"octopilot: error: map file is empty: {p}"), lines[0]
+    assert expect in lines[0], lines[0]
+    assert "Traceback" not in r.stderr and r.stdout == ""
+
+
+@pytest.mark.parametrize("case", ["octopilot", "octomap", "octomap-warns"])
+def test_good_bt_in_a_real_process_loads_with_nothing_on_stderr(case, map_bt, tmp_path):
+    if case == "octopilot":
+        p = map_bt
+    else:
+        p = _octomap_bt(tmp_path)
+    if case == "octomap-warns":  # OctoMap reads it, warning about both lines on stderr
+        data = _header_edit(p.read_bytes(), b"id OcTree", b"id 1\ncolour none")
+        p.write_bytes(data)
+        r = subprocess.run([sys.executable, "-c", "import octomap, sys; "
+                            "print(octomap.OcTree(0.1).readBinary(sys.argv[1].encode()))", p],
+                           capture_output=True, text=True)
+        assert r.stdout.strip() == "True" and "Unknown keyword" in r.stderr
+    r = _octopilot("info", p)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""
+    assert "resolution  0.1 m" in r.stdout and "occupied" in r.stdout
 
 
 @pytest.mark.parametrize("case", ["huge-bounds", "huge-radius", "empty-npz", "junk-npz",

@@ -1,15 +1,29 @@
-"""The .bt writer: read back cell for cell by octomap-python and by Debian's octomap-tools."""
+"""The .bt writer: read back cell for cell by octomap-python and by Debian's octomap-tools.
+The reader: every file OctoMap reads is read, every other one is one MapFormatError."""
 
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import octomap
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from octopilot import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from octopilot._octree_io import (
+    _check_tree_data,
+    _Header,
+    _native_stderr,
+    _read_with_octomap,
+    read_octree,
+)
+from octopilot.errors import MapFormatError
 
 
 def _random_map(seed: int, shape=(23, 17, 11), res=0.1, origin=(-1.1, 0.3, -0.5)):
@@ -94,3 +108,278 @@ def test_all_unknown_map_cannot_be_saved(tmp_path):
     m = OccupancyMap.empty([0, 1, 0, 1, 0, 1], resolution=0.1, fill=UNKNOWN)
     with pytest.raises(MapFormatError, match="unknown"):
         m.save(tmp_path / "u.bt")
+
+
+# --- reading ------------------------------------------------------------------------------------
+
+def _wall(tmp_path: Path) -> tuple[OccupancyMap, Path]:
+    m = OccupancyMap.from_boxes([(0.2, 0.5, -0.3, 0.3, 0, 0.4)], resolution=0.1,
+                                bounds=[-0.6, 1, -0.6, 0.6, 0, 0.8])
+    return m, m.save(tmp_path / "wall.bt")
+
+
+def _split(data: bytes) -> tuple[bytes, int, bytes]:
+    """(header lines before 'data', node count, tree data) of a .bt."""
+    at = data.index(b"\ndata\n")
+    size = int(data[data.index(b"\nsize ") + 6:].split(b"\n", 1)[0])
+    return data[:at + 1], size, data[at + 6:]
+
+
+def _variant(name: str, data: bytes) -> bytes:
+    head, size, body = _split(data)
+    if name == "crlf":
+        return head.replace(b"\n", b"\r\n") + b"data\r\n" + body
+    if name == "comments-and-unknown-keyword":
+        return head.replace(b"id OcTree\n", b"#more\n  # indented comment\nid OcTree\n"
+                            b"origin 0 0 0\n") + b"data\n" + body
+    if name == "one-line-header":
+        return (b"# Octomap OcTree binary file\nid OcTree size " + str(size).encode()
+                + b" res 1e-1 data\n" + body)
+    if name == "deprecated-id":
+        return head.replace(b"id OcTree", b"id 1") + b"data\n" + body
+    if name == "repeated-keyword":  # the last one wins, in OctoMap too
+        return head.replace(b"res 0.1", b"res 7\nres 0.1") + b"data\n" + body
+    if name == "legacy-binary-header":  # the format before the text header
+        return b"\x03\x00\x00\x00" + struct.pack("<dI", 0.1, size) + body
+    assert name == "trailing-bytes"
+    return data + b"\xff\xff\xff\n"
+
+
+@pytest.mark.parametrize("name", ["crlf", "comments-and-unknown-keyword", "one-line-header",
+                                  "deprecated-id", "repeated-keyword", "legacy-binary-header",
+                                  "trailing-bytes"])
+def test_reads_every_header_variant_octomap_reads(tmp_path, name, capfd):
+    m, p = _wall(tmp_path)
+    q = tmp_path / "v.bt"
+    q.write_bytes(_variant(name, p.read_bytes()))
+    t = octomap.OcTree(0.1)
+    assert t.readBinary(os.fsencode(q)) and t.size() > 1  # OctoMap itself takes this file
+    capfd.readouterr()  # (and may have warned about it)
+    back = OccupancyMap.from_octomap(q, bounds=m.bounds)
+    np.testing.assert_array_equal(back.state, m.state)
+    assert capfd.readouterr().err == ""  # OctoMap's warnings about a file it read stay unshown
+
+
+def test_reads_a_color_octree_bt_whose_tree_data_is_occupancy_only(tmp_path):
+    """A .bt's tree data is the same for every occupancy tree type, so the id is not checked."""
+    points = np.array([[0, 0, 0], [0.5, 0.2, 0.1], [-0.3, 0.4, 0.2]], float)
+    trees = (octomap.ColorOcTree(0.1), octomap.OcTree(0.1))
+    for name, t in zip(("color.bt", "plain.bt"), trees, strict=True):
+        for c in points:
+            t.updateNode(c, True)
+        t.updateNode(np.array([0.2, 0.2, 0.2]), False)
+        assert t.writeBinary(os.fsencode(tmp_path / name))
+    assert b"\nid ColorOcTree\n" in (tmp_path / "color.bt").read_bytes()
+    a = OccupancyMap.from_octomap(tmp_path / "color.bt")
+    b = OccupancyMap.from_octomap(tmp_path / "plain.bt")
+    np.testing.assert_array_equal(a.state, b.state)
+    assert a.counts()["occupied"] == 3
+
+
+def _bad_bt(name: str, data: bytes) -> bytes:
+    head, size, body = _split(data)
+    if name == "wrong-first-line":
+        return b"# Octomap tree\n" + data.split(b"\n", 1)[1]
+    if name == "no-data-line":
+        return head
+    if name == "no-id":
+        return head.replace(b"id OcTree\n", b"") + b"data\n" + body
+    if name.startswith("ot-"):
+        return (b"# Octomap OcTree file\nid " + name[3:].encode() + b"\nsize 1\nres 0.1\ndata\n"
+                + bytes(5))
+    if name == "no-size":
+        return head.replace(b"size ", b"# size ") + b"data\n" + body
+    if name.startswith("size "):
+        return head.replace(b"size %d" % size, name.encode()) + b"data\n" + body
+    if name == "no-res":
+        return head.replace(b"res 0.1\n", b"") + b"data\n" + body
+    if name.startswith("res "):
+        return head.replace(b"res 0.1", name.encode()) + b"data\n" + body
+    if name == "no-tree-data":
+        return head + b"data\n"
+    if name == "half":
+        return data[: len(data) // 2]
+    if name == "one-byte-short":
+        return data[:-1]
+    if name == "size-mismatch":
+        return head.replace(b"size %d" % size, b"size %d" % (size + 1)) + b"data\n" + body
+    if name == "legacy-nan-res":
+        return b"\x03\x00\x00\x00" + struct.pack("<dI", float("nan"), size) + body
+    assert name == "legacy-cut"
+    return b"\x03\x00\x00\x00\x9a\x99"
+
+
+BAD_BT = [
+    ("wrong-first-line", "not an OctoMap file"),
+    ("no-data-line", r"truncated \.bt header \(no 'data' line\)"),
+    ("no-id", "no 'id' line"),
+    ("ot-ColorOcTree", r"unsupported octree type 'ColorOcTree' in an \.ot file"),
+    ("ot-OcTreeStamped", "unsupported octree type 'OcTreeStamped'"),
+    ("no-size", "no 'size' line"),
+    ("size x", "size 'x' is not a node count"),
+    ("size -3", "size '-3' is not a node count"),
+    ("size 4294967296", "is not a node count"),
+    ("size 0", "the octree is empty"),
+    ("no-res", "no 'res' line"),
+    ("res 0", "res '0' is not a resolution"),
+    ("res -0.1", "res '-0.1' is not a resolution"),
+    ("res nan", "res 'nan' is not a resolution"),
+    ("res inf", "res 'inf' is not a resolution"),
+    ("res 1e999", "res '1e999' is not a resolution"),
+    ("res 0.1abc", "res '0.1abc' is not a resolution"),
+    ("no-tree-data", r"truncated \.bt: the tree data stops after 0 bytes"),
+    ("half", r"truncated \.bt"),
+    ("one-byte-short", r"truncated \.bt"),
+    ("size-mismatch", r"corrupt \.bt: the header says \d+ nodes, the tree data holds \d+"),
+    ("legacy-nan-res", r"corrupt \.bt \(old binary format\): resolution nan"),
+    ("legacy-cut", "header cut short"),
+]
+
+
+@pytest.mark.parametrize("name, match", BAD_BT, ids=[b[0] for b in BAD_BT])
+def test_bad_files_are_one_map_format_error_and_octomap_prints_nothing(tmp_path, name, match,
+                                                                          capfd):
+    _, p = _wall(tmp_path)
+    q = tmp_path / "bad.bt"
+    q.write_bytes(_bad_bt(name, p.read_bytes()))
+    with pytest.raises(MapFormatError, match=match) as info:
+        read_octree(q)
+    assert "\n" not in str(info.value)
+    assert capfd.readouterr().err == ""
+
+
+def _bt_nodes_naive(body: bytes) -> int | None:
+    """Nodes in .bt tree data read record by record as OctoMap does; None if it is cut short."""
+    pos, pending, nodes = 0, 1, 1
+    while pending:
+        if pos + 2 > len(body):
+            return None
+        for byte in body[pos:pos + 2]:
+            for i in range(4):
+                code = (byte >> (2 * i)) & 3
+                nodes += code != 0
+                pending += code == 3
+        pos += 2
+        pending -= 1
+    return nodes
+
+
+def _ot_nodes_naive(body: bytes) -> int | None:
+    """The same for .ot OcTree data: every node is 4 bytes of log-odds and a child bit mask."""
+    pos, pending, nodes = 0, 1, 0
+    while pending:
+        if pos + 5 > len(body):
+            return None
+        pending += bin(body[pos + 4]).count("1") - 1
+        nodes += 1
+        pos += 5
+    return nodes
+
+
+def _agrees_with_naive(kind: str, body: bytes, tmp: Path) -> None:
+    naive = (_bt_nodes_naive if kind == ".bt" else _ot_nodes_naive)(body)
+    data = b"header\n" + body
+    if naive is None:
+        with pytest.raises(MapFormatError, match="truncated"):
+            _check_tree_data(tmp, data, _Header(kind, "OcTree", 1, 0.1, 7))
+        return
+    _check_tree_data(tmp, data, _Header(kind, "OcTree", naive, 0.1, 7))
+    with pytest.raises(MapFormatError, match="corrupt"):
+        _check_tree_data(tmp, data, _Header(kind, "OcTree", naive + 1, 0.1, 7))
+
+
+def test_tree_data_check_agrees_with_a_naive_reader_at_every_cut(tmp_path):
+    m, p = _wall(tmp_path)
+    body = _split(p.read_bytes())[2]
+    assert _bt_nodes_naive(body) == _split(p.read_bytes())[1]  # the twin itself is right
+    for n in range(len(body) + 1):
+        _agrees_with_naive(".bt", body[:n], p)
+    t = octomap.OcTree(0.1)
+    t.updateNode(np.array([0.1, 0.2, 0.3]), True)
+    t.updateNode(np.array([-0.4, 0.2, 0.3]), False)
+    t.write(os.fsencode(tmp_path / "t.ot"))
+    ot = (tmp_path / "t.ot").read_bytes()
+    body = ot[ot.index(b"\ndata\n") + 6:]
+    assert _ot_nodes_naive(body) == t.size()
+    for n in range(len(body) + 1):
+        _agrees_with_naive(".ot", body[:n], p)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.sampled_from([".bt", ".ot"]), data=st.data())
+def test_tree_data_check_agrees_with_a_naive_reader_on_random_trees(kind, data):
+    # about one child with children per record: complete and cut-short trees are both common
+    if kind == ".bt":
+        codes = data.draw(st.lists(st.sampled_from([0, 0, 0, 1, 1, 2, 2, 3]), max_size=400))
+        codes += [0] * (-len(codes) % 4)
+        body = bytes(sum(c << (2 * k) for k, c in enumerate(codes[at:at + 4]))
+                     for at in range(0, len(codes), 4))
+    else:
+        masks = data.draw(st.lists(st.sampled_from([0, 0, 0x01, 0x10, 0x81, 0x07]), max_size=80))
+        body = b"".join(b"\x00\x00\x80\x3f" + bytes([m]) for m in masks)
+    body += data.draw(st.binary(max_size=6))  # a partial record, or bytes after the tree
+    _agrees_with_naive(kind, body, Path("r"))
+
+
+def test_what_octomap_prints_becomes_part_of_the_one_error(tmp_path, capfd):
+    """Past the checks, a refusal by OctoMap itself is reported with its own words."""
+    _, p = _wall(tmp_path)
+    q = tmp_path / "mismatch.bt"
+    q.write_bytes(_bad_bt("size-mismatch", p.read_bytes()))
+    size = _split(q.read_bytes())[1]
+    wrong = _Header(".bt", "OcTree", size, 0.1, 0)  # as if the checks had missed it
+    with pytest.raises(MapFormatError, match=r"could not read this \.bt file \(Tree size "
+                                             r"mismatch: .*\)$") as info:
+        _read_with_octomap(q, wrong)
+    assert "ERROR" not in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(MapFormatError, match=r"could not read this \.ot file \(First line"):
+        _read_with_octomap(p, _Header(".ot", "OcTree", size, 0.1, 0))
+    assert capfd.readouterr().err == ""
+
+
+def test_native_stderr_collects_fd_2_and_puts_it_back(capfd):
+    with _native_stderr() as said:
+        os.write(2, b"from C++\n")
+    os.write(2, b"after\n")
+    assert said == ["from C++\n"]
+    assert capfd.readouterr().err == "after\n"
+    with pytest.raises(RuntimeError), _native_stderr() as said:
+        os.write(2, b"lost\n")
+        raise RuntimeError("boom")
+    os.write(2, b"still after\n")
+    assert said == ["lost\n"]
+    assert capfd.readouterr().err == "still after\n"
+
+
+SCRIPT = """
+import sys, warnings
+from pathlib import Path
+from octopilot import _octree_io as io
+from octopilot.errors import MapFormatError
+good, bad, size = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+if sys.argv[4] == "close-fd-2":
+    import os
+    os.close(2)
+try:  # a file OctoMap refuses, as if the checks had missed it
+    io._read_with_octomap(bad, io._Header(".bt", "OcTree", size + 1, 0.1, 0))
+except MapFormatError as exc:
+    print("refused:", exc)
+print("nodes:", io.read_octree(good).size())
+warnings.warn("a Python warning after the reads")
+"""
+
+
+@pytest.mark.parametrize("mode", ["normal", "close-fd-2"])
+def test_python_warnings_are_shown_after_a_read_and_no_fd_2_is_fine(tmp_path, mode):
+    _, p = _wall(tmp_path)
+    size = _split(p.read_bytes())[1]
+    q = tmp_path / "mismatch.bt"
+    q.write_bytes(_bad_bt("size-mismatch", p.read_bytes()))
+    r = subprocess.run([sys.executable, "-c", SCRIPT, str(p), str(q), str(size), mode],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "refused:" in r.stdout and f"nodes: {size}" in r.stdout
+    if mode == "normal":
+        assert "Tree size mismatch" in r.stdout
+        assert r.stderr.strip().endswith("UserWarning: a Python warning after the reads"), r.stderr
+        assert "ERROR" not in r.stderr

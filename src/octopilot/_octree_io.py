@@ -1,7 +1,10 @@
 """Reading and writing OctoMap files.
 
 Reading goes through OctoMap's own bindings (``octomap-python``): its leaf iterator gives every
-leaf at every depth, which we paint into the dense grid by size class with numpy.
+leaf at every depth, which we paint into the dense grid by size class with numpy. Each file is
+checked here first, by OctoMap's own header rules and a pass over the tree data, so that a bad
+file is one clear :class:`~octopilot.errors.MapFormatError` rather than the library's lines on
+stderr (or a partial tree read past the end of a truncated file).
 
 Writing ``.bt`` is done here directly rather than through octomap-python: building the tree node
 by node with ``updateNode`` costs about 1 us per cell (13 s for the study's 12.6 M-cell extent),
@@ -15,7 +18,15 @@ and with Debian's ``octomap-tools`` (``convert_octree``, ``compare_octrees``).
 
 from __future__ import annotations
 
+import contextlib
+import math
 import os
+import re
+import struct
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -133,88 +144,269 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
     return n_nodes
 
 
+# ---------------------------------------------------------------------------------------------
+# Reading
+#
+# The header rules below are those of OctoMap 1.9/1.10 (``AbstractOcTree::readHeader``,
+# ``AbstractOccupancyOcTree::readBinary``, ``AbstractOcTree::read``): after the first line, the
+# header is whitespace-separated tokens; a token starting with '#' or an unknown keyword skips
+# the rest of its line; ``id``, ``size`` and ``res`` take the next token (the last one given
+# wins); ``data`` ends the header and the tree starts after the end of its line. Beyond that the
+# library checks little (``res > 0``, and for ``.bt`` the node count after reading; no tree type
+# for ``.bt``, whose tree data is occupancy only whatever the type), it reads past the end of a
+# truncated file, and it says what it found wrong on stderr. So every file is checked here
+# first, by the same rules, and the library only reads files it will accept. Refused here
+# though OctoMap would take them, because they give an empty or meaningless map: a missing or
+# zero ``size`` (an empty tree), a number with junk after it (``res 0.1abc``), and an
+# old-format binary header with a NaN or infinite resolution.
+
+OT_HEADER = b"# Octomap OcTree file"
+_LEGACY_BT_TYPE = (3).to_bytes(4, "little")  # pre-1.0 .bt: int32 3, float64 res, uint32 size
+_WHITESPACE = frozenset(b" \t\n\v\f\r")  # what C++ ``operator>>`` skips
+_UINT = re.compile(rb"\+?[0-9]+")
+_DECIMAL = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_OT_RECORD = 5  # .ot OcTree node: float32 log-odds, then one byte of child-exists bits
+# per byte value: of its four 2-bit .bt child codes, how many exist / are inner; its set bits
+_BYTE_CODES = (np.arange(256)[:, None] >> np.array([0, 2, 4, 6])) & 3
+_BT_CHILDREN = np.count_nonzero(_BYTE_CODES, axis=1).astype(np.uint8)
+_BT_INNER = np.count_nonzero(_BYTE_CODES == _INNER, axis=1).astype(np.uint8)
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1)
+
+
+@dataclass(frozen=True)
+class _Header:
+    """What an OctoMap file's header announces."""
+
+    kind: str  # ".bt" or ".ot"
+    tree_id: str
+    size: int  # number of nodes
+    resolution: float
+    data_at: int  # offset of the first byte of tree data
+
+
 def read_octree(path: str | os.PathLike[str]):
-    """Read a ``.bt`` or ``.ot`` file into an ``octomap.OcTree`` with clear errors."""
+    """Read a ``.bt`` or ``.ot`` file into an ``octomap.OcTree`` with clear errors.
+
+    The file is checked before OctoMap sees it: header line, ``id``, ``size``, ``res``, and a
+    tree data section that is complete and holds ``size`` nodes. Every problem is one
+    :class:`MapFormatError` naming it; nothing is left on stderr.
+    """
     p = Path(path)
     if not p.exists():
         raise MapFormatError(f"map file not found: {p}")
     if p.is_dir():
         raise MapFormatError(f"map path is a directory, not a file: {p}")
-    with open(p, "rb") as fh:
-        head = fh.read(4096)
-    if not head:
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise MapFormatError(f"cannot read {p}: {exc.strerror or exc}") from exc
+    if not data:
         raise MapFormatError(f"map file is empty: {p}")
-    first = head.split(b"\n", 1)[0]
+    header = _parse_header(p, data)
+    _check_tree_data(p, data, header)
+    return _read_with_octomap(p, header)
+
+
+def _parse_header(p: Path, data: bytes) -> _Header:
+    nl = data.find(b"\n")
+    first = data if nl < 0 else data[:nl]
+    if first.startswith(BT_HEADER):
+        kind = ".bt"
+    elif first.startswith(OT_HEADER):
+        kind = ".ot"
+    elif data[:4] == _LEGACY_BT_TYPE:
+        return _parse_legacy_header(p, data)
+    else:
+        raise MapFormatError(
+            f"{p}: not an OctoMap file (expected a '# Octomap OcTree binary file' .bt or "
+            "'# Octomap OcTree file' .ot header)"
+        )
+    fields, data_at = _header_fields(p, data, len(data) if nl < 0 else nl + 1, kind)
+    tree_id = fields.get(b"id", b"").decode(errors="replace")
+    if not tree_id:
+        raise MapFormatError(f"{p}: malformed {kind} header: no 'id' line (tree type)")
+    if tree_id == "1":  # deprecated id of OcTree, still accepted by OctoMap
+        tree_id = "OcTree"
+    if kind == ".ot" and tree_id != "OcTree":
+        # .ot node records depend on the tree type; .bt holds occupancy only, for every type
+        raise MapFormatError(
+            f"{p}: unsupported octree type {tree_id!r} in an .ot file (octopilot reads OcTree "
+            ".ot files only; OctoMap's convert_octree turns this one into a .bt it can read)"
+        )
+    if b"size" not in fields:
+        raise MapFormatError(f"{p}: malformed {kind} header: no 'size' line (node count)")
+    text = fields[b"size"]
+    if not _UINT.fullmatch(text) or int(text) >= 1 << 32:
+        raise MapFormatError(f"{p}: malformed {kind} header: size {_show(text)} is not a "
+                             "node count (a whole number below 2**32)")
+    if b"res" not in fields:
+        raise MapFormatError(f"{p}: malformed {kind} header: no 'res' line (resolution)")
+    text = fields[b"res"]
+    res = float(text) if _DECIMAL.fullmatch(text) else math.nan
+    if not (math.isfinite(res) and res > 0):
+        raise MapFormatError(f"{p}: malformed {kind} header: res {_show(text)} is not a "
+                             "resolution (expected a finite number of metres > 0)")
+    return _Header(kind, tree_id, int(fields[b"size"]), res, data_at)
+
+
+def _header_fields(p: Path, data: bytes, pos: int, kind: str) -> tuple[dict[bytes, bytes], int]:
+    """The ``id``/``size``/``res`` tokens and the offset after the ``data`` line."""
+    fields: dict[bytes, bytes] = {}
+    while True:
+        token, pos = _next_token(data, pos)
+        if token is None:
+            raise MapFormatError(f"{p}: truncated {kind} header (no 'data' line)")
+        if token == b"data":
+            return fields, _after_line(data, pos)
+        if token in (b"id", b"size", b"res"):
+            value, pos = _next_token(data, pos)
+            if value is None:
+                raise MapFormatError(f"{p}: truncated {kind} header (no 'data' line)")
+            fields[token] = value
+        else:  # comment or unknown keyword: OctoMap skips the rest of the line
+            pos = _after_line(data, pos)
+
+
+def _next_token(data: bytes, pos: int) -> tuple[bytes | None, int]:
+    n = len(data)
+    while pos < n and data[pos] in _WHITESPACE:
+        pos += 1
+    if pos == n:
+        return None, pos
+    end = pos
+    while end < n and data[end] not in _WHITESPACE:
+        end += 1
+    return data[pos:end], end
+
+
+def _after_line(data: bytes, pos: int) -> int:
+    nl = data.find(b"\n", pos)
+    return len(data) if nl < 0 else nl + 1
+
+
+def _show(token: bytes) -> str:
+    text = token[:40].decode(errors="replace")
+    return repr(text + ("..." if len(token) > 40 else ""))
+
+
+def _parse_legacy_header(p: Path, data: bytes) -> _Header:
+    """The binary header of pre-1.0 ``.bt`` files, which OctoMap still reads."""
+    if len(data) < 16:
+        raise MapFormatError(f"{p}: truncated .bt (old binary format): header cut short")
+    (res,) = struct.unpack_from("<d", data, 4)
+    (size,) = struct.unpack_from("<I", data, 12)
+    if not (math.isfinite(res) and res > 0):
+        raise MapFormatError(f"{p}: corrupt .bt (old binary format): resolution {res!r} "
+                             "(expected a finite number of metres > 0)")
+    return _Header(".bt", "OcTree", size, res, 16)
+
+
+def _check_tree_data(p: Path, data: bytes, h: _Header) -> None:
+    """Refuse tree data that ends before the tree does, or holds another number of nodes.
+
+    OctoMap reads past the end of a truncated stream without noticing. The tree is written
+    depth-first in pre-order, one record per node that has children (``.bt``) or per node
+    (``.ot``); it is complete after the first ``n`` records exactly when the root plus the
+    children announced by them as having records of their own is ``n``.
+    """
+    if h.size == 0:
+        raise MapFormatError(f"{p}: the octree is empty (header size 0)")
+    body = np.frombuffer(data, dtype=np.uint8, offset=h.data_at)
+    if h.kind == ".bt":
+        records = body[: body.size // 2 * 2].reshape(-1, 2)  # 8 child codes per record
+        opens = _BT_INNER[records].sum(axis=1, dtype=np.int64)
+        existing = np.cumsum(_BT_CHILDREN[records].sum(axis=1, dtype=np.int64))
+        unit = 2
+    else:
+        masks = body[: body.size // _OT_RECORD * _OT_RECORD][_OT_RECORD - 1::_OT_RECORD]
+        opens = _POPCOUNT[masks].astype(np.int64)
+        existing = np.cumsum(opens)  # every .ot node has a record
+        unit = _OT_RECORD
+    pending = 1 + np.cumsum(opens) - np.arange(1, opens.size + 1)
+    complete = np.flatnonzero(pending == 0)
+    if complete.size == 0:
+        missing = int(pending[-1]) if pending.size else 1
+        raise MapFormatError(
+            f"{p}: truncated {h.kind}: the tree data stops after {body.size} bytes with at "
+            f"least {missing * unit} more bytes of the tree still to come"
+        )
+    n = int(complete[0]) + 1
+    nodes = 1 + int(existing[n - 1])  # the root and every child the records create
+    if nodes != h.size:
+        raise MapFormatError(
+            f"{p}: corrupt {h.kind}: the header says {h.size} nodes, the tree data holds {nodes}"
+        )
+
+
+def _read_with_octomap(p: Path, h: _Header):
     import octomap  # octomap-python
 
-    if first.startswith(BT_HEADER):
-        if b"\ndata\n" not in head:
-            raise MapFormatError(f"{p}: truncated .bt header (no 'data' line)")
-        _check_bt_body(p)
-        tree = octomap.OcTree(0.1)
-        ok = tree.readBinary(os.fspath(p).encode())
-        if not ok:
-            raise MapFormatError(
-                f"{p}: OctoMap could not read this .bt file (corrupt or truncated)")
-        _check_tree_complete(p, head, tree)
-        return tree
-    if first.startswith(b"# Octomap OcTree file"):
-        tree_id = _header_field(head, b"id")
-        if tree_id != b"OcTree":
-            raise MapFormatError(
-                f"{p}: unsupported octree type {tree_id.decode(errors='replace')!r} "
-                "(only OcTree .ot files are supported)"
-            )
-        try:
-            tree = octomap.OcTree.read(os.fspath(p).encode())
-        except Exception as exc:  # octomap-python raises plain exceptions
-            raise MapFormatError(f"{p}: OctoMap could not read this .ot file: {exc}") from exc
-        if tree is None or not isinstance(tree, octomap.OcTree):
-            raise MapFormatError(
-                f"{p}: OctoMap could not read this .ot file (corrupt or truncated)")
-        _check_tree_complete(p, head, tree)
-        return tree
-    raise MapFormatError(
-        f"{p}: not an OctoMap file (expected a '# Octomap OcTree binary file' .bt or "
-        "'# Octomap OcTree file' .ot header)"
-    )
+    name = os.fsencode(p)
+    tree = None
+    failure = ""
+    with _native_stderr() as said:
+        if h.kind == ".bt":
+            tree = octomap.OcTree(h.resolution)
+            if not tree.readBinary(name):
+                tree = None
+        else:
+            try:
+                tree = octomap.OcTree.read(name)
+            except Exception as exc:  # octomap-python raises plain exceptions
+                failure = str(exc)
+    if tree is None or not isinstance(tree, octomap.OcTree):
+        why = "; ".join(s for s in (_one_line(said[0] if said else ""), failure) if s)
+        raise MapFormatError(
+            f"{p}: OctoMap could not read this {h.kind} file" + (f" ({why})" if why else ""))
+    if tree.size() != h.size:  # guarded by _check_tree_data; a partial map calls walls free
+        raise MapFormatError(
+            f"{p}: truncated or corrupt tree: header says {h.size} nodes, read {tree.size()}")
+    return tree
 
 
-def _check_bt_body(p: Path) -> None:
-    """Refuse a truncated ``.bt``: OctoMap reads past the end of the stream without noticing.
+def _one_line(text: str, limit: int = 300) -> str:
+    """What OctoMap printed, as one line without its ``ERROR:`` / ``WARNING:`` prefixes."""
+    parts = [ln.strip() for ln in text.splitlines()]
+    parts = [re.sub(r"^(ERROR|WARNING|DEBUG):\s*", "", ln) for ln in parts if ln]
+    out = "; ".join(parts)
+    return out if len(out) <= limit else out[: limit - 3] + "..."
 
-    In depth-first pre-order the tree is complete exactly when the inner nodes announced
-    (``11`` child codes, plus the root) equal the 2-byte records present.
+
+@contextlib.contextmanager
+def _native_stderr() -> Iterator[list[str]]:
+    """Divert file descriptor 2, where OctoMap's C++ code logs, to a temporary file.
+
+    Yields a list that holds, once the block is left, the text written there. fd 2 is put back
+    on every exit path, so only output made inside the block is diverted; the caller decides
+    whether to show it. fd 2 belongs to the whole process, so keep the block to the C++ call:
+    what another thread writes meanwhile (a Python warning, say) lands there too. Without an
+    fd 2 (a process started with ``2>&-``) nothing is diverted.
     """
-    data = p.read_bytes()
-    at = data.find(b"\ndata\n")
-    body = np.frombuffer(data, dtype=np.uint8, offset=at + 6)
-    inner = 1 + sum(int(np.count_nonzero(((body >> (2 * i)) & 3) == 3)) for i in range(4))
-    if 2 * inner > len(body):
-        raise MapFormatError(
-            f"{p}: truncated .bt: the tree announces {inner} inner nodes "
-            f"({2 * inner} bytes) but the file holds {len(body)} bytes of tree data"
-        )
-
-
-def _header_field(head: bytes, name: bytes) -> bytes:
-    for line in head.split(b"\n"):
-        if line.startswith(name + b" "):
-            return line[len(name) + 1:].strip()
-        if line == b"data":
-            break
-    return b""
-
-
-def _check_tree_complete(p: Path, head: bytes, tree) -> None:
-    # OctoMap logs but accepts a tree whose node count differs from the header (truncated file):
-    # we refuse it, a partial map would silently call walls free.
-    size = _header_field(head, b"size")
+    said: list[str] = []
     try:
-        expected = int(size)
-    except ValueError:
-        raise MapFormatError(f"{p}: malformed header (size {size!r})") from None
-    if expected != tree.size():
-        raise MapFormatError(
-            f"{p}: truncated or corrupt tree: header says {expected} nodes, read {tree.size()}"
-        )
+        saved = os.dup(2)
+    except OSError:
+        yield said
+        return
+    try:
+        with tempfile.TemporaryFile() as tmp:
+            _flush_python_stderr()  # what Python wrote before the block goes where it was going
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield said
+            finally:
+                _flush_python_stderr()
+                os.dup2(saved, 2)
+                tmp.seek(0)
+                said.append(tmp.read().decode(errors="replace"))
+    finally:
+        os.close(saved)
+
+
+def _flush_python_stderr() -> None:
+    for stream in (sys.stderr, sys.__stderr__):
+        if stream is not None:
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # closed or broken stream: nothing to keep
+                pass
