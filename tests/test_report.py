@@ -267,3 +267,235 @@ def test_cli_report_bad_folder_exit_2(tmp_path, capsys, case) -> None:
     assert str(d) in err[0]
     with pytest.raises(ReportError if case != "corrupt_line" else Exception):
         load_run(d)
+
+
+# -- bad fields in a real bench's records: one error line, exit 2, never a traceback ---------------
+
+TINY_SUITE = """
+name = "tiny"
+map = "tiny.bt"
+radius = 0.3
+unknown = "free"
+bounds = [0, 4, 0, 3, 0, 2]
+
+[[scenarios]]
+id = "wall"
+start = [0.5, 0.5, 1]
+goal = [3.5, 0.5, 1]
+
+[[scenarios]]
+id = "up"
+start = [0.5, 2.5, 1]
+goal = [3.5, 2.5, 2.5]
+bounds = [0, 4, 0, 3, 0, 3]
+
+[[planners]]
+name = "astar"
+runs = 1
+
+# three iterations reach no goal: failed runs, with their null metrics and empty paths
+[[planners]]
+name = "rrtstar"
+runs = 2
+max_iterations = 3
+"""
+
+
+@pytest.fixture(scope="module")
+def bench_out(tmp_path_factory) -> Path:
+    """What ``octopilot bench`` really writes: solved runs (astar) and failed runs (rrtstar)."""
+    from octopilot.bench.runner import run_bench
+    from octopilot.bench.suite import load_suite
+
+    d = tmp_path_factory.mktemp("bench")
+    m = OccupancyMap.from_boxes([(1.5, 2.0, 0.0, 2.0, 0.0, 2.0)], resolution=0.1,
+                                bounds=[0, 4, 0, 3, 0, 2])
+    m.save(d / "tiny.bt")
+    (d / "tiny.toml").write_text(TINY_SUITE)
+    run_bench(load_suite(d / "tiny.toml"), d / "out", seed=0, progress=False)
+    recs = _jsonl(d / "out")
+    assert {r["status"] for r in recs} == {"solved", "timeout"}
+    return d / "out"
+
+
+def _copy(bench_out: Path, dest: Path) -> Path:
+    dest.mkdir()
+    for name in ("results.jsonl", "suite.json"):
+        (dest / name).write_bytes((bench_out / name).read_bytes())
+    return dest
+
+
+def _write(d: Path, recs: list) -> None:
+    # json.dumps writes NaN and Infinity as Python's json reads them
+    (d / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+
+
+def _one_error(capsys, argv: list[str]) -> str:
+    rc = main(argv)
+    cap = capsys.readouterr()
+    assert rc == 2, cap.out
+    assert cap.out == ""
+    assert "Traceback" not in cap.err
+    err = cap.err.splitlines()
+    assert len(err) == 1, cap.err
+    assert err[0].startswith("octopilot: error: ")
+    return err[0]
+
+
+def test_real_bench_output_reports(bench_out: Path, tmp_path, capsys) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    assert main(["report", str(d)]) == 0
+    assert "solved: astar 2/2, rrtstar 0/4" in capsys.readouterr().out
+    assert (d / "figures" / "top_wall.png").is_file()
+
+
+def test_optional_fields_may_be_null_or_absent(bench_out: Path, tmp_path, capsys) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    recs = _jsonl(d)
+    failed = [r for r in recs if r["status"] != "solved"]
+    optional = [k for k in failed[0] if k not in ("scenario", "planner", "status")]
+    for k in optional:
+        failed[0][k] = None
+        del failed[1][k]
+    _write(d, recs)
+    assert main(["report", str(d), "--no-views"]) == 0, capsys.readouterr().err
+
+
+SOLVED, FAILED = "solved", "failed"
+
+#: (which record, field, bad value, what the message must say was received)
+BAD_FIELDS = [
+    (SOLVED, "time_s", "fast", 'the string "fast"'),
+    (FAILED, "time_s", "fast", 'the string "fast"'),  # the table of runs without a path
+    (SOLVED, "time_s", True, "the boolean true"),
+    (SOLVED, "time_s", float("nan"), "got NaN"),
+    (SOLVED, "time_s", float("inf"), "got Infinity"),
+    (FAILED, "time_s", float("-inf"), "got -Infinity"),
+    (SOLVED, "map_queries", "12", 'the string "12"'),
+    (SOLVED, "map_queries", 10**400, "got 1000000000"),
+    (SOLVED, "min_clearance", 1e200, "got 1e+200"),
+    (SOLVED, "iterations", False, "the boolean false"),
+    (SOLVED, "length", [1, 2], "a list [1, 2]"),
+    (SOLVED, "rel_length", {"x": 1}, 'an object {"x": 1}'),
+    (SOLVED, "straight", "3 m", 'the string "3 m"'),
+    (SOLVED, "turn_angles_deg", "abc", 'the string "abc"'),
+    (SOLVED, "turn_angles_deg", 5, "got 5"),
+    (SOLVED, "waypoint_dists", ["x"], 'the string "x"'),
+    (SOLVED, "waypoint_dists", [1.0, None], "got null"),
+    (SOLVED, "path", 3, "got 3"),
+    (SOLVED, "path", [[1, 2], [3, 4]], "a list [1, 2]"),
+    (SOLVED, "path", ["ab", "cd"], 'the string "ab"'),
+    (SOLVED, "path", [[0, 0, 0], [1, float("nan"), 0]], "got NaN"),
+    (FAILED, "path", {"points": []}, "an object"),
+    (SOLVED, "start", "origin", 'the string "origin"'),
+    (SOLVED, "goal", [1, 2], "a list [1, 2]"),
+    (SOLVED, "planner", 7, "got 7"),
+    (SOLVED, "planner", "", 'the string ""'),
+    (SOLVED, "scenario", {}, "an object {}"),
+    (FAILED, "status", None, "got null"),
+    (SOLVED, "run", "0", 'the string "0"'),
+    (SOLVED, "run", 1.5, "got 1.5"),
+    (SOLVED, "options", [1], "a list [1]"),
+    (SOLVED, "machine", "box", 'the string "box"'),
+    (SOLVED, "message", 404, "got 404"),
+    (SOLVED, "timestamp", 1765000000, "got 1765000000"),
+    (FAILED, "radius", "0.3", 'the string "0.3"'),
+]
+
+
+@pytest.mark.parametrize(("which", "key", "value", "got"), BAD_FIELDS,
+                         ids=[f"{w}-{k}-{v!r}"[:40] for w, k, v, _ in BAD_FIELDS])
+def test_bad_field_is_one_error_line(bench_out: Path, tmp_path, capsys, which, key, value,
+                                     got) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    recs = _jsonl(d)
+    i = next(j for j, r in enumerate(recs) if (r["status"] == "solved") == (which == SOLVED))
+    if key == "path" and which == SOLVED:
+        assert len(recs[i]["path"]) >= 2  # a path the views would draw
+    recs[i][key] = value
+    _write(d, recs)
+    err = _one_error(capsys, ["report", str(d)])
+    assert f"{d / 'results.jsonl'}: record {i + 1}: {key}" in err
+    assert re.search(rf"record {i + 1}: {key}(\[\d+\])* must be ", err), err
+    assert got in err
+    with pytest.raises(ReportError):
+        load_run(d)
+
+
+def test_bad_field_message_says_expected_and_received(bench_out: Path, tmp_path,
+                                                      capsys) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    recs = _jsonl(d)
+    i = next(j for j, r in enumerate(recs) if r["status"] == "solved")
+    recs[i]["time_s"] = "fast"
+    recs[i]["path"][1] = [1.0, "x", 2.0]
+    _write(d, recs)
+    res = d / "results.jsonl"
+    assert _one_error(capsys, ["report", str(d)]) == (
+        f'octopilot: error: {res}: record {i + 1}: time_s must be a finite number or null, '
+        f'got the string "fast"')
+    recs[i]["time_s"] = 1.0
+    _write(d, recs)
+    assert _one_error(capsys, ["report", str(d)]) == (
+        f'octopilot: error: {res}: record {i + 1}: path[1][1] must be a finite number, '
+        f'got the string "x"')
+
+
+def test_record_that_is_a_list_is_one_error_line(bench_out: Path, tmp_path, capsys) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    lines = (d / "results.jsonl").read_text().splitlines()
+    lines[2] = json.dumps(list(json.loads(lines[2]).values())[:3])
+    (d / "results.jsonl").write_text("\n".join(lines) + "\n")
+    err = _one_error(capsys, ["report", str(d)])
+    assert f"{d / 'results.jsonl'}: line 3 is not a JSON object" in err
+    with pytest.raises(ReportError):
+        load_run(d)
+
+
+@pytest.mark.parametrize("line", ['{"time_s": ' + "1" * 5000 + "}", "[" * 100000])
+def test_number_past_json_limits_is_one_error_line(bench_out: Path, tmp_path, capsys,
+                                                    line) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    with (d / "results.jsonl").open("a") as fh:
+        fh.write(line + "\n")
+    assert str(d / "results.jsonl") in _one_error(capsys, ["report", str(d)])
+
+
+#: (path of the field in suite.json, bad value, what the message names)
+BAD_SUITE = [
+    (("planners",), 5, "planners must be a list of JSON objects or null, got 5"),
+    (("scenarios",), "AB", 'scenarios must be a list of JSON objects or null, got the string'),
+    (("scenarios", 0), ["wall"], 'scenarios[0] must be a JSON object, got a list'),
+    (("scenarios", 0, "id"), None, "scenarios[0].id must be a non-empty string, got null"),
+    (("scenarios", 0, "start"), [1, 2], "scenarios[0].start must be [x, y, z]"),
+    (("scenarios", 1, "bounds"), {"x": [0, 4]}, "scenarios[1].bounds must be 6 finite numbers"),
+    (("scenarios", 1, "goal"), [1, 2, float("nan")], "scenarios[1].goal[2] must be a finite"),
+    (("bounds",), "0 4 0 3 0 2", "bounds must be 6 finite numbers"),
+    (("planners", 0, "name"), 3, "planners[0].name must be a non-empty string, got 3"),
+    (("map",), 5, "map must be a string or null, got 5"),
+    (("radius",), "0.3", 'radius must be a finite number or null, got the string "0.3"'),
+]
+
+
+@pytest.mark.parametrize(("where", "value", "message"), BAD_SUITE,
+                         ids=[".".join(map(str, w)) for w, _, _ in BAD_SUITE])
+def test_bad_suite_json_is_one_error_line(bench_out: Path, tmp_path, capsys, where, value,
+                                          message) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    suite = json.loads((d / "suite.json").read_text())
+    obj = suite
+    for k in where[:-1]:
+        obj = obj[k]
+    obj[where[-1]] = value
+    (d / "suite.json").write_text(json.dumps(suite))
+    err = _one_error(capsys, ["report", str(d)])
+    assert err.startswith(f"octopilot: error: {d / 'suite.json'}: ")
+    assert message in err
+
+
+def test_suite_json_that_is_a_list_is_one_error_line(bench_out: Path, tmp_path,
+                                                     capsys) -> None:
+    d = _copy(bench_out, tmp_path / "d")
+    (d / "suite.json").write_text("[1, 2]\n")
+    err = _one_error(capsys, ["report", str(d)])
+    assert "suite.json: must be a suite JSON object, got a list [1, 2]" in err

@@ -27,7 +27,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -138,7 +138,142 @@ class BenchData:
         return {}
 
 
+# -- the record contract: what the report reads, checked once as the folder is read -----------
+
+#: largest magnitude a number may have: no measure of a study comes near it, and below it
+#: squares (lengths, the views' transforms) and sums of two stay finite; matplotlib fails on
+#: path coordinates near 1e200
+_MAX_ABS = 1e150
+_POINT = "[x, y, z] (3 finite numbers)"
+
+#: a check: ``None`` when the value is fine, else (where in it, what was expected, what is there)
+_Check = Callable[[Any], tuple[str, str, Any] | None]
+
+
+def _shown(v: Any) -> str:
+    """A value as the file spells it (``NaN``, ``true``), with its JSON type, cut short."""
+    text = json.dumps(v)
+    if len(text) > 40:
+        text = text[:37] + "..."
+    if v is None or type(v) in (int, float):
+        return text
+    kinds = {bool: "the boolean", str: "the string", list: "a list", dict: "an object"}
+    return f"{kinds.get(type(v), 'the value')} {text}"
+
+
+def _is_number(v: Any) -> bool:
+    # JSON true and false are Python ints: not numbers here. The bound also refuses NaN and
+    # infinities, and compares an integer past float's range without converting it.
+    return isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= _MAX_ABS
+
+
+def _number(v: Any) -> tuple[str, str, Any] | None:
+    if _is_number(v):
+        return None
+    if (isinstance(v, int) and not isinstance(v, bool)) or (isinstance(v, float)
+                                                            and math.isfinite(v)):
+        return "", "a number of magnitude at most 1e150", v
+    return "", "a finite number", v
+
+
+def _integer(v: Any) -> tuple[str, str, Any] | None:
+    return None if isinstance(v, int) and not isinstance(v, bool) else ("", "an integer", v)
+
+
+def _string(v: Any) -> tuple[str, str, Any] | None:
+    return None if isinstance(v, str) else ("", "a string", v)
+
+
+def _name(v: Any) -> tuple[str, str, Any] | None:
+    return None if isinstance(v, str) and v.strip() else ("", "a non-empty string", v)
+
+
+def _object(v: Any) -> tuple[str, str, Any] | None:
+    return None if isinstance(v, dict) else ("", "a JSON object", v)
+
+
+def _items(v: Any, expected: str, item: _Check, size: int | None = None
+           ) -> tuple[str, str, Any] | None:
+    """``v`` is a list (of ``size`` items when given) whose every item passes ``item``."""
+    if not isinstance(v, list) or (size is not None and len(v) != size):
+        return "", expected, v
+    for j, x in enumerate(v):
+        bad = item(x)
+        if bad is not None:
+            return f"[{j}]{bad[0]}", bad[1], bad[2]
+    return None
+
+
+def _numbers(v: Any) -> tuple[str, str, Any] | None:
+    return _items(v, "a list of finite numbers", _number)
+
+
+def _point(v: Any) -> tuple[str, str, Any] | None:
+    return _items(v, _POINT, _number, 3)
+
+
+def _path(v: Any) -> tuple[str, str, Any] | None:
+    return _items(v, f"a list of points {_POINT}", _point)
+
+
+def _bounds(v: Any) -> tuple[str, str, Any] | None:
+    return _items(v, "6 finite numbers xmin, xmax, ymin, ymax, zmin, zmax", _number, 6)
+
+
+def _objects(v: Any) -> tuple[str, str, Any] | None:
+    return _items(v, "a list of JSON objects", _object)
+
+
+#: every field of a record the report reads, as the runner writes it (``RECORD_KEYS``); ``seed``
+#: is not read. Only ``_REQUIRED`` must be there: the others may be absent or null (a failed run
+#: has null metrics and an empty path; hand-written records may hold less).
+_RECORD_FIELDS: dict[str, _Check] = {
+    "scenario": _name, "planner": _name, "status": _name,
+    "suite": _string, "options": _object, "run": _integer, "message": _string,
+    **{m.key: _numbers if m.pooled else _number for m in (*METRICS, *_EXTRA)},
+    "straight": _number, "path": _path, "start": _point, "goal": _point, "radius": _number,
+    "octopilot_version": _string, "machine": _object, "timestamp": _string,
+}
 _REQUIRED = ("scenario", "planner", "status")
+#: the fields of ``suite.json`` the report reads (all optional), of its scenarios and planners
+_SUITE_FIELDS: dict[str, _Check] = {
+    "name": _string, "map": _string, "unknown": _string, "radius": _number, "seed": _integer,
+    "bounds": _bounds, "scenarios": _objects, "planners": _objects,
+}
+_SUITE_ITEMS: tuple[tuple[str, str, dict[str, _Check]], ...] = (
+    ("scenarios", "id", {"id": _name, "start": _point, "goal": _point, "bounds": _bounds,
+                         "description": _string}),
+    ("planners", "name", {"name": _name}),
+)
+
+
+def _check_fields(obj: Mapping[str, Any], checks: Mapping[str, _Check], where: str,
+                  required: Sequence[str] = (), prefix: str = "") -> None:
+    """Raise :class:`ReportError` naming the first field of ``obj`` that fails its check."""
+    for key, check in checks.items():
+        v = obj.get(key)
+        if v is None and key not in required:
+            continue
+        bad = check(v)
+        if bad is not None:
+            at, expected, got = bad
+            null = " or null" if not at and key not in required else ""
+            raise ReportError(f"{where}: {prefix}{key}{at} must be {expected}{null}, "
+                              f"got {_shown(got)}")
+
+
+def _check_record(rec: Mapping[str, Any], where: str) -> None:
+    missing = [k for k in _REQUIRED if k not in rec]
+    if missing:
+        raise ReportError(f"{where} lacks {', '.join(missing)}")
+    _check_fields(rec, _RECORD_FIELDS, where, _REQUIRED)
+
+
+def _check_suite(suite: Mapping[str, Any], where: str) -> None:
+    _check_fields(suite, _SUITE_FIELDS, where)
+    for key, ident, checks in _SUITE_ITEMS:
+        for j, item in enumerate(suite.get(key) or ()):
+            _check_fields(item, checks, where, (ident,), f"{key}[{j}].")
 
 
 def _options_text(options: Any) -> str:
@@ -153,10 +288,13 @@ def load_run(run_dir: str | os.PathLike[str]) -> BenchData:
     Raises
     ------
     ReportError
-        The folder or its results are missing, hold no record, or a record lacks
-        ``scenario``, ``planner`` or ``status``.
+        The folder or its results are missing or hold no record; a line is not a JSON object;
+        a record lacks ``scenario``, ``planner`` or ``status``; or a field the report reads,
+        in a record or in ``suite.json``, has the wrong type (``"time_s": "fast"``, a path
+        that is not a list of points), is not finite (``NaN``) or is past ``1e150``. The
+        message names the file, the record and the field, what it holds and what was expected.
     """
-    from .runner import read_results
+    from .runner import BenchError, read_results
 
     d = Path(run_dir)
     if not d.exists():
@@ -167,7 +305,12 @@ def load_run(run_dir: str | os.PathLike[str]) -> BenchData:
     if not res.is_file():
         raise ReportError(f"{d} holds no {RESULTS} (run octopilot bench SUITE -o {d} first)")
     notes = []
-    records = read_results(res)
+    try:
+        records = read_results(res)
+    except BenchError as exc:  # a line that is not a JSON object
+        raise ReportError(str(exc)) from None
+    except (ValueError, RecursionError) as exc:  # an integer past json's digit limit, nesting
+        raise ReportError(f"{res}: not a results file ({exc})") from None
     raw = res.read_bytes()
     if raw and not raw.endswith(b"\n"):
         notes.append(f"The last line of {RESULTS} was incomplete (a run killed while writing) "
@@ -175,19 +318,18 @@ def load_run(run_dir: str | os.PathLike[str]) -> BenchData:
     if not records:
         raise ReportError(f"{res} holds no records")
     for i, r in enumerate(records, 1):
-        missing = [k for k in _REQUIRED if k not in r]
-        if missing:
-            raise ReportError(f"{res}: record {i} lacks {', '.join(missing)}")
+        _check_record(r, f"{res}: record {i}")
 
     suite: dict[str, Any] = {}
     sj = d / SUITE_JSON
     if sj.is_file():
         try:
             suite = json.loads(sj.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError, RecursionError) as exc:
             raise ReportError(f"{sj}: not a suite JSON ({exc})") from None
         if not isinstance(suite, dict):
-            raise ReportError(f"{sj}: not a suite JSON object")
+            raise ReportError(f"{sj}: must be a suite JSON object, got {_shown(suite)}")
+        _check_suite(suite, str(sj))
     else:
         notes.append(f"No {SUITE_JSON} in the folder: no scenario details and no map views.")
 
@@ -471,7 +613,7 @@ def _boxes(ax: Any, vals: list[np.ndarray], pos: list[float], width: float,
 
 def _style(ax: Any, m: Metric, vals: list[np.ndarray], title: str) -> None:
     flat = np.concatenate([v for v in vals if len(v)]) if any(len(v) for v in vals) else None
-    if m.log and flat is not None and flat.min() > 0 and flat.max() / flat.min() > 30:
+    if m.log and flat is not None and flat.min() > 0 and flat.max() > 30 * flat.min():
         ax.set_yscale("log")  # grid and sampling planners differ by orders of magnitude
     ax.set_ylabel(m.label)
     ax.set_title(title)
