@@ -488,3 +488,18 @@ def test_progress_bar_shows_runs_elapsed_and_eta(tiny, capsys):
     err = capsys.readouterr().err
     assert "tiny: 4/4 runs" in err
     assert "elapsed" in err and "ETA" in err
+
+
+@pytest.mark.parametrize("line, why", [
+    (b'{"scenario": "A", "x": ' + b"9" * 5000 + b"}", "digits"),
+    (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+    (b'{"scenario": "\xff"}', "utf-8"),
+    (b"[1, 2]", "not a JSON object"),
+])
+def test_unreadable_lines_are_one_bench_error(tmp_path, line, why):
+    """What --resume and report read: a line json cannot hold is an error naming the line."""
+    p = tmp_path / "results.jsonl"
+    p.write_bytes(b'{"scenario": "A"}\n' + line + b"\n")
+    with pytest.raises(BenchError, match=rf"line 2 .*{why}") as exc:
+        read_results(p)
+    assert "\n" not in str(exc.value)

@@ -160,6 +160,9 @@ def read_results(path: str | os.PathLike[str], *, repair: bool = False) -> list[
             rec = json.loads(line)
         except json.JSONDecodeError as exc:
             raise BenchError(f"{p}: line {i} is not a JSON record ({exc.msg})") from None
+        except (ValueError, RecursionError) as exc:  # bad UTF-8, huge integers, deep nesting
+            why = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+            raise BenchError(f"{p}: line {i} is not a JSON record ({why})") from None
         if not isinstance(rec, dict):
             raise BenchError(f"{p}: line {i} is not a JSON object")
         records.append(rec)
