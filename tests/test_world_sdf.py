@@ -152,7 +152,7 @@ def test_bad_worlds_raise_one_line(name, pattern):
 
 def test_unsupported_geometry_is_reported_by_name():
     w = read_world(DATA / "bad" / "unsupported.world", env={})
-    assert any("heightmap" in n and "terrain" in n for n in w.notices)
+    assert any("image" in n and "terrain" in n and "unsupported" in n for n in w.notices)
     assert [s.source for s in w.shapes] == ["block::l::c"]
 
 

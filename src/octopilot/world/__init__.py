@@ -1,4 +1,4 @@
-"""Gazebo worlds to occupancy maps: SDF reading, model lookup, meshes, voxelisation.
+"""Gazebo worlds to occupancy maps: SDF reading, model lookup, meshes, terrain, voxelisation.
 
 :func:`read_world` turns a ``.world`` into world-frame collision shapes, :func:`world_to_map`
 voxelises them onto the OctoMap key grid (solids filled), :func:`convert_world` also writes the
@@ -17,7 +17,7 @@ voxelises them onto the OctoMap key grid (solids filled), :func:`convert_world` 
 from __future__ import annotations
 
 from .convert import Conversion, convert_world, scene_bounds, world_to_map
-from .geometry import Box, Capsule, Cylinder, Ellipsoid, Mesh, Plane, Shape, Sphere
+from .geometry import Box, Capsule, Cylinder, Ellipsoid, Heightmap, Mesh, Plane, Shape, Sphere
 from .models import ModelResolver
 from .sdf import World, read_world
 from .voxelize import TOL, voxelize_shape
@@ -40,4 +40,5 @@ __all__ = [
     "Ellipsoid",
     "Plane",
     "Mesh",
+    "Heightmap",
 ]

@@ -5,7 +5,10 @@ Every cell a collision solid overlaps is occupied, every other cell inside the b
 
 Bounds default to the extent of the scene plus ``margin``. Ground-like shapes do not stretch
 that extent: planes, and thin boxes whose footprint covers the whole rest of the scene (such
-as PX4's 200 m ``asphalt_plane``); they are still voxelised where they meet the bounds.
+as PX4's 200 m ``asphalt_plane``); they are still voxelised where they meet the bounds. A
+heightmap counts with its footprint and the height range of its surface: the solid Gazebo
+keeps under the surface (1 m below ``pos.z``) is voxelised where it meets the bounds, so the
+bottom layer under the terrain is solid rather than a free gap beneath the ground.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import numpy as np
 from .._validate import as_bounds
 from ..errors import InputError, WorldError
 from ..occupancy import FREE, OCCUPIED, OccupancyMap
-from .geometry import Box, Mesh, Plane, Shape
+from .geometry import Box, Heightmap, Mesh, Plane, Shape
 from .sdf import World, read_world
 from .voxelize import voxelize_shape
 
@@ -74,7 +77,7 @@ def _ground_like(shapes: list[Shape]) -> list[bool]:
         thick = hi[2] - lo[2]
         if thick * 10 > min(hi[0] - lo[0], hi[1] - lo[1]):
             continue
-        others = [s.aabb() for j, s in enumerate(shapes) if j != i and not flags[j]]
+        others = [_extent(s) for j, s in enumerate(shapes) if j != i and not flags[j]]
         if not others:
             continue
         olo = np.min([a[0] for a in others], axis=0)
@@ -101,8 +104,17 @@ def _grid(bounds: np.ndarray, res: float) -> tuple[np.ndarray, tuple[int, int, i
     return np.asarray(okey, dtype=np.int64), tuple(int(n) for n in shape)  # type: ignore
 
 
+def _extent(shape: Shape) -> np.ndarray:
+    """What a shape adds to the default bounds: its box, a terrain's surface only."""
+    return shape.surface_aabb() if isinstance(shape, Heightmap) else shape.aabb()
+
+
 def scene_bounds(shapes: Iterable[Shape], *, margin: float = 0.5) -> np.ndarray:
-    """Extent of the non-ground shapes plus ``margin``: ``(2, 3)``."""
+    """Extent of the non-ground shapes plus ``margin``: ``(2, 3)``.
+
+    A :class:`~octopilot.world.geometry.Heightmap` counts from the lowest to the highest point
+    of its surface, not down to the bottom of its solid.
+    """
     shapes = list(shapes)
     ground = _ground_like(shapes)
     solid = [s for s, g in zip(shapes, ground, strict=True) if not g]
@@ -110,7 +122,7 @@ def scene_bounds(shapes: Iterable[Shape], *, margin: float = 0.5) -> np.ndarray:
         solid = [s for s in shapes if not isinstance(s, Plane)]
     if not solid:
         raise WorldError("the world has only ground planes: give --bounds to convert them")
-    boxes = np.array([s.aabb() for s in solid])
+    boxes = np.array([_extent(s) for s in solid])
     lo = boxes[:, 0].min(axis=0) - margin
     hi = boxes[:, 1].max(axis=0) + margin
     # ground shapes still count in z, so a floor slab stays inside the bounds

@@ -26,6 +26,7 @@ __all__ = [
     "Ellipsoid",
     "Plane",
     "Mesh",
+    "Heightmap",
 ]
 
 
@@ -214,3 +215,36 @@ class Mesh(Shape):
 
     def aabb(self) -> np.ndarray:
         return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+
+@dataclass(frozen=True, eq=False)
+class Heightmap(Shape):
+    """A terrain: solid from ``base`` up to a surface given at the vertices of a square grid.
+
+    The grid spans ``[-size[0]/2, size[0]/2] x [-size[1]/2, size[1]/2]`` in the world (Gazebo
+    classic's physics keeps a heightmap's collision on the world origin: see
+    :mod:`octopilot.world.heightmap`), row 0 at ``y = +size[1]/2`` and column 0 at
+    ``x = -size[0]/2`` (the image's top-left corner). Each grid square is two triangles split
+    along its diagonal from the (+x, +y) vertex to the (-x, -y) one, as ODE's heightfield.
+
+    Attributes
+    ----------
+    heights : (n, n) float64, world z of the surface at the vertices.
+    size : (2,) float64, extent along x and y.
+    base : float, world z of the solid's bottom.
+    """
+
+    heights: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
+    size: np.ndarray = field(default_factory=lambda: np.ones(2))
+    base: float = -1.0
+    kind = "heightmap"
+
+    def aabb(self) -> np.ndarray:
+        hx, hy = np.asarray(self.size, float) / 2.0
+        return np.array([[-hx, -hy, self.base], [hx, hy, float(self.heights.max())]])
+
+    def surface_aabb(self) -> np.ndarray:
+        """Box from the lowest to the highest point of the surface (what the bounds cover)."""
+        box = self.aabb()
+        box[0, 2] = float(self.heights.min())
+        return box

@@ -8,6 +8,10 @@ links, nested models and includes, ``<frame>`` elements (through their ``attache
 joints, ``__model__`` and, at world level, ``world``; ``A::B`` reaches into nested models.
 ``<include><placement_frame>`` (SDF 1.8) is honoured, and so are the model poses of a saved
 world's ``<state>`` (Gazebo moves the models there when it loads the world).
+
+``<polyline>`` geometry becomes a closed prism mesh (:mod:`octopilot.world.polyline`),
+``<heightmap>`` a :class:`~octopilot.world.geometry.Heightmap` built and placed as Gazebo
+classic's physics builds it (:mod:`octopilot.world.heightmap`).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from .geometry import (
     Capsule,
     Cylinder,
     Ellipsoid,
+    Heightmap,
     Mesh,
     Plane,
     Shape,
@@ -34,14 +39,17 @@ from .geometry import (
     quat_matrix,
     rpy_matrix,
 )
-from .meshes import load_mesh
+from .heightmap import ODE_THICKNESS, read_heightmap_image, terrain_heights
+from .meshes import load_mesh, mesh_parts
 from .models import ModelResolver
+from .polyline import extrude_loops, prepare_loops
 
 __all__ = ["World", "read_world"]
 
 _MAX_DEPTH = 32
-_UNSUPPORTED = ("heightmap", "polyline", "image", "mesh_shape")
-_KNOWN = ("box", "sphere", "cylinder", "capsule", "ellipsoid", "plane", "mesh", "empty")
+_UNSUPPORTED = ("image", "mesh_shape")
+_KNOWN = ("box", "sphere", "cylinder", "capsule", "ellipsoid", "plane", "mesh", "polyline",
+          "heightmap", "empty")
 
 
 @dataclass(frozen=True, eq=False)
@@ -365,10 +373,74 @@ class _Reader:
                 raise WorldError(f"{where}: plane normal must not be zero")
             shape = Plane(pose=t @ pose_matrix((0, 0, 0), _frame_with_z(normal / nn)),
                           source=where, size=size)
+        elif kind == "polyline":
+            shape = self._polyline(geom.findall("polyline"), t, where)
+        elif kind == "heightmap":
+            shape = self._heightmap(kind_el, t, where, base_dir)
         else:  # mesh
             shape = self._mesh(kind_el, t, where, base_dir)
         self.shapes.append(shape)
         return 1
+
+    def _polyline(self, elems: list[ET.Element], t: np.ndarray, where: str) -> Mesh:
+        """The prism of all ``<polyline>`` loops, extruded by the first one's ``<height>``."""
+        loops = []
+        heights = []
+        for n, el in enumerate(elems, 1):
+            pts = [_floats(p, 2, f"{where} polyline {n} point", (0, 0))
+                   for p in el.findall("point")]
+            loops.append(np.array(pts, dtype=np.float64).reshape(-1, 2))
+            heights.append(float(_floats(el.find("height"), 1, f"{where} polyline {n} height",
+                                         (1.0,))[0]))
+        height = heights[0]
+        if height <= 0:
+            raise WorldError(f"{where}: polyline height must be > 0, got {height:g}")
+        if any(h != height for h in heights[1:]):
+            self.notices.append(f"{where}: polyline heights differ; all extruded by the first's "
+                                f"{height:g} m, as Gazebo does")
+        local_v, faces = extrude_loops(prepare_loops(loops, where), height)
+        v = local_v @ t[:3, :3].T + t[:3, 3]
+        part, watertight = mesh_parts(faces, len(v))
+        return Mesh(pose=t, source=where, vertices=np.ascontiguousarray(v), faces=faces,
+                    part=part, watertight=watertight)
+
+    def _heightmap(self, el: ET.Element, t: np.ndarray, where: str, base_dir: Path) -> Heightmap:
+        """The terrain where Gazebo classic's ODE puts its collision: on the world origin."""
+        uri = (el.findtext("uri") or "").strip()
+        if not uri or uri == "__default__":
+            raise WorldError(f"{where}: heightmap without <uri>")
+        size = _floats(el.find("size"), 3, f"{where} heightmap size", (1, 1, 1))
+        if size[0] <= 0 or size[1] <= 0:
+            raise WorldError(f"{where}: heightmap size x and y must be > 0, got "
+                             f"{' '.join(f'{v:g}' for v in size)}")
+        if size[2] < 0:
+            raise WorldError(f"{where}: heightmap size z must be >= 0, got {size[2]:g} "
+                             "(Gazebo's inverted terrain for a negative z is not supported)")
+        pos = _floats(el.find("pos"), 3, f"{where} heightmap pos", (0, 0, 0))
+        path = self.resolver.resolve(uri, base_dir=base_dir, referrer=where)
+        img = read_heightmap_image(path, referrer=f"{where}, {uri}")
+        ignored = []
+        if not np.allclose(t, np.eye(4), rtol=0.0, atol=1e-12):
+            ignored.append("its model/link/collision pose (gazebo-classic#2167)")
+        if pos[0] != 0 or pos[1] != 0:
+            ignored.append(f"<pos> x y {pos[0]:g} {pos[1]:g}, which moves only the visual "
+                           "(gazebo-classic#2996)")
+        if ignored:
+            self.notices.append(f"{where}: heightmap collision kept centred on the world origin "
+                                f"as Gazebo classic's physics keeps it, ignoring "
+                                f"{' and '.join(ignored)}")
+        if img.colour:
+            self.notices.append(f"{where}: heightmap {path.name} is in colour; heights from its "
+                                "blue channel, which Gazebo classic reads on x86")
+        if img.palette:
+            self.notices.append(f"{where}: heightmap {path.name} has a palette; heights from "
+                                "its palette indices, as Gazebo reads them")
+        if el.find("sampling") is not None:
+            self.notices.append(f"{where}: heightmap <sampling> ignored (Gazebo classic samples "
+                                "each pixel twice)")
+        heights = terrain_heights(img, float(size[2])) + pos[2]
+        return Heightmap(pose=pose_matrix((0.0, 0.0, pos[2])), source=where, heights=heights,
+                         size=size[:2].copy(), base=float(pos[2]) - ODE_THICKNESS)
 
     def _mesh(self, el: ET.Element, t: np.ndarray, where: str, base_dir: Path) -> Mesh:
         uri = (el.findtext("uri") or "").strip()

@@ -13,7 +13,12 @@ and a wall never has gaps). Cell ``i`` of a grid with first key ``okey`` covers
 - Meshes: triangle-box overlap for the surface (Akenine-Moeller, *Fast 3D triangle-box overlap
   testing*, JGT 2001); the inside of each closed part is filled by labelling the face-connected
   regions the surface leaves and classifying each with the generalised winding number (Jacobson
-  et al., SIGGRAPH 2013), so no ray parity or flood from a border is needed.
+  et al., SIGGRAPH 2013), so no ray parity or flood from a border is needed. Extruded polylines
+  arrive here as closed meshes.
+- Heightmaps: one column at a time, the highest point of the piecewise-linear surface over the
+  cell's footprint, found exactly among the footprint's corners, the grid vertices inside it and
+  the points where its sides cross the grid's lines and diagonals (a linear function on a
+  convex polygon peaks at a vertex). The twin clips every triangle to the footprint instead.
 
 Each numba kernel has a plain numpy twin (``*_py``) that tests check it against.
 """
@@ -25,7 +30,7 @@ import math
 import numba as nb
 import numpy as np
 
-from .geometry import Box, Capsule, Cylinder, Ellipsoid, Mesh, Shape, Sphere
+from .geometry import Box, Capsule, Cylinder, Ellipsoid, Heightmap, Mesh, Shape, Sphere
 
 __all__ = ["TOL", "voxelize_shape", "cell_range"]
 
@@ -633,6 +638,175 @@ def _mesh(occ, okey, res, mesh: Mesh, surface_only: bool) -> tuple[int, bool]:
     return added, bool(np.any(~mesh.watertight))
 
 
+# -- heightmaps ------------------------------------------------------------------------------
+
+@nb.njit(cache=True, inline="always")
+def _hm_height(hts, u, t):
+    """Surface at grid coordinates (u along columns, t along rows), ODE's triangle split."""
+    m = hts.shape[0] - 2
+    c = min(max(int(math.floor(u)), 0), m)
+    r = min(max(int(math.floor(t)), 0), m)
+    dx = u - c
+    dz = t - r
+    if dx + dz <= 1.0:  # heightfield.cpp GetHeight: the triangle of the top-left vertex
+        a = hts[r, c]
+        return a + (hts[r, c + 1] - a) * dx + (hts[r + 1, c] - a) * dz
+    d = hts[r + 1, c + 1]
+    return d + (hts[r, c + 1] - d) * (1.0 - dz) + (hts[r + 1, c] - d) * (1.0 - dx)
+
+
+@nb.njit(cache=True)
+def _hm_extrema(hts, ua, ub, ta, tb):
+    """(max, min) of the surface over the grid rectangle [ua, ub] x [ta, tb]."""
+    hi = -np.inf
+    lo = np.inf
+    for u in (ua, ub):
+        for t in (ta, tb):
+            h = _hm_height(hts, u, t)
+            hi = max(hi, h)
+            lo = min(lo, h)
+    c0 = int(math.ceil(ua))
+    c1 = int(math.floor(ub))
+    r0 = int(math.ceil(ta))
+    r1 = int(math.floor(tb))
+    for r in range(r0, r1 + 1):
+        for c in range(c0, c1 + 1):
+            h = hts[r, c]
+            hi = max(hi, h)
+            lo = min(lo, h)
+    for t in (ta, tb):  # the rectangle's sides along u: crossings of u = c and u + t = k
+        for c in range(c0, c1 + 1):
+            h = _hm_height(hts, float(c), t)
+            hi = max(hi, h)
+            lo = min(lo, h)
+        for k in range(int(math.ceil(ua + t)), int(math.floor(ub + t)) + 1):
+            h = _hm_height(hts, min(max(k - t, ua), ub), t)
+            hi = max(hi, h)
+            lo = min(lo, h)
+    for u in (ua, ub):  # the sides along t: crossings of t = r and u + t = k
+        for r in range(r0, r1 + 1):
+            h = _hm_height(hts, u, float(r))
+            hi = max(hi, h)
+            lo = min(lo, h)
+        for k in range(int(math.ceil(ta + u)), int(math.floor(tb + u)) + 1):
+            h = _hm_height(hts, u, min(max(k - u, ta), tb))
+            hi = max(hi, h)
+            lo = min(lo, h)
+    return hi, lo
+
+
+@nb.njit(cache=True)
+def _heightmap_nb(occ, okey, res, i0, i1, hts, hx, hy, base, shrink, surface_only):
+    """Cells whose shrunk box meets {base <= z <= surface(x, y), |x| <= hx, |y| <= hy}."""
+    top = hts.shape[0] - 1.0
+    sw = 2.0 * hx / top  # vertex spacing along x and y
+    sd = 2.0 * hy / top
+    e = res / 2.0 - shrink
+    h2 = res / 2.0
+    count = 0
+    for i in range(i0[0], i1[0]):
+        qx = (okey[0] + i - _KEY + 0.5) * res
+        xa = max(qx - e, -hx)
+        xb = min(qx + e, hx)
+        if xa > xb:
+            continue
+        ua = min(max((xa + hx) / sw, 0.0), top)
+        ub = min(max((xb + hx) / sw, 0.0), top)
+        inner_x = qx - h2 >= -hx + TOL and qx + h2 <= hx - TOL
+        for j in range(i0[1], i1[1]):
+            qy = (okey[1] + j - _KEY + 0.5) * res
+            ya = max(qy - e, -hy)
+            yb = min(qy + e, hy)
+            if ya > yb:
+                continue
+            ta = min(max((hy - yb) / sd, 0.0), top)
+            tb = min(max((hy - ya) / sd, 0.0), top)
+            smax, _ = _hm_extrema(hts, ua, ub, ta, tb)
+            floor_ = -np.inf  # lowest surface over the whole cell (-inf: it reaches an edge)
+            if surface_only and inner_x and qy - h2 >= -hy + TOL and qy + h2 <= hy - TOL:
+                _, floor_ = _hm_extrema(hts, (qx - h2 + hx) / sw, (qx + h2 + hx) / sw,
+                                        (hy - qy - h2) / sd, (hy - qy + h2) / sd)
+            for k in range(i0[2], i1[2]):
+                if occ[i, j, k]:
+                    continue
+                qz = (okey[2] + k - _KEY + 0.5) * res
+                if qz - e > smax or qz + e < base:
+                    continue
+                if surface_only and qz - h2 >= base + TOL and qz + h2 <= floor_ - TOL:
+                    continue
+                occ[i, j, k] = 1
+                count += 1
+    return count
+
+
+def _clip_extrema(tri_uv, tri_h, ua, ub, ta, tb):
+    """(max, min) of the plane through a triangle over its part inside a rectangle (or None)."""
+    poly = [tuple(p) for p in tri_uv]
+    for axis, bound, keep_above in ((0, ua, True), (0, ub, False), (1, ta, True),
+                                    (1, tb, False)):
+        out = []
+        for n, p in enumerate(poly):
+            q = poly[(n + 1) % len(poly)]
+            pin = p[axis] >= bound if keep_above else p[axis] <= bound
+            qin = q[axis] >= bound if keep_above else q[axis] <= bound
+            if pin:
+                out.append(p)
+            if pin != qin:
+                s = (bound - p[axis]) / (q[axis] - p[axis])
+                out.append((p[0] + s * (q[0] - p[0]), p[1] + s * (q[1] - p[1])))
+        poly = out
+        if not poly:
+            return None
+    a, b, c = np.asarray(tri_uv, float)
+    m = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
+    vals = []
+    for p in poly:
+        wb, wc = np.linalg.solve(m, np.asarray(p) - a)
+        vals.append(tri_h[0] + wb * (tri_h[1] - tri_h[0]) + wc * (tri_h[2] - tri_h[0]))
+    return max(vals), min(vals)
+
+
+def _heightmap_py(occ, okey, res, i0, i1, hts, hx, hy, base, shrink, surface_only):
+    """Plain twin of :func:`_heightmap_nb`: every triangle clipped to each cell's footprint."""
+    top = hts.shape[0] - 1
+    sw, sd = 2.0 * hx / top, 2.0 * hy / top
+
+    def extrema(ua, ub, ta, tb):
+        hi, lo = -np.inf, np.inf
+        for r in range(max(int(np.floor(ta)) - 1, 0), min(int(np.ceil(tb)) + 1, top)):
+            for c in range(max(int(np.floor(ua)) - 1, 0), min(int(np.ceil(ub)) + 1, top)):
+                # the two triangles of square (r, c): around its top-left and bottom-right
+                for uv, hh in ((((c, r), (c + 1, r), (c, r + 1)),
+                                (hts[r, c], hts[r, c + 1], hts[r + 1, c])),
+                               (((c + 1, r + 1), (c + 1, r), (c, r + 1)),
+                                (hts[r + 1, c + 1], hts[r, c + 1], hts[r + 1, c]))):
+                    got = _clip_extrema(uv, hh, ua, ub, ta, tb)
+                    if got is not None:
+                        hi, lo = max(hi, got[0]), min(lo, got[1])
+        return hi, lo
+
+    e = res / 2.0 - shrink
+    h2 = res / 2.0
+    for i in range(i0[0], i1[0]):
+        qx = (okey[0] + i - _KEY + 0.5) * res
+        xa, xb = max(qx - e, -hx), min(qx + e, hx)
+        for j in range(i0[1], i1[1]):
+            qy = (okey[1] + j - _KEY + 0.5) * res
+            ya, yb = max(qy - e, -hy), min(qy + e, hy)
+            if xa > xb or ya > yb:
+                continue
+            smax, _ = extrema((xa + hx) / sw, (xb + hx) / sw, (hy - yb) / sd, (hy - ya) / sd)
+            qz = (okey[2] + np.arange(i0[2], i1[2]) - _KEY + 0.5) * res
+            hit = ~((qz - e > smax) | (qz + e < base))
+            corners = np.array([[qx + a * h2, qy + b * h2] for a in (-1, 1) for b in (-1, 1)])
+            if surface_only and np.all(np.abs(corners) <= [hx - TOL, hy - TOL]):
+                # the whole cell inside the solid shrunk by TOL: not on the surface
+                _, floor_ = extrema((qx - h2 + hx) / sw, (qx + h2 + hx) / sw,
+                                    (hy - qy - h2) / sd, (hy - qy + h2) / sd)
+                hit &= ~((qz - h2 >= base + TOL) & (qz + h2 <= floor_ - TOL))
+            occ[i, j, i0[2]:i1[2]] |= hit.astype(np.uint8)
+
+
 def voxelize_shape(occ: np.ndarray, okey: np.ndarray, res: float, shape: Shape, *,
                    surface_only: bool = False) -> int:
     """Mark the cells ``shape`` occupies in ``occ`` (uint8, in place); returns cells added.
@@ -643,7 +817,7 @@ def voxelize_shape(occ: np.ndarray, okey: np.ndarray, res: float, shape: Shape, 
     okey : (3,) int64.
     res : float, metres.
     shape : a :class:`~octopilot.world.geometry.Box`, ``Sphere``, ``Cylinder``, ``Capsule``,
-        ``Ellipsoid`` or ``Mesh`` (planes are turned into slabs by the caller).
+        ``Ellipsoid``, ``Mesh`` or ``Heightmap`` (planes are turned into slabs by the caller).
     surface_only : mark only the cells the surface passes through (hollow, like binvox).
     """
     okey = np.asarray(okey, dtype=np.int64)
@@ -669,4 +843,9 @@ def voxelize_shape(occ: np.ndarray, okey: np.ndarray, res: float, shape: Shape, 
         return int(_convex_nb(occ, okey, res, i0, i1, kind, p, c, rot, TOL, surface_only))
     if isinstance(shape, Mesh):
         return _mesh(occ, okey, res, shape, surface_only)[0]
+    if isinstance(shape, Heightmap):
+        hx, hy = (float(v) / 2.0 for v in shape.size)
+        hts = np.ascontiguousarray(shape.heights, dtype=np.float64)
+        return int(_heightmap_nb(occ, okey, res, i0, i1, hts, hx, hy, float(shape.base), TOL,
+                                 surface_only))
     raise TypeError(f"cannot voxelise {type(shape).__name__}")
