@@ -503,3 +503,33 @@ def test_unreadable_lines_are_one_bench_error(tmp_path, line, why):
     with pytest.raises(BenchError, match=rf"line 2 .*{why}") as exc:
         read_results(p)
     assert "\n" not in str(exc.value)
+
+
+def _obj_box(size: float) -> str:
+    """A closed axis-aligned cube of edge ``size`` with a corner at the origin, as OBJ text."""
+    v = [(x, y, z) for x in (0, size) for y in (0, size) for z in (0, size)]
+    faces = [(1, 3, 4, 2), (5, 6, 8, 7), (1, 2, 6, 5), (3, 7, 8, 4), (1, 5, 7, 3), (2, 4, 8, 6)]
+    return "".join(f"v {x} {y} {z}\n" for x, y, z in v) + "".join(
+        f"f {a} {b} {c}\nf {a} {c} {d}\n" for a, b, c, d in faces)
+
+
+def test_a_mesh_beside_the_world_is_part_of_the_cache_key(tmp_path, monkeypatch):
+    """A mesh named by a relative <uri> (not in a model folder): editing it must convert again."""
+    from octopilot.bench.cache import converted_map
+
+    monkeypatch.setenv("OCTOPILOT_CACHE", str(tmp_path / "cache"))
+    world = tmp_path / "w" / "mesh.world"
+    world.parent.mkdir()
+    world.write_text("""<?xml version="1.0" ?><sdf version="1.6"><world name="m">
+  <model name="blob"><static>true</static><link name="l"><collision name="c">
+    <geometry><mesh><uri>parts/box.obj</uri></mesh></geometry></collision></link></model>
+</world></sdf>""")
+    (world.parent / "parts").mkdir()
+    mesh = world.parent / "parts" / "box.obj"
+    mesh.write_text(_obj_box(1.0))
+    first = converted_map(world, resolution=0.1)
+    assert OccupancyMap.from_octomap(first).counts()["occupied"] == 1000
+    mesh.write_text(_obj_box(0.5))
+    second = converted_map(world, resolution=0.1)
+    assert second != first
+    assert OccupancyMap.from_octomap(second).counts()["occupied"] == 125

@@ -25,6 +25,8 @@ from ..errors import WorldError
 __all__ = ["cache_dir", "world_digest", "cached_map_path", "converted_map", "model_search_dirs"]
 
 _URI = re.compile(rb"model://([^/<\s\"']+)")
+#: every <uri> element's text (meshes and heightmap images may live beside the world)
+_ANY_URI = re.compile(rb"<uri>\s*([^<]*?)\s*</uri>")
 
 
 def cache_dir() -> Path:
@@ -54,8 +56,9 @@ def _converter_sources() -> list[Path]:
 def world_digest(world: str | os.PathLike[str], *, resolution: float,
                  model_paths: Iterable[str | os.PathLike[str]] = (),
                  bounds: object = None) -> str:
-    """Hex SHA-256 of the world, the models it includes (recursively), resolution, bounds and
-    the converter's sources.
+    """Hex SHA-256 of the world, the models it includes (recursively), the files its own
+    ``<uri>`` elements name (meshes, heightmap images beside it), resolution, bounds and the
+    converter's sources.
 
     A model that cannot be found is hashed by its name (the conversion will then report it).
     """
@@ -71,6 +74,17 @@ def world_digest(world: str | os.PathLike[str], *, resolution: float,
     h.update(b"bounds:%r\n" % (_bounds_tuple(bounds),))
     h.update(b"world:" + data)
     resolver = ModelResolver(model_search_dirs(wpath, model_paths))
+    # files the world names directly (file://, absolute or relative paths), not in a model
+    for raw in sorted(set(_ANY_URI.findall(data))):
+        uri = raw.decode(errors="replace")
+        if uri.startswith("model://") or ("://" in uri and not uri.startswith("file://")):
+            continue
+        try:
+            f = resolver.resolve(uri, base_dir=wpath.parent)
+            content = f.read_bytes() if f.is_file() else b":missing"
+        except (WorldError, OSError):
+            content = b":missing"
+        h.update(b"\nuri:" + raw + b":" + content)
     seen: set[str] = set()
     pending = sorted({m.decode() for m in _URI.findall(data)})
     while pending:
