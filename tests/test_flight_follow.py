@@ -1,5 +1,6 @@
-"""Setpoint schedule: verification of path and columns, the follower against the sim's
-multirotor model (no network), and the vectorised track-to-path distance against its twin."""
+"""Setpoint schedule: verification of path and columns, corner speed limits, the follower and
+its velocity feed-forward against the sim's multirotor model (no network), and the vectorised
+track-to-path distance against its twin."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from octopilot.flight.follow import (
     FlightPlanError,
     SetpointFollower,
     build_trajectory,
+    corner_speed_limits,
     polyline_distance,
     polyline_distance_naive,
     resample,
@@ -23,11 +25,22 @@ from octopilot.occupancy import OccupancyMap
 # a wall at x 1.5..1.7 with a 1 m door at y -0.5..0.5
 DOOR_BOXES = [(1.5, 1.7, -3, -0.5, 0, 3), (1.5, 1.7, 0.5, 3, 0, 3)]
 DOOR_PATH = np.array([[0, -1.5, 1.0], [1.0, 0, 1.0], [2.2, 0, 1.0], [4, 1.5, 1.5]])
+# 3 m east, a right angle, 3 m north, at 1 m
+RIGHT_ANGLE = np.array([[0.0, 0.0, 1.0], [3.0, 0.0, 1.0], [3.0, 3.0, 1.0]])
+# what the right angle test holds the feed-forward flight to; position-only setpoints leave
+# the path by 0.12 m there (the vehicle trails them by v / MPC_XY_P and cuts the corner)
+CORNER_BOUND = 0.08
 
 
 @pytest.fixture(scope="module")
 def door():
     m = OccupancyMap.from_boxes(DOOR_BOXES, resolution=0.1, bounds=[-1, 5, -3, 3, 0, 3])
+    return CollisionChecker(m, 0.3)
+
+
+@pytest.fixture(scope="module")
+def empty():
+    m = OccupancyMap.from_boxes([], resolution=0.1, bounds=[-1, 5, -1, 5, 0, 3])
     return CollisionChecker(m, 0.3)
 
 
@@ -101,24 +114,28 @@ def test_ground_in_map_leaves_radius_unverified_at_the_bottom():
                          ground_clearance=0.0)
 
 
-def _fly_model(tr, speed, follower_dt=0.05, physics_dt=1 / 250):
-    """The follower at 20 Hz against the sim's multirotor model, positions every step."""
+def _fly_model(tr, speed, follower_dt=0.05, physics_dt=1 / 250, feedforward=True):
+    """The follower at 20 Hz against the sim's multirotor model, positions every step;
+    position + velocity feed-forward setpoints, or position only."""
     origin = tr.points[0]
     f = SetpointFollower(tr, speed=speed)
     veh = MulticopterModel()
     sp = enu_to_ned(f.setpoint, origin)[0]
+    vel = np.zeros(3) if feedforward else None
     track, sps = [], []
     n_sub = round(follower_dt / physics_dt)
     for _ in range(int(120 / follower_dt)):
         for _ in range(n_sub):
-            veh.step(physics_dt, sp)
+            veh.step(physics_dt, sp, velocity=vel)
             track.append(ned_to_enu(veh.pos, origin)[0])
         pos = track[-1]
-        if f.reached(pos):
+        if f.reached(pos, ned_to_enu(veh.vel)[0]):
             break
         world = f.step(pos, follower_dt)
         sps.append(world)
         sp = enu_to_ned(world, origin)[0]
+        if feedforward:
+            vel = enu_to_ned(f.velocity)[0]
     return f, np.array(track), np.array(sps)
 
 
@@ -138,6 +155,88 @@ def test_follower_tracks_within_the_stated_bound(door, speed):
     assert step.max() <= speed * 0.05 + 1e-9
 
 
+@pytest.mark.parametrize("speed", [1.0, 2.0])
+def test_feedforward_holds_a_right_angle(empty, speed):
+    tr = build_trajectory(RIGHT_ANGLE, empty, takeoff=[0, 0, 0], speed=speed)
+    f, track, _ = _fly_model(tr, speed)
+    assert f.reached(track[-1])
+    assert polyline_distance(track, tr.verified_polyline).max() <= CORNER_BOUND
+
+
+def test_position_only_setpoints_cut_the_right_angle(empty):
+    # the same flight without the feed-forward breaks the bound the test above holds
+    tr = build_trajectory(RIGHT_ANGLE, empty, takeoff=[0, 0, 0], speed=1.0)
+    _, track, _ = _fly_model(tr, 1.0, feedforward=False)
+    assert polyline_distance(track, tr.verified_polyline).max() > CORNER_BOUND + 0.02
+
+
+def test_corner_speed_limits_known_values():
+    tol, lag = 0.05, 1 / 1.8
+    # a right angle: 0.45 * lag * v * sin(90 deg) = tol
+    v = corner_speed_limits(RIGHT_ANGLE, 1.0, tol, velocity_lag=lag)
+    assert v[0] == 1.0 and v[-1] == 0.0
+    assert v[1] == pytest.approx(tol / (0.45 * lag), rel=2e-3)
+    # gentler turns are faster, beyond a right angle no faster than a right angle
+    th = np.radians([30, 60, 120, 170])
+    lims = [corner_speed_limits([[0, 0, 0], [3, 0, 0], [3 + 3 * np.cos(t), 3 * np.sin(t), 0]],
+                                1.0, tol, velocity_lag=lag)[1] for t in th]
+    assert lims[0] > lims[1] > v[1]
+    assert lims[2] == pytest.approx(v[1], rel=2e-3) and lims[3] == pytest.approx(v[1], rel=2e-3)
+    # a straight line is not a corner; the speed never exceeds the cruise speed
+    straight = corner_speed_limits([[0, 0, 0], [1, 0, 0], [2, 0, 0]], 0.7, tol)
+    assert straight.tolist() == [0.7, 0.7, 0.0]
+
+
+def test_a_rounded_corner_counts_as_one_corner():
+    # a right angle rounded into nine 10-degree vertices 0.05 m apart: each vertex alone is a
+    # gentle turn, the bend as a whole is a right angle
+    r, n = 0.3, 9
+    ang = np.linspace(-np.pi / 2, 0.0, n + 1)
+    arc = np.stack([3 + r * np.cos(ang), r + r * np.sin(ang), np.zeros(n + 1)], axis=1)
+    pts = np.vstack([[0, 0, 0], arc, [3.3, 3, 0]])
+    lone = corner_speed_limits([[0, 0, 0], [3, 0, 0], [3 + 3 * np.cos(np.radians(10)),
+                                                        3 * np.sin(np.radians(10)), 0]], 1.0,
+                               0.04)[1]
+    rounded = corner_speed_limits(pts, 1.0, 0.04)[1:-1]
+    assert rounded.max() < 0.6 * lone
+
+
+def test_feedforward_velocity(empty):
+    tr = build_trajectory(RIGHT_ANGLE, empty, takeoff=[0, 0, 0], speed=1.0)
+    f = SetpointFollower(tr, speed=1.0)
+    ff0 = f.velocity  # on the ground, about to climb: up by tau_z * accel
+    assert ff0[:2].tolist() == [0.0, 0.0] and ff0[2] == pytest.approx(0.25)
+    seen = []
+    while not f.at_end:
+        f.step(f.setpoint, 0.05)  # the vehicle keeps up
+        seen.append((f.s, f.v, f.velocity))
+    assert f.velocity.tolist() == [0.0, 0.0, 0.0]  # at the goal
+    s = np.array([x[0] for x in seen])
+    v = np.array([x[1] for x in seen])
+    ff = np.array([x[2] for x in seen])
+    # cruising along the first leg (arc 1..4 m): the setpoint's velocity, east
+    cruise = (s > 2.0) & (s < 2.5) & np.isclose(v, 1.0)
+    assert cruise.any()
+    np.testing.assert_allclose(ff[cruise], [[1.0, 0.0, 0.0]] * int(cruise.sum()), atol=1e-9)
+    # braking for the corner: the feed-forward leads the setpoint's speed down by tau * decel
+    braking = (s > 3.0) & (s < 3.7) & (v < 0.95) & (v > 0.4)
+    assert braking.any()
+    np.testing.assert_allclose(ff[braking, 0], v[braking] - 1 / 1.8, atol=0.02)
+    # turning: within tau of the vertex (arc 4) it already points north; the setpoint does not
+    before = (s > 3.95) & (s < 4.0)
+    assert before.any() and (ff[before, 1] > 0.1).all()
+    assert all(tr.tangent(x)[1] == 0.0 for x in s[before])
+
+
+def test_goal_is_reached_only_when_the_vehicle_settles(door):
+    tr = build_trajectory(DOOR_PATH, door, takeoff=[0, -1.5, 0])
+    f = SetpointFollower(tr, acceptance=0.05, settle_speed=0.05)
+    f.s = tr.length
+    assert f.reached(tr.goal) and f.reached(tr.goal + [0.04, 0, 0], np.zeros(3))
+    assert not f.reached(tr.goal + [0.06, 0, 0])
+    assert not f.reached(tr.goal, np.array([0.1, 0.0, 0.0]))  # still moving: would overshoot
+
+
 def test_follower_waits_for_a_vehicle_that_falls_behind(door):
     tr = build_trajectory(DOOR_PATH, door, takeoff=[0, -1.5, 0])
     f = SetpointFollower(tr, speed=1.0, lookahead=1.0)
@@ -145,3 +244,5 @@ def test_follower_waits_for_a_vehicle_that_falls_behind(door):
         f.step(tr.points[0], 0.05)
     assert f.s == pytest.approx(1.0)
     assert not f.reached(tr.points[0])
+    # a waiting setpoint does not move, so neither does its feed-forward
+    assert f.velocity.tolist() == [0.0, 0.0, 0.0]

@@ -23,7 +23,10 @@ from octopilot.errors import CommandRejectedError, FlightError, VehicleTimeoutEr
 from octopilot.flight import TRACKING_ERROR_BOUND, FlightAbortedError, fly_path  # noqa: E402
 from octopilot.flight.follow import polyline_distance  # noqa: E402
 from octopilot.flight.log import read_flight_log  # noqa: E402
-from octopilot.flight.offboard import OffboardClient  # noqa: E402
+from octopilot.flight.offboard import (  # noqa: E402
+    TYPE_MASK_POSITION_VELOCITY_YAW,
+    OffboardClient,
+)
 from octopilot.occupancy import OccupancyMap  # noqa: E402
 from octopilot.planners import available_planners, make_planner  # noqa: E402
 
@@ -31,6 +34,10 @@ SPEEDUP = 4.0
 RATE = 50.0  # Hz wall: 12.5 Hz of sim time at the speed-up, well above PX4's 2 Hz
 RADIUS = 0.3
 START, GOAL = (0.0, -1.5, 1.0), (4.0, 1.5, 1.5)
+# 3 m east, a right angle, 3 m north, at 1 m; what its flight is held to: position-only
+# setpoints leave the path by 0.12..0.14 m there (they trail the vehicle by v / MPC_XY_P)
+RIGHT_ANGLE = np.array([[0.0, 0.0, 1.0], [3.0, 0.0, 1.0], [3.0, 3.0, 1.0]])
+CORNER_BOUND = 0.08
 
 
 def free_port() -> int:
@@ -125,6 +132,106 @@ def test_plan_fly_land_in_the_door_world(door_world, door_path, sim_factory, tmp
     # the landed vehicle is below the goal
     last = np.array([a["x"][-1], a["y"][-1], a["z"][-1]])
     assert np.linalg.norm(last[:2] - np.array(GOAL[:2])) <= 0.2 and last[2] < 0.05
+
+
+def test_feedforward_flight_holds_a_right_angle(sim_factory):
+    chk = CollisionChecker(OccupancyMap.from_boxes([], resolution=0.1,
+                                                   bounds=[-1, 5, -1, 5, 0, 3]), RADIUS)
+    sim = sim_factory()
+    r = fly_path(RIGHT_ANGLE, chk, connect=sim.url, setpoint_rate=RATE, speed=1.0)
+    assert r.max_deviation <= CORNER_BOUND
+    assert r.goal_error <= 0.05
+
+
+class FakeAutopilot:
+    """A PX4 stand-in on loopback UDP: HEARTBEATs, COMMAND_ACKs, and every
+    SET_POSITION_TARGET_LOCAL_NED the client sends, decoded from the bytes received."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import common as mavlink2
+
+        self.client_port = free_port()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.02)
+        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.rx = mavlink2.MAVLink(None)
+        self.setpoints: list = []
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _send(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), ("127.0.0.1", self.client_port))
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self.stop.is_set():
+            if time.monotonic() >= next_hb:
+                self._send(self.mav.heartbeat_encode(2, 12, 1, 0, 3))  # quadrotor, PX4
+                self._send(self.mav.local_position_ned_encode(0, 0, 0, 0, 0, 0, 0))
+                next_hb = time.monotonic() + 0.1
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except OSError:
+                continue
+            for msg in self.rx.parse_buffer(data) or []:
+                if msg.get_type() == "COMMAND_LONG":
+                    self._send(self.mav.command_ack_encode(msg.command, 0, 0, 0, 255, 191))
+                elif msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                    with self.lock:
+                        self.setpoints.append(msg)
+
+    def wait_setpoints(self, n: int, timeout: float = 5.0) -> list:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                if len(self.setpoints) >= n:
+                    return list(self.setpoints)
+            time.sleep(0.01)
+        raise AssertionError(f"only {len(self.setpoints)} setpoints in {timeout} s")
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        self.sock.close()
+
+
+@pytest.fixture
+def autopilot():
+    ap = FakeAutopilot()
+    yield ap
+    ap.close()
+
+
+def test_setpoints_on_the_wire_carry_the_velocity_feedforward(autopilot):
+    with OffboardClient(f"udpin:127.0.0.1:{autopilot.client_port}", setpoint_rate=20.0,
+                        heartbeat_timeout=3.0) as client:
+        client.set_setpoint([1.0, 2.0, -3.0], 0.5, velocity=[0.4, -0.2, 0.1])
+        client.start_stream()
+        msgs = autopilot.wait_setpoints(3)
+        m = msgs[-1]
+        assert m.get_srcComponent() == 191 and (m.target_system, m.target_component) == (1, 1)
+        assert m.coordinate_frame == 1  # MAV_FRAME_LOCAL_NED
+        assert m.type_mask == TYPE_MASK_POSITION_VELOCITY_YAW == 2496
+        # ignored: acceleration (bits 6-8) and yaw rate (11); used: x y z (0-2), vx vy vz
+        # (3-5), yaw (10); FORCE (9) clear
+        assert {b for b in range(16) if m.type_mask >> b & 1} == {6, 7, 8, 11}
+        assert [m.x, m.y, m.z] == pytest.approx([1.0, 2.0, -3.0])
+        assert [m.vx, m.vy, m.vz] == pytest.approx([0.4, -0.2, 0.1])
+        assert m.yaw == pytest.approx(0.5)
+        # position only: the PX4 position-and-yaw mask, velocity fields unused
+        client.set_setpoint([1.0, 2.0, -3.0], 0.5)
+        n = len(autopilot.wait_setpoints(1))
+        m = autopilot.wait_setpoints(n + 1)[-1]
+        assert m.type_mask == 2552 and [m.vx, m.vy, m.vz] == [0.0, 0.0, 0.0]
+        # every new setpoint goes out when it is set, not only at the stream rate
+        n = len(autopilot.wait_setpoints(1))
+        for i in range(10):
+            client.set_setpoint([10.0 + i, 0.0, -1.0], 0.0, velocity=[1.0, 0.0, 0.0])
+        xs = {round(m.x) for m in autopilot.wait_setpoints(n + 10)[n:]}
+        assert xs >= set(range(10, 20))
 
 
 def test_vehicle_killed_mid_flight(door_world, door_path, sim_factory):

@@ -3,21 +3,28 @@ stepped by the test (``advance_to``) so every timing rule is checked determinist
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import struct
 
+import numpy as np
 import pytest
 
 mavlink2 = pytest.importorskip("pymavlink.dialects.v20.common")
 
+from octopilot.flight._model import MulticopterModel, MulticopterParams  # noqa: E402
 from octopilot.flight.frames import (  # noqa: E402
     HOLD_MODE,
     LAND_MODE,
     OFFBOARD_MODE,
     TYPE_MASK_POSITION_YAW,
 )
+from octopilot.flight.offboard import TYPE_MASK_POSITION_VELOCITY_YAW  # noqa: E402
 from octopilot.flight.sim import SimConfig, SimVehicle  # noqa: E402
+
+ACC_IGNORE, FORCE, YAW_RATE_IGNORE = 64 | 128 | 256, 512, 2048  # POSITION_TARGET_TYPEMASK
+POSITION_IGNORE = 1 | 2 | 4
 
 
 class Link:
@@ -57,9 +64,10 @@ class Link:
         assert len(acks) == 1 and acks[0].command == cmd
         return acks[0].result
 
-    def setpoint(self, n=0.0, e=0.0, d=0.0):
+    def setpoint(self, n=0.0, e=0.0, d=0.0, *, mask=TYPE_MASK_POSITION_YAW, vel=(0, 0, 0),
+                 acc=(0, 0, 0)):
         self.send(self.mav.set_position_target_local_ned_encode(
-            0, 1, 1, 1, TYPE_MASK_POSITION_YAW, n, e, d, 0, 0, 0, 0, 0, 0, 0.0, 0))
+            0, 1, 1, 1, mask, n, e, d, *vel, *acc, 0.0, 0))
 
     def stream(self, seconds, rate=10.0, **sp):
         """Setpoints at ``rate`` for ``seconds`` of sim time."""
@@ -224,3 +232,95 @@ def test_garbage_on_the_port_is_ignored(link):
     link.sock.sendto(b"\xfd\x09garbage that is not mavlink", link.sim.address)
     link.sim._receive(0.2)
     assert link.command(511, 32, 1e6 / 20) == 0
+
+
+def climb_to_one_metre(link):
+    offboard_armed(link)
+    link.stream(5.0, d=-1.0)
+    assert link.sim.model.pos[2] == pytest.approx(-1.0, abs=0.05)
+
+
+def fly_north(link, speed, seconds, *, feedforward):
+    """Setpoints moving north at ``speed`` from the vehicle's position, 20 Hz of sim time;
+    returns the last setpoint's north."""
+    n0, t0 = float(link.sim.model.pos[0]), link.sim.t
+    n = n0
+    while link.sim.t < t0 + seconds:
+        n = n0 + speed * (link.sim.t - t0)
+        if feedforward:
+            link.setpoint(n, 0.0, -1.0, mask=TYPE_MASK_POSITION_VELOCITY_YAW, vel=(speed, 0, 0))
+        else:
+            link.setpoint(n, 0.0, -1.0)
+        link.sim.advance_to(link.sim.t + 0.05)
+    return n
+
+
+def test_velocity_feedforward_removes_the_position_lag(link):
+    climb_to_one_metre(link)
+    n = fly_north(link, 1.0, 8.0, feedforward=True)
+    # vel_sp = vel_ff + MPC_XY_P * (pos_sp - pos): on the setpoint, at its speed
+    assert link.sim.model.pos[0] == pytest.approx(n, abs=0.06)
+    assert link.sim.model.vel[0] == pytest.approx(1.0, abs=0.02)
+
+
+def test_position_only_setpoints_trail_by_v_over_mpc_xy_p(link):
+    climb_to_one_metre(link)
+    n = fly_north(link, 1.0, 8.0, feedforward=False)
+    lag = n - link.sim.model.pos[0]
+    assert lag == pytest.approx(1.0 / link.sim.model.params.xy_p, abs=0.1)
+
+
+def test_velocity_only_setpoints_are_flown(link):
+    # PX4 takes velocity setpoints (position ignored) in Offboard: they count as a stream too
+    mask = POSITION_IGNORE | ACC_IGNORE | YAW_RATE_IGNORE
+    for _ in range(13):
+        link.setpoint(mask=mask, vel=(0, 0, -0.5))
+        link.sim.advance_to(link.sim.t + 0.1)
+    assert link.command(176, 1, 6, 0) == 0
+    assert link.command(400, 1) == 0
+    for _ in range(40):
+        link.setpoint(mask=mask, vel=(0.5, 0, -0.5))
+        link.sim.advance_to(link.sim.t + 0.1)
+    assert link.sim.model.vel.tolist() == pytest.approx([0.5, 0, -0.5], abs=0.02)
+
+
+@pytest.mark.parametrize("mask", [
+    # an acceleration flagged as force: "SET_POSITION_TARGET_LOCAL_NED force not supported"
+    TYPE_MASK_POSITION_YAW & ~ACC_IGNORE | FORCE,
+    # nothing left to control: "SET_POSITION_TARGET_LOCAL_NED invalid"
+    0b111111111 | YAW_RATE_IGNORE,
+])
+def test_setpoints_px4_drops_are_no_stream(link, mask):
+    for _ in range(13):
+        link.setpoint(mask=mask)
+        link.sim.advance_to(link.sim.t + 0.1)
+    assert link.command(176, 1, 6, 0) == 1  # no offboard signal: OFFBOARD refused
+    assert link.sim.setpoint is None
+
+
+def test_unpaired_horizontal_setpoint_stops_the_vehicle(link):
+    climb_to_one_metre(link)
+    fly_north(link, 1.0, 4.0, feedforward=True)
+    assert link.sim.model.vel[0] > 0.9
+    # x set, y ignored: PX4's receiver takes it, PositionControl::_inputValid refuses it and
+    # the failsafe setpoint stops the vehicle where it is ("Failsafe: stop and wait")
+    for _ in range(40):
+        link.setpoint(5.0, 0.0, -1.0, mask=TYPE_MASK_POSITION_YAW | 2)
+        link.sim.advance_to(link.sim.t + 0.1)
+    assert not link.sim.model.setpoint_valid
+    assert link.sim.custom_mode == OFFBOARD_MODE
+    assert np.linalg.norm(link.sim.model.vel) < 0.02
+
+
+def test_model_gives_the_position_term_priority_over_the_feedforward():
+    # ControlMath::constrainXY: the P term keeps its share of MPC_XY_VEL_MAX first
+    m = MulticopterModel(MulticopterParams(xy_vel_max=2.0))
+    nan = math.nan
+    vsp = m.velocity_setpoint(np.array([1.0, 0.0, 0.0]), np.array([0.0, 3.0, nan]))
+    assert vsp[0] == pytest.approx(0.95)  # MPC_XY_P * 1 m, untouched
+    assert np.hypot(vsp[0], vsp[1]) == pytest.approx(2.0) and vsp[2] == 0.0
+    vsp = m.velocity_setpoint(np.array([4.0, 0.0, 0.0]), np.array([0.0, 3.0, 0.0]))
+    assert vsp.tolist() == pytest.approx([2.0, 0.0, 0.0])  # P alone beyond the limit
+    # NaN position: the velocity setpoint alone; NaN velocity: the P term alone
+    vsp = m.velocity_setpoint(np.array([nan, nan, -1.0]), np.array([0.3, -0.4, nan]))
+    assert vsp.tolist() == pytest.approx([0.3, -0.4, -1.0])

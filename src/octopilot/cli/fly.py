@@ -161,9 +161,9 @@ def run(args: argparse.Namespace) -> int:
           f"closest to goal {result.goal_error:.3f} m")
     if result.min_clearance < radius:
         print(f"note: the track came {radius - result.min_clearance:.3f} m inside the radius "
-              f"(position-setpoint tracking error, bounded by {TRACKING_ERROR_BOUND:g} m in "
-              f"octopilot's tests); plan with --radius {radius + TRACKING_ERROR_BOUND:g} to keep "
-              "the full radius")
+              f"(tracking error: at most {TRACKING_ERROR_BOUND:g} m against `octopilot sim` in "
+              f"octopilot's tests, more on a real vehicle in wind); plan with --radius "
+              f"{radius + TRACKING_ERROR_BOUND:g} to keep the full radius")
     if args.log:
         print(f"flight log: {args.log} ({len(result.track)} positions in flight)")
     if args.plot:

@@ -1,4 +1,21 @@
-"""Point-mass multirotor with PX4's cascaded position/velocity P loops (internal to the sim)."""
+"""Point-mass multirotor with PX4's cascaded position/velocity P loops (internal to the sim).
+
+The controller is PX4's ``PositionControl`` (``src/modules/mc_pos_control/PositionControl/
+PositionControl.cpp``, v1.14) without the integral and derivative terms: a setpoint is a
+position, a velocity and an acceleration, each axis of each possibly NaN ("not set"), and
+
+- ``_positionControl``: ``vel_sp = vel_ff + MPC_XY_P * (pos_sp - pos)`` per axis
+  (``ControlMath::addIfNotNan``: a NaN feed-forward takes the P term alone, a NaN position
+  leaves the velocity setpoint alone); the horizontal part is limited to ``MPC_XY_VEL_MAX``
+  giving the P term priority over the feed-forward (``ControlMath::constrainXY``), the
+  vertical part to ``MPC_Z_VEL_MAX_UP`` / ``MPC_Z_VEL_MAX_DN``;
+- ``_velocityControl``: ``acc_sp = acc_ff + MPC_XY_VEL_P_ACC * (vel_sp - vel)``, the same way;
+- ``_inputValid``: every axis needs a position, velocity or acceleration setpoint, and x and
+  y come in pairs; otherwise PX4's ``generateFailsafeSetpoint`` stops the vehicle (zero
+  velocity setpoint, "Failsafe: stop and wait").
+
+The tilt limit is modelled as a bound on the horizontal acceleration (``acc_hor_max``).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["MulticopterParams", "MulticopterModel"]
+__all__ = ["MulticopterParams", "MulticopterModel", "constrain_xy", "setpoint_valid"]
+
+_NAN3 = np.full(3, np.nan)
+_ZERO3 = np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -15,7 +35,7 @@ class MulticopterParams:
     """Control and limit figures of the simulated multirotor, named after PX4's parameters.
 
     Defaults are PX4 v1.14's multicopter defaults, so the sim lags behind a moving position
-    setpoint the way a PX4 vehicle does (about ``v / xy_p`` metres).
+    setpoint the way a PX4 vehicle does (about ``v / xy_p`` metres without feed-forward).
     """
 
     xy_p: float = 0.95  # MPC_XY_P, 1/s
@@ -32,12 +52,57 @@ class MulticopterParams:
     yaw_rate_max: float = math.radians(60.0)  # MPC_YAWRAUTO_MAX, rad/s
 
 
+def constrain_xy(v0: np.ndarray, v1: np.ndarray, vmax: float) -> np.ndarray:
+    """``v0 + v1`` limited to length ``vmax``, keeping as much of ``v0`` as fits first.
+
+    PX4's ``ControlMath::constrainXY`` (the position P term ``v0`` has priority over the
+    velocity feed-forward ``v1``).
+
+    Examples
+    --------
+    >>> constrain_xy(np.array([3.0, 0.0]), np.array([0.0, 5.0]), 5.0).round(6).tolist()
+    [3.0, 4.0]
+    >>> constrain_xy(np.array([6.0, 0.0]), np.array([0.0, 1.0]), 5.0).tolist()
+    [5.0, 0.0]
+    """
+    s = v0 + v1
+    n0 = math.hypot(v0[0], v0[1])
+    if math.hypot(s[0], s[1]) <= vmax:
+        return s
+    if n0 >= vmax:
+        return v0 / n0 * vmax
+    if math.hypot(v1[0] - v0[0], v1[1] - v0[1]) < 0.001:
+        return v0 / n0 * vmax
+    n1 = math.hypot(v1[0], v1[1])
+    if n0 < 0.001:
+        return v1 / n1 * vmax
+    u1 = v1 / n1
+    m = float(u1 @ v0)
+    c = float(v0 @ v0) - vmax * vmax
+    return v0 + u1 * (-m + math.sqrt(m * m - c))
+
+
+def setpoint_valid(position: np.ndarray, velocity: np.ndarray,
+                   acceleration: np.ndarray) -> bool:
+    """PX4's ``PositionControl::_inputValid`` for a setpoint (NaN = not set)."""
+    p, v, a = np.isfinite(position), np.isfinite(velocity), np.isfinite(acceleration)
+    return bool((p | v | a).all() and p[0] == p[1] and v[0] == v[1] and a[0] == a[1])
+
+
+def _add_if_not_nan(setpoint: np.ndarray, addition: np.ndarray) -> np.ndarray:
+    """PX4's ``ControlMath::addIfNotNanVector3f``, on copies."""
+    out = np.where(np.isnan(setpoint), addition, setpoint + addition)
+    return np.where(np.isnan(addition) & ~np.isnan(setpoint), setpoint, out)
+
+
 class MulticopterModel:
     """State (NED position, velocity, yaw) of one multirotor and its controller.
 
-    ``step(dt, target, vz_target=None)`` integrates ``dt`` seconds towards the NED position
-    ``target``; with ``vz_target`` the vertical axis tracks that climb rate instead (AUTO.LAND).
-    The ground is the plane ``d = 0``: the vehicle cannot go below it and stops on it.
+    ``step(dt, target, yaw_target, velocity=..., acceleration=...)`` integrates ``dt``
+    seconds under the setpoint ``target`` (NED position), ``velocity`` (NED m/s, the
+    feed-forward when ``target`` is set) and ``acceleration`` (NED m/s^2); NaN entries (or
+    None) are not set, as in PX4's ``trajectory_setpoint``. The ground is the plane
+    ``d = 0``: the vehicle cannot go below it and stops on it.
     """
 
     def __init__(self, params: MulticopterParams | None = None) -> None:
@@ -45,27 +110,43 @@ class MulticopterModel:
         self.pos = np.zeros(3)
         self.vel = np.zeros(3)
         self.yaw = 0.0
+        self.setpoint_valid = True  # whether the last step's setpoint passed _inputValid
 
-    def step(self, dt: float, target: np.ndarray, yaw_target: float | None = None,
-             vz_target: float | None = None, thrust: bool = True) -> None:
+    def velocity_setpoint(self, target: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """PX4's ``_positionControl``: the velocity setpoint (NaN where not controlled)."""
+        p = self.params
+        gain = np.array([p.xy_p, p.xy_p, p.z_p])
+        vel_sp_position = (target - self.pos) * gain
+        vel_sp = _add_if_not_nan(velocity, vel_sp_position)
+        vel_sp_position = np.nan_to_num(vel_sp_position, nan=0.0)
+        vel_sp[:2] = constrain_xy(vel_sp_position[:2], (vel_sp - vel_sp_position)[:2],
+                                  p.xy_vel_max)
+        vel_sp[2] = min(max(vel_sp[2], -p.z_vel_max_up), p.z_vel_max_dn)
+        return vel_sp
+
+    def step(self, dt: float, target: object, yaw_target: float | None = None, *,
+             velocity: object = None, acceleration: object = None,
+             thrust: bool = True) -> None:
         p = self.params
         if not thrust:  # disarmed: sits where it is, falls if airborne
             acc = np.array([0.0, 0.0, 9.81]) - 0.5 * self.vel
         else:
-            err = np.asarray(target, dtype=np.float64) - self.pos
-            v_sp = np.empty(3)
-            v_sp[:2] = p.xy_p * err[:2]
-            h = math.hypot(v_sp[0], v_sp[1])
-            if h > p.xy_vel_max:
-                v_sp[:2] *= p.xy_vel_max / h
-            vz = p.z_p * err[2] if vz_target is None else vz_target
-            v_sp[2] = min(max(vz, -p.z_vel_max_up), p.z_vel_max_dn)
-            acc = np.empty(3)
-            acc[:2] = p.xy_vel_p * (v_sp[:2] - self.vel[:2])
+            pos_sp = np.asarray(target, dtype=np.float64).reshape(3)
+            vel_ff = _NAN3 if velocity is None else \
+                np.asarray(velocity, dtype=np.float64).reshape(3)
+            acc_ff = _NAN3 if acceleration is None else \
+                np.asarray(acceleration, dtype=np.float64).reshape(3)
+            self.setpoint_valid = setpoint_valid(pos_sp, vel_ff, acc_ff)
+            if not self.setpoint_valid:  # generateFailsafeSetpoint: stop and wait
+                pos_sp, vel_ff, acc_ff = _NAN3, _ZERO3, _NAN3
+            vel_sp = self.velocity_setpoint(pos_sp, vel_ff)
+            gain = np.array([p.xy_vel_p, p.xy_vel_p, p.z_vel_p])
+            acc = _add_if_not_nan(acc_ff, (vel_sp - self.vel) * gain)
+            acc = np.nan_to_num(acc, nan=0.0)
             a = math.hypot(acc[0], acc[1])
             if a > p.acc_hor_max:
                 acc[:2] *= p.acc_hor_max / a
-            acc[2] = min(max(p.z_vel_p * (v_sp[2] - self.vel[2]), -p.acc_up_max), p.acc_down_max)
+            acc[2] = min(max(acc[2], -p.acc_up_max), p.acc_down_max)
             if self.pos[2] >= 0.0 and acc[2] >= 0.0:
                 acc[:2] = 0.0  # standing on the ground: no sideways taxiing before lift-off
             if yaw_target is not None and math.isfinite(yaw_target):

@@ -1,14 +1,21 @@
 """The setpoint schedule: a verified trajectory (take-off column, path, landing column) and
-the rule that advances a position setpoint along it.
+the rule that advances a setpoint along it.
 
-A position-only setpoint (PX4 ``type_mask`` 2552) is chased by PX4's position P loop, so the
-vehicle lags the setpoint by about ``v / MPC_XY_P`` and cuts corners by a fraction of that lag.
-Two rules keep the flown track near the path: the setpoint slows down before each corner
-(a speed limit that falls with the turning angle, reached at a constant deceleration), and it
-never runs more than ``lookahead`` metres of arc ahead of the vehicle's projection on the
-path. Every setpoint is a point of the verified polyline (``Trajectory.point_at``); the study
-over-sampled its path so that waypoint spacing set the speed, which is the same schedule
-sampled at the setpoint rate.
+Each setpoint is a position on the verified polyline (``Trajectory.point_at``) and a velocity
+feed-forward (PX4 adds it to its position P loop's output: ``vel_sp = vel_ff + MPC_XY_P *
+(pos_sp - pos)``). Without the feed-forward the vehicle trails a moving setpoint by about
+``v / MPC_XY_P`` (1 m at 1 m/s) and cuts every bend by a fraction of that.
+
+The setpoint's speed follows a schedule: cruise ``speed``, at most ``accel`` up and ``decel``
+down, slowing before each corner to a limit set by :func:`corner_speed_limits`. PX4's velocity
+loop is close to a first-order lag (time constant ``tau = 1 / MPC_XY_VEL_P_ACC`` horizontally,
+``1 / MPC_Z_VEL_P_ACC`` vertically), so the feed-forward is that lag's inverse applied to the
+schedule, ``v + tau * dv/dt`` (:attr:`SetpointFollower.velocity`): it brakes as the setpoint
+starts braking instead of ``tau`` later, and it turns in the ``tau`` before the setpoint
+reaches a vertex. Sending the setpoint's plain velocity instead left the vehicle up to 0.3 m
+ahead of a braking setpoint and overshooting the corners (measured against ``octopilot sim``).
+The setpoint itself never leaves the polyline and never runs more than ``lookahead`` metres of
+arc ahead of the vehicle's projection on it.
 """
 
 from __future__ import annotations
@@ -26,10 +33,31 @@ __all__ = [
     "Trajectory",
     "SetpointFollower",
     "build_trajectory",
+    "corner_speed_limits",
     "resample",
     "polyline_distance",
     "polyline_distance_naive",
 ]
+
+
+#: PX4 v1.14 defaults of the velocity-loop time constants, s (1 / MPC_XY_VEL_P_ACC,
+#: 1 / MPC_Z_VEL_P_ACC): the feed-forward lead, horizontal and vertical.
+DEFAULT_VELOCITY_LAG = (1.0 / 1.8, 1.0 / 4.0)
+
+# The corner rule's model, fitted against `octopilot sim` (PX4 default gains) on single
+# corners of 30..150 degrees at 0.1..1 m/s and on arcs of radius 0.3 and 1 m: flying a corner
+# at speed v with position and velocity feed-forward, the track leaves the polyline by about
+# _CORNER_GAIN * tau * v * sin(theta) (tau the horizontal velocity lag, theta the turn; at least
+# that of a right angle beyond 90 degrees), where theta is the largest change of direction
+# within _CORNER_WINDOW * tau seconds of travel around the vertex, so a bend rounded into many
+# short segments counts as one corner.
+_CORNER_GAIN = 0.45
+_CORNER_WINDOW = 1.8
+# dv/dt of the schedule in the feed-forward is its mean over this fraction of the lag: the
+# schedule alternates between braking curves and accelerating along chains of short segments,
+# and tau * dv/dt of that chatter would swing the feed-forward by +-tau * accel; over a
+# whole lag the mean smooths the braking onset (measured: 0.25 keeps both small)
+_RATE_WINDOW = 0.25
 
 
 class FlightPlanError(FlightError):
@@ -139,6 +167,15 @@ class Trajectory:
         t = 0.0 if seg <= 0 else (s - self.arc[i]) / seg
         return self.points[i] + t * (self.points[i + 1] - self.points[i])
 
+    def tangent(self, s: float) -> np.ndarray:
+        """Unit direction of the segment at arc length ``s`` (the one leaving a vertex)."""
+        s = min(max(float(s), 0.0), self.length)
+        i = int(np.searchsorted(self.arc, s, side="right")) - 1
+        i = min(max(i, 0), len(self.points) - 2)
+        d = self.points[i + 1] - self.points[i]
+        n = float(np.linalg.norm(d))
+        return d / n if n > 0 else np.zeros(3)
+
     def speed_limit(self, s: float, speed: float, decel: float) -> float:
         """Largest setpoint speed at ``s`` that can still slow to every later vertex's limit."""
         ahead = self.arc > s
@@ -169,13 +206,70 @@ class Trajectory:
         return bool(polyline_distance(as_point(p, "point")[None], self.points)[0] <= tol)
 
 
-def _turn_angles(points: np.ndarray) -> np.ndarray:
-    """Turning angle at each interior vertex (0 straight on, pi reversing)."""
+def _unit_directions(points: np.ndarray) -> np.ndarray:
     d = np.diff(points, axis=0)
     n = np.linalg.norm(d, axis=1)
-    d = d / np.where(n > 0, n, 1.0)[:, None]
-    cos = np.clip(np.einsum("ij,ij->i", d[:-1], d[1:]), -1.0, 1.0)
-    return np.arccos(cos)
+    return d / np.where(n > 0, n, 1.0)[:, None]
+
+
+def _window_turn(u: np.ndarray, arc: np.ndarray, i: int, window: float) -> float:
+    """Largest angle between two segment directions within ``window`` metres of arc around
+    vertex ``i`` (``u`` the unit directions; grows with ``window``)."""
+    half = 0.5 * window
+    j = np.flatnonzero((arc[:-1] < arc[i] + half) & (arc[1:] > arc[i] - half))
+    j = np.union1d(j, [i - 1, i])
+    c = np.clip(u[j] @ u[j].T, -1.0, 1.0)
+    return float(np.arccos(c.min()))
+
+
+def corner_speed_limits(points: object, speed: float, tolerance: float, *,
+                        velocity_lag: float = DEFAULT_VELOCITY_LAG[0]) -> np.ndarray:
+    """Speed limit at each vertex of a polyline so the track stays within ``tolerance``.
+
+    The limit at vertex ``i`` is the largest ``v <= speed`` with ``_CORNER_GAIN * tau * v *
+    sin(theta) <= tolerance`` (``sin`` taken as 1 beyond 90 degrees), ``tau`` the autopilot's
+    horizontal velocity lag and ``theta`` the largest change of direction within ``v *
+    _CORNER_WINDOW * tau`` metres of arc around the vertex (found by bisection: ``theta``
+    grows with the window). The ends get ``speed`` and 0.
+
+    Parameters
+    ----------
+    points : (m, 3) float, polyline vertices without repeats.
+    speed : float, cruise speed, m/s.
+    tolerance : float, metres the track may leave the polyline at a corner.
+    velocity_lag : float, seconds, ``1 / MPC_XY_VEL_P_ACC`` (PX4 default 1 / 1.8).
+
+    Examples
+    --------
+    >>> v = corner_speed_limits([[0, 0, 1], [2, 0, 1], [2, 2, 1]], 1.0, 0.05)
+    >>> v.round(2).tolist()  # a right angle: 0.05 / (0.45 * 0.556 * 1)
+    [1.0, 0.2, 0.0]
+    """
+    p = as_points(points, "points")
+    for name, val in (("speed", speed), ("tolerance", tolerance),
+                      ("velocity_lag", velocity_lag)):
+        if not (val > 0 and math.isfinite(val)):
+            raise InputError(f"{name} must be > 0, got {val!r}")
+    vs = np.full(len(p), float(speed))
+    if len(p) > 2:
+        u = _unit_directions(p)
+        arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
+        gain = _CORNER_GAIN * velocity_lag
+
+        def fits(i: int, v: float) -> bool:
+            theta = _window_turn(u, arc, i, v * _CORNER_WINDOW * velocity_lag)
+            return gain * v * (math.sin(theta) if theta < math.pi / 2 else 1.0) <= tolerance
+
+        for i in range(1, len(p) - 1):
+            if fits(i, speed):
+                continue
+            lo, hi = 0.0, float(speed)
+            while hi - lo > 1e-4 * speed:
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if fits(i, mid) else (lo, mid)
+            vs[i] = lo
+    vs[-1] = 0.0
+    return vs
 
 
 def _drop_repeats(points: np.ndarray) -> np.ndarray:
@@ -185,7 +279,8 @@ def _drop_repeats(points: np.ndarray) -> np.ndarray:
 
 
 def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1.0,
-                     corner_tolerance: float = 0.1, position_gain: float = 0.95,
+                     corner_tolerance: float = 0.04,
+                     velocity_lag: float = DEFAULT_VELOCITY_LAG[0],
                      ground_clearance: float | None = None
                      ) -> Trajectory:
     """Verify ``path`` and the vertical take-off and landing columns; return the schedule.
@@ -200,11 +295,11 @@ def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1
     speed : float
         Commanded cruise speed, m/s (speed limits at the vertices derive from it).
     corner_tolerance : float
-        How far (metres) the vehicle may cut a corner: the speed limit at a vertex turning by
-        theta is ``position_gain * corner_tolerance / sin(theta / 2)`` (at least 10 % of
-        ``speed``).
-    position_gain : float
-        The autopilot's position P gain, 1/s (PX4 ``MPC_XY_P``, 0.95 by default).
+        How far (metres) the vehicle may leave the path at a corner: sets the speed limit at
+        each vertex (:func:`corner_speed_limits`).
+    velocity_lag : float
+        The autopilot's horizontal velocity-loop time constant, s (PX4 ``1 /
+        MPC_XY_VEL_P_ACC``, 1 / 1.8 by default).
     ground_clearance : float, optional
         Height above the take-off point below which the columns are not verified (the vehicle
         stands on the ground there). Default: the radius plus half a cell when the ground
@@ -260,15 +355,7 @@ def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1
         pts = np.vstack([pts, pts])
     path_start = len(pts) - len(_drop_repeats(p))
     arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
-    vs = np.full(len(pts), float(speed))
-    if len(pts) > 2:
-        # the vehicle trails the setpoint by about v / gain and cuts a corner of turning
-        # angle theta by about that lag times sin(theta / 2): cap v so the cut stays ~tolerance
-        half = np.sin(_turn_angles(pts) / 2.0)
-        with np.errstate(divide="ignore"):
-            vcap = np.where(half > 1e-9, position_gain * corner_tolerance / half, np.inf)
-        vs[1:-1] = np.clip(vcap, 0.1 * speed, speed)
-    vs[-1] = 0.0
+    vs = corner_speed_limits(pts, speed, corner_tolerance, velocity_lag=velocity_lag)
     landing = np.vstack([p[-1], ground_at_goal])
     for a in (pts, arc, vs, landing):
         a.setflags(write=False)
@@ -283,24 +370,54 @@ class SetpointFollower:
     ----------
     trajectory : Trajectory
     speed : float, cruise speed of the setpoint, m/s.
-    decel : float, deceleration used to slow before corners and the goal, m/s^2.
+    accel, decel : float, m/s^2, how fast the setpoint speeds up, and slows before corners
+        and the goal.
     lookahead : float, the setpoint stays at most this far (arc length) ahead of the vehicle.
-    acceptance : float, the goal is reached when the vehicle is this close to it, metres.
+    acceptance, settle_speed : float, m and m/s: the goal is reached when the vehicle is this
+        close to it and, when its velocity is known, this slow (the landing holds where the
+        vehicle is when it begins, so a vehicle still moving would land off the goal).
+    velocity_lag : (2,) float, seconds, the autopilot's velocity-loop time constants
+        (horizontal, vertical): how far ahead the feed-forward looks (PX4 ``1 /
+        MPC_XY_VEL_P_ACC``, ``1 / MPC_Z_VEL_P_ACC``; 0 gives the setpoint's own velocity).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from octopilot.collision import CollisionChecker
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> m = OccupancyMap.from_boxes([], resolution=0.1, bounds=[-1, 3, -1, 1, 0, 2])
+    >>> tr = build_trajectory([[0, 0, 1], [2, 0, 1]], CollisionChecker(m, 0.2), takeoff=[0, 0, 0])
+    >>> f = SetpointFollower(tr)
+    >>> for _ in range(20):  # 1 s while the vehicle keeps up
+    ...     sp = f.step(f.setpoint, 0.05)
+    >>> sp.round(2).tolist(), f.velocity.round(2).tolist()  # climbing, braking for the corner
+    ([0.0, 0.0, 0.53], [0.0, 0.0, 0.75])
     """
 
-    def __init__(self, trajectory: Trajectory, *, speed: float = 1.0, decel: float = 0.5,
-                 lookahead: float = 1.5, acceptance: float = 0.1) -> None:
-        for name, v in (("speed", speed), ("decel", decel), ("lookahead", lookahead),
-                        ("acceptance", acceptance)):
+    def __init__(self, trajectory: Trajectory, *, speed: float = 1.0, accel: float = 1.0,
+                 decel: float = 1.0, lookahead: float = 1.5, acceptance: float = 0.05,
+                 settle_speed: float = 0.05,
+                 velocity_lag: tuple[float, float] = DEFAULT_VELOCITY_LAG) -> None:
+        for name, v in (("speed", speed), ("accel", accel), ("decel", decel),
+                        ("lookahead", lookahead), ("acceptance", acceptance),
+                        ("settle_speed", settle_speed)):
             if not (v > 0 and math.isfinite(v)):
                 raise InputError(f"{name} must be > 0, got {v!r}")
+        lag = tuple(float(x) for x in velocity_lag)
+        if len(lag) != 2 or not all(x >= 0 and math.isfinite(x) for x in lag):
+            raise InputError(f"velocity_lag must be two seconds >= 0, got {velocity_lag!r}")
         self.trajectory = trajectory
         self.speed = float(speed)
+        self.accel = float(accel)
         self.decel = float(decel)
         self.lookahead = float(lookahead)
         self.acceptance = float(acceptance)
+        self.settle_speed = float(settle_speed)
+        self.velocity_lag = lag
         self.s = 0.0  # arc length of the setpoint
+        self.v = 0.0  # speed of the setpoint along the trajectory, m/s
         self.s_vehicle = 0.0  # arc length of the vehicle's projection
+        self._held = False  # the last step was stopped by the lookahead (vehicle behind)
 
     @property
     def setpoint(self) -> np.ndarray:
@@ -310,19 +427,83 @@ class SetpointFollower:
     def at_end(self) -> bool:
         return self.s >= self.trajectory.length
 
-    def reached(self, position: np.ndarray) -> bool:
-        """Whether the setpoint is at the goal and the vehicle within the acceptance radius."""
+    def reached(self, position: np.ndarray, velocity: np.ndarray | None = None) -> bool:
+        """Whether the setpoint is at the goal and the vehicle within the acceptance radius
+        (and, given its velocity, slower than ``settle_speed``)."""
         return self.at_end and float(np.linalg.norm(position - self.trajectory.goal)) \
-            <= self.acceptance
+            <= self.acceptance and \
+            (velocity is None or float(np.linalg.norm(velocity)) <= self.settle_speed)
+
+    def _next_speed(self, s: float, v: float, dt: float) -> float:
+        """The schedule: accelerate at ``accel`` towards the speed limit at ``s``."""
+        if s >= self.trajectory.length:
+            return 0.0
+        lim = self.trajectory.speed_limit(s, self.speed, self.decel)
+        # a small floor keeps the setpoint creeping where the limit is ~0 (at the goal)
+        return max(min(lim, v + self.accel * dt), 0.01 * self.speed)
+
+    def _speed_rate(self, window: float, steps: int = 8) -> float:
+        """Mean dv/dt of the schedule over the next ``window`` seconds (until the goal, if
+        it comes first): -decel on a braking curve, up to +accel below the limit."""
+        s, v = self.s, self.v
+        h = window / steps
+        for k in range(1, steps + 1):
+            v = self._next_speed(s, v, h)
+            s += v * h
+            if s >= self.trajectory.length:
+                return max(-self.v / (k * h), -self.decel)
+        return min(max((v - self.v) / window, -self.decel), self.accel)
+
+    def _turns(self, horizon: float, steps: int = 8) -> np.ndarray:
+        """Sum of the velocity jumps ``v (u_out - u_in)`` at the vertices the schedule
+        crosses within ``horizon`` seconds (the goal excluded: the speed is 0 there)."""
+        tr = self.trajectory
+        out = np.zeros(3)
+        s, v = self.s, self.v
+        i = int(np.searchsorted(tr.arc, s, side="right")) - 1  # segment of s
+        h = horizon / steps
+        for _ in range(steps if horizon > 0 else 0):
+            v = self._next_speed(s, v, h)
+            s = min(s + v * h, tr.length)
+            while i + 2 < len(tr.points) and tr.arc[i + 1] <= s:
+                out += v * (tr.tangent(tr.arc[i + 1]) - tr.tangent(tr.arc[i]))
+                i += 1
+        return out
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """The velocity feed-forward, world ENU m/s.
+
+        The inverse of a first-order velocity lag ``tau``: ``v + tau * dv/dt`` along the
+        current segment, plus each vertex's velocity jump ``v (u_out - u_in)`` spread over
+        the ``tau`` before the schedule reaches it (so the feed-forward turns a little before
+        the setpoint does). Horizontal and vertical components each use their own lag. It is
+        the setpoint's own velocity while the setpoint waits for the vehicle, 0 at the goal.
+        """
+        tr = self.trajectory
+        if self.at_end:
+            return np.zeros(3)
+        u = tr.tangent(self.s)
+        if self._held:
+            return self.v * u
+        out = np.empty(3)
+        for axes, tau in ((slice(0, 2), self.velocity_lag[0]), (slice(2, 3), self.velocity_lag[1])):
+            rate = self._speed_rate(_RATE_WINDOW * tau) if tau > 0 else 0.0
+            out[axes] = ((self.v + tau * rate) * u + self._turns(tau))[axes]
+        return out
 
     def step(self, position: object, dt: float) -> np.ndarray:
         """Advance by ``dt`` seconds (vehicle clock) given the vehicle's world position."""
         tr = self.trajectory
         pos = as_point(position, "position")
+        dt = max(float(dt), 0.0)
         self.s_vehicle = tr.project(pos, max(self.s - self.lookahead - 1.0, 0.0), self.s)
-        v = tr.speed_limit(self.s, self.speed, self.decel)
-        # a small floor keeps the setpoint creeping when a vertex limit is ~0 (the goal)
-        ds = max(v, 0.05 * self.speed) * max(float(dt), 0.0)
+        v = self._next_speed(self.s, self.v, dt)
+        ahead = min(self.s + v * dt, tr.length)
         # never backwards: a vehicle that fell behind gets a setpoint that waits for it
-        self.s = max(self.s, min(self.s + ds, self.s_vehicle + self.lookahead, tr.length))
+        s_new = max(self.s, min(ahead, self.s_vehicle + self.lookahead))
+        self._held = s_new < ahead - 1e-12
+        if dt > 0:
+            self.v = 0.0 if s_new >= tr.length else (s_new - self.s) / dt
+        self.s = s_new
         return self.setpoint

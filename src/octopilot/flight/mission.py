@@ -2,13 +2,16 @@
 
 Sequence: verify the path and its take-off and landing columns; connect and wait for the
 HEARTBEAT; check the vehicle stands disarmed below the path start; stream the take-off point
-for 1.5 s; OFFBOARD; arm; advance the setpoint up the take-off column and along the path
-(:class:`~octopilot.flight.follow.SetpointFollower`, timed by the autopilot's clock); at the
-goal ``MAV_CMD_NAV_LAND``; wait for landed state "on ground" and the auto-disarm.
+for 1.5 s; OFFBOARD; arm; advance the setpoint (position and velocity feed-forward) up the
+take-off column and along the path (:class:`~octopilot.flight.follow.SetpointFollower`), one
+step per LOCAL_POSITION_NED, timed by the autopilot's clock, so a sped-up simulator gets as
+many setpoints per simulated second as a real vehicle per second; at the goal
+``MAV_CMD_NAV_LAND``; wait for landed state "on ground" and the auto-disarm.
 
 Abort (position stream or heartbeat silent for ``link_timeout`` = 2 s, vehicle out of
 Offboard, disarmed in the air, Ctrl-C, goal not reached in time): the setpoint stops
-advancing and stays where it is on the path for ``hold_time``, then the client commands Land
+advancing, its feed-forward drops to zero, and it stays where it is on the path for
+``hold_time``, then the client commands Land
 and waits for the touchdown; :class:`FlightAbortedError` says why. With the link lost there is
 nobody to command: the client stops streaming so PX4's own offboard-loss failsafe takes over,
 and raises at once.
@@ -27,7 +30,13 @@ import numpy as np
 
 from .._validate import as_point, as_points
 from ..errors import FlightError, InputError, VehicleTimeoutError
-from .follow import SetpointFollower, Trajectory, build_trajectory, polyline_distance
+from .follow import (
+    DEFAULT_VELOCITY_LAG,
+    SetpointFollower,
+    Trajectory,
+    build_trajectory,
+    polyline_distance,
+)
 from .frames import (
     HOLD_MODE,
     LAND_MODE,
@@ -45,10 +54,13 @@ __all__ = ["FlightResult", "FlightAbortedError", "fly_path", "default_origin",
            "TRACKING_ERROR_BOUND"]
 
 #: Largest distance (m) between the flown track and the verified path that octopilot's own
-#: tests accept at speeds up to 2 m/s against ``octopilot sim`` (PX4 default gains); the track's
-#: clearance is then at least ``radius - TRACKING_ERROR_BOUND`` because clearance is
-#: 1-Lipschitz. Measured: 0.14 m at 1 m/s, 0.16 m at 2 m/s on a door-passage path.
-TRACKING_ERROR_BOUND = 0.2
+#: tests accept at speeds up to 2 m/s against ``octopilot sim`` (PX4 default gains, position
+#: and velocity feed-forward); the track's clearance is then at least ``radius -
+#: TRACKING_ERROR_BOUND`` because clearance is 1-Lipschitz. Measured with `octopilot fly`
+#: against `octopilot sim --speedup 5`: 0.04 to 0.07 m on the test zone's scenarios A-E at 1
+#: and 2 m/s (0.11 to 0.17 m with position-only setpoints); up to 0.07 m on the tests' paths.
+#: A real vehicle adds its estimator's error, wind and its own gains.
+TRACKING_ERROR_BOUND = 0.1
 
 _LANDED_ON_GROUND = 1
 _PRESTREAM_S = 1.5  # PX4 wants > 1 s of stream before Offboard; margin for jitter
@@ -119,7 +131,10 @@ class _Flight:
         self.yaw = yaw
         self.phase = "connect"
         self.setpoint: np.ndarray | None = None
-        self.position_gain = 0.95  # what the trajectory's speed limits assume
+        # what the corner speed limits and the feed-forward lead assume (PX4 defaults until
+        # the vehicle tells its MPC_XY_VEL_P_ACC and MPC_Z_VEL_P_ACC)
+        self.velocity_lag = DEFAULT_VELOCITY_LAG
+        self.feedforward = True
 
     def record(self, st: VehicleState) -> None:
         if st.position is None:
@@ -131,13 +146,17 @@ class _Flight:
             world_vel=ned_to_enu(st.velocity, (0.0, 0.0, 0.0))[0], ned=st.position,
             setpoint=self.setpoint)
 
-    def send(self, world_point: np.ndarray) -> None:
+    def send(self, world_point: np.ndarray, world_velocity: np.ndarray | None) -> None:
+        """Set the streamed setpoint: a point of the verified polyline and a velocity
+        feed-forward (world ENU m/s; None streams position only)."""
         # the one gate every setpoint passes: it must lie on the verified polyline
         if not self.tr.contains(world_point, tol=1e-6):
             raise FlightError(f"internal error: setpoint {world_point.round(3).tolist()} is not "
                               "on the verified trajectory; refusing to send it")
         self.setpoint = np.array(world_point, dtype=np.float64)
-        self.client.set_setpoint(enu_to_ned(world_point, self.origin)[0], self.yaw)
+        vel = None if world_velocity is None else enu_to_ned(world_velocity)[0]
+        self.client.set_setpoint(enu_to_ned(world_point, self.origin)[0], self.yaw,
+                                 velocity=vel)
 
     def world(self, st: VehicleState) -> np.ndarray:
         return ned_to_enu(st.position, self.origin)[0]
@@ -166,10 +185,10 @@ def _wait(client: OffboardClient, what: str, timeout: float,
 
 
 def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
-             origin: object | None = None, speed: float = 1.0, acceptance: float = 0.1,
+             origin: object | None = None, speed: float = 1.0, acceptance: float = 0.05,
              log_path: str | Path | None = None, heartbeat_timeout: float = 10.0,
              link_timeout: float = 2.0, setpoint_rate: float = 20.0, hold_time: float = 1.0,
-             client: OffboardClient | None = None,
+             feedforward: bool = True, client: OffboardClient | None = None,
              on_step: Callable[[SetpointFollower, VehicleState], None] | None = None
              ) -> FlightResult:
     """Verify ``path`` (world ENU) against ``checker``, fly it with PX4 Offboard, land.
@@ -187,6 +206,9 @@ def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
     heartbeat_timeout, link_timeout : float, seconds (see :class:`OffboardClient`).
     setpoint_rate : float, Hz (PX4 needs > 2; 20 by default).
     hold_time : float, seconds of holding before landing on an abort.
+    feedforward : bool
+        Stream position and velocity feed-forward (``type_mask`` 2496, default) or position
+        only (2552, the vehicle then trails the setpoint by ``v / MPC_XY_P``).
     client : OffboardClient, optional, an unconnected client to use instead of a new one.
     on_step : callable, optional, called each control step with the follower and the state.
 
@@ -223,26 +245,39 @@ def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
     try:
         client.connect()
         return _fly(fl, speed=speed, acceptance=acceptance, hold_time=hold_time,
-                    on_step=on_step, log_path=log.path)
+                    feedforward=feedforward, on_step=on_step, log_path=log.path)
     finally:
         client.close()
         log.close()
 
 
+def _velocity_lag(client: OffboardClient) -> tuple[float, float]:
+    """The vehicle's velocity-loop time constants (1 / MPC_XY_VEL_P_ACC, 1 / MPC_Z_VEL_P_ACC),
+    PX4's defaults for what it does not tell."""
+    out = list(DEFAULT_VELOCITY_LAG)
+    for i, name in enumerate(("MPC_XY_VEL_P_ACC", "MPC_Z_VEL_P_ACC")):
+        try:
+            gain = float(client.get_param(name, timeout=1.0))
+        except FlightError:
+            continue
+        if math.isfinite(gain) and gain > 0:
+            out[i] = 1.0 / gain
+    return out[0], out[1]
+
+
 def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
-         on_step: Callable | None, log_path: Path | None) -> FlightResult:
+         feedforward: bool, on_step: Callable | None, log_path: Path | None) -> FlightResult:
     client = fl.client
     st = client.wait_position()
-    # corner speed limits assume the vehicle's own position gain: ask it (PX4 MPC_XY_P)
-    try:
-        gain = float(client.get_param("MPC_XY_P", timeout=1.0))
-    except FlightError:
-        gain = math.nan
-    if math.isfinite(gain) and gain > 0 and abs(gain - fl.position_gain) > 1e-3:
+    # corner speed limits and the feed-forward lead assume the vehicle's velocity loop: ask it
+    lag = _velocity_lag(client)
+    if abs(lag[0] - fl.velocity_lag[0]) > 1e-3:
         fl.tr = build_trajectory(fl.tr.points[fl.tr.path_start:], fl.checker,
-                                 takeoff=fl.tr.points[0], speed=speed, position_gain=gain)
-        fl.position_gain = gain
+                                 takeoff=fl.tr.points[0], speed=speed, velocity_lag=lag[0])
+    fl.velocity_lag = lag
+    fl.feedforward = feedforward
     tr = fl.tr
+    still = np.zeros(3) if feedforward else None
     if st.armed or st.landed_state not in (0, _LANDED_ON_GROUND):
         raise FlightError(f"the vehicle is already {'armed' if st.armed else 'in the air'} "
                           f"(mode {st.mode}); octopilot flies from the ground, disarmed")
@@ -257,7 +292,7 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
 
     # 1. stream the take-off point (on the ground, on the verified column) before Offboard
     fl.phase = "prestream"
-    fl.send(tr.points[0])
+    fl.send(tr.points[0], still)
     client.start_stream()
     _wait(client, "the setpoint stream to run 1.5 s", _PRESTREAM_S + 5.0,
           lambda s: client.stream_age >= _PRESTREAM_S)
@@ -271,7 +306,8 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
     st = _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
     t_arm_ms = st.time_boot_ms
 
-    follower = SetpointFollower(tr, speed=speed, acceptance=acceptance)
+    follower = SetpointFollower(tr, speed=speed, acceptance=acceptance,
+                                velocity_lag=fl.velocity_lag)
     fl.phase = "follow"
     budget = 3.0 * tr.length / speed + 30.0  # vehicle seconds before giving up on the goal
     reason = ""
@@ -299,18 +335,21 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
                 reason = "the vehicle disarmed in flight"
                 break
             pos = fl.world(st)
-            if follower.reached(pos):
+            vel = None if st.velocity is None else ned_to_enu(st.velocity)[0]
+            if follower.reached(pos, vel):
                 break
             dt = max(st.time_boot_ms - last_ms, 0) / 1000.0
             last_ms = st.time_boot_ms
-            fl.send(follower.step(pos, dt))
+            point = follower.step(pos, dt)
+            fl.send(point, follower.velocity if feedforward else None)
             if on_step is not None:
                 on_step(follower, st)
             if (st.time_boot_ms - t_arm_ms) / 1000.0 > budget:
                 reason = (f"the goal was not reached within {budget:.0f} s "
                           f"(vehicle {float(np.linalg.norm(pos - tr.goal)):.2f} m from it)")
                 break
-            time.sleep(0.05)
+            # one step per position report: the vehicle's clock sets the setpoint rate
+            client.wait_position_after(last_ms, timeout=0.05)
     except KeyboardInterrupt:
         reason = "interrupted (Ctrl-C)"
 
@@ -340,6 +379,8 @@ def _abort(fl: _Flight, reason: str, hold_time: float, *, positions: bool = True
     fl.phase = "abort"
     landed = False
     detail = ""
+    if fl.setpoint is not None:  # hold where the setpoint is: no feed-forward any more
+        fl.send(fl.setpoint, np.zeros(3) if fl.feedforward else None)
     try:
         st = client.check_link(require_position=positions)
         if st.custom_mode == OFFBOARD_MODE:  # the frozen setpoint keeps it where it is

@@ -1,8 +1,9 @@
 """PX4 Offboard client over MAVLink (pymavlink), no ROS.
 
 The client is a companion computer (``MAV_TYPE_ONBOARD_CONTROLLER``, component 191): it sends
-its own HEARTBEAT at 1 Hz, streams ``SET_POSITION_TARGET_LOCAL_NED`` (frame 1, type_mask 2552:
-position + yaw) at 20 Hz from its own thread, and sends commands that each wait for their
+its own HEARTBEAT at 1 Hz, streams ``SET_POSITION_TARGET_LOCAL_NED`` (frame 1, type_mask 2496:
+position + velocity feed-forward + yaw, or 2552: position + yaw) at 20 Hz from its own thread
+and once more each time the setpoint changes, and sends commands that each wait for their
 COMMAND_ACK. A reader thread keeps the latest HEARTBEAT, LOCAL_POSITION_NED and
 EXTENDED_SYS_STATE of the autopilot (system 1, component 1, ``autopilot`` 12 = PX4).
 
@@ -37,9 +38,19 @@ from .frames import (
 )
 
 __all__ = ["OffboardClient", "VehicleState", "MAV_RESULT_NAMES", "decode_param_value",
-           "DEFAULT_CONNECT"]
+           "DEFAULT_CONNECT", "TYPE_MASK_POSITION_VELOCITY_YAW"]
 
 DEFAULT_CONNECT = "udpin:0.0.0.0:14540"
+
+#: ``SET_POSITION_TARGET_LOCAL_NED.type_mask`` using position, velocity and yaw: the
+#: acceleration (64, 128, 256) and yaw-rate (2048) ignore bits set, nothing else (no FORCE,
+#: 512). PX4 (v1.14 ``MavlinkReceiver::handle_message_set_position_target_local_ned``) turns
+#: each ignored field into NaN and hands position and velocity to ``PositionControl``, whose
+#: ``_positionControl`` adds the velocity to the position P term as a feed-forward:
+#: ``vel_sp = vel + MPC_XY_P * (pos_sp - pos)`` (PX4 user guide, "Offboard Mode": "Position
+#: setpoint and velocity setpoint (the velocity setpoint is used as feedforward; it is added
+#: to the output of the position controller ...)").
+TYPE_MASK_POSITION_VELOCITY_YAW = 2496
 
 MAV_RESULT_NAMES = {
     0: "ACCEPTED",
@@ -183,7 +194,8 @@ class OffboardClient:
         self._statustexts: list[tuple[float, str]] = []
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._setpoint: tuple[np.ndarray, float] | None = None
+        self._setpoint: tuple[np.ndarray, float, np.ndarray | None] | None = None
+        self._t_setpoint_sent = -math.inf
         self._streaming = False
         self._stream_started = math.inf
         self._custom_mode = 0
@@ -284,11 +296,12 @@ class OffboardClient:
             if kind == "HEARTBEAT":
                 self._on_heartbeat(msg)
             elif kind == "LOCAL_POSITION_NED":
-                with self._lock:
+                with self._ack_cond:
                     self._pos = np.array([msg.x, msg.y, msg.z])
                     self._vel = np.array([msg.vx, msg.vy, msg.vz])
                     self._boot_ms = int(msg.time_boot_ms)
                     self._t_pos = time.monotonic()
+                    self._ack_cond.notify_all()
                 if self.on_position is not None:
                     self.on_position(self.state())
             elif kind == "EXTENDED_SYS_STATE":
@@ -331,7 +344,9 @@ class OffboardClient:
             if now >= next_sp:
                 with self._stream_gate:
                     with self._lock:
-                        sp = self._setpoint if self._streaming else None
+                        # a setpoint that set_setpoint sent lately counts for this period
+                        due = now - self._t_setpoint_sent >= 0.5 * period
+                        sp = self._setpoint if self._streaming and due else None
                     if sp is not None:
                         self._send_setpoint(*sp)
                 next_sp = max(next_sp + period, time.monotonic())
@@ -347,14 +362,16 @@ class OffboardClient:
             except OSError:
                 pass  # a UDP send to a vanished peer; the watchdog reports the silence
 
-    def _send_setpoint(self, ned: np.ndarray, yaw: float) -> None:
+    def _send_setpoint(self, ned: np.ndarray, yaw: float, vel: np.ndarray | None) -> None:
         ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+        mask = TYPE_MASK_POSITION_YAW if vel is None else TYPE_MASK_POSITION_VELOCITY_YAW
+        v = (0.0, 0.0, 0.0) if vel is None else (float(vel[0]), float(vel[1]), float(vel[2]))
         self._send(lambda mav: mav.set_position_target_local_ned_send(
-            ms, self.target_system, self.target_component, MAV_FRAME_LOCAL_NED,
-            TYPE_MASK_POSITION_YAW, float(ned[0]), float(ned[1]), float(ned[2]),
-            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(yaw), 0.0))
+            ms, self.target_system, self.target_component, MAV_FRAME_LOCAL_NED, mask,
+            float(ned[0]), float(ned[1]), float(ned[2]), *v, 0.0, 0.0, 0.0, float(yaw), 0.0))
         with self._lock:
             self.setpoints_sent += 1
+            self._t_setpoint_sent = time.monotonic()
 
     # -- state ----------------------------------------------------------------------------
     def state(self) -> VehicleState:
@@ -389,6 +406,18 @@ class OffboardClient:
                 f"(limit {self.link_timeout:g} s)")
         return st
 
+    def wait_position_after(self, time_boot_ms: int, timeout: float) -> bool:
+        """Wait up to ``timeout`` wall seconds for a LOCAL_POSITION_NED stamped later than
+        ``time_boot_ms``; whether one came."""
+        deadline = time.monotonic() + timeout
+        with self._ack_cond:
+            while self._pos is None or self._boot_ms <= time_boot_ms:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._ack_cond.wait(left)
+            return True
+
     def wait_position(self, timeout: float = 3.0) -> VehicleState:
         """Wait for the first LOCAL_POSITION_NED."""
         deadline = time.monotonic() + timeout
@@ -402,13 +431,24 @@ class OffboardClient:
             f"{self.position_rate:g} Hz); has its position estimate converged?")
 
     # -- setpoints ------------------------------------------------------------------------
-    def set_setpoint(self, ned: object, yaw: float) -> None:
-        """The position (NED, m) and yaw (rad) the stream sends from now on."""
+    def set_setpoint(self, ned: object, yaw: float, *, velocity: object = None) -> None:
+        """The position (NED, m), yaw (rad) and velocity feed-forward (NED, m/s; None: position
+        only) the stream sends from now on; while streaming, sent at once too (unless the
+        streamer is stuck for 50 ms: then it sends it next)."""
         p = np.asarray(ned, dtype=np.float64).reshape(3).copy()
-        if not (np.isfinite(p).all() and math.isfinite(yaw)):
-            raise InputError(f"setpoint must be finite, got {p.tolist()} yaw {yaw!r}")
+        v = None if velocity is None else np.asarray(velocity, dtype=np.float64).reshape(3).copy()
+        if not (np.isfinite(p).all() and math.isfinite(yaw) and
+                (v is None or np.isfinite(v).all())):
+            raise InputError(f"setpoint must be finite, got {p.tolist()} yaw {yaw!r} "
+                             f"velocity {None if v is None else v.tolist()}")
         with self._lock:
-            self._setpoint = (p, float(yaw))
+            self._setpoint = (p, float(yaw), v)
+            streaming = self._streaming
+        if streaming and self._stream_gate.acquire(timeout=0.05):
+            try:
+                self._send_setpoint(p, float(yaw), v)
+            finally:
+                self._stream_gate.release()
 
     def start_stream(self) -> None:
         """Start streaming the current setpoint (one must have been set)."""

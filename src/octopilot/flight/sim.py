@@ -8,7 +8,11 @@ What it reproduces of PX4 (v1.14 defaults), because the Offboard client depends 
   (PX4), ``base_mode`` with CUSTOM_MODE_ENABLED and SAFETY_ARMED, ``custom_mode`` =
   ``(main << 16) | (sub << 24)``. It boots in Hold (AUTO.LOITER).
 - Offboard: setpoints (``SET_POSITION_TARGET_LOCAL_NED``) count as a stream while they come
-  faster than 2 Hz; OFFBOARD is accepted only after more than 1 s of such a stream
+  faster than 2 Hz; they are decoded as PX4's ``mavlink_receiver`` does (each ignored field
+  NaN; frame ``MAV_FRAME_LOCAL_NED``; a message that sets nothing, or sets an acceleration
+  flagged as force, is dropped and does not count) and flown by PX4's position controller
+  (:mod:`._model`): position only, position with velocity feed-forward, velocity, and
+  acceleration feed-forward; OFFBOARD is accepted only after more than 1 s of such a stream
   (otherwise COMMAND_ACK 1, temporarily rejected), arming in OFFBOARD needs a live stream
   (else 1), and when setpoints stop for ``COM_OF_LOSS_T`` = 1 s in OFFBOARD the failsafe
   switches to Hold (no RC, so ``COM_OBL_RC_ACT`` = Position falls back to Hold).
@@ -73,6 +77,7 @@ _CMD_SET_INTERVAL, _CMD_REQUEST_MESSAGE = 511, 512
 _FORCE_MAGIC = 21196
 _MSG_HEARTBEAT, _MSG_LOCAL_POSITION_NED, _MSG_EXTENDED_SYS_STATE = 0, 32, 245
 _PARAM_INT32, _PARAM_REAL32 = 6, 9
+_TYPEMASK_FORCE_SET, _TYPEMASK_YAW_IGNORE = 512, 1024  # POSITION_TARGET_TYPEMASK
 
 _PHYSICS_DT = 1.0 / 250.0  # s of sim time per physics step
 _MAX_CATCH_UP = 0.1  # s of sim time per loop wake-up
@@ -152,7 +157,9 @@ class SimVehicle:
         self._t_touchdown: float | None = None
         self._ground_since: float | None = None
         self.hold_target = np.zeros(3)
-        self.setpoint: np.ndarray | None = None
+        self.setpoint: np.ndarray | None = None  # NED position, NaN where not set
+        self.setpoint_velocity = np.full(3, np.nan)  # NED m/s, NaN where not set
+        self.setpoint_acceleration = np.full(3, np.nan)  # NED m/s^2, NaN where not set
         self.setpoint_yaw = math.nan
         self._sp_last = -math.inf
         self._sp_stream_start = -math.inf
@@ -169,6 +176,8 @@ class SimVehicle:
             "COM_OBL_RC_ACT": (0, _PARAM_INT32),
             "MPC_XY_P": (cfg.params.xy_p, _PARAM_REAL32),
             "MPC_Z_P": (cfg.params.z_p, _PARAM_REAL32),
+            "MPC_XY_VEL_P_ACC": (cfg.params.xy_vel_p, _PARAM_REAL32),
+            "MPC_Z_VEL_P_ACC": (cfg.params.z_vel_p, _PARAM_REAL32),
             "MPC_XY_VEL_MAX": (cfg.params.xy_vel_max, _PARAM_REAL32),
             "MPC_LAND_SPEED": (cfg.params.land_speed, _PARAM_REAL32),
             "MAV_SYS_ID": (cfg.system_id, _PARAM_INT32),
@@ -248,13 +257,35 @@ class SimVehicle:
         return self.t - self._sp_last < 0.5
 
     def _on_setpoint(self, msg) -> None:
-        if msg.coordinate_frame != MAV_FRAME_LOCAL_NED or msg.type_mask & 0b111:
-            return  # only local NED position setpoints are modelled
+        # PX4 v1.14 MavlinkReceiver::handle_message_set_position_target_local_ned: each field
+        # whose POSITION_TARGET_TYPEMASK bit is set becomes NaN; a message with no position,
+        # velocity or acceleration left ("invalid"), or with an acceleration flagged as force
+        # ("force not supported"), is dropped before offboard_control_mode is published, so it
+        # does not count as proof of life either. MAV_FRAME_BODY_NED, which PX4 also takes,
+        # is not modelled: dropped here.
+        if msg.coordinate_frame != MAV_FRAME_LOCAL_NED:
+            return
+        mask = int(msg.type_mask)
+
+        def field(values: tuple[float, ...], first_bit: int) -> np.ndarray:
+            return np.array([math.nan if mask >> (first_bit + i) & 1 else float(v)
+                             for i, v in enumerate(values)])
+
+        pos = field((msg.x, msg.y, msg.z), 0)
+        vel = field((msg.vx, msg.vy, msg.vz), 3)
+        acc = field((msg.afx, msg.afy, msg.afz), 6)
+        has_acc = not np.isnan(acc).all()
+        if has_acc and mask & _TYPEMASK_FORCE_SET:
+            return
+        if np.isnan(pos).all() and np.isnan(vel).all() and not has_acc:
+            return
         if self.t - self._sp_last >= 0.5:  # slower than 2 Hz: a new stream begins
             self._sp_stream_start = self.t
         self._sp_last = self.t
-        self.setpoint = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-        self.setpoint_yaw = float(msg.yaw) if not msg.type_mask & 1024 else math.nan
+        self.setpoint = pos
+        self.setpoint_velocity = vel
+        self.setpoint_acceleration = acc
+        self.setpoint_yaw = float(msg.yaw) if not mask & _TYPEMASK_YAW_IGNORE else math.nan
 
     def _offboard_available(self) -> bool:
         return self._stream_present() and self.t - self._sp_stream_start > 1.0
@@ -393,9 +424,11 @@ class SimVehicle:
         if not self.armed:
             m.step(dt, m.pos, thrust=False)
         elif self.custom_mode == OFFBOARD_MODE and self.setpoint is not None:
-            m.step(dt, self.setpoint, self.setpoint_yaw)
-        elif self.custom_mode == LAND_MODE:
-            m.step(dt, self.hold_target, vz_target=m.params.land_speed)
+            m.step(dt, self.setpoint, self.setpoint_yaw, velocity=self.setpoint_velocity,
+                   acceleration=self.setpoint_acceleration)
+        elif self.custom_mode == LAND_MODE:  # hold x, y; descend at MPC_LAND_SPEED
+            m.step(dt, [self.hold_target[0], self.hold_target[1], math.nan],
+                   velocity=[math.nan, math.nan, m.params.land_speed])
         else:  # Hold: where the mode was entered (on the ground: stays there)
             m.step(dt, self.hold_target if not self.landed else m.pos)
         # land detector: airborne at once when lifting off, landed after 0.5 s on the ground
