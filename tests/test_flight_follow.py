@@ -92,8 +92,25 @@ def test_blocked_takeoff_column_is_refused():
     chk = CollisionChecker(m, 0.3)
     with pytest.raises(FlightPlanError, match="take-off column"):
         build_trajectory([[0, 0, 1.2], [2, 0, 1.2]], chk, takeoff=[0, 0, 0])
-    with pytest.raises(FlightPlanError, match="landing column"):
-        build_trajectory([[2, 0, 1.2], [0, 0, 1.2]], chk, takeoff=[2, 0, 0])
+    # the same shelf under the goal is where the vehicle lands (PX4's land detector stops it
+    # there): its column runs from the shelf's top, the radius and half a cell above it
+    tr = build_trajectory([[2, 0, 1.2], [0, 0, 1.2]], chk, takeoff=[2, 0, 0])
+    np.testing.assert_allclose(tr.landing, [[0, 0, 1.2], [0, 0, 0.5]], atol=1e-9)
+
+
+def test_landing_on_an_obstacle_top_and_a_blocked_landing_column():
+    # a box z 0..1 below the goal: the landing column ends on its top, not at z = 0
+    m = OccupancyMap.from_boxes([(1.5, 2.5, -0.5, 0.5, 0.0, 1.0),
+                                 (-0.5, -0.2, -0.5, 0.5, 0.0, 0.6)],
+                                resolution=0.1, bounds=[-2, 3, -2, 2, 0, 3])
+    chk = CollisionChecker(m, 0.3)
+    tr = build_trajectory([[0, -1.5, 1.5], [2, 0, 1.5]], chk, takeoff=[0, -1.5, 0])
+    np.testing.assert_allclose(tr.landing, [[2, 0, 1.5], [2, 0, 1.0]], atol=1e-9)
+    assert tr.verified_polyline[-1].tolist() == pytest.approx([2, 0, 1.0])
+    # beside a post (x -0.5..-0.2, 0.2 m from the column, radius 0.3): refused
+    with pytest.raises(FlightPlanError,
+                       match=r"landing column at x 0.000, y 0.000 .*clearance down to 0.200 m"):
+        build_trajectory([[2, -1.5, 1.5], [0, 0, 1.5]], chk, takeoff=[2, -1.5, 0])
 
 
 def test_takeoff_point_must_be_below_start(door):

@@ -1,5 +1,6 @@
 """End to end: the Offboard client flies planned paths against `octopilot sim` (a separate
-process, sped up) over loopback UDP on ephemeral ports, and aborts cleanly on faults."""
+process, sped up) over loopback UDP on ephemeral ports, and aborts cleanly on faults; with
+`octopilot sim --map` it lands on a pillar top and reports a crash."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ from octopilot.flight.offboard import (  # noqa: E402
 )
 from octopilot.occupancy import OccupancyMap  # noqa: E402
 from octopilot.planners import available_planners, make_planner  # noqa: E402
+from octopilot.testzone import SCENARIOS, test_zone_map  # noqa: E402
 
 SPEEDUP = 4.0
 RATE = 50.0  # Hz wall: 12.5 Hz of sim time at the speed-up, well above PX4's 2 Hz
@@ -65,6 +67,11 @@ class Sim:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(5)
+
+    def stderr(self) -> str:
+        """What it printed on stderr (kills it first)."""
+        self.kill()
+        return self.proc.stderr.read()
 
 
 @pytest.fixture
@@ -420,3 +427,71 @@ def test_clear_error_without_pymavlink(monkeypatch, capsys):
     assert "needs pymavlink" in capsys.readouterr().err
     with pytest.raises(FlightError, match="needs pymavlink"):
         OffboardClient(f"udpin:127.0.0.1:{free_port()}").connect()
+
+
+def _flight_line(out: str) -> dict[str, float]:
+    line = next(t for t in out.splitlines() if t.startswith("flight:"))
+    return {"deviation": float(line.split("max distance track to path ")[1].split()[0]),
+            "clearance": float(line.split("min clearance of the track ")[1].split()[0]),
+            "goal": float(line.split("closest to goal ")[1].split()[0])}
+
+
+def test_cli_fly_scenario_f_lands_on_the_pillar(sim_factory, tmp_path, capsys):
+    # the test zone's scenario F ends 1 m above pillar 1: fly lands it on the pillar's top
+    # (the map's, 3.06 m: the cells a 3 m box fills at 0.068 m), and a vehicle of the radius
+    # the stated bound leaves (0.4 - 0.1 m) never touches anything on the way
+    sc = SCENARIOS["F"]
+    m = test_zone_map(bounds=sc.bounds)
+    top = float(np.ceil(3.0 / m.resolution) * m.resolution)
+    tz = m.save(tmp_path / "test_zone_f.npz")
+    start = ",".join(f"{v:g}" for v in sc.start)
+    sim = sim_factory("--map", str(tz), "--start", f"{sc.start[0]:g},{sc.start[1]:g},0",
+                      "--vehicle-radius", f"{0.4 - TRACKING_ERROR_BOUND:g}")
+    log = tmp_path / "f.csv"
+    code = main(["fly", str(tz), "--start", start, "--goal", ",".join(f"{v:g}" for v in sc.goal),
+                 "--connect", sim.url, "--setpoint-rate", str(RATE), "--log", str(log)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    got = _flight_line(out)
+    assert got["deviation"] <= TRACKING_ERROR_BOUND and got["goal"] <= 0.05
+    assert got["clearance"] >= 0.4 - TRACKING_ERROR_BOUND  # the airborne track, not the pillar
+    assert "Collision" not in sim.stderr()
+    a = read_flight_log(log)
+    last = np.array([a["x"][-1], a["y"][-1], a["z"][-1]])
+    assert a["armed"][-1] == 0 and a["landed_state"][-1] == 1
+    assert last[2] == pytest.approx(top, abs=1e-3)  # standing on the pillar, not the floor
+    assert np.linalg.norm(last[:2] - np.array(sc.goal[:2])) <= 0.1
+
+
+def test_cli_fly_names_the_collision(door_world, sim_factory, capsys):
+    # planned for radius 0.3 through the 1 m door; the simulated vehicle is 0.6 m wide
+    # around: it hits the door's side, the sim disarms it and fly's error line says so
+    _, bt = door_world
+    sim = sim_factory("--map", str(bt), "--start", "0,-1.5,0", "--vehicle-radius", "0.6")
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 str(RADIUS), "--connect", sim.url, "--setpoint-rate", str(RATE)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.startswith("octopilot: error: flight aborted: the vehicle disarmed in flight; "
+                          "vehicle says: 'Collision at "), err
+    assert "no landing commanded; it is on the ground" in err
+    x, y, z = (float(v) for v in err.split("Collision at ")[1].split(":")[0].split(","))
+    assert 0.8 < x < 1.5 and 0.5 < z < 2.0  # in front of the wall (x 1.5), in the air
+    clearance = float(err.split("clearance ")[1].split()[0])
+    assert clearance < 0.6
+    assert "Collision at" in sim.stderr()
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--start", "0,0,0"], "--start needs --map"),
+    (["--vehicle-radius", "0.3", "--bounds", "0,1,0,1,0,1"], "--bounds, --vehicle-radius need"),
+    (["--map", "MAP", "--vehicle-radius", "0"], "vehicle radius must be > 0"),
+    (["--map", "MAP", "--start", "1.6,-1.5,1"], "lies in an occupied cell"),
+    (["--map", "nope.npz"], "map file not found"),
+])
+def test_cli_sim_bad_map_input(door_world, argv, msg, capsys):
+    _, bt = door_world
+    argv = [str(bt) if a == "MAP" else a for a in argv]
+    assert main(["sim", "--bind", "127.0.0.1:0", "--duration", "0.1", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("octopilot: error:") and msg in err, err

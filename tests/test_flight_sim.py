@@ -1,5 +1,6 @@
 """The simulated vehicle keeps PX4's rules. Real MAVLink 2 over loopback UDP, with sim time
-stepped by the test (``advance_to``) so every timing rule is checked deterministically."""
+stepped by the test (``advance_to``) so every timing rule is checked deterministically. With a
+map it stands on obstacles' tops and crashes into their sides."""
 
 from __future__ import annotations
 
@@ -10,10 +11,23 @@ import struct
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 mavlink2 = pytest.importorskip("pymavlink.dialects.v20.common")
 
-from octopilot.flight._model import MulticopterModel, MulticopterParams  # noqa: E402
+from octopilot.collision import clearance_naive  # noqa: E402
+from octopilot.errors import InputError  # noqa: E402
+from octopilot.flight._model import (  # noqa: E402
+    MulticopterModel,
+    MulticopterParams,
+    airborne,
+    contact_nb,
+    in_collision,
+    support_height_nb,
+    support_height_py,
+    support_heights,
+)
 from octopilot.flight.frames import (  # noqa: E402
     HOLD_MODE,
     LAND_MODE,
@@ -21,7 +35,8 @@ from octopilot.flight.frames import (  # noqa: E402
     TYPE_MASK_POSITION_YAW,
 )
 from octopilot.flight.offboard import TYPE_MASK_POSITION_VELOCITY_YAW  # noqa: E402
-from octopilot.flight.sim import SimConfig, SimVehicle  # noqa: E402
+from octopilot.flight.sim import SimConfig, SimVehicle, SimWorld  # noqa: E402
+from octopilot.occupancy import OccupancyMap  # noqa: E402
 
 ACC_IGNORE, FORCE, YAW_RATE_IGNORE = 64 | 128 | 256, 512, 2048  # POSITION_TARGET_TYPEMASK
 POSITION_IGNORE = 1 | 2 | 4
@@ -30,11 +45,12 @@ POSITION_IGNORE = 1 | 2 | 4
 class Link:
     """A ground station socket talking to one SimVehicle (which the test steps by hand)."""
 
-    def __init__(self, **cfg):
+    def __init__(self, world=None, **cfg):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
+        self.reports = []
         self.sim = SimVehicle(SimConfig(bind=("127.0.0.1", 0), target=self.sock.getsockname(),
-                                        **cfg))
+                                        **cfg), world=world, report=self.reports.append)
         self.mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=191)
         self.rx = mavlink2.MAVLink(None)
         self.inbox = []
@@ -324,3 +340,184 @@ def test_model_gives_the_position_term_priority_over_the_feedforward():
     # NaN position: the velocity setpoint alone; NaN velocity: the P term alone
     vsp = m.velocity_setpoint(np.array([nan, nan, -1.0]), np.array([0.3, -0.4, nan]))
     assert vsp.tolist() == pytest.approx([0.3, -0.4, -1.0])
+
+
+# -- a map: support surfaces and collisions ---------------------------------------------------
+
+RES = 0.1
+BOX = (1.0, 2.0, -0.5, 0.5, 0.0, 1.0)  # its top, 1.0, lies on a cell face
+WALL = (1.5, 1.7, -3.0, 3.0, 0.0, 3.0)
+BOUNDS = [-1, 4, -3, 3, 0, 3]
+
+
+def world_link(boxes, radius=0.3, start=None):
+    m = OccupancyMap.from_boxes(boxes, resolution=RES, bounds=BOUNDS)
+    return Link(world=SimWorld(m, radius, start=start))
+
+
+def texts(msgs):
+    return [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+
+
+def fly_to(link, n, e, d, seconds, rate=20.0):
+    """Position setpoints at (n, e, d) for ``seconds`` of sim time; every message received."""
+    link.stream(seconds, rate, n=n, e=e, d=d)
+    return link.drain()
+
+
+def test_lands_and_stands_on_top_of_a_box():
+    link = world_link([BOX])
+    try:
+        offboard_armed(link)
+        got = fly_to(link, 0.0, 0.0, -1.6, 5.0)  # up to 1.6 m: 0.6 m over the box top
+        got += fly_to(link, 0.0, 1.5, -1.6, 8.0)  # over the box (world x = east = 1.5)
+        assert link.sim.model.pos.tolist() == pytest.approx([0.0, 1.5, -1.6], abs=0.03)
+        assert link.command(21, 0, 0, 0, *[float("nan")] * 4) == 0
+        while not link.sim.landed:
+            link.sim.advance_to(link.sim.t + 0.05)
+            assert link.sim.t < 60
+        got += link.drain()
+        # it stopped on the box's top, 1 m above where it started, not on the ground
+        link.sim.advance_to(link.sim.t + 0.1)
+        pos = link.last("LOCAL_POSITION_NED")
+        assert pos.z == pytest.approx(-1.0, abs=1e-6)
+        assert (pos.x, pos.y) == pytest.approx((0.0, 1.5), abs=0.05)
+        link.sim.advance_to(link.sim.t + 2.1)  # COM_DISARM_LAND: disarms standing there
+        later = link.drain()
+        got += later
+        assert not link.sim.armed
+        assert [m.landed_state for m in later if m.get_type() == "EXTENDED_SYS_STATE"][-1] == 1
+        assert link.sim.model.pos[2] == pytest.approx(-1.0, abs=1e-6)
+        # resting on the top (the ball is in it) is contact from below, never a collision
+        assert link.sim.collision is None and link.reports == []
+        assert not [t for t in texts(got) if "Collision" in t]
+        assert "Disarmed by auto disarm on land" in texts(got)
+    finally:
+        link.close()
+
+
+def test_takes_off_from_a_box_top_it_started_on():
+    link = world_link([BOX], start=(1.5, 0.0, 2.0))  # dropped onto the top
+    try:
+        assert link.sim.world.start.tolist() == pytest.approx([1.5, 0.0, 1.0])
+        offboard_armed(link)
+        fly_to(link, 0.0, 0.0, -1.0, 5.0)  # 1 m above the box top
+        assert link.sim.world.to_world(link.sim.model.pos)[2] == pytest.approx(2.0, abs=0.03)
+        assert link.sim.collision is None and not link.sim.landed
+        fly_to(link, 0.0, 2.0, -1.0, 6.0)  # off the edge: the floor is the ground again
+        assert link.sim.model.floor == pytest.approx(1.0)  # NED: 1 m below the start
+    finally:
+        link.close()
+
+
+def test_flying_through_a_wall_is_a_crash():
+    # setpoints straight through a wall (no planner, no verification): the sim must catch it
+    link = world_link([WALL], radius=0.3)
+    try:
+        offboard_armed(link)
+        fly_to(link, 0.0, 0.0, -1.0, 5.0)
+        for k in range(100):  # east at 1 m/s with feed-forward, to 5 m past the start
+            link.setpoint(0.0, 0.05 * k, -1.0, mask=TYPE_MASK_POSITION_VELOCITY_YAW,
+                          vel=(0.0, 1.0, 0.0))
+            link.sim.advance_to(link.sim.t + 0.05)
+        got = link.drain()
+        crash = [t for t in texts(got) if t.startswith("Collision at ")]
+        assert len(crash) == 1, texts(got)
+        # the ball (radius 0.3) touched the wall's face x = 1.5 at about x 1.2, at 1 m
+        x, y, z = (float(v) for v in crash[0][len("Collision at "):].split(":")[0].split(","))
+        assert x == pytest.approx(1.2, abs=0.02) and y == pytest.approx(0.0, abs=0.02)
+        assert z == pytest.approx(1.0, abs=0.05)
+        clearance = float(crash[0].split("clearance ")[1].split()[0])
+        assert 0.28 < clearance < 0.3
+        assert "Disarmed by collision" in texts(got)
+        c = link.sim.collision
+        assert c is not None and c.clearance < 0.3 and c.position[0] == pytest.approx(x, abs=0.01)
+        assert link.reports and "Collision at" in link.reports[0]
+        hb = [m for m in got if m.get_type() == "HEARTBEAT"]
+        assert not hb[-1].base_mode & 128  # disarmed
+        # it fell where it hit and lies on the ground in front of the wall, not beyond it
+        link.sim.advance_to(link.sim.t + 3.0)
+        pos = link.last("LOCAL_POSITION_NED")
+        assert pos.z == pytest.approx(0.0, abs=1e-6) and pos.y < 1.25
+        assert link.sim.landed and np.linalg.norm(link.sim.model.vel) < 1e-9
+    finally:
+        link.close()
+
+
+def test_descending_beside_a_ledge_is_a_crash():
+    # the centre clears the box's side by 0.2 m: landing there the ball hits the top edge
+    link = world_link([BOX], radius=0.3)
+    try:
+        offboard_armed(link)
+        fly_to(link, 0.0, 0.0, -1.6, 5.0)
+        fly_to(link, 0.0, 0.8, -1.6, 5.0)
+        assert link.command(21, 0, 0, 0, *[float("nan")] * 4) == 0
+        link.sim.advance_to(link.sim.t + 5.0)
+        got = link.drain()
+        assert any(t.startswith("Collision at ") for t in texts(got))
+        # the centre is 0.2 m from the edge (x 1, z 1): the ball reaches it sqrt(0.3^2 - 0.2^2) up
+        assert link.sim.collision.position[2] == pytest.approx(1.0 + math.sqrt(0.05), abs=0.02)
+    finally:
+        link.close()
+
+
+def test_world_start_is_checked_and_dropped_onto_the_surface():
+    m = OccupancyMap.from_boxes([BOX], resolution=RES, bounds=BOUNDS)
+    assert SimWorld(m).start.tolist() == [0.0, 0.0, 0.0]  # the ground at the world origin
+    assert SimWorld(m, start=(1.5, 0.0, 2.5)).start.tolist() == pytest.approx([1.5, 0, 1.0])
+    assert SimWorld(m, start=(1.5, 0.0, 1.0)).start.tolist() == pytest.approx([1.5, 0, 1.0])
+    with pytest.raises(InputError, match="lies in an occupied cell"):
+        SimWorld(m, start=(1.5, 0.0, 0.5))
+    with pytest.raises(InputError, match="vehicle radius must be > 0"):
+        SimWorld(m, radius=0.0)
+
+
+def test_collision_rule():
+    r = 0.4
+    # standing (h = 0) or landing with the surface below the nearest thing: not a collision
+    assert not in_collision(0.0, 0.0, r) and not in_collision(0.25, 0.25, r)
+    # something nearer than the surface below, or contact high up: a collision
+    assert in_collision(0.25, 0.1, r) and in_collision(2.0, 0.39, r)
+    assert not in_collision(2.0, 0.4, r)
+    assert airborne(2.0, 0.39, r) and not airborne(0.25, 0.25, r) and airborne(0.25, 0.1, r)
+
+
+@st.composite
+def random_maps(draw):
+    shape = draw(st.tuples(st.integers(1, 6), st.integers(1, 6), st.integers(1, 8)))
+    bits = draw(st.lists(st.booleans(), min_size=int(np.prod(shape)),
+                         max_size=int(np.prod(shape))))
+    origin = draw(st.tuples(*[st.integers(-5, 5)] * 3))
+    return OccupancyMap.from_array(np.array(bits).reshape(shape), resolution=RES,
+                                   origin=np.array(origin) * RES)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(m=random_maps(), seed=st.integers(0, 2**31), ground=st.sampled_from([0.0, -0.3]))
+def test_support_kernel_equals_its_twin(m, seed, ground):
+    rng = np.random.default_rng(seed)
+    lo, hi = m.origin - 0.3, m.origin + np.array(m.shape) * RES + 0.3
+    pts = rng.uniform(lo, hi, size=(40, 3))
+    # and points exactly on cell top faces, where standing vehicles are
+    pts[:10, 2] = m.origin[2] + RES * rng.integers(0, m.shape[2] + 1, size=10)
+    fast = support_heights(m, pts, ground)
+    slow = [support_height_py(m, *p, ground) for p in pts]
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
+    assert np.all((fast <= pts[:, 2] + 1e-6) | (fast == ground))  # below, or the plane
+    args = (m.blocked, np.ascontiguousarray(m.origin), RES)
+    assert support_height_nb(*args, *pts[0], ground) == fast[0]
+
+
+def test_contact_kernel_is_the_exact_clearance_on_the_padded_map():
+    m = OccupancyMap.from_boxes([BOX, WALL], resolution=RES, bounds=BOUNDS)
+    w = SimWorld(m, radius=0.5)
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([-1.5, -3.5, -0.5], [4.5, 3.5, 3.5], size=(300, 3))
+    exact = clearance_naive(m, pts)
+    for p, d in zip(pts, exact, strict=True):
+        s, c = contact_nb(w.checker.geom, *p, w.ground, 0.5)
+        assert s == pytest.approx(support_height_py(m, *p, w.ground), abs=1e-12)
+        if d < 0.5:  # exact below the radius, off the original grid too
+            assert c == pytest.approx(d, abs=1e-9)
+        else:
+            assert c >= 0.5 - 1e-9

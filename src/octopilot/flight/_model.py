@@ -15,6 +15,13 @@ position, a velocity and an acceleration, each axis of each possibly NaN ("not s
   velocity setpoint, "Failsafe: stop and wait").
 
 The tilt limit is modelled as a bound on the horizontal acceleration (``acc_hor_max``).
+
+Contact with a map (world ENU, for ``octopilot sim --map`` and the flight's own checks): the
+vehicle stands on the *support surface* below it, the top of the highest blocked cell of its
+column at or below it, or the ground plane where that is higher (:func:`support_height_nb`);
+its ball of radius ``r`` is in *collision* when the exact clearance is below ``r``, except for
+the contact from below with that surface while standing, landing or taking off (less than
+``r`` above it, and the surface the nearest blocked cell): :func:`in_collision`.
 """
 
 from __future__ import annotations
@@ -22,9 +29,23 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
-__all__ = ["MulticopterParams", "MulticopterModel", "constrain_xy", "setpoint_valid"]
+from .._validate import as_points
+from ..collision import clearance_nb
+
+__all__ = ["MulticopterParams", "MulticopterModel", "constrain_xy", "setpoint_valid",
+           "GROUND_Z", "CONTACT_TOL", "support_height_nb", "support_height_py",
+           "support_heights", "contact_nb", "in_collision", "airborne"]
+
+#: world z of the ground plane: the floor wherever a map holds no blocked cell below the
+#: vehicle (the study's maps have no floor cells)
+GROUND_Z = 0.0
+#: metres: a point this little below a cell's top face still stands on it (rounding of the
+#: ENU <-> NED round trip), and the support surface counts as the nearest blocked cell when
+#: the clearance is within this of the height above it
+CONTACT_TOL = 1e-6
 
 _NAN3 = np.full(3, np.nan)
 _ZERO3 = np.zeros(3)
@@ -102,7 +123,8 @@ class MulticopterModel:
     seconds under the setpoint ``target`` (NED position), ``velocity`` (NED m/s, the
     feed-forward when ``target`` is set) and ``acceleration`` (NED m/s^2); NaN entries (or
     None) are not set, as in PX4's ``trajectory_setpoint``. The ground is the plane
-    ``d = 0``: the vehicle cannot go below it and stops on it.
+    ``d = floor`` (0 unless the sim sets the support surface below the vehicle each step):
+    the vehicle cannot go below it and stops on it.
     """
 
     def __init__(self, params: MulticopterParams | None = None) -> None:
@@ -110,6 +132,7 @@ class MulticopterModel:
         self.pos = np.zeros(3)
         self.vel = np.zeros(3)
         self.yaw = 0.0
+        self.floor = 0.0  # NED d of the surface below the vehicle
         self.setpoint_valid = True  # whether the last step's setpoint passed _inputValid
 
     def velocity_setpoint(self, target: np.ndarray, velocity: np.ndarray) -> np.ndarray:
@@ -147,7 +170,7 @@ class MulticopterModel:
             if a > p.acc_hor_max:
                 acc[:2] *= p.acc_hor_max / a
             acc[2] = min(max(acc[2], -p.acc_up_max), p.acc_down_max)
-            if self.pos[2] >= 0.0 and acc[2] >= 0.0:
+            if self.pos[2] >= self.floor and acc[2] >= 0.0:
                 acc[:2] = 0.0  # standing on the ground: no sideways taxiing before lift-off
             if yaw_target is not None and math.isfinite(yaw_target):
                 dyaw = math.atan2(math.sin(yaw_target - self.yaw), math.cos(yaw_target - self.yaw))
@@ -156,11 +179,101 @@ class MulticopterModel:
                 self.yaw = math.atan2(math.sin(self.yaw), math.cos(self.yaw))
         self.vel += acc * dt
         self.pos += self.vel * dt
-        if self.pos[2] >= 0.0:  # on the ground: no sinking, no sliding
-            self.pos[2] = 0.0
+        if self.pos[2] >= self.floor:  # on the ground: no sinking, no sliding
+            self.pos[2] = self.floor
             if self.vel[2] > 0.0:
                 self.vel[:] = 0.0
 
     @property
     def on_ground(self) -> bool:
-        return self.pos[2] > -0.05 and float(np.linalg.norm(self.vel)) < 0.2
+        return self.pos[2] > self.floor - 0.05 and float(np.linalg.norm(self.vel)) < 0.2
+
+
+# -- contact with a map (world ENU) ------------------------------------------------------------
+
+@nb.njit(cache=True)
+def support_height_nb(blocked, origin, res, x, y, z, ground):
+    """World z of the surface a vehicle at (x, y, z) stands on or falls to: the top of the
+    highest blocked cell of its column whose top is at or below ``z`` (to ``CONTACT_TOL``),
+    or the plane ``ground`` if that is higher or the column holds none (or is off the grid).
+    Scans the one column down from ``z``: at most the grid's height in cells."""
+    nx, ny, nz = blocked.shape
+    i = int(math.floor((x - origin[0]) / res))
+    j = int(math.floor((y - origin[1]) / res))
+    if i < 0 or j < 0 or i >= nx or j >= ny:
+        return ground
+    # cells 0..k have their top face at or below z
+    k = min(int(math.floor((z + CONTACT_TOL - origin[2]) / res)), nz) - 1
+    while k >= 0:
+        if blocked[i, j, k]:
+            top = origin[2] + (k + 1) * res
+            return top if top > ground else ground
+        k -= 1
+    return ground
+
+
+def support_height_py(occupancy, x: float, y: float, z: float, ground: float) -> float:
+    """Plain twin of :func:`support_height_nb` on an :class:`~octopilot.occupancy.OccupancyMap`."""
+    i, j = (int(v) for v in np.floor((np.array([x, y]) - occupancy.origin[:2])
+                                     / occupancy.resolution))
+    if not (0 <= i < occupancy.shape[0] and 0 <= j < occupancy.shape[1]):
+        return float(ground)
+    tops = occupancy.origin[2] + (np.flatnonzero(occupancy.blocked[i, j]) + 1.0) \
+        * occupancy.resolution
+    tops = tops[tops <= z + CONTACT_TOL]
+    return float(max(tops.max(initial=-math.inf), ground))
+
+
+@nb.njit(cache=True)
+def _support_batch(blocked, origin, res, pts, ground):
+    out = np.empty(pts.shape[0])
+    for n in range(pts.shape[0]):
+        out[n] = support_height_nb(blocked, origin, res, pts[n, 0], pts[n, 1], pts[n, 2], ground)
+    return out
+
+
+def support_heights(occupancy, points: object, ground: float = GROUND_Z) -> np.ndarray:
+    """``(n,)`` world z of the support surface below each of ``points`` ``(n, 3)``."""
+    p = np.ascontiguousarray(as_points(points), dtype=np.float64)
+    return _support_batch(occupancy.blocked, np.ascontiguousarray(occupancy.origin,
+                                                                  dtype=np.float64),
+                          float(occupancy.resolution), p, float(ground))
+
+
+@nb.njit(cache=True)
+def contact_nb(geom, x, y, z, ground, cap):
+    """``(support height, clearance)`` of the point (x, y, z) on a checker's ``geom``, in one
+    call (what a physics step needs). The clearance is exact below ``cap``; off the grid it is
+    0 when the map blocks the outside, else ``inf`` (so pad the grid by the radius)."""
+    blocked, origin, res = geom[1], geom[2], geom[3]
+    s = support_height_nb(blocked, origin, res, x, y, z, ground)
+    nx, ny, nz = blocked.shape
+    if not (origin[0] <= x <= origin[0] + nx * res and origin[1] <= y <= origin[1] + ny * res
+            and origin[2] <= z <= origin[2] + nz * res):
+        return s, (0.0 if geom[8] else math.inf)
+    return s, clearance_nb(geom, x, y, z, cap)
+
+
+def in_collision(height: object, clearance: object, radius: float) -> np.ndarray:
+    """Whether a ball of ``radius`` at ``height`` above its support surface with
+    ``clearance`` to the nearest blocked cube touches an obstacle (element-wise).
+
+    Contact (clearance below the radius) counts unless it is the contact from below with the
+    support surface: less than a radius above it, nothing nearer than it.
+
+    Examples
+    --------
+    >>> in_collision([0.0, 0.2, 0.2, 1.0], [0.0, 0.2, 0.1, 0.3], 0.4).tolist()
+    [False, False, True, True]
+    """
+    h = np.asarray(height, dtype=np.float64)
+    d = np.asarray(clearance, dtype=np.float64)
+    return (d < radius) & airborne(h, d, radius)
+
+
+def airborne(height: object, clearance: object, radius: float) -> np.ndarray:
+    """Whether the ball is clear of contact from below with its support surface: at least
+    ``radius`` above it, or something other than it nearer (element-wise)."""
+    h = np.asarray(height, dtype=np.float64)
+    d = np.asarray(clearance, dtype=np.float64)
+    return ~((h < radius) & (d >= h - CONTACT_TOL))

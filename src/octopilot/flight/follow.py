@@ -301,9 +301,11 @@ def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1
         The autopilot's horizontal velocity-loop time constant, s (PX4 ``1 /
         MPC_XY_VEL_P_ACC``, 1 / 1.8 by default).
     ground_clearance : float, optional
-        Height above the take-off point below which the columns are not verified (the vehicle
-        stands on the ground there). Default: the radius plus half a cell when the ground
-        itself is blocked in the map, else 0 (the whole column is verified).
+        Height above the column's bottom (the take-off point; below the goal, the top of the
+        highest blocked cell under it, or the ground plane z = 0 if higher) below which
+        the columns are not verified (the vehicle stands there). Default: the radius plus half
+        a cell when the bottom itself is blocked in the map, else 0 (the whole column is
+        verified).
 
     Raises
     ------
@@ -331,8 +333,8 @@ def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1
             f"{p[min(i + 1, len(p) - 1)].round(3).tolist()}) is not collision-free for radius "
             f"{r:g} m; refusing to fly it")
 
-    def column(top: np.ndarray, what: str) -> np.ndarray:
-        lo = max(t0[2], float(checker.map.bounds[0, 2]))
+    def column(top: np.ndarray, what: str, ground: float) -> np.ndarray:
+        lo = max(ground, float(checker.map.bounds[0, 2]))
         gc = ground_clearance
         if gc is None:
             # half a cell above the radius: the segment check is a quarter cell over-cautious
@@ -346,10 +348,15 @@ def build_trajectory(path: object, checker, *, takeoff: object, speed: float = 1
                 f"the vertical {what} column at x {top[0]:.3f}, y {top[1]:.3f} from z "
                 f"{z_lo:.3f} to {top[2]:.3f} is not clear for radius {r:g} m "
                 f"(clearance down to {c:.3f} m)")
-        return np.array([top[0], top[1], t0[2]])
+        return np.array([top[0], top[1], ground])
 
-    ground_at_start = column(p[0], "take-off")
-    ground_at_goal = column(p[-1], "landing")
+    ground_at_start = column(p[0], "take-off", float(t0[2]))
+    # the vehicle lands on what is below the goal: an obstacle's top (a pillar, a shelf) or
+    # the ground plane, as `octopilot sim --map` puts it down
+    from ._model import GROUND_Z, support_height_py
+
+    ground_at_goal = column(p[-1], "landing", support_height_py(
+        checker.map, p[-1, 0], p[-1, 1], p[-1, 2], min(GROUND_Z, float(t0[2]))))
     pts = _drop_repeats(np.vstack([ground_at_start[None], p]))
     if len(pts) < 2:  # already at the goal, on the ground
         pts = np.vstack([pts, pts])

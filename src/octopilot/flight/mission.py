@@ -12,7 +12,9 @@ Abort (position stream or heartbeat silent for ``link_timeout`` = 2 s, vehicle o
 Offboard, disarmed in the air, Ctrl-C, goal not reached in time): the setpoint stops
 advancing, its feed-forward drops to zero, and it stays where it is on the path for
 ``hold_time``, then the client commands Land
-and waits for the touchdown; :class:`FlightAbortedError` says why. With the link lost there is
+and waits for the touchdown; :class:`FlightAbortedError` says why (for a vehicle that
+disarmed in the air, with what it said: a crash, a collision). A disarmed vehicle gets no Land
+command: the client waits for it to be on the ground. With the link lost there is
 nobody to command: the client stops streaming so PX4's own offboard-loss failsafe takes over,
 and raises at once.
 """
@@ -30,6 +32,7 @@ import numpy as np
 
 from .._validate import as_point, as_points
 from ..errors import FlightError, InputError, VehicleTimeoutError
+from ._model import GROUND_Z, airborne, support_heights
 from .follow import (
     DEFAULT_VELOCITY_LAG,
     SetpointFollower,
@@ -57,14 +60,18 @@ __all__ = ["FlightResult", "FlightAbortedError", "fly_path", "default_origin",
 #: tests accept at speeds up to 2 m/s against ``octopilot sim`` (PX4 default gains, position
 #: and velocity feed-forward); the track's clearance is then at least ``radius -
 #: TRACKING_ERROR_BOUND`` because clearance is 1-Lipschitz. Measured with `octopilot fly`
-#: against `octopilot sim --speedup 5`: 0.04 to 0.07 m on the test zone's scenarios A-E at 1
-#: and 2 m/s (0.11 to 0.17 m with position-only setpoints); up to 0.07 m on the tests' paths.
+#: against `octopilot sim --speedup 5`: 0.04 to 0.07 m on the test zone's scenarios A-F at 1
+#: and 2 m/s (0.11 to 0.17 m with position-only setpoints; ``benchmarks/bench_flight.py``);
+#: up to 0.07 m on the tests' paths.
 #: A real vehicle adds its estimator's error, wind and its own gains.
 TRACKING_ERROR_BOUND = 0.1
 
 _LANDED_ON_GROUND = 1
 _PRESTREAM_S = 1.5  # PX4 wants > 1 s of stream before Offboard; margin for jitter
 _START_TOLERANCE = 0.5  # m, vehicle vs take-off column, horizontally
+#: words of the STATUSTEXTs that say why a vehicle disarmed in the air (``octopilot sim``'s
+#: "Collision at ...", PX4's "Failure detector ..." and "Critical failure detected ...")
+_CRASH_WORDS = ("collision", "crash", "failure")
 
 
 class FlightAbortedError(FlightError):
@@ -85,7 +92,10 @@ class FlightResult:
     flight_time_s : float, vehicle seconds from arming to touchdown.
     max_deviation : float, metres, largest distance of the flown track from the verified
         trajectory (take-off column, path, landing column).
-    min_clearance : float, metres, smallest distance of the flown track to a blocked cell.
+    min_clearance : float, metres, smallest distance of the airborne part of the flown track
+        to a blocked cell: positions less than a radius above the surface below them (a
+        blocked cell's top or the ground) with that surface nearest are the vehicle standing,
+        taking off or landing on it, not counted (:func:`~._model.airborne`).
     goal_error : float, metres, closest approach of the track to the goal.
     track : (n, 3) float64, world ENU positions from arming to touchdown.
     track_time : (n,) float64, vehicle seconds of ``track`` (from arming).
@@ -332,7 +342,7 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
                 reason = f"the vehicle left Offboard (now {st.mode})"
                 break
             if not st.armed:
-                reason = "the vehicle disarmed in flight"
+                reason = "the vehicle disarmed in flight" + _crash_texts(client)
                 break
             pos = fl.world(st)
             vel = None if st.velocity is None else ned_to_enu(st.velocity)[0]
@@ -370,6 +380,12 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
     return _result(fl, t_arm_ms, st.time_boot_ms, speed, log_path)
 
 
+def _crash_texts(client: OffboardClient) -> str:
+    """What the vehicle said about a crash (its last two such STATUSTEXTs), or ''."""
+    said = [t for t in client.statustexts() if any(w in t.lower() for w in _CRASH_WORDS)]
+    return f"; vehicle says: {'; '.join(said[-2:])!r}" if said else ""
+
+
 def _abort(fl: _Flight, reason: str, hold_time: float, *, positions: bool = True) -> None:
     """Stop advancing, hold, land; always raises :class:`FlightAbortedError`.
 
@@ -383,22 +399,24 @@ def _abort(fl: _Flight, reason: str, hold_time: float, *, positions: bool = True
         fl.send(fl.setpoint, np.zeros(3) if fl.feedforward else None)
     try:
         st = client.check_link(require_position=positions)
-        if st.custom_mode == OFFBOARD_MODE:  # the frozen setpoint keeps it where it is
-            time.sleep(hold_time)
-        elif st.custom_mode not in (HOLD_MODE, LAND_MODE):
-            try:
-                client.set_mode(4, 3)  # AUTO.LOITER: hold before landing
-            except FlightError:
-                pass
-            time.sleep(hold_time)
+        if not st.armed:  # nothing flies it any more, Land would be refused: wait for it
+            _wait(client, "the disarmed vehicle to be on the ground", 30.0,
+                  lambda s: s.landed_state == _LANDED_ON_GROUND, vehicle_clock=True,
+                  require_position=positions)
+            detail = "disarmed, so no landing commanded; it is on the ground"
         else:
+            if st.custom_mode not in (OFFBOARD_MODE, HOLD_MODE, LAND_MODE):
+                try:  # in Offboard the frozen setpoint holds it where it is
+                    client.set_mode(4, 3)  # AUTO.LOITER: hold before landing
+                except FlightError:
+                    pass
             time.sleep(hold_time)
-        client.land()
-        _wait(client, "touchdown and auto-disarm", 30.0,
-              lambda s: s.landed_state == _LANDED_ON_GROUND and not s.armed, vehicle_clock=True,
-              require_position=positions)
+            client.land()
+            _wait(client, "touchdown and auto-disarm", 30.0,
+                  lambda s: s.landed_state == _LANDED_ON_GROUND and not s.armed,
+                  vehicle_clock=True, require_position=positions)
+            detail = "held, then landed"
         landed = True
-        detail = "held, then landed"
     except KeyboardInterrupt:
         detail = "interrupted again while landing: check the vehicle"
     except FlightError as exc:
@@ -421,13 +439,16 @@ def _result(fl: _Flight, t_arm_ms: int, t_end_ms: int, speed: float,
     if len(track) == 0:
         raise FlightError("the flight log holds no position between arming and touchdown")
     dev = polyline_distance(track, fl.tr.verified_polyline)
+    clearance = fl.checker.clearance(track)
+    height = track[:, 2] - support_heights(fl.checker.map, track, min(GROUND_Z, fl.origin[2]))
+    up = airborne(height, clearance, fl.checker.radius)
     origin = fl.origin.copy()
     for arr in (track, times, origin):
         arr.setflags(write=False)
     return FlightResult(
         flight_time_s=(t_end_ms - t_arm_ms) / 1000.0,
         max_deviation=float(dev.max()),
-        min_clearance=float(fl.checker.clearance(track).min()),
+        min_clearance=float(clearance[up].min() if up.any() else clearance.min()),
         goal_error=float(np.linalg.norm(track - fl.tr.goal, axis=1).min()),
         track=track, track_time=times, path=fl.tr.points[fl.tr.path_start:],
         trajectory=fl.tr, origin=origin, speed=speed, log_path=log_path,

@@ -26,10 +26,19 @@ What it reproduces of PX4 (v1.14 defaults), because the Offboard client depends 
 - Parameters: PARAM_REQUEST_READ of a few parameters, integers bit-packed in the float field
   as PX4 does.
 
-It is not PX4: there is no estimator, no mixer and no obstacle. Positions are exact, the
-vehicle is a point mass under PX4's position/velocity P loops (:mod:`._model`). Sim time runs
-``speedup`` times faster than wall time, every PX4 timer (rates, loss and disarm times) in
-sim time, as PX4 SITL's lock-step does with ``PX4_SIM_SPEED_FACTOR``.
+It is not PX4: there is no estimator and no mixer. Positions are exact, the vehicle is a
+point mass under PX4's position/velocity P loops (:mod:`._model`). Sim time runs ``speedup``
+times faster than wall time, every PX4 timer (rates, loss and disarm times) in sim time, as
+PX4 SITL's lock-step does with ``PX4_SIM_SPEED_FACTOR``.
+
+The world: without a map, the ground plane through the start point. With a :class:`SimWorld`
+(``octopilot sim --map``) the vehicle lives in the map's world frame (ENU), its local NED
+origin the point it started on: it stands and lands on the top of the occupied cells below it
+(a pillar, a shelf) or the ground plane z = 0, and each physics step checks its ball against
+the map with the exact clearance. Touching an obstacle while airborne (clearance below the
+radius, other than the contact from below with the surface it lands on or takes off from) is
+a crash, as Gazebo and PX4's failure detector would make it: STATUSTEXT "Collision at x,y,z:
+clearance c m" (world ENU, severity critical), the vehicle stops dead and disarms, and falls.
 """
 
 from __future__ import annotations
@@ -39,12 +48,23 @@ import select
 import socket
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from .._validate import as_point, as_radius
 from ..errors import FlightError, InputError
-from ._model import MulticopterModel, MulticopterParams
+from ._model import (
+    CONTACT_TOL,
+    GROUND_Z,
+    MulticopterModel,
+    MulticopterParams,
+    contact_nb,
+    in_collision,
+    support_height_py,
+)
 from .connection import _check_host, _check_port
 from .frames import (
     HOLD_MODE,
@@ -59,7 +79,7 @@ from .frames import (
     px4_custom_mode,
 )
 
-__all__ = ["SimConfig", "SimVehicle", "run_sim", "parse_address"]
+__all__ = ["SimConfig", "SimVehicle", "SimWorld", "SimCollision", "run_sim", "parse_address"]
 
 # MAVLink enum values used here (common.xml)
 _MAV_TYPE_QUADROTOR = 2
@@ -70,6 +90,7 @@ _FLAG_GUIDED = 8
 _FLAG_STABILIZE = 16
 _FLAG_ARMED = 128
 _STATE_STANDBY, _STATE_ACTIVE = 3, 4
+_SEVERITY_CRITICAL, _SEVERITY_WARNING, _SEVERITY_INFO = 2, 4, 6
 _ACCEPTED, _TEMP_REJECTED, _DENIED, _UNSUPPORTED = 0, 1, 2, 3
 _LANDED_ON_GROUND, _LANDED_IN_AIR, _LANDED_LANDING = 1, 2, 4
 _CMD_NAV_LAND, _CMD_DO_SET_MODE, _CMD_ARM = 21, 176, 400
@@ -125,10 +146,101 @@ class SimConfig:
             raise InputError(f"speedup must be in (0, 50], got {self.speedup!r}")
 
 
-class SimVehicle:
-    """One simulated vehicle bound to a UDP port; :meth:`run` serves until :meth:`stop`."""
+class SimWorld:
+    """The map a simulated vehicle flies in (world frame ENU) and the point it starts on.
 
-    def __init__(self, config: SimConfig | None = None) -> None:
+    The vehicle's local NED origin is :attr:`start` (PX4's estimator origin: where it booted),
+    so ``octopilot fly --origin`` must name that point; fly's default origin, the ground
+    below the path start, is it when the sim starts on the ground there.
+
+    Parameters
+    ----------
+    occupancy : OccupancyMap
+        Blocked cells (occupied, and unknown ones when ``unknown="occupied"``) are solid.
+    radius : float
+        Metres, the vehicle's ball for collisions (:func:`~._model.in_collision`).
+    start : (3,) float, optional
+        World ENU point; the vehicle stands on the support surface below it (default (0, 0,
+        0): the map's ground at the world origin). A point inside a blocked cell is refused.
+
+    Attributes
+    ----------
+    start : (3,) float64, world ENU, on the support surface.
+    ground : float, world z of the ground plane: ``min(0, z of the given start)``.
+    checker : CollisionChecker on the map padded by the radius (cells within reach of the ball
+        are all on the grid, so the clearance there is exact).
+
+    Examples
+    --------
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> m = OccupancyMap.from_boxes([(1, 2, -1, 1, 0, 1)], resolution=0.1,
+    ...                             bounds=[-1, 3, -2, 2, 0, 2])
+    >>> w = SimWorld(m, 0.3, start=(1.5, 0, 2))
+    >>> w.start.tolist()  # dropped onto the box's top
+    [1.5, 0.0, 1.0]
+    >>> [round(v, 6) for v in w.contact([0.8, 0.0, 0.5])]  # on the ground, 0.2 m from the box
+    [0.0, 0.2]
+    """
+
+    def __init__(self, occupancy: Any, radius: float = 0.4, start: object = None) -> None:
+        from ..collision import CollisionChecker
+        from ..occupancy import OccupancyMap
+
+        if not isinstance(occupancy, OccupancyMap):
+            raise InputError(f"expected an OccupancyMap, got {type(occupancy).__name__}")
+        self.radius = as_radius(radius, "vehicle radius")
+        given = np.zeros(3) if start is None else as_point(start, "start")
+        self.ground = min(GROUND_Z, float(given[2]))
+        res = occupancy.resolution
+        grid_lo = occupancy.origin
+        grid_hi = occupancy.origin + np.array(occupancy.shape) * res
+        pad = self.radius + 2.0 * res
+        self.map = occupancy.cropped(np.stack([grid_lo - pad, grid_hi + pad]))
+        self.checker = CollisionChecker(self.map, self.radius)
+        ijk = np.floor((given + [0.0, 0.0, CONTACT_TOL] - self.map.origin) / res).astype(int)
+        if np.all(ijk >= 0) and np.all(ijk < self.map.shape) and self.map.blocked[tuple(ijk)]:
+            raise InputError(f"the start {given.round(3).tolist()} lies in an occupied cell of "
+                             "the map; give a point on or above the ground")
+        z = support_height_py(self.map, given[0], given[1], given[2], self.ground)
+        self.start = np.array([given[0], given[1], z])
+        self.start.setflags(write=False)
+        self.contact(self.start)  # load (or compile) the kernel before the clock runs
+
+    def to_world(self, ned: np.ndarray) -> np.ndarray:
+        """World ENU of a local NED position (the local origin is :attr:`start`)."""
+        s = self.start
+        return np.array([s[0] + ned[1], s[1] + ned[0], s[2] - ned[2]])
+
+    def contact(self, point: np.ndarray) -> tuple[float, float]:
+        """``(world z of the support surface below point, clearance)``: one kernel call; the
+        clearance is exact below the radius, a lower bound of at least the radius beyond."""
+        s, d = contact_nb(self.checker.geom, float(point[0]), float(point[1]), float(point[2]),
+                          self.ground, self.radius)
+        return float(s), float(d)
+
+    def __repr__(self) -> str:
+        return (f"SimWorld(radius={self.radius:g}, start={self.start.round(3).tolist()}, "
+                f"{self.map!r})")
+
+
+@dataclass(frozen=True)
+class SimCollision:
+    """A collision the sim detected: sim time (s), world ENU position, clearance (m)."""
+
+    t: float
+    position: np.ndarray
+    clearance: float
+
+
+class SimVehicle:
+    """One simulated vehicle bound to a UDP port; :meth:`run` serves until :meth:`stop`.
+
+    ``world`` (a :class:`SimWorld`) gives it a map to stand on and collide with; ``report``
+    is called with a line for each collision (the CLI prints it).
+    """
+
+    def __init__(self, config: SimConfig | None = None, *, world: SimWorld | None = None,
+                 report: Callable[[str], None] | None = None) -> None:
         try:
             from pymavlink.dialects.v20 import common as mavlink2
         except ImportError:
@@ -148,6 +260,10 @@ class SimVehicle:
         self.sock.setblocking(False)
         self.peer = cfg.target
         self.model = MulticopterModel(cfg.params)
+        self.world = world
+        self.report = report
+        self.collision: SimCollision | None = None  # the last one
+        self._crashed = False  # since arming
         self.custom_mode = HOLD_MODE
         self.armed = False
         self.landed = True
@@ -225,7 +341,7 @@ class SimVehicle:
             ls = _LANDED_IN_AIR
         self._send(self.mav.extended_sys_state_encode(3, ls))  # 3 = VTOL state MC
 
-    def _statustext(self, text: str, severity: int = 4) -> None:
+    def _statustext(self, text: str, severity: int = _SEVERITY_WARNING) -> None:
         self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
 
     def _ack(self, msg, command: int, result: int) -> None:
@@ -357,9 +473,10 @@ class SimVehicle:
                 self._statustext("Arming denied: no offboard signal")
                 return _TEMP_REJECTED
             self.armed = True
+            self._crashed = False
             self.airborne_since_arm = False
             self._t_armed = self.t
-            self._statustext("Armed by external command", 6)
+            self._statustext("Armed by external command", _SEVERITY_INFO)
             return _ACCEPTED
         if not self.armed:
             return _ACCEPTED
@@ -431,8 +548,10 @@ class SimVehicle:
                    velocity=[math.nan, math.nan, m.params.land_speed])
         else:  # Hold: where the mode was entered (on the ground: stays there)
             m.step(dt, self.hold_target if not self.landed else m.pos)
+        if self.world is not None:
+            self._contact()
         # land detector: airborne at once when lifting off, landed after 0.5 s on the ground
-        if m.pos[2] < -0.05:
+        if m.pos[2] < m.floor - 0.05:
             if self.landed:
                 self.landed = False
                 self.airborne_since_arm = self.armed
@@ -446,6 +565,30 @@ class SimVehicle:
                 self._t_touchdown = self.t
         if not self.landed and self.armed:
             self.airborne_since_arm = True
+
+    def _contact(self) -> None:
+        """The map under and around the vehicle: the floor of the next step, and collisions."""
+        w, m = self.world, self.model
+        assert w is not None
+        p = w.to_world(m.pos)
+        support, d = w.contact(p)
+        m.floor = float(w.start[2] - support)
+        if d >= w.radius or self._crashed:
+            return
+        if not in_collision(p[2] - support, d, w.radius):
+            return  # standing on, landing on or taking off from the surface below
+        self._crashed = True
+        self.collision = SimCollision(self.t, p, d)
+        # rounded down: the first step inside the radius has a clearance just below it
+        text = (f"Collision at {p[0]:.2f},{p[1]:.2f},{p[2]:.2f}: clearance "
+                f"{math.floor(d * 1000.0) / 1000.0:.3f} m")
+        self._statustext(text, _SEVERITY_CRITICAL)
+        m.vel[:] = 0.0  # it hit something: stops dead, then falls
+        if self.armed:
+            self._disarm("collision")
+        if self.report is not None:
+            self.report(f"{text} (world ENU, radius {w.radius:g} m, sim time {self.t:.2f} s); "
+                        "disarmed")
 
     def _emit(self) -> None:
         for mid, send in ((_MSG_HEARTBEAT, self._heartbeat),
@@ -517,9 +660,10 @@ class SimVehicle:
         self.sock.close()
 
 
-def run_sim(config: SimConfig, *, duration: float | None = None) -> None:
+def run_sim(config: SimConfig, *, world: SimWorld | None = None,
+            duration: float | None = None) -> None:
     """Run one simulated vehicle in this process (``octopilot sim``)."""
-    sim = SimVehicle(config)
+    sim = SimVehicle(config, world=world)
     try:
         sim.run(duration)
     finally:
