@@ -1,18 +1,20 @@
 """Flight tracking on the test zone: thetastar paths flown against ``octopilot sim --map``.
 
-For each scenario (A-F) and speed (1 and 2 m/s): plan with thetastar (radius 0.4) on the test
-zone's box model, then fly the path with :func:`octopilot.flight.fly_path` (what ``octopilot
-fly`` runs, its default setpoint rate) against ``octopilot sim --speedup 5 --map MAP`` in its
-own process, started on the ground below the scenario's start. Printed per run: the largest
-track-to-path distance, the smallest clearance of the airborne track, the goal error, the
-flight time and whether the sim reported a collision; then the largest deviation over the runs
-against ``TRACKING_ERROR_BOUND``.
+For each scenario (A-F) and speed (1 and 2 m/s): plan with thetastar for a 0.4 m vehicle as
+``octopilot fly`` does (:func:`octopilot.flight.plan_for_flight`: radius 0.4 plus the
+``--margin``, by default ``TRACKING_ERROR_BOUND``, halved and then dropped where no path
+fits) on the test zone's box model, then fly the path with :func:`octopilot.flight.fly_path`
+(what ``octopilot fly`` runs, its default setpoint rate) against ``octopilot sim --speedup 5
+--map MAP --vehicle-radius 0.4`` in its own process, started on the ground below the
+scenario's start. Printed per run: the margin the plan kept, the largest track-to-path
+distance, the smallest clearance of the airborne track, the goal error, the flight time and
+whether the sim reported a collision; then the largest deviation over the runs against
+``TRACKING_ERROR_BOUND``.
 
-The simulated vehicle's radius is by default ``0.4 - TRACKING_ERROR_BOUND``: the vehicle a
-0.4 m plan is safe for if the bound holds (its track keeps at least that clearance), so a
-collision there is the bound failing. With ``--vehicle-radius 0.4`` (the sim's default, the
-planning radius itself) every millimetre the track strays towards an obstacle the path passes
-at exactly 0.4 m is a crash; an aborted flight then shows its deviation up to the crash.
+The sim's vehicle is as large as the vehicle planned for, so a collision is a real one: the
+tracking error exceeded the margin the path kept. ``--margin 0`` plans for the bare radius, as
+the study did: the shortest paths graze corners at the radius, and every millimetre of
+tracking error towards such a corner is then a crash.
 
 Planning is deterministic (thetastar, seed 0); the flights are not quite (UDP timing, a shared
 machine), so figures move by a few millimetres between runs.
@@ -36,10 +38,9 @@ from tqdm import tqdm
 
 from octopilot.collision import CollisionChecker
 from octopilot.errors import FlightError
-from octopilot.flight import TRACKING_ERROR_BOUND, build_trajectory, fly_path
+from octopilot.flight import TRACKING_ERROR_BOUND, build_trajectory, fly_path, plan_for_flight
 from octopilot.flight.follow import polyline_distance
 from octopilot.flight.log import read_flight_log
-from octopilot.planners import make_planner
 from octopilot.testzone import SCENARIOS, test_zone_map
 
 RADIUS = 0.4
@@ -84,8 +85,9 @@ def fly_one(scenario: str, speed: float, maps: dict, tmp: Path, args) -> dict:
     sc = SCENARIOS[scenario]
     occupancy, map_path = maps[sc.bounds]
     checker = CollisionChecker(occupancy, RADIUS)
-    plan = make_planner("thetastar", checker).solve(sc.start, sc.goal, seed=SEED)
-    row: dict = {"scenario": scenario, "speed": speed, "length": plan.length}
+    plan, used = plan_for_flight(occupancy, RADIUS, sc.start, sc.goal, planner="thetastar",
+                                 margin=args.margin, seed=SEED)
+    row: dict = {"scenario": scenario, "speed": speed, "length": plan.length, "margin": used}
     if not plan:
         row["error"] = f"no path ({plan.status.value})"
         return row
@@ -114,7 +116,8 @@ def fly_one(scenario: str, speed: float, maps: dict, tmp: Path, args) -> dict:
 
 
 def fmt(row: dict) -> str:
-    head = f"{row['scenario']}  {row['speed']:3g} m/s  path {row['length']:6.2f} m"
+    head = (f"{row['scenario']}  {row['speed']:3g} m/s  path {row['length']:6.2f} m  "
+            f"margin {row['margin']:.2f} m")
     coll = row.get("collision") or "none"
     if "deviation" not in row:
         before = row.get("deviation_before")
@@ -131,8 +134,10 @@ def main() -> None:
     ap.add_argument("--scenarios", default="A,B,C,D,E,F", help="comma-separated ids")
     ap.add_argument("--speeds", default="1,2", help="comma-separated m/s")
     ap.add_argument("--speedup", type=float, default=5.0, help="octopilot sim --speedup")
-    ap.add_argument("--vehicle-radius", type=float, default=RADIUS - TRACKING_ERROR_BOUND,
-                    help="octopilot sim --vehicle-radius (default 0.4 - TRACKING_ERROR_BOUND)")
+    ap.add_argument("--vehicle-radius", type=float, default=RADIUS,
+                    help=f"octopilot sim --vehicle-radius (default {RADIUS:g}, the planned one)")
+    ap.add_argument("--margin", type=float, default=TRACKING_ERROR_BOUND,
+                    help="octopilot fly --margin (default TRACKING_ERROR_BOUND)")
     args = ap.parse_args()
     ids = [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
     unknown = [s for s in ids if s not in SCENARIOS]
@@ -140,8 +145,8 @@ def main() -> None:
         sys.exit(f"unknown scenarios {unknown}; known: {', '.join(SCENARIOS)}")
     speeds = [float(v) for v in args.speeds.split(",")]
     runs = [(s, v) for s in ids for v in speeds]
-    print(f"thetastar radius {RADIUS:g} m; octopilot sim --speedup {args.speedup:g} --map, "
-          f"vehicle radius {args.vehicle_radius:g} m; {len(runs)} flights")
+    print(f"thetastar radius {RADIUS:g} m + margin {args.margin:g} m; octopilot sim --speedup "
+          f"{args.speedup:g} --map, vehicle radius {args.vehicle_radius:g} m; {len(runs)} flights")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         maps: dict = {}

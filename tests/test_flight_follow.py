@@ -263,3 +263,25 @@ def test_follower_waits_for_a_vehicle_that_falls_behind(door):
     assert not f.reached(tr.points[0])
     # a waiting setpoint does not move, so neither does its feed-forward
     assert f.velocity.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_plan_for_flight_keeps_what_margin_the_door_allows_on_test_zone_d():
+    """D's door is too narrow for 0.4 + 0.1 m: the plan falls back, then is pushed out to the
+    margin wherever there is room; it stays free for the bare radius."""
+    from octopilot.collision import CollisionChecker
+    from octopilot.flight import plan_for_flight
+    from octopilot.planners import make_planner
+    from octopilot.postprocess import oversample
+    from octopilot.testzone import SCENARIOS, test_zone_map
+
+    sc = SCENARIOS["D"]
+    m = test_zone_map(bounds=sc.bounds)
+    res, kept = plan_for_flight(m, 0.4, sc.start, sc.goal)
+    assert res and res.stats["planned_margin"] < 0.1
+    chk = CollisionChecker(m, 0.4)
+    assert chk.segments_free(res.path[:-1], res.path[1:], count=False).all()
+    clear = chk.clearance(oversample(res.path, 0.01))
+    assert 0.05 <= kept < 0.1
+    assert clear.min() >= 0.4 + kept - 1e-3
+    bare = make_planner("thetastar", chk).solve(sc.start, sc.goal)
+    assert chk.clearance(oversample(bare.path, 0.01)).min() < 0.4 + 0.02  # it grazed

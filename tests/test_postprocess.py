@@ -183,3 +183,45 @@ def test_oversample_of_a_huge_path_is_an_input_error_not_an_overflow():
         oversample([[0, 0, 0], [1e150, 0, 0]], 0.7)
     with pytest.raises(InputError, match="max_spacing"):
         oversample([[-1e308, 0, 0], [1e308, 0, 0]], 0.7)
+
+
+def test_add_clearance_pushes_a_grazing_path_out_to_the_margin_where_there_is_room():
+    from octopilot.planners import make_planner
+    from octopilot.postprocess import add_clearance
+
+    m = OccupancyMap.from_boxes([(1, 1.2, -2, 0.5, 0, 2)], resolution=0.05,
+                                bounds=[-1, 3, -2, 2, 0, 2])
+    chk = CollisionChecker(m, 0.3)
+    tight = make_planner("thetastar", chk).solve([0, -1, 1], [2, -1, 1]).path
+    assert chk.clearance(oversample(tight, 0.01)).min() < 0.3 + chk.tol + 0.01
+    wide = add_clearance(tight, chk, 0.1)
+    np.testing.assert_array_equal(wide[[0, -1]], tight[[0, -1]])
+    assert chk.segments_free(wide[:-1], wide[1:], count=False).all()
+    assert chk.clearance(oversample(wide, 0.01)).min() >= 0.3 + chk.tol + 0.1 - 0.01
+
+
+def test_add_clearance_in_a_slot_narrower_than_the_margin_stays_free_and_centres():
+    from octopilot.postprocess import add_clearance
+
+    # a slot 0.8 m wide (y 0.6..1.4) through a wall: a 0.3 m ball has 0.1 m each side, less
+    # than the 0.2 m margin asked; the path enters off-centre
+    m = OccupancyMap.from_boxes([(1.5, 2.0, 0, 0.6, 0, 1), (1.5, 2.0, 1.4, 2, 0, 1)],
+                                resolution=0.05, bounds=[0, 3.5, 0, 2, 0, 1])
+    chk = CollisionChecker(m, 0.3)
+    path = np.array([[0.5, 0.93, 0.5], [3.0, 0.93, 0.5]])
+    assert chk.segments_free(path[:-1], path[1:], count=False).all()
+    out = add_clearance(path, chk, 0.2)
+    assert chk.segments_free(out[:-1], out[1:], count=False).all()
+    inside = out[(out[:, 0] > 1.6) & (out[:, 0] < 1.9)]
+    assert np.abs(inside[:, 1] - 1.0).max() < 0.03  # pulled to the slot's middle
+    assert chk.clearance(oversample(out, 0.01)).min() > chk.clearance(
+        oversample(path, 0.01)).min()
+
+
+def test_add_clearance_refuses_a_path_in_collision():
+    from octopilot.postprocess import add_clearance
+
+    m = OccupancyMap.from_boxes([(1, 1.2, -2, 2, 0, 2)], resolution=0.1,
+                                bounds=[-1, 3, -2, 2, 0, 2])
+    with pytest.raises(InputError, match="not collision-free"):
+        add_clearance([[0, 0, 1], [2, 0, 1]], CollisionChecker(m, 0.3), 0.1)

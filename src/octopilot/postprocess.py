@@ -26,7 +26,7 @@ from .collision import CollisionChecker, segment_free_nb
 from .errors import InputError, UnsafePathError
 from .planners._tree_kernels import surely_blocked_nb
 
-__all__ = ["oversample", "shortcut", "smooth"]
+__all__ = ["oversample", "shortcut", "smooth", "add_clearance"]
 
 #: refuse to over-sample into more points than this (a typo like spacing 1e-9 would exhaust memory)
 MAX_OVERSAMPLED_POINTS = 10_000_000
@@ -334,4 +334,91 @@ def smooth(path: object, checker: CollisionChecker, *, iterations: int = 100,
     final = _checked(chk, pts[:-1], pts[1:], count=False)
     if not final.all():  # pragma: no cover - every segment above was checked
         raise UnsafePathError("smooth produced a segment that does not re-verify (bug)")
+    return pts
+
+
+def add_clearance(path: object, checker: CollisionChecker, margin: float, *,
+                  spacing: float = 0.1, sweeps: int = 40) -> np.ndarray:
+    """Push the path away from obstacles, where there is room, to keep ``margin`` metres of
+    clearance beyond the checker's radius (for flight: a tracking error then stays outside it).
+
+    The shortest paths graze every corner they pass at exactly the radius. This resamples the
+    path to ``spacing`` and, sweep after sweep, moves each inner point whose exact clearance is
+    below ``radius + tol + margin`` up the clearance gradient (central differences, half a
+    cell) by at most what it lacks and at most a quarter cell a sweep; a move is kept only if
+    the point's two segments stay free for the radius. Where the free space is narrower than
+    the margin (a door), points settle where the clearance is largest. The result is verified
+    segment by segment.
+
+    Returns
+    -------
+    (k, 3) float64, same first and last point, every segment free for the checker's radius.
+
+    Examples
+    --------
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> m = OccupancyMap.from_boxes([(1, 1.2, -2, 0.5, 0, 2)], resolution=0.05,
+    ...                             bounds=[-1, 3, -2, 2, 0, 2])
+    >>> chk = CollisionChecker(m, 0.3)
+    >>> from octopilot.planners import make_planner
+    >>> tight = make_planner("thetastar", chk).solve([0, -1, 1], [2, -1, 1]).path
+    >>> round(float(chk.clearance(oversample(tight, 0.01)).min()), 2)  # grazes the wall's end
+    0.31
+    >>> wide = add_clearance(tight, chk, 0.1)
+    >>> round(float(chk.clearance(oversample(wide, 0.01)).min()), 2)
+    0.41
+    """
+    p = _as_path(path)
+    chk = _as_checker(checker)
+    if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 0):
+        raise InputError(f"margin must be a number of metres >= 0, got {margin!r}")
+    if not _checked(chk, p[:-1], p[1:], count=False).all():
+        raise InputError("add_clearance: the path is not collision-free for the radius")
+    if margin == 0 or len(p) < 2:
+        return p
+    pts = oversample(p, spacing).copy()
+    need = chk.radius + chk.tol + float(margin)
+    res = float(chk.map.resolution)
+    h, max_step = 0.5 * res, 0.25 * res
+    eye = np.eye(3)
+    for _ in range(int(sweeps)):
+        inner = pts[1:-1]
+        c = chk.clearance(inner)
+        low = np.flatnonzero(c < need)
+        if len(low) == 0:
+            break
+        q = inner[low]
+        grad = np.stack([chk.clearance(q + h * eye[d]) - chk.clearance(q - h * eye[d])
+                         for d in range(3)], axis=1) / (2 * h)
+        norm = np.linalg.norm(grad, axis=1)
+        ok = norm > 1e-6  # on a ridge of the clearance (a door's middle): stay
+        if not ok.any():
+            break
+        step = np.minimum(need - c[low], max_step)[:, None] * grad / np.where(ok, norm, 1)[:, None]
+        cand = q + np.where(ok[:, None], step, 0.0)
+        idx = low[ok] + 1  # indices into pts
+        new = pts.copy()
+        new[idx] = cand[ok]
+        # keep a move only where both of its segments stay free with the neighbours' moves;
+        # undo the failures until every segment is free (each undo only restores old points)
+        moved = np.zeros(len(pts), bool)
+        moved[idx] = True
+        while True:
+            free = _checked(chk, new[:-1], new[1:], count=False)
+            bad = ~free
+            if not bad.any():
+                break
+            undo = np.zeros(len(pts), bool)
+            undo[:-1] |= bad & moved[:-1]
+            undo[1:] |= bad & moved[1:]
+            if not undo.any():  # pragma: no cover - only moved points change segments
+                raise UnsafePathError("add_clearance: a segment of unmoved points fails (bug)")
+            new[undo] = pts[undo]
+            moved &= ~undo
+        if not moved.any():
+            break
+        pts = new
+    final = _checked(chk, pts[:-1], pts[1:], count=False)
+    if not final.all():  # pragma: no cover - every sweep ends with all segments free
+        raise UnsafePathError("add_clearance produced a segment that does not re-verify (bug)")
     return pts

@@ -38,6 +38,10 @@ def register(subparsers: Any) -> None:
                                          "radius in --path)")
     p.add_argument("--path", metavar="PATH.json",
                    help="fly a path written by `octopilot plan -o` instead of planning")
+    p.add_argument("--margin", type=float, default=None, metavar="M",
+                   help="plan for --radius + M so tracking errors keep the full radius "
+                        "(default: the stated tracking-error bound, 0.1 m; halved, then 0, "
+                        "where no path fits; ignored with --path)")
     p.add_argument("--speed", type=float, default=1.0, metavar="V",
                    help="commanded speed along the path, m/s (default 1.0)")
     p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
@@ -141,12 +145,13 @@ def run(args: argparse.Namespace) -> int:
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
     checker = CollisionChecker(occupancy, radius)
     if args.path is None:
-        path, planner = _plan(args, checker, start, goal)
+        path, planner, used = _plan(args, checker, start, goal)
         if path is None:
             return 1
     else:
         from ..planners.base import path_length
 
+        used = 0.0  # a path planned elsewhere: its margin is unknown
         print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
               f"{path_length(path):.3f} m")
 
@@ -162,8 +167,9 @@ def run(args: argparse.Namespace) -> int:
     if result.min_clearance < radius:
         print(f"note: the track came {radius - result.min_clearance:.3f} m inside the radius "
               f"(tracking error: at most {TRACKING_ERROR_BOUND:g} m against `octopilot sim` in "
-              f"octopilot's tests, more on a real vehicle in wind); plan with --radius "
-              f"{radius + TRACKING_ERROR_BOUND:g} to keep the full radius")
+              f"octopilot's tests, more on a real vehicle in wind; the path kept a {used:g} m "
+              "margin); fly with a larger --margin (or plan with a larger --radius) to keep "
+              "the full radius")
     if args.log:
         print(f"flight log: {args.log} ({len(result.track)} positions in flight)")
     if args.plot:
@@ -176,11 +182,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plan(args: argparse.Namespace, checker: Any, start: Any, goal: Any) -> tuple[Any, str]:
+def _plan(args: argparse.Namespace, checker: Any, start: Any,
+          goal: Any) -> tuple[Any, str, float]:
+    """Plan for the checker's radius plus the tracking margin: (path or None, planner name,
+    margin used)."""
     import sys
 
     from ..errors import InputError, InvalidGoalError, InvalidStartError
-    from ..planners import PlanStatus, available_planners, make_planner
+    from ..planners import PlanStatus, available_planners
 
     names = available_planners()
     name = args.planner or _DEFAULT_PLANNER
@@ -190,8 +199,14 @@ def _plan(args: argparse.Namespace, checker: Any, start: Any, goal: Any) -> tupl
         raise InputError(f"--seed must be >= 0, got {args.seed}")
     if args.time_limit is not None and not args.time_limit > 0:
         raise InputError(f"--time-limit must be seconds > 0, got {args.time_limit:g}")
-    res = make_planner(name, checker, **parse_options(args.option)).solve(
-        start, goal, seed=args.seed, time_limit=args.time_limit)
+    from ..flight.mission import TRACKING_ERROR_BOUND, plan_for_flight
+
+    margin = TRACKING_ERROR_BOUND if args.margin is None else args.margin
+    if not (math.isfinite(margin) and margin >= 0):
+        raise InputError(f"--margin must be metres >= 0, got {margin:g}")
+    res, used = plan_for_flight(checker.map, checker.radius, start, goal, planner=name,
+                                margin=margin, seed=args.seed, time_limit=args.time_limit,
+                                **parse_options(args.option))
     if res.status is PlanStatus.INVALID_START:
         raise InvalidStartError(res.message)
     if res.status is PlanStatus.INVALID_GOAL:
@@ -199,7 +214,12 @@ def _plan(args: argparse.Namespace, checker: Any, start: Any, goal: Any) -> tupl
     if not res:
         print(f"octopilot: no path: {name} found no path ({res.message or res.status.value}); "
               "nothing flown", file=sys.stderr)
-        return None, name
+        return None, name, used
     print(f"plan: {name}, length {res.length:.3f} m, {len(res.path)} waypoints, "
-          f"{res.time_s:.3f} s")
-    return res.path, name
+          f"{res.time_s:.3f} s; clearance at least radius {checker.radius:g} + {used:g} m "
+          f"(tracking margin {margin:g} m)")
+    if used < margin:
+        print(f"note: the free space allows only {used:g} m of the {margin:g} m tracking margin "
+              f"somewhere on this path, so the track may come up to "
+              f"{max(TRACKING_ERROR_BOUND - used, 0.0):.3f} m inside the radius there")
+    return res.path, name, used

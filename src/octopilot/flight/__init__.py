@@ -7,11 +7,18 @@ from __future__ import annotations
 
 from .follow import FlightPlanError, SetpointFollower, Trajectory, build_trajectory
 from .frames import enu_to_ned, ned_to_enu, px4_custom_mode
-from .mission import TRACKING_ERROR_BOUND, FlightAbortedError, FlightResult, fly_path
+from .mission import (
+    TRACKING_ERROR_BOUND,
+    FlightAbortedError,
+    FlightResult,
+    fly_path,
+    plan_for_flight,
+)
 from .offboard import OffboardClient, VehicleState
 
 __all__ = [
     "fly_path",
+    "plan_for_flight",
     "FlightResult",
     "FlightAbortedError",
     "FlightPlanError",

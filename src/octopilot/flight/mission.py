@@ -54,7 +54,7 @@ from .log import FlightLog
 from .offboard import DEFAULT_CONNECT, OffboardClient, VehicleState
 
 __all__ = ["FlightResult", "FlightAbortedError", "fly_path", "default_origin",
-           "TRACKING_ERROR_BOUND"]
+           "plan_for_flight", "TRACKING_ERROR_BOUND"]
 
 #: Largest distance (m) between the flown track and the verified path that octopilot's own
 #: tests accept at speeds up to 2 m/s against ``octopilot sim`` (PX4 default gains, position
@@ -65,6 +65,69 @@ __all__ = ["FlightResult", "FlightAbortedError", "fly_path", "default_origin",
 #: up to 0.07 m on the tests' paths.
 #: A real vehicle adds its estimator's error, wind and its own gains.
 TRACKING_ERROR_BOUND = 0.1
+
+
+
+def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, *,
+                    planner: str = "thetastar", margin: float = TRACKING_ERROR_BOUND,
+                    seed: int | None = None, time_limit: float | None = None,
+                    **options: Any) -> tuple[Any, float]:
+    """Plan a path to fly, keeping ``margin`` metres of clearance beyond ``radius`` where
+    there is room, so that the flown track keeps the full radius.
+
+    A path planned for the vehicle's bare radius passes obstacles at that radius (the shortest
+    paths graze corners), so any tracking error takes the vehicle inside it. This plans for
+    ``radius + margin`` first (``margin`` defaults to :data:`TRACKING_ERROR_BOUND`), then, when
+    no path fits (a passage narrower than the margin allows, or a start or goal closer than it
+    to an obstacle), for ``radius + margin / 2`` and for ``radius`` alone; a path planned with
+    less than ``margin`` is then pushed away from obstacles where there is room
+    (:func:`octopilot.postprocess.add_clearance`) and verified for ``radius``.
+
+    Returns ``(result, margin kept)``: the result (its path the one to fly; for a solved one,
+    the smallest clearance along the path less ``radius``, capped at ``margin``), or the bare
+    radius's unsolved result and 0 (its status says why).
+
+    Examples
+    --------
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> m = OccupancyMap.from_boxes([(1, 1.2, -2, 0.5, 0, 2)], resolution=0.1,
+    ...                             bounds=[-1, 3, -2, 2, 0, 2])
+    >>> res, kept = plan_for_flight(m, 0.3, [0, -1, 1], [2, -1, 1])
+    >>> bool(res), kept
+    (True, 0.1)
+    """
+    import dataclasses
+
+    from .._validate import as_radius
+    from ..collision import CollisionChecker
+    from ..planners import make_planner
+    from ..planners.base import path_length
+    from ..postprocess import add_clearance, oversample
+
+    radius = as_radius(radius, "radius")
+    if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 0):
+        raise InputError(f"margin must be a number of metres >= 0, got {margin!r}")
+    margins = [float(margin), 0.5 * float(margin), 0.0] if margin > 0 else [0.0]
+    res = None
+    for m in margins:
+        res = make_planner(planner, CollisionChecker(occupancy, radius + m), **options).solve(
+            start, goal, seed=seed, time_limit=time_limit)
+        if res:
+            break
+    assert res is not None
+    if not res:
+        return res, 0.0
+    bare = CollisionChecker(occupancy, radius)
+    path = res.path
+    if m < margin:
+        path = add_clearance(path, bare, float(margin))
+        res = dataclasses.replace(res, path=path, length=path_length(path),
+                                  stats={**res.stats, "planned_margin": m,
+                                         "pushed_to_margin": float(margin)})
+    low = float(bare.clearance(oversample(path, 0.25 * occupancy.resolution)).min())
+    kept = min(float(margin), max(0.0, low - radius))
+    return res, (float(margin) if m == margin else round(kept, 3))
+
 
 _LANDED_ON_GROUND = 1
 _PRESTREAM_S = 1.5  # PX4 wants > 1 s of stream before Offboard; margin for jitter
