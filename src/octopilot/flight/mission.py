@@ -117,16 +117,15 @@ def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, 
     assert res is not None
     if not res:
         return res, 0.0
+    if m == margin:
+        return res, float(margin)  # every segment is free for radius + margin
     bare = CollisionChecker(occupancy, radius)
-    path = res.path
-    if m < margin:
-        path = add_clearance(path, bare, float(margin))
-        res = dataclasses.replace(res, path=path, length=path_length(path),
-                                  stats={**res.stats, "planned_margin": m,
-                                         "pushed_to_margin": float(margin)})
+    path = add_clearance(res.path, bare, float(margin))
+    res = dataclasses.replace(res, path=path, length=path_length(path),
+                              stats={**res.stats, "planned_margin": m,
+                                     "pushed_to_margin": float(margin)})
     low = float(bare.clearance(oversample(path, 0.25 * occupancy.resolution)).min())
-    kept = min(float(margin), max(0.0, low - radius))
-    return res, (float(margin) if m == margin else round(kept, 3))
+    return res, round(min(float(margin), max(0.0, low - radius)), 3)
 
 
 _LANDED_ON_GROUND = 1
