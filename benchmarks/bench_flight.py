@@ -129,6 +129,120 @@ def fmt(row: dict) -> str:
             f"collision: {coll}")
 
 
+def px4_main(args) -> None:
+    """``--px4``: the flights on the real PX4 (see ``_px4_flights.py``)."""
+    import json
+    import os
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import _px4_flights as px
+    from octopilot.flight.sitl import find_px4_sitl
+
+    root = find_px4_sitl(args.px4_root or Path(__file__).resolve().parents[2] / "shared" /
+                         "px4-sitl")
+    if root is None:
+        sys.exit("PX4 SITL not found: give --px4-root or set OCTOPILOT_PX4_SITL")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = out / "px4_flights.jsonl"
+    done: dict[str, dict] = {}
+    if args.resume and results.is_file():
+        for line in results.read_text().splitlines():
+            try:
+                row = json.loads(line)
+                done[row["case"]] = row
+            except (ValueError, KeyError):
+                continue  # a half-written last line
+    ids = [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
+    cases = []
+    for mode in args.modes.split(","):
+        for radius in (float(r) for r in args.radii.split(",")):
+            for s in ids:
+                for v in (float(x) for x in args.speeds.split(",")):
+                    cid = px.case_id(s, mode, radius, v, args.px4_margin)
+                    if cid not in done:
+                        cases.append(dict(case=cid, scenario=s, mode=mode, radius=radius,
+                                          speed=v, margin=args.px4_margin, root=str(root),
+                                          sim=not args.no_sim, logs=str(out / "logs")))
+    print(f"PX4 SITL {root}: {len(cases)} flights to run ({len(done)} done), "
+          f"{args.jobs} at a time")
+    template = None
+    if any(c["mode"] == "vision" for c in cases):
+        template = px.vision_template(root, out / "vision-params", 9)
+    free = list(range(args.jobs))
+    import threading
+
+    lock = threading.Lock()
+
+    def one(c: dict) -> dict:
+        with lock:
+            inst = free.pop()
+        try:
+            spec = {**c, "instance": inst, "template": str(template) if template else ""}
+            env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+            pr = subprocess.run([sys.executable, str(Path(px.__file__))],
+                                input=json.dumps(spec), capture_output=True, text=True,
+                                env=env, timeout=900)
+            lines = [ln for ln in pr.stdout.splitlines() if ln.startswith("RESULT ")]
+            if lines:
+                return json.loads(lines[-1][7:])
+            return {**{k: c[k] for k in ("case", "scenario", "mode", "radius", "speed")},
+                    "status": "error", "reason": (pr.stderr or pr.stdout)[-300:]}
+        finally:
+            with lock:
+                free.append(inst)
+
+    rows = list(done.values())
+    with ThreadPoolExecutor(args.jobs) as pool, results.open("a") as f:
+        futs = [pool.submit(one, c) for c in cases]
+        for fut in tqdm(as_completed(futs), total=len(futs), desc="PX4 flights",
+                        unit="flight", file=sys.stderr):
+            row = fut.result()
+            rows.append(row)
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            tqdm.write(px4_fmt(row), file=sys.stdout)
+    px4_summary(rows)
+
+
+def _f(v, fmt=".3f") -> str:
+    return "-" if v is None or (isinstance(v, float) and v != v) else format(v, fmt)
+
+
+def px4_fmt(r: dict) -> str:
+    head = (f"{r['scenario']} {r['mode']:6s} r {r['radius']:g} {r['speed']:g} m/s "
+            f"need {_f(r.get('margin_needed'))} kept {_f(r.get('margin_kept'))}")
+    if r.get("status") != "landed":
+        return f"{head}  {r.get('status')}: {r.get('reason', '')[:160]}"
+    return (f"{head}  landed: true max dev {_f(r['true_max_dev'])} min clear "
+            f"{_f(r['true_min_clear'])} landing err {_f(r['landing_error'])}  time "
+            f"{_f(r['flight_time'], '.1f')} s (sim {_f(r.get('sim_flight_time'), '.1f')} s)  "
+            f"nav err p95/max {_f(r.get('nav_err_p95'))}/{_f(r.get('nav_err_max'))} control "
+            f"p95/max {_f(r.get('control_err_p95'))}/{_f(r.get('control_err_max'))} hover "
+            f"p95/max {_f(r.get('hover_err_p95'))}/{_f(r.get('hover_err_max'))}")
+
+
+def px4_summary(rows: list[dict]) -> None:
+    print("\nsummary (truth from SIH's HIL_STATE_QUATERNION):")
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["mode"], r["radius"]), []).append(r)
+    for (mode, radius), rs in sorted(groups.items()):
+        landed = [r for r in rs if r.get("status") == "landed"]
+        refused = [r for r in rs if r.get("status") == "refused"]
+        other = [r for r in rs if r.get("status") not in ("landed", "refused")]
+        unsafe = [r for r in landed if r["true_min_clear"] < radius]
+        line = (f"  {mode:6s} r {radius:g}: {len(landed)} landed, {len(refused)} refused "
+                f"before arming, {len(other)} other; true clearance below the radius on "
+                f"{len(unsafe)}")
+        if landed:
+            line += (f"; min true clearance {min(r['true_min_clear'] for r in landed):.3f} m, "
+                     f"max true dev {max(r['true_max_dev'] for r in landed):.3f} m, max "
+                     f"landing error {max(r['landing_error'] for r in landed):.3f} m")
+        print(line)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", default="A,B,C,D,E,F", help="comma-separated ids")
@@ -138,7 +252,24 @@ def main() -> None:
                     help=f"octopilot sim --vehicle-radius (default {RADIUS:g}, the planned one)")
     ap.add_argument("--margin", type=float, default=TRACKING_ERROR_BOUND,
                     help="octopilot fly --margin (default TRACKING_ERROR_BOUND)")
+    ap.add_argument("--px4", action="store_true",
+                    help="fly the real PX4 (SIH) instead of octopilot sim, judged on its truth")
+    ap.add_argument("--px4-root", default=None, help="PX4 SITL folder (default "
+                    "$OCTOPILOT_PX4_SITL or ../shared/px4-sitl beside the repository)")
+    ap.add_argument("--modes", default="vision,gps", help="--px4: position sources")
+    ap.add_argument("--radii", default="0.25,0.4", help="--px4: vehicle radii, m")
+    ap.add_argument("--px4-margin", default="auto",
+                    help="--px4: auto (octopilot fly's default), a number, or none (fly "
+                         "whatever the margin: calibration)")
+    ap.add_argument("--jobs", type=int, default=2, help="--px4: flights at a time")
+    ap.add_argument("--out", default="bench-flight-px4", help="--px4: results folder")
+    ap.add_argument("--resume", action="store_true", help="--px4: skip cases in --out")
+    ap.add_argument("--no-sim", action="store_true",
+                    help="--px4: do not fly each path against octopilot sim for its time")
     args = ap.parse_args()
+    if args.px4:
+        px4_main(args)
+        return
     ids = [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
     unknown = [s for s in ids if s not in SCENARIOS]
     if unknown:

@@ -131,11 +131,12 @@ def test_ground_in_map_leaves_radius_unverified_at_the_bottom():
                          ground_clearance=0.0)
 
 
-def _fly_model(tr, speed, follower_dt=0.05, physics_dt=1 / 250, feedforward=True):
+def _fly_model(tr, speed, follower_dt=0.05, physics_dt=1 / 250, feedforward=True,
+               chord_tolerance=0.05):
     """The follower at 20 Hz against the sim's multirotor model, positions every step;
     position + velocity feed-forward setpoints, or position only."""
     origin = tr.points[0]
-    f = SetpointFollower(tr, speed=speed)
+    f = SetpointFollower(tr, speed=speed, chord_tolerance=chord_tolerance)
     veh = MulticopterModel()
     sp = enu_to_ned(f.setpoint, origin)[0]
     vel = np.zeros(3) if feedforward else None
@@ -181,10 +182,38 @@ def test_feedforward_holds_a_right_angle(empty, speed):
 
 
 def test_position_only_setpoints_cut_the_right_angle(empty):
-    # the same flight without the feed-forward breaks the bound the test above holds
+    # the same flight without the feed-forward, and without the chord rule that holds the
+    # setpoint back at corners, breaks the bound the test above holds
     tr = build_trajectory(RIGHT_ANGLE, empty, takeoff=[0, 0, 0], speed=1.0)
-    _, track, _ = _fly_model(tr, 1.0, feedforward=False)
+    _, track, _ = _fly_model(tr, 1.0, feedforward=False, chord_tolerance=None)
     assert polyline_distance(track, tr.verified_polyline).max() > CORNER_BOUND + 0.02
+
+
+def test_chord_rule_keeps_a_lagging_vehicle_round_the_corner(empty):
+    # position-only setpoints trail by v / MPC_XY_P: the chord rule still holds the corner
+    tr = build_trajectory(RIGHT_ANGLE, empty, takeoff=[0, 0, 0], speed=1.0)
+    _, free_track, _ = _fly_model(tr, 1.0, feedforward=False, chord_tolerance=None)
+    _, held_track, sps = _fly_model(tr, 1.0, feedforward=False, chord_tolerance=0.05)
+    line = tr.verified_polyline
+    assert polyline_distance(held_track, line).max() < \
+        polyline_distance(free_track, line).max() - 0.01
+    assert polyline_distance(sps, tr.points).max() <= 1e-9
+
+
+def test_chord_reach_stops_short_of_cutting_a_corner():
+    m = OccupancyMap.from_boxes([], resolution=0.1, bounds=[-1, 5, -1, 5, 0, 2])
+    tr = build_trajectory(RIGHT_ANGLE, CollisionChecker(m, 0.2), takeoff=[0, 0, 0])
+    s0 = tr.arc[1] + 1.0  # 1 m along the first leg, 2 m before the corner
+    # on a straight stretch the chord reaches as far as asked
+    assert tr.chord_reach(s0, s0 + 1.5, 0.05) == pytest.approx(s0 + 1.5)
+    # across the corner: the chord from 1 m before it may end only a little past it
+    s1 = tr.arc[2] - 1.0
+    reach = tr.chord_reach(s1, s1 + 2.0, 0.05)
+    assert tr.arc[2] < reach < tr.arc[2] + 0.06
+    a, b, c = tr.point_at(s1), tr.point_at(reach), tr.points[2]
+    ab = b - a
+    t = float((c - a) @ ab / (ab @ ab))
+    assert np.linalg.norm(c - (a + t * ab)) <= 0.05 + 1e-6
 
 
 def test_corner_speed_limits_known_values():

@@ -8,7 +8,6 @@ import json
 import os
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -28,6 +27,7 @@ from octopilot.flight.offboard import (  # noqa: E402
     TYPE_MASK_POSITION_VELOCITY_YAW,
     OffboardClient,
 )
+from octopilot.flight.sim import SimProcess, free_udp_port  # noqa: E402
 from octopilot.occupancy import OccupancyMap  # noqa: E402
 from octopilot.planners import available_planners, make_planner  # noqa: E402
 from octopilot.testzone import SCENARIOS, test_zone_map  # noqa: E402
@@ -43,35 +43,19 @@ CORNER_BOUND = 0.08
 
 
 def free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    return free_udp_port()
 
 
-class Sim:
-    """`octopilot sim` in its own process on ephemeral loopback ports."""
+class Sim(SimProcess):
+    """`octopilot sim` on ephemeral loopback ports, sped up, on a perfect estimate unless the
+    flags say ``--nav``."""
 
     def __init__(self, *flags: str) -> None:
-        self.client_port = free_port()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "octopilot", "sim", "--bind", "127.0.0.1:0",
-             "--target", f"127.0.0.1:{self.client_port}", "--speedup", str(SPEEDUP), *flags],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        line = self.proc.stdout.readline()  # printed once the socket is bound
-        assert line.startswith("octopilot sim:"), (line, self.proc.stderr.read())
-        self.url = f"udpin:127.0.0.1:{self.client_port}"
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(5)
-
-    def stderr(self) -> str:
-        """What it printed on stderr (kills it first)."""
-        self.kill()
-        return self.proc.stderr.read()
+        nav = "exact"
+        if "--nav" in flags:
+            i = flags.index("--nav")
+            nav, flags = flags[i + 1], flags[:i] + flags[i + 2:]
+        super().__init__(*flags, speedup=SPEEDUP, nav=nav)
 
 
 @pytest.fixture

@@ -49,6 +49,9 @@ class Link:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.reports = []
+        # the controller's tests fly on a perfect estimate unless they say otherwise
+        cfg.setdefault("nav", "exact")
+        cfg.setdefault("truth_target", None)
         self.sim = SimVehicle(SimConfig(bind=("127.0.0.1", 0), target=self.sock.getsockname(),
                                         **cfg), world=world, report=self.reports.append)
         self.mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=191)

@@ -38,10 +38,29 @@ def register(subparsers: Any) -> None:
                                          "radius in --path)")
     p.add_argument("--path", metavar="PATH.json",
                    help="fly a path written by `octopilot plan -o` instead of planning")
-    p.add_argument("--margin", type=float, default=None, metavar="M",
-                   help="plan for --radius + M so tracking errors keep the full radius "
-                        "(default: the stated tracking-error bound, 0.1 m; halved, then 0, "
-                        "where no path fits; ignored with --path)")
+    p.add_argument("--margin", default="auto", metavar="auto|M",
+                   help="metres of clearance beyond --radius the path must keep so that "
+                        "tracking errors keep the full radius; auto (default): the expected "
+                        "tracking error of this vehicle at --speed, from what PX4 says of its "
+                        "position accuracy plus its controller's error; fly refuses before "
+                        "arming where no path keeps it, or where M is below it")
+    p.add_argument("--truth", metavar="URL",
+                   help="MAVLink link the vehicle's true pose arrives on (PX4 SIH: "
+                        "udpin:0.0.0.0:19410 + instance, HIL_STATE_QUATERNION): recorded in "
+                        "the log, and the summary's clearance and deviation are the truth's")
+    p.add_argument("--vision", metavar="URL",
+                   help="MAVLink link an external position source sends poses on "
+                        "(HIL_STATE_QUATERNION, ATT_POS_MOCAP or ODOMETRY): forwarded to PX4 "
+                        "as ODOMETRY at up to 50 Hz, EKF2 set to fuse it (the same URL as "
+                        "--truth shares the link)")
+    p.add_argument("--goal-tolerance", type=float, default=None, metavar="M",
+                   help="the goal is reached when the estimate stays within M metres of it "
+                        "for --dwell seconds (default from the position source: 0.15 m with "
+                        "vision, 0.9 m with GPS)")
+    p.add_argument("--dwell", type=float, default=1.0, metavar="S",
+                   help="seconds within --goal-tolerance before landing (default 1)")
+    p.add_argument("--estimate-timeout", type=float, default=60.0, metavar="S",
+                   help="seconds to wait for PX4's position estimate before arming (default 60)")
     p.add_argument("--speed", type=float, default=1.0, metavar="V",
                    help="commanded speed along the path, m/s (default 1.0)")
     p.add_argument("--connect", default="udpin:0.0.0.0:14540", metavar="URL",
@@ -94,13 +113,31 @@ def read_path_json(path: str | Path) -> tuple[Any, float | None, str]:
     return np.ascontiguousarray(pts), radius, str(data.get("planner", "?"))
 
 
+def _parse_margin(text: str) -> float | None:
+    """``--margin``: None for auto, else metres >= 0."""
+    from ..errors import InputError
+
+    if str(text).strip().lower() == "auto":
+        return None
+    try:
+        m = float(text)
+    except ValueError:
+        raise InputError(f"--margin must be 'auto' or metres >= 0, got {text!r}") from None
+    if not (math.isfinite(m) and m >= 0):
+        raise InputError(f"--margin must be 'auto' or metres >= 0, got {text!r}")
+    return m
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``octopilot fly`` (see :func:`register`)."""
+    import sys
+
     import numpy as np
 
     from .._validate import as_bounds, as_radius, parse_floats
     from ..errors import InputError, MapFormatError
     from ..flight.connection import parse_connection
+    from ..flight.pose import check_pose_url
 
     # every cheap check before reading the map or touching the vehicle
     if args.path is None and (args.start is None or args.goal is None):
@@ -113,7 +150,21 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--setpoint-rate must be > 2 Hz, got {args.setpoint_rate:g}")
     if not (args.heartbeat_timeout > 0):
         raise InputError(f"--heartbeat-timeout must be > 0 s, got {args.heartbeat_timeout:g}")
+    if not (args.estimate_timeout > 0 and math.isfinite(args.estimate_timeout)):
+        raise InputError(f"--estimate-timeout must be > 0 s, got {args.estimate_timeout:g}")
+    if args.goal_tolerance is not None and not (args.goal_tolerance > 0 and
+                                                math.isfinite(args.goal_tolerance)):
+        raise InputError(f"--goal-tolerance must be metres > 0, got {args.goal_tolerance:g}")
+    if not (args.dwell >= 0 and math.isfinite(args.dwell)):
+        raise InputError(f"--dwell must be seconds >= 0, got {args.dwell:g}")
+    given_margin = _parse_margin(args.margin)
     parse_connection(args.connect, "--connect")
+    truth_url = check_pose_url(args.truth, "--truth") if args.truth else None
+    vision_url = check_pose_url(args.vision, "--vision") if args.vision else None
+    for url, flag in ((truth_url, "--truth"), (vision_url, "--vision")):
+        if url is not None and url == args.connect:
+            raise InputError(f"{flag} {url} is the --connect link: poses come on a link of "
+                             "their own (PX4 SIH's ground truth: udp 19410 + instance)")
     origin = np.array(parse_floats(args.origin, 3, "--origin")) if args.origin else None
     bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") \
         if args.bounds else None
@@ -126,6 +177,8 @@ def run(args: argparse.Namespace) -> int:
         from ..viz import require_plotting
 
         require_plotting(kind)
+    if args.log is not None:
+        check_output_path(args.log, "--log")
     map_path = Path(args.map)
     if not map_path.is_file():
         raise MapFormatError(f"map file not found: {map_path}")
@@ -138,58 +191,98 @@ def run(args: argparse.Namespace) -> int:
         radius = as_radius(args.radius if args.radius is not None else 0.4, "--radius")
         start = np.array(parse_floats(args.start, 3, "--start"))
         goal = np.array(parse_floats(args.goal, 3, "--goal"))
+        _check_planner_args(args)
 
     from ..collision import CollisionChecker
+    from ..flight.mission import FlightSession, check_margin, path_margin
     from ..occupancy import OccupancyMap
 
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
     checker = CollisionChecker(occupancy, radius)
-    if args.path is None:
-        path, planner, used = _plan(args, checker, start, goal)
-        if path is None:
-            return 1
-    else:
-        from ..planners.base import path_length
+    if args.path is None:  # the points themselves, before anything is asked of the vehicle
+        _check_endpoints(checker, start, goal)
 
-        used = 0.0  # a path planned elsewhere: its margin is unknown
-        print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
-              f"{path_length(path):.3f} m")
+    def progress(text: str) -> None:
+        print(f"octopilot: {text}", file=sys.stderr, flush=True)
 
-    from ..flight.mission import TRACKING_ERROR_BOUND, fly_path
+    session = FlightSession(args.connect, truth=truth_url, vision=vision_url,
+                            heartbeat_timeout=args.heartbeat_timeout,
+                            setpoint_rate=args.setpoint_rate,
+                            estimate_timeout=args.estimate_timeout, progress=progress)
+    with session:
+        budget = session.budget(args.speed)
+        print(f"vehicle: {session.accuracy}; expected tracking error at {args.speed:g} m/s "
+              f"{budget.describe()}")
+        need = budget.total if given_margin is None else given_margin
+        # a given margin below what the vehicle needs is refused before planning
+        check_margin(math.inf, np.zeros(3), budget, given_margin, radius=radius)
+        if args.path is None:
+            path, planner, kept = _plan(args, checker, start, goal, need)
+            if path is None:
+                return 1
+        else:
+            from ..planners.base import path_length
 
-    result = fly_path(path, checker, connect=args.connect, origin=origin, speed=args.speed,
-                      log_path=args.log, heartbeat_timeout=args.heartbeat_timeout,
-                      setpoint_rate=args.setpoint_rate)
+            kept = path_margin(path, checker)[0]
+            print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
+                  f"{path_length(path):.3f} m; keeps {kept:.3f} m beyond the radius")
+        result = session.fly(path, checker, origin=origin, speed=args.speed,
+                             margin="auto" if given_margin is None else given_margin,
+                             goal_tolerance=args.goal_tolerance, dwell=args.dwell,
+                             log_path=args.log)
+    truth = result.truth is not None
+    which = "true" if truth else "estimated"
+    dev = result.true_max_deviation if truth else result.max_deviation
+    clear = result.true_min_clearance if truth else result.min_clearance
     print(f"flight: {result.flight_time_s:.1f} s from arming to touchdown at "
-          f"{args.speed:g} m/s; max distance track to path {result.max_deviation:.3f} m; "
-          f"min clearance of the track {result.min_clearance:.3f} m (radius {radius:g} m); "
-          f"closest to goal {result.goal_error:.3f} m")
-    if result.min_clearance < radius:
-        print(f"note: the track came {radius - result.min_clearance:.3f} m inside the radius "
-              f"(tracking error: at most {TRACKING_ERROR_BOUND:g} m against `octopilot sim` in "
-              f"octopilot's tests, more on a real vehicle in wind; the path kept a {used:g} m "
-              "margin); fly with a larger --margin (or plan with a larger --radius) to keep "
-              "the full radius")
+          f"{args.speed:g} m/s; max distance track to path {dev:.3f} m ({which}); "
+          f"min clearance of the track {clear:.3f} m ({which}; radius {radius:g} m); "
+          f"landed {result.landing_error:.3f} m from the goal ({which})")
+    if truth:
+        print(f"estimate: max distance to path {result.max_deviation:.3f} m, min clearance "
+              f"{result.min_clearance:.3f} m")
+    else:
+        print("note: no --truth: these figures are PX4's estimate, which can be off by "
+              f"{budget.navigation:.2f} m; safety is judged on the truth")
+    if clear < radius:
+        print(f"warning: the {which} track came {radius - clear:.3f} m inside the radius "
+              f"(expected tracking error {budget.describe()}; the path kept {kept:.3f} m)")
+    if session.param_changes:
+        print("PX4 parameters set: " + ", ".join(str(c) for c in session.param_changes))
     if args.log:
         print(f"flight log: {args.log} ({len(result.track)} positions in flight)")
     if args.plot:
         from .. import viz
 
+        tracks = {"path": result.path, "flown (estimate)": result.track}
+        if truth:
+            tracks["flown (truth)"] = result.truth
         draw = viz.plot_top_view if args.plot.lower().endswith(".png") else viz.plot_3d_html
-        draw(occupancy, {"path": result.path, "flown": result.track}, path[0], path[-1],
+        draw(occupancy, tracks, path[0], path[-1],
              args.plot, title=f"{map_path.name}: {planner}, flown at {args.speed:g} m/s")
         print(f"plot: {args.plot}")
     return 0
 
 
-def _plan(args: argparse.Namespace, checker: Any, start: Any,
-          goal: Any) -> tuple[Any, str, float]:
-    """Plan for the checker's radius plus the tracking margin: (path or None, planner name,
-    margin used)."""
-    import sys
+def _check_endpoints(checker: Any, start: Any, goal: Any) -> None:
+    """Start and goal inside the bounds and free for the radius (as the planners check them),
+    before the vehicle is contacted."""
+    from ..errors import InvalidGoalError, InvalidStartError
 
-    from ..errors import InputError, InvalidGoalError, InvalidStartError
-    from ..planners import PlanStatus, available_planners
+    for what, p, err in (("start", start, InvalidStartError), ("goal", goal, InvalidGoalError)):
+        if not checker.map.contains(p):
+            b = checker.map.bounds
+            raise err(f"{what} {p.round(3).tolist()} is outside the bounds x {b[0, 0]:g}.."
+                      f"{b[1, 0]:g}, y {b[0, 1]:g}..{b[1, 1]:g}, z {b[0, 2]:g}..{b[1, 2]:g}")
+        if not checker.point_free(p, count=False):
+            c = float(checker.clearance(p.reshape(1, 3))[0])
+            raise err(f"{what} {p.round(3).tolist()} is in collision for radius "
+                      f"{checker.radius:g} m (clearance {c:.3f} m)")
+
+
+def _check_planner_args(args: argparse.Namespace) -> None:
+    from ..errors import InputError
+    from ..planners import available_planners
 
     names = available_planners()
     name = args.planner or _DEFAULT_PLANNER
@@ -199,12 +292,21 @@ def _plan(args: argparse.Namespace, checker: Any, start: Any,
         raise InputError(f"--seed must be >= 0, got {args.seed}")
     if args.time_limit is not None and not args.time_limit > 0:
         raise InputError(f"--time-limit must be seconds > 0, got {args.time_limit:g}")
-    from ..flight.mission import TRACKING_ERROR_BOUND, plan_for_flight
+    parse_options(args.option)
 
-    margin = TRACKING_ERROR_BOUND if args.margin is None else args.margin
-    if not (math.isfinite(margin) and margin >= 0):
-        raise InputError(f"--margin must be metres >= 0, got {margin:g}")
-    res, used = plan_for_flight(checker.map, checker.radius, start, goal, planner=name,
+
+def _plan(args: argparse.Namespace, checker: Any, start: Any, goal: Any,
+          margin: float) -> tuple[Any, str, float]:
+    """Plan for the checker's radius plus ``margin``: (path or None, planner name, margin the
+    path keeps)."""
+    import sys
+
+    from ..errors import InvalidGoalError, InvalidStartError
+    from ..flight.mission import plan_for_flight
+    from ..planners import PlanStatus
+
+    name = args.planner or _DEFAULT_PLANNER
+    res, kept = plan_for_flight(checker.map, checker.radius, start, goal, planner=name,
                                 margin=margin, seed=args.seed, time_limit=args.time_limit,
                                 **parse_options(args.option))
     if res.status is PlanStatus.INVALID_START:
@@ -214,12 +316,8 @@ def _plan(args: argparse.Namespace, checker: Any, start: Any,
     if not res:
         print(f"octopilot: no path: {name} found no path ({res.message or res.status.value}); "
               "nothing flown", file=sys.stderr)
-        return None, name, used
+        return None, name, 0.0
     print(f"plan: {name}, length {res.length:.3f} m, {len(res.path)} waypoints, "
-          f"{res.time_s:.3f} s; clearance at least radius {checker.radius:g} + {used:g} m "
-          f"(tracking margin {margin:g} m)")
-    if used < margin:
-        print(f"note: the free space allows only {used:g} m of the {margin:g} m tracking margin "
-              f"somewhere on this path, so the track may come up to "
-              f"{max(TRACKING_ERROR_BOUND - used, 0.0):.3f} m inside the radius there")
-    return res.path, name, used
+          f"{res.time_s:.3f} s; clearance at least radius {checker.radius:g} + {kept:.3f} m "
+          f"(margin needed {margin:.3f} m)")
+    return res.path, name, kept

@@ -60,6 +60,17 @@ def register(subparsers: Any) -> None:
                    help=f"with --map: radius of the vehicle's ball for collisions, metres "
                         f"(default {_DEFAULT_VEHICLE_RADIUS:g}; a path planned for exactly this "
                         f"radius grazes corners by the tracking error: plan with 0.1 m more)")
+    p.add_argument("--nav", choices=("gps", "vision", "exact"), default="gps",
+                   help="the position estimate the vehicle flies on, as PX4's EKF2 gives it "
+                        "(calibrated on the real PX4 SIH): gps (default) wanders 0.4 m "
+                        "(median) from the truth; vision fuses the ODOMETRY poses `octopilot "
+                        "fly --vision` forwards (none: no position, arming refused); exact "
+                        "is the truth")
+    p.add_argument("--nav-seed", type=int, default=None, metavar="N",
+                   help="seed of the estimator's error (default: random)")
+    p.add_argument("--truth-target", default="127.0.0.1:19410", metavar="HOST:PORT|none",
+                   help="where to send the ground truth (HIL_STATE_QUATERNION, 25 Hz, as PX4 "
+                        "SIH sends to 19410; default 127.0.0.1:19410), or none")
     p.add_argument("--reject-offboard", action="store_true",
                    help="fault injection: refuse OFFBOARD (COMMAND_ACK 1)")
     p.add_argument("--reject-arm", action="store_true",
@@ -88,7 +99,10 @@ def run(args: argparse.Namespace) -> int:
                     target=parse_address(args.target, "--target"), speedup=args.speedup,
                     system_id=args.system_id, reject_offboard=args.reject_offboard,
                     reject_arm=args.reject_arm,
-                    drop_position_after=args.drop_position_after)
+                    drop_position_after=args.drop_position_after, nav=args.nav,
+                    nav_seed=args.nav_seed,
+                    truth_target=None if args.truth_target.strip().lower() == "none" else
+                    parse_address(args.truth_target, "--truth-target"))
     world = None
     if args.map is not None:
         radius = _DEFAULT_VEHICLE_RADIUS if args.vehicle_radius is None else args.vehicle_radius
@@ -103,8 +117,11 @@ def run(args: argparse.Namespace) -> int:
     where = "" if world is None else \
         (f", map {args.map} (vehicle radius {world.radius:g} m), start world "
          f"{','.join(f'{v:g}' for v in world.start.round(3))}")
+    truth = "" if cfg.truth_target is None else \
+        f", truth to {cfg.truth_target[0]}:{cfg.truth_target[1]}"
     print(f"octopilot sim: PX4-like vehicle {cfg.system_id} on udp {host}:{port}, sending to "
-          f"{cfg.target[0]}:{cfg.target[1]}, speed-up {cfg.speedup:g}x{where}", flush=True)
+          f"{cfg.target[0]}:{cfg.target[1]}, speed-up {cfg.speedup:g}x, {cfg.nav} "
+          f"navigation{truth}{where}", flush=True)
     try:
         sim.run(args.duration)
     except KeyboardInterrupt:

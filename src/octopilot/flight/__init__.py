@@ -11,14 +11,24 @@ from .mission import (
     TRACKING_ERROR_BOUND,
     FlightAbortedError,
     FlightResult,
+    FlightSession,
+    MarginError,
     fly_path,
+    path_margin,
     plan_for_flight,
 )
+from .navigation import NavAccuracy, TrackingBudget, tracking_budget
 from .offboard import OffboardClient, VehicleState
 
 __all__ = [
     "fly_path",
     "plan_for_flight",
+    "path_margin",
+    "FlightSession",
+    "MarginError",
+    "NavAccuracy",
+    "TrackingBudget",
+    "tracking_budget",
     "FlightResult",
     "FlightAbortedError",
     "FlightPlanError",

@@ -135,11 +135,13 @@ class MulticopterModel:
         self.floor = 0.0  # NED d of the surface below the vehicle
         self.setpoint_valid = True  # whether the last step's setpoint passed _inputValid
 
-    def velocity_setpoint(self, target: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        """PX4's ``_positionControl``: the velocity setpoint (NaN where not controlled)."""
+    def velocity_setpoint(self, target: np.ndarray, velocity: np.ndarray,
+                          offset: np.ndarray = _ZERO3) -> np.ndarray:
+        """PX4's ``_positionControl``: the velocity setpoint (NaN where not controlled), on
+        the estimate ``pos + offset``."""
         p = self.params
         gain = np.array([p.xy_p, p.xy_p, p.z_p])
-        vel_sp_position = (target - self.pos) * gain
+        vel_sp_position = (target - (self.pos + offset)) * gain
         vel_sp = _add_if_not_nan(velocity, vel_sp_position)
         vel_sp_position = np.nan_to_num(vel_sp_position, nan=0.0)
         vel_sp[:2] = constrain_xy(vel_sp_position[:2], (vel_sp - vel_sp_position)[:2],
@@ -149,8 +151,13 @@ class MulticopterModel:
 
     def step(self, dt: float, target: object, yaw_target: float | None = None, *,
              velocity: object = None, acceleration: object = None,
-             thrust: bool = True) -> None:
+             thrust: bool = True, offset: np.ndarray | None = None,
+             offset_rate: np.ndarray | None = None) -> None:
+        """One integration step; the controller sees the estimate ``pos + offset``, ``vel +
+        offset_rate`` (the estimator's error; None: the truth)."""
         p = self.params
+        off = _ZERO3 if offset is None else offset
+        off_rate = _ZERO3 if offset_rate is None else offset_rate
         if not thrust:  # disarmed: sits where it is, falls if airborne
             acc = np.array([0.0, 0.0, 9.81]) - 0.5 * self.vel
         else:
@@ -162,9 +169,9 @@ class MulticopterModel:
             self.setpoint_valid = setpoint_valid(pos_sp, vel_ff, acc_ff)
             if not self.setpoint_valid:  # generateFailsafeSetpoint: stop and wait
                 pos_sp, vel_ff, acc_ff = _NAN3, _ZERO3, _NAN3
-            vel_sp = self.velocity_setpoint(pos_sp, vel_ff)
+            vel_sp = self.velocity_setpoint(pos_sp, vel_ff, off)
             gain = np.array([p.xy_vel_p, p.xy_vel_p, p.z_vel_p])
-            acc = _add_if_not_nan(acc_ff, (vel_sp - self.vel) * gain)
+            acc = _add_if_not_nan(acc_ff, (vel_sp - (self.vel + off_rate)) * gain)
             acc = np.nan_to_num(acc, nan=0.0)
             a = math.hypot(acc[0], acc[1])
             if a > p.acc_hor_max:

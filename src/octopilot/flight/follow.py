@@ -202,8 +202,62 @@ class Trajectory:
         return float(best_s)
 
     def contains(self, p: object, tol: float = 1e-6) -> bool:
-        """Whether ``p`` lies on the verified polyline (take-off column and path)."""
-        return bool(polyline_distance(as_point(p, "point")[None], self.points)[0] <= tol)
+        """Whether ``p`` lies on the verified polyline (take-off column, path, landing
+        column)."""
+        return bool(polyline_distance(as_point(p, "point")[None],
+                                      self.verified_polyline)[0] <= tol)
+
+    def chord_reach(self, s_from: float, s_to: float, tolerance: float) -> float:
+        """The largest ``s`` in ``[s_from, s_to]`` such that the trajectory between
+        ``s_from`` and ``s`` stays within ``tolerance`` of the straight chord joining its
+        ends.
+
+        A vehicle pulled towards a setpoint ahead of it flies roughly along that chord, so
+        the setpoint may run ahead only as far as the chord does not cut a corner by more
+        than ``tolerance`` (on a straight stretch: all the way).
+        """
+        if s_to <= s_from:
+            return s_from
+        a = self.point_at(s_from)
+        i0 = int(np.searchsorted(self.arc, s_from, side="right"))  # first vertex beyond
+        inner: list[np.ndarray] = []
+        best = s_from
+        for j in range(i0, len(self.points)):
+            s_j = float(self.arc[j])
+            if s_j >= s_to:
+                break
+            # try the chord to vertex j itself: every inner vertex must stay near it
+            if inner and _max_chord_gap(a, self.points[j], inner) > tolerance:
+                return self._chord_bisect(a, inner, best, s_j, tolerance)
+            inner.append(self.points[j])
+            best = s_j
+        if not inner or _max_chord_gap(a, self.point_at(s_to), inner) <= tolerance:
+            return float(s_to)
+        return self._chord_bisect(a, inner, best, s_to, tolerance)
+
+    def _chord_bisect(self, a: np.ndarray, inner: list[np.ndarray], lo: float, hi: float,
+                      tolerance: float) -> float:
+        """Bisect for the chord end between ``lo`` (fits) and ``hi`` (does not)."""
+        for _ in range(20):
+            if hi - lo < 1e-3:
+                break
+            mid = 0.5 * (lo + hi)
+            if _max_chord_gap(a, self.point_at(mid), inner) <= tolerance:
+                lo = mid
+            else:
+                hi = mid
+        return float(lo)
+
+
+def _max_chord_gap(a: np.ndarray, b: np.ndarray, inner: list[np.ndarray]) -> float:
+    """Largest distance of the points ``inner`` from the segment ``a -> b``."""
+    ab = b - a
+    L2 = float(ab @ ab)
+    worst = 0.0
+    for q in inner:
+        t = 0.0 if L2 == 0 else min(1.0, max(0.0, float((q - a) @ ab) / L2))
+        worst = max(worst, float(np.linalg.norm(q - (a + t * ab))))
+    return worst
 
 
 def _unit_directions(points: np.ndarray) -> np.ndarray:
@@ -386,6 +440,11 @@ class SetpointFollower:
     velocity_lag : (2,) float, seconds, the autopilot's velocity-loop time constants
         (horizontal, vertical): how far ahead the feed-forward looks (PX4 ``1 /
         MPC_XY_VEL_P_ACC``, ``1 / MPC_Z_VEL_P_ACC``; 0 gives the setpoint's own velocity).
+    chord_tolerance : float, metres, or None
+        The setpoint runs ahead of the vehicle only as far as the straight line between them
+        stays this close to the trajectory (:meth:`Trajectory.chord_reach`): a vehicle that
+        lags (PX4's take-off ramp, drag) is led round a corner, not across it. None: only the
+        ``lookahead`` limit.
 
     Examples
     --------
@@ -404,7 +463,8 @@ class SetpointFollower:
     def __init__(self, trajectory: Trajectory, *, speed: float = 1.0, accel: float = 1.0,
                  decel: float = 1.0, lookahead: float = 1.5, acceptance: float = 0.05,
                  settle_speed: float = 0.05,
-                 velocity_lag: tuple[float, float] = DEFAULT_VELOCITY_LAG) -> None:
+                 velocity_lag: tuple[float, float] = DEFAULT_VELOCITY_LAG,
+                 chord_tolerance: float | None = 0.05) -> None:
         for name, v in (("speed", speed), ("accel", accel), ("decel", decel),
                         ("lookahead", lookahead), ("acceptance", acceptance),
                         ("settle_speed", settle_speed)):
@@ -421,6 +481,10 @@ class SetpointFollower:
         self.acceptance = float(acceptance)
         self.settle_speed = float(settle_speed)
         self.velocity_lag = lag
+        if chord_tolerance is not None and not (chord_tolerance > 0 and
+                                                math.isfinite(chord_tolerance)):
+            raise InputError(f"chord_tolerance must be > 0 m or None, got {chord_tolerance!r}")
+        self.chord_tolerance = chord_tolerance
         self.s = 0.0  # arc length of the setpoint
         self.v = 0.0  # speed of the setpoint along the trajectory, m/s
         self.s_vehicle = 0.0  # arc length of the vehicle's projection
@@ -507,8 +571,11 @@ class SetpointFollower:
         self.s_vehicle = tr.project(pos, max(self.s - self.lookahead - 1.0, 0.0), self.s)
         v = self._next_speed(self.s, self.v, dt)
         ahead = min(self.s + v * dt, tr.length)
+        reach = self.s_vehicle + self.lookahead
+        if self.chord_tolerance is not None:
+            reach = tr.chord_reach(self.s_vehicle, min(reach, ahead), self.chord_tolerance)
         # never backwards: a vehicle that fell behind gets a setpoint that waits for it
-        s_new = max(self.s, min(ahead, self.s_vehicle + self.lookahead))
+        s_new = max(self.s, min(ahead, reach))
         self._held = s_new < ahead - 1e-12
         if dt > 0:
             self.v = 0.0 if s_new >= tr.length else (s_new - self.s) / dt

@@ -2,7 +2,10 @@
 
 Columns (:data:`COLUMNS`): wall time since the log began, the autopilot's ``time_boot_ms``,
 the flight phase, PX4 mode, armed flag, landed state, the vehicle's world ENU position and
-velocity, its local NED position, and the setpoint being streamed (world ENU; empty when none).
+velocity (its estimate), its local NED position, the setpoint being streamed (world ENU; empty
+when none), the true world ENU position from ``fly --truth`` (the latest true pose moved on by
+its velocity to the row's time; empty without one) and EKF2's reported 1-sigma horizontal and
+vertical accuracy.
 Rows are flushed as they come, so a log of an aborted flight holds everything up to the abort.
 """
 
@@ -23,7 +26,8 @@ from .frames import mode_name
 __all__ = ["COLUMNS", "FlightLog", "read_flight_log"]
 
 COLUMNS = ("t", "time_boot_ms", "phase", "mode", "armed", "landed_state",
-           "x", "y", "z", "vx", "vy", "vz", "n", "e", "d", "sp_x", "sp_y", "sp_z")
+           "x", "y", "z", "vx", "vy", "vz", "n", "e", "d", "sp_x", "sp_y", "sp_z",
+           "true_x", "true_y", "true_z", "acc_h", "acc_v")
 
 
 class FlightLog:
@@ -49,18 +53,28 @@ class FlightLog:
 
     def record(self, *, time_boot_ms: int, phase: str, custom_mode: int, armed: bool,
                landed_state: int, world: np.ndarray, world_vel: np.ndarray, ned: np.ndarray,
-               setpoint: np.ndarray | None) -> None:
+               setpoint: np.ndarray | None, truth: np.ndarray | None = None,
+               accuracy: tuple[float, float] | None = None, t: float | None = None) -> None:
+        """One row; ``t`` is the ``time.monotonic()`` it describes (default: now)."""
         sp = (math.nan,) * 3 if setpoint is None else tuple(float(c) for c in setpoint)
-        row = (round(time.monotonic() - self._t0, 4), int(time_boot_ms), phase,
+        tr = (math.nan,) * 3 if truth is None else tuple(float(c) for c in truth)
+        acc = (math.nan,) * 2 if accuracy is None else tuple(float(c) for c in accuracy)
+        now = time.monotonic() if t is None else float(t)
+        row = (round(now - self._t0, 4), int(time_boot_ms), phase,
                mode_name(custom_mode), int(bool(armed)), int(landed_state),
                *(float(c) for c in world), *(float(c) for c in world_vel),
-               *(float(c) for c in ned), *sp)
+               *(float(c) for c in ned), *sp, *tr, *acc)
         with self._lock:
             self._rows.append(row)
             if self._writer is not None:
                 self._writer.writerow(["" if isinstance(v, float) and math.isnan(v) else
                                        (f"{v:.4f}" if isinstance(v, float) else v) for v in row])
                 self._file.flush()
+
+    @property
+    def t0(self) -> float:
+        """``time.monotonic()`` at which column ``t`` is 0."""
+        return self._t0
 
     def rows(self) -> list[tuple]:
         with self._lock:

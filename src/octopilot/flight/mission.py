@@ -1,27 +1,43 @@
 """Fly a verified path with PX4 Offboard: take off, follow, land; abort safely on trouble.
 
-Sequence: verify the path and its take-off and landing columns; connect and wait for the
-HEARTBEAT; check the vehicle stands disarmed below the path start; stream the take-off point
-for 1.5 s; OFFBOARD; arm; advance the setpoint (position and velocity feed-forward) up the
-take-off column and along the path (:class:`~octopilot.flight.follow.SetpointFollower`), one
-step per LOCAL_POSITION_NED, timed by the autopilot's clock, so a sped-up simulator gets as
-many setpoints per simulated second as a real vehicle per second; at the goal
-``MAV_CMD_NAV_LAND``; wait for landed state "on ground" and the auto-disarm.
+A :class:`FlightSession` is one link to the autopilot, opened before anything is planned:
 
-Abort (position stream or heartbeat silent for ``link_timeout`` = 2 s, vehicle out of
-Offboard, disarmed in the air, Ctrl-C, goal not reached in time): the setpoint stops
-advancing, its feed-forward drops to zero, and it stays where it is on the path for
-``hold_time``, then the client commands Land
-and waits for the touchdown; :class:`FlightAbortedError` says why (for a vehicle that
-disarmed in the air, with what it said: a crash, a collision). A disarmed vehicle gets no Land
-command: the client waits for it to be on the ground. With the link lost there is
-nobody to command: the client stops streaming so PX4's own offboard-loss failsafe takes over,
-and raises at once.
+1. connect and wait for the HEARTBEAT; open the ``truth`` and ``vision`` pose links
+   (:class:`~octopilot.flight.pose.PoseLink`; one link when they are the same) and wait for
+   their first pose;
+2. with ``vision``: set EKF2 up for it over MAVLink (:func:`~.vision.configure_ekf2`; a
+   parameter that needs a restart of PX4 ends here with an error saying so) and forward each
+   pose to PX4 as ODOMETRY from now until after landing;
+3. wait for PX4's position estimate (:func:`~.navigation.wait_for_estimate`), then read what
+   it says of its accuracy: :meth:`FlightSession.budget` is the tracking error to expect at a
+   speed (:func:`~.navigation.tracking_budget`), the margin a path needs beyond the radius.
+
+:meth:`FlightSession.fly` then verifies the path and its take-off and landing columns, refuses
+before arming when the path does not keep that margin (:class:`MarginError`, naming the
+narrowest passage, both figures and the ways out), streams the take-off point for 1.5 s,
+OFFBOARD, arms, and advances the setpoint (position and velocity feed-forward) up the take-off
+column and along the path (:class:`~octopilot.flight.follow.SetpointFollower`), one step per
+LOCAL_POSITION_NED on the autopilot's clock. The goal is reached when the estimate has stayed
+within the goal tolerance (default from the accuracy) for ``dwell`` seconds; the setpoint then
+descends the verified landing column in Offboard and ``MAV_CMD_NAV_LAND`` puts it down there.
+
+Abort (position stream or heartbeat silent for ``link_timeout`` = 2 s, vision source silent
+for :data:`~.vision.VISION_TIMEOUT`, vehicle out of Offboard, disarmed in the air, Ctrl-C, goal
+not reached in time, navigation accuracy worse than the margin allows): the setpoint stops
+advancing, its feed-forward drops to zero, it holds for ``hold_time``, then Land; the
+:class:`FlightAbortedError` says why. A disarmed vehicle gets no Land command. With the link
+lost there is nobody to command: the client stops streaming so PX4's own offboard-loss
+failsafe takes over, and raises at once.
+
+With ``truth`` the flight log and the :class:`FlightResult` carry the true pose beside the
+estimate, and the safety figures (smallest clearance to the map, largest distance from the
+path, landing error) are computed on the truth.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,6 +51,7 @@ from ..errors import FlightError, InputError, VehicleTimeoutError
 from ._model import GROUND_Z, airborne, support_heights
 from .follow import (
     DEFAULT_VELOCITY_LAG,
+    FlightPlanError,
     SetpointFollower,
     Trajectory,
     build_trajectory,
@@ -51,21 +68,35 @@ from .frames import (
     yaw_enu_to_ned,
 )
 from .log import FlightLog
+from .navigation import (
+    CONTROL_ERROR,
+    control_error,
+    NavAccuracy,
+    TrackingBudget,
+    read_accuracy,
+    tracking_budget,
+    wait_for_estimate,
+)
 from .offboard import DEFAULT_CONNECT, OffboardClient, VehicleState
+from .pose import PoseLink, PoseSample, sih_reference
 
-__all__ = ["FlightResult", "FlightAbortedError", "fly_path", "default_origin",
-           "plan_for_flight", "TRACKING_ERROR_BOUND"]
+__all__ = ["FlightResult", "FlightAbortedError", "MarginError", "FlightSession", "fly_path",
+           "default_origin", "plan_for_flight", "path_margin", "TRACKING_ERROR_BOUND",
+           "HOVER_ERROR"]
 
 #: Largest distance (m) between the flown track and the verified path that octopilot's own
-#: tests accept at speeds up to 2 m/s against ``octopilot sim`` (PX4 default gains, position
-#: and velocity feed-forward); the track's clearance is then at least ``radius -
-#: TRACKING_ERROR_BOUND`` because clearance is 1-Lipschitz. Measured with `octopilot fly`
-#: against `octopilot sim --speedup 5`: 0.04 to 0.07 m on the test zone's scenarios A-F at 1
-#: and 2 m/s (0.11 to 0.17 m with position-only setpoints; ``benchmarks/bench_flight.py``);
-#: up to 0.07 m on the tests' paths.
-#: A real vehicle adds its estimator's error, wind and its own gains.
+#: tests accept at speeds up to 2 m/s against ``octopilot sim --nav exact`` (PX4 default
+#: gains, position and velocity feed-forward, a perfect estimate): the controller alone, as
+#: our model of PX4 flies it. Measured with `octopilot fly` against `octopilot sim --speedup
+#: 5`: 0.04 to 0.07 m on the test zone's scenarios A-F at 1 and 2 m/s. The real PX4 adds its
+#: estimator's error and more: ``fly`` plans with :meth:`FlightSession.budget` instead.
 TRACKING_ERROR_BOUND = 0.1
 
+#: metres: how far PX4's estimate wanders from a position setpoint it holds, per position
+#: source (95th percentile, hovers at the goal of ``bench_flight.py --px4`` flights; the
+#: px4-sitl README gives 0.15-0.23 m truth-to-setpoint with vision, 0.65-0.85 m estimate-to-
+#: setpoint with GPS). The default goal tolerance: reached when within it for ``dwell`` s.
+HOVER_ERROR = {"vision": 0.15, "gps": 0.9, "unknown": 0.9}
 
 
 def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, *,
@@ -77,15 +108,16 @@ def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, 
 
     A path planned for the vehicle's bare radius passes obstacles at that radius (the shortest
     paths graze corners), so any tracking error takes the vehicle inside it. This plans for
-    ``radius + margin`` first (``margin`` defaults to :data:`TRACKING_ERROR_BOUND`), then, when
-    no path fits (a passage narrower than the margin allows, or a start or goal closer than it
-    to an obstacle), for ``radius + margin / 2`` and for ``radius`` alone; a path planned with
-    less than ``margin`` is then pushed away from obstacles where there is room
-    (:func:`octopilot.postprocess.add_clearance`) and verified for ``radius``.
+    ``radius + margin`` first, then, when no path fits (a passage narrower than the margin
+    allows, or a start or goal closer than it to an obstacle), for ``radius + margin / 2`` and
+    for ``radius`` alone; a path planned with less than ``margin`` is then pushed away from
+    obstacles where there is room (:func:`octopilot.postprocess.add_clearance`) and verified
+    for ``radius``.
 
-    Returns ``(result, margin kept)``: the result (its path the one to fly; for a solved one,
-    the smallest clearance along the path less ``radius``, capped at ``margin``), or the bare
-    radius's unsolved result and 0 (its status says why).
+    Returns ``(result, margin kept)``: the result (its path the one to fly), and the smallest
+    clearance along the path less ``radius``, capped at ``margin`` and rounded down to the
+    millimetre (:func:`path_margin`); for an unsolved result, 0 (its status says why). A
+    margin kept below ``margin`` means no path keeps it: ``octopilot fly`` then refuses.
 
     Examples
     --------
@@ -102,7 +134,7 @@ def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, 
     from ..collision import CollisionChecker
     from ..planners import make_planner
     from ..planners.base import path_length
-    from ..postprocess import add_clearance, oversample
+    from ..postprocess import add_clearance
 
     radius = as_radius(radius, "radius")
     if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 0):
@@ -124,13 +156,38 @@ def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, 
     res = dataclasses.replace(res, path=path, length=path_length(path),
                               stats={**res.stats, "planned_margin": m,
                                      "pushed_to_margin": float(margin)})
-    low = float(bare.clearance(oversample(path, 0.25 * occupancy.resolution)).min())
-    return res, round(min(float(margin), max(0.0, low - radius)), 3)
+    kept, _ = path_margin(path, bare)
+    return res, min(float(margin), kept)
+
+
+def path_margin(path: object, checker: Any) -> tuple[float, np.ndarray]:
+    """``(margin, where)``: the smallest clearance along ``path`` less the checker's radius
+    (0 at least, rounded down to the millimetre) and the point where it is smallest.
+
+    Sampled every quarter cell with the exact clearance, so the margin is at most a quarter
+    cell optimistic between samples... and the planners' segment checks hold the radius
+    itself exactly.
+    """
+    from ..postprocess import oversample
+
+    p = as_points(path, "path")
+    pts = oversample(p, 0.25 * float(checker.map.resolution)) if len(p) > 1 else p
+    c = checker.clearance(pts)
+    i = int(np.argmin(c))
+    low = max(0.0, float(c[i]) - float(checker.radius))
+    if not math.isfinite(low):  # nothing blocked anywhere near
+        return math.inf, pts[i].copy()
+    return math.floor(low * 1000.0 + 1e-9) / 1000.0, pts[i].copy()
 
 
 _LANDED_ON_GROUND = 1
 _PRESTREAM_S = 1.5  # PX4 wants > 1 s of stream before Offboard; margin for jitter
 _START_TOLERANCE = 0.5  # m, vehicle vs take-off column, horizontally
+_OFFBOARD_WAIT = 10.0  # s: OFFBOARD temporarily refused (estimate settling) is retried this long
+#: seconds the reported accuracy must stay too poor for the path's margin before an abort
+_DEGRADED_FOR = 2.0
+_LAND_HEIGHT = 0.3  # m above the support surface where the Offboard descent hands over to Land
+_DESCENT_SPEED = 0.5  # m/s down the landing column in Offboard
 #: words of the STATUSTEXTs that say why a vehicle disarmed in the air (``octopilot sim``'s
 #: "Collision at ...", PX4's "Failure detector ..." and "Critical failure detected ...")
 _CRASH_WORDS = ("collision", "crash", "failure")
@@ -145,6 +202,10 @@ class FlightAbortedError(FlightError):
         self.landed = landed
 
 
+class MarginError(FlightPlanError):
+    """The path does not keep the margin the expected tracking error needs: nothing flown."""
+
+
 @dataclass(frozen=True)
 class FlightResult:
     """What one flight did.
@@ -152,14 +213,14 @@ class FlightResult:
     Attributes
     ----------
     flight_time_s : float, vehicle seconds from arming to touchdown.
-    max_deviation : float, metres, largest distance of the flown track from the verified
-        trajectory (take-off column, path, landing column).
-    min_clearance : float, metres, smallest distance of the airborne part of the flown track
-        to a blocked cell: positions less than a radius above the surface below them (a
+    max_deviation : float, metres, largest distance of the flown track (the estimate) from the
+        verified trajectory (take-off column, path, landing column).
+    min_clearance : float, metres, smallest distance of the airborne part of the estimated
+        track to a blocked cell: positions less than a radius above the surface below them (a
         blocked cell's top or the ground) with that surface nearest are the vehicle standing,
         taking off or landing on it, not counted (:func:`~._model.airborne`).
-    goal_error : float, metres, closest approach of the track to the goal.
-    track : (n, 3) float64, world ENU positions from arming to touchdown.
+    goal_error : float, metres, closest approach of the estimated track to the goal.
+    track : (n, 3) float64, world ENU estimated positions from arming to touchdown.
     track_time : (n,) float64, vehicle seconds of ``track`` (from arming).
     path : (m, 3) float64, the path flown (world ENU).
     trajectory : Trajectory, the verified schedule.
@@ -167,6 +228,15 @@ class FlightResult:
     speed : float, commanded speed, m/s.
     log_path : Path or None.
     setpoints_sent : int.
+    truth : (k, 3) float64 or None, true world ENU positions from arming to touchdown
+        (``fly --truth``), each pose as it came.
+    true_min_clearance, true_max_deviation : float, the two figures above on the truth (nan
+        without it): what safety claims rest on.
+    landing_error : float, metres, horizontal distance of the touchdown point from the goal
+        (the truth's, when there is one, else the estimate's).
+    budget : TrackingBudget or None, the tracking error expected before take-off.
+    margin : float, metres beyond the radius the path keeps (:func:`path_margin`).
+    goal_tolerance : float, metres.
     """
 
     flight_time_s: float
@@ -182,6 +252,13 @@ class FlightResult:
     log_path: Path | None = None
     setpoints_sent: int = 0
     stats: dict[str, Any] = field(default_factory=dict)
+    truth: np.ndarray | None = None
+    true_min_clearance: float = math.nan
+    true_max_deviation: float = math.nan
+    landing_error: float = math.nan
+    budget: TrackingBudget | None = None
+    margin: float = math.nan
+    goal_tolerance: float = math.nan
 
 
 def default_origin(path: object) -> np.ndarray:
@@ -190,12 +267,272 @@ def default_origin(path: object) -> np.ndarray:
     return np.array([p[0, 0], p[0, 1], 0.0])
 
 
+class FlightSession:
+    """One link to a PX4 autopilot for planning and flying (see the module docstring).
+
+    Parameters
+    ----------
+    connect : str, pymavlink connection string of the Offboard link.
+    truth : str or PoseLink, optional
+        Where the vehicle's true pose arrives (``udpin:0.0.0.0:19410`` for PX4 SIH instance 0).
+    vision : str or PoseLink, optional
+        Where the external position source's poses arrive; forwarded to PX4 as ODOMETRY. The
+        same string as ``truth`` shares one link.
+    heartbeat_timeout, link_timeout, setpoint_rate : see :class:`OffboardClient`.
+    estimate_timeout : float, seconds to wait for PX4's position estimate.
+    pose_timeout : float, seconds to wait for the first pose of each pose link.
+    vision_timeout : float, seconds of silence of the vision source that abort a flight.
+    configure : bool, with ``vision``: set EKF2's parameters for it (default True).
+    progress : callable(str), optional, told what is being waited for (the CLI prints it).
+    client : OffboardClient, optional, an unconnected client to use.
+    """
+
+    def __init__(self, connect: str = DEFAULT_CONNECT, *, truth: str | PoseLink | None = None,
+                 vision: str | PoseLink | None = None, heartbeat_timeout: float = 10.0,
+                 link_timeout: float = 2.0, setpoint_rate: float = 20.0,
+                 estimate_timeout: float = 60.0, pose_timeout: float = 5.0,
+                 vision_timeout: float | None = None, configure: bool = True,
+                 progress: Callable[[str], None] | None = None,
+                 client: OffboardClient | None = None) -> None:
+        from .vision import VISION_TIMEOUT
+
+        for name, v in (("estimate_timeout", estimate_timeout), ("pose_timeout", pose_timeout)):
+            if not (v > 0 and math.isfinite(v)):
+                raise InputError(f"{name} must be > 0 s, got {v!r}")
+        self.client = client if client is not None else OffboardClient(
+            connect, heartbeat_timeout=heartbeat_timeout, link_timeout=link_timeout,
+            setpoint_rate=setpoint_rate)
+        same = isinstance(truth, str) and isinstance(vision, str) and truth == vision
+        self.vision = PoseLink(vision, name="--vision") if isinstance(vision, str) else vision
+        if same:
+            self.truth: PoseLink | None = self.vision
+        else:
+            self.truth = PoseLink(truth, name="--truth") if isinstance(truth, str) else truth
+        self.estimate_timeout = float(estimate_timeout)
+        self.pose_timeout = float(pose_timeout)
+        self.vision_timeout = VISION_TIMEOUT if vision_timeout is None else float(vision_timeout)
+        self.configure = configure
+        self.progress = progress
+        self.param_changes: list[Any] = []
+        self.sih = False
+        self.forwarder: Any = None
+        self.accuracy: NavAccuracy | None = None
+        self._opened = False
+        self._truth_track: list[tuple[float, np.ndarray, np.ndarray | None]] = []
+        self._truth_lock = threading.Lock()
+
+    @property
+    def source(self) -> str:
+        """The position source PX4 flies on: ``"vision"`` or ``"gps"``."""
+        return "vision" if self.vision is not None else "gps"
+
+    # -- life cycle -------------------------------------------------------------------------
+    def open(self) -> FlightSession:
+        from .vision import (
+            SIH_IMU_PARAMS,
+            VISION_PARAMS,
+            VisionForwarder,
+            configure_ekf2,
+            is_sih,
+        )
+
+        self._opened = True
+        client = self.client
+        client.connect()
+        links = [lk for lk in (self.vision, self.truth) if lk is not None]
+        self.sih = is_sih(client)
+        if links:
+            ref = sih_reference(client) if self.sih else None
+            for lk in dict.fromkeys(links):  # a shared link once
+                if ref is not None:
+                    lk.set_reference(ref)
+                lk.open()
+            if self.truth is not None:
+                self.truth.subscribe(self._on_truth)
+            for lk in dict.fromkeys(links):
+                lk.wait_first(self.pose_timeout)
+        if self.vision is not None:
+            if self.configure:
+                wanted = VISION_PARAMS + (SIH_IMU_PARAMS if self.sih else ())
+                self.param_changes, restart = configure_ekf2(client, wanted)
+                if self.param_changes and self.progress is not None:
+                    self.progress("set PX4 for external vision: " +
+                                  ", ".join(str(c) for c in self.param_changes))
+                if restart:
+                    changed = ", ".join(map(str, self.param_changes))
+                    raise FlightError(
+                        f"PX4 was set up for external vision ({changed}; stored), but "
+                        f"{', '.join(restart)} takes effect only after a restart of PX4: "
+                        "restart it (same parameters) and run fly again")
+            self.forwarder = VisionForwarder(client, self.vision)
+            self.forwarder.start()
+        wait_for_estimate(client, self.estimate_timeout, self.progress)
+        self.accuracy = read_accuracy(client, self.source, seconds=1.0)
+        return self
+
+    def close(self) -> None:
+        if self.forwarder is not None:
+            self.forwarder.stop()
+        for lk in dict.fromkeys(x for x in (self.vision, self.truth) if x is not None):
+            lk.close()
+        self.client.close()
+
+    def __enter__(self) -> FlightSession:
+        try:
+            return self.open()
+        except BaseException:
+            self.close()
+            raise
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _on_truth(self, s: PoseSample) -> None:
+        with self._truth_lock:
+            self._truth_track.append((s.t, s.position, s.velocity))
+
+    def truth_since(self, t0: float, t1: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+        """``(times (k,), local NED positions (k, 3))`` of the true poses with ``t0 <= t <=
+        t1`` (wall ``time.monotonic``)."""
+        with self._truth_lock:
+            rows = [(t, p) for t, p, _ in self._truth_track if t0 <= t <= t1]
+        if not rows:
+            return np.zeros(0), np.zeros((0, 3))
+        return np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+
+    def truth_at(self, t: float) -> np.ndarray | None:
+        """The true local NED position at wall time ``t`` (the latest pose moved on by its
+        velocity), or None."""
+        with self._truth_lock:
+            if not self._truth_track:
+                return None
+            ts, p, v = self._truth_track[-1]
+        age = t - ts
+        if age > 0.5:
+            return None
+        return p if v is None else p + v * max(age, 0.0)
+
+    # -- figures ----------------------------------------------------------------------------
+    def budget(self, speed: float) -> TrackingBudget:
+        """The tracking error to expect at ``speed`` m/s on this vehicle (:meth:`open` read its
+        accuracy)."""
+        if self.accuracy is None:
+            raise FlightError("the session is not open: no accuracy read yet")
+        return tracking_budget(self.accuracy, speed)
+
+    def refresh_accuracy(self) -> NavAccuracy:
+        self.accuracy = read_accuracy(self.client, self.source, seconds=0.0)
+        return self.accuracy
+
+    # -- flying -----------------------------------------------------------------------------
+    def fly(self, path: object, checker: Any, *, origin: object | None = None,
+            speed: float = 1.0, margin: float | str | None = "auto",
+            goal_tolerance: float | None = None, dwell: float = 1.0,
+            log_path: str | Path | None = None, hold_time: float = 1.0,
+            feedforward: bool = True,
+            on_step: Callable[[SetpointFollower, VehicleState], None] | None = None
+            ) -> FlightResult:
+        """Verify ``path`` (world ENU) against ``checker``, check its margin, fly it, land.
+
+        Parameters
+        ----------
+        path : (n, 3) float, world ENU waypoints (from a planner: start and goal included).
+        checker : CollisionChecker, the map and the vehicle's radius.
+        origin : (3,) float, optional, world position of the vehicle's local NED origin
+            (where it booted). Default :func:`default_origin`.
+        speed : float, commanded speed, m/s.
+        margin : "auto", float or None
+            ``"auto"``: the path must keep :meth:`budget` beyond the radius. A number: the
+            margin to hold the path to; below the budget it is refused. None: no margin check
+            (the controller alone: tests against a perfect estimate).
+        goal_tolerance : float, optional, metres; default :data:`HOVER_ERROR` of the source.
+        dwell : float, seconds the estimate must stay within the tolerance of the goal.
+        log_path, hold_time, feedforward, on_step : see :func:`fly_path`.
+
+        Raises
+        ------
+        MarginError
+            The path does not keep the margin (nothing was sent).
+        FlightPlanError, CommandRejectedError, FlightAbortedError, VehicleTimeoutError
+        """
+        if not self._opened:
+            self.open()
+        p = as_points(path, "path")
+        o = default_origin(p) if origin is None else as_point(origin, "origin")
+        if not (speed > 0 and math.isfinite(speed)):
+            raise InputError(f"speed must be > 0 m/s, got {speed!r}")
+        if not (dwell >= 0 and math.isfinite(dwell)):
+            raise InputError(f"dwell must be seconds >= 0, got {dwell!r}")
+        budget = self.budget(speed) if self.accuracy is not None else None
+        kept, where = path_margin(p, checker)
+        if margin is not None:
+            check_margin(kept, where, budget, None if margin == "auto" else float(margin),
+                         radius=float(checker.radius))
+        src = self.source if self.source in HOVER_ERROR else "unknown"
+        tol = HOVER_ERROR[src] if goal_tolerance is None else float(goal_tolerance)
+        if not (tol > 0 and math.isfinite(tol)):
+            raise InputError(f"goal tolerance must be > 0 m, got {goal_tolerance!r}")
+        takeoff = np.array([p[0, 0], p[0, 1], o[2]])
+        tr = build_trajectory(p, checker, takeoff=takeoff, speed=speed)
+        d = p[-1, :2] - p[0, :2]
+        yaw = yaw_enu_to_ned(math.atan2(d[1], d[0])) if np.hypot(*d) > 1e-6 else 0.0
+        log = FlightLog(log_path)
+        fl = _Flight(self, checker, tr, o, log, yaw)
+        self.client.on_position = fl.record
+        try:
+            return _fly(fl, speed=speed, tolerance=tol, dwell=dwell, hold_time=hold_time,
+                        feedforward=feedforward, on_step=on_step, log_path=log.path,
+                        budget=budget, kept=kept)
+        finally:
+            self.client.on_position = None
+            log.close()
+
+
+def check_margin(kept: float, where: np.ndarray, budget: TrackingBudget | None,
+                 given: float | None, *, radius: float) -> None:
+    """Refuse (:class:`MarginError`, one line) a path whose ``kept`` margin is below what the
+    tracking budget needs, or a ``given`` margin below the budget."""
+    if given is not None and not (math.isfinite(given) and given >= 0):
+        raise InputError(f"margin must be metres >= 0, got {given!r}")
+    need = budget.total if budget is not None else 0.0
+    if given is not None and budget is not None and given < need:
+        raise MarginError(
+            f"refusing to fly: --margin {given:g} m is below the expected tracking error "
+            f"{budget.describe()}; give --margin {math.ceil(need * 100) / 100:g} or more, "
+            f"{_ways_out(budget, given)}")
+    need = max(need, given or 0.0)
+    if kept + 1e-9 < need:
+        at = ", ".join(f"{c:.2f}" for c in where)
+        what = f"the expected tracking error {budget.describe()}" if budget is not None \
+            else f"--margin {need:g} m"
+        raise MarginError(
+            f"refusing to take off: the narrowest passage of the path, at ({at}), leaves "
+            f"{kept:.3f} m beyond the {radius:g} m radius, less than {what}; "
+            f"{_ways_out(budget, kept)}")
+
+
+def _ways_out(budget: TrackingBudget | None, room: float) -> str:
+    """What would make ``room`` metres of margin enough."""
+    if budget is None:
+        return "plan with a smaller radius or through wider passages"
+    src = budget.accuracy.source
+    c0 = control_error(0.0, budget.accuracy.sigma)
+    c1 = CONTROL_ERROR[1]
+    v = (room - budget.navigation - c0) / c1 if c1 > 0 else math.inf
+    slower = (f"a slower --speed ({math.floor(v * 10) / 10:g} m/s or less)"
+              if v >= 0.1 else "no speed is slow enough")
+    other = "an external position source (--vision: motion capture or visual odometry)" \
+        if src != "vision" else "a smaller vehicle or a wider passage"
+    return f"ways out: {slower}, {other}"
+
+
 class _Flight:
     """State of one flight (the phase and setpoint the log records)."""
 
-    def __init__(self, client: OffboardClient, checker: Any, trajectory: Trajectory,
+    def __init__(self, session: FlightSession, checker: Any, trajectory: Trajectory,
                  origin: np.ndarray, log: FlightLog, yaw: float) -> None:
-        self.client = client
+        self.session = session
+        self.client = session.client
         self.checker = checker
         self.tr = trajectory
         self.origin = origin
@@ -207,16 +544,26 @@ class _Flight:
         # the vehicle tells its MPC_XY_VEL_P_ACC and MPC_Z_VEL_P_ACC)
         self.velocity_lag = DEFAULT_VELOCITY_LAG
         self.feedforward = True
+        self.t_arm = math.nan
+        self.t_touchdown = math.nan
 
     def record(self, st: VehicleState) -> None:
         if st.position is None:
             return
+        now = time.monotonic()
+        true = self.session.truth_at(now)
+        acc = None
+        got = self.client.nav_message("ESTIMATOR_STATUS")
+        if got is not None:
+            acc = (float(got[1].pos_horiz_accuracy), float(got[1].pos_vert_accuracy))
         self.log.record(
             time_boot_ms=st.time_boot_ms, phase=self.phase, custom_mode=st.custom_mode,
             armed=st.armed, landed_state=st.landed_state,
             world=ned_to_enu(st.position, self.origin)[0],
             world_vel=ned_to_enu(st.velocity, (0.0, 0.0, 0.0))[0], ned=st.position,
-            setpoint=self.setpoint)
+            setpoint=self.setpoint,
+            truth=None if true is None else ned_to_enu(true, self.origin)[0],
+            accuracy=acc, t=now)
 
     def send(self, world_point: np.ndarray, world_velocity: np.ndarray | None) -> None:
         """Set the streamed setpoint: a point of the verified polyline and a velocity
@@ -232,6 +579,17 @@ class _Flight:
 
     def world(self, st: VehicleState) -> np.ndarray:
         return ned_to_enu(st.position, self.origin)[0]
+
+    def vision_fault(self) -> str:
+        """Why the vision source counts as lost, or ''."""
+        s = self.session
+        if s.vision is None:
+            return ""
+        age = s.vision.age
+        if age > s.vision_timeout:
+            return (f"the vision source {s.vision.url} went silent ({age:.1f} s without a "
+                    f"pose, limit {s.vision_timeout:g} s)")
+        return ""
 
 
 def _wait(client: OffboardClient, what: str, timeout: float,
@@ -257,13 +615,17 @@ def _wait(client: OffboardClient, what: str, timeout: float,
 
 
 def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
-             origin: object | None = None, speed: float = 1.0, acceptance: float = 0.05,
+             origin: object | None = None, speed: float = 1.0,
+             margin: float | str | None = None, goal_tolerance: float | None = None,
+             dwell: float = 1.0, truth: str | PoseLink | None = None,
+             vision: str | PoseLink | None = None,
              log_path: str | Path | None = None, heartbeat_timeout: float = 10.0,
              link_timeout: float = 2.0, setpoint_rate: float = 20.0, hold_time: float = 1.0,
-             feedforward: bool = True, client: OffboardClient | None = None,
+             estimate_timeout: float = 60.0, feedforward: bool = True,
+             client: OffboardClient | None = None,
              on_step: Callable[[SetpointFollower, VehicleState], None] | None = None
              ) -> FlightResult:
-    """Verify ``path`` (world ENU) against ``checker``, fly it with PX4 Offboard, land.
+    """Open a :class:`FlightSession`, fly ``path`` (world ENU) with it, land, close.
 
     Parameters
     ----------
@@ -273,11 +635,17 @@ def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
     origin : (3,) float, optional
         World position of the vehicle's local NED origin (where it started). Default
         :func:`default_origin`.
-    speed : float, commanded speed, m/s. acceptance : float, goal acceptance radius, m.
+    speed : float, commanded speed, m/s.
+    margin : "auto", float or None (default None: no margin check; ``octopilot fly`` passes
+        "auto"), see :meth:`FlightSession.fly`.
+    goal_tolerance, dwell : the goal counts as reached when the estimate stays within
+        ``goal_tolerance`` m of it for ``dwell`` s.
+    truth, vision : pose links, see :class:`FlightSession`.
     log_path : str or Path, optional, CSV flight log (:mod:`~octopilot.flight.log`).
     heartbeat_timeout, link_timeout : float, seconds (see :class:`OffboardClient`).
     setpoint_rate : float, Hz (PX4 needs > 2; 20 by default).
     hold_time : float, seconds of holding before landing on an abort.
+    estimate_timeout : float, seconds to wait for PX4's position estimate.
     feedforward : bool
         Stream position and velocity feed-forward (``type_mask`` 2496, default) or position
         only (2552, the vehicle then trails the setpoint by ``v / MPC_XY_P``).
@@ -291,7 +659,7 @@ def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
     Raises
     ------
     FlightPlanError
-        The path or a column fails verification (nothing was sent).
+        The path or a column fails verification, or keeps too little margin (nothing sent).
     VehicleTimeoutError
         No heartbeat at the start.
     CommandRejectedError
@@ -303,24 +671,16 @@ def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
     o = default_origin(p) if origin is None else as_point(origin, "origin")
     if not (speed > 0 and math.isfinite(speed)):
         raise InputError(f"speed must be > 0 m/s, got {speed!r}")
-    takeoff = np.array([p[0, 0], p[0, 1], o[2]])
-    tr = build_trajectory(p, checker, takeoff=takeoff, speed=speed)
-    d = p[-1, :2] - p[0, :2]
-    yaw = yaw_enu_to_ned(math.atan2(d[1], d[0])) if np.hypot(*d) > 1e-6 else 0.0
-
-    log = FlightLog(log_path)
-    if client is None:
-        client = OffboardClient(connect, heartbeat_timeout=heartbeat_timeout,
-                                link_timeout=link_timeout, setpoint_rate=setpoint_rate)
-    fl = _Flight(client, checker, tr, o, log, yaw)
-    client.on_position = fl.record
-    try:
-        client.connect()
-        return _fly(fl, speed=speed, acceptance=acceptance, hold_time=hold_time,
-                    feedforward=feedforward, on_step=on_step, log_path=log.path)
-    finally:
-        client.close()
-        log.close()
+    # verify before touching the vehicle
+    build_trajectory(p, checker, takeoff=np.array([p[0, 0], p[0, 1], o[2]]), speed=speed)
+    session = FlightSession(connect, truth=truth, vision=vision,
+                            heartbeat_timeout=heartbeat_timeout, link_timeout=link_timeout,
+                            setpoint_rate=setpoint_rate, estimate_timeout=estimate_timeout,
+                            client=client)
+    with session:
+        return session.fly(p, checker, origin=o, speed=speed, margin=margin,
+                           goal_tolerance=goal_tolerance, dwell=dwell, log_path=log_path,
+                           hold_time=hold_time, feedforward=feedforward, on_step=on_step)
 
 
 def _velocity_lag(client: OffboardClient) -> tuple[float, float]:
@@ -337,8 +697,33 @@ def _velocity_lag(client: OffboardClient) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
-         feedforward: bool, on_step: Callable | None, log_path: Path | None) -> FlightResult:
+def _retry_temporary(what: Callable[[], None], hint: str) -> None:
+    """Run a command, retried while PX4 says "temporarily rejected" (its estimate or its
+    health checks are settling) for up to :data:`_OFFBOARD_WAIT` s; then one clear error."""
+    from ..errors import CommandRejectedError
+
+    t0 = time.monotonic()
+    while True:
+        try:
+            what()
+            return
+        except CommandRejectedError as exc:
+            if "TEMPORARILY_REJECTED" not in str(exc) or time.monotonic() - t0 > _OFFBOARD_WAIT:
+                raise CommandRejectedError(
+                    f"{exc} (waited {time.monotonic() - t0:.0f} s; {hint})") from None
+            time.sleep(0.5)
+
+
+def _engage_offboard(fl: _Flight) -> None:
+    """OFFBOARD, retried while PX4 says "temporarily rejected"."""
+    _retry_temporary(lambda: fl.client.set_mode(PX4_MAIN_OFFBOARD),
+                     "PX4 takes OFFBOARD only with a valid local position estimate and a "
+                     "setpoint stream")
+
+
+def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time: float,
+         feedforward: bool, on_step: Callable | None, log_path: Path | None,
+         budget: TrackingBudget | None, kept: float) -> FlightResult:
     client = fl.client
     st = client.wait_position()
     # corner speed limits and the feed-forward lead assume the vehicle's velocity loop: ask it
@@ -354,8 +739,12 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
         raise FlightError(f"the vehicle is already {'armed' if st.armed else 'in the air'} "
                           f"(mode {st.mode}); octopilot flies from the ground, disarmed")
     here = fl.world(st)
+    true_ned = fl.session.truth_at(time.monotonic())
+    start_tol = _START_TOLERANCE + (budget.navigation if budget is not None else 0.0)
+    if true_ned is not None:  # the truth knows better where the vehicle stands
+        here, start_tol = ned_to_enu(true_ned, fl.origin)[0], _START_TOLERANCE
     off = float(np.hypot(*(here[:2] - tr.points[0, :2])))
-    if off > _START_TOLERANCE:
+    if off > start_tol:
         raise FlightError(
             f"the vehicle is at world {here.round(2).tolist()} (origin "
             f"{fl.origin.round(3).tolist()} + its local position), {off:.2f} m from the "
@@ -370,21 +759,26 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
           lambda s: client.stream_age >= _PRESTREAM_S)
     # 2. OFFBOARD, then arm (both raise CommandRejectedError naming the command and result)
     fl.phase = "offboard"
-    client.set_mode(PX4_MAIN_OFFBOARD)
+    _engage_offboard(fl)
     _wait(client, "the HEARTBEAT to show OFFBOARD", 3.0,
           lambda s: s.custom_mode == OFFBOARD_MODE)
     fl.phase = "arm"
-    client.arm()
+    _retry_temporary(client.arm, "PX4 arms only when its preflight and health checks pass")
     st = _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
     t_arm_ms = st.time_boot_ms
+    fl.t_arm = time.monotonic()
 
-    follower = SetpointFollower(tr, speed=speed, acceptance=acceptance,
+    follower = SetpointFollower(tr, speed=speed, acceptance=tolerance,
                                 velocity_lag=fl.velocity_lag)
     fl.phase = "follow"
-    budget = 3.0 * tr.length / speed + 30.0  # vehicle seconds before giving up on the goal
+    # vehicle seconds before giving up on the goal: PX4's take-off ramp and the dwell included
+    budget_s = 3.0 * tr.length / speed + 30.0 + dwell
     reason = ""
     positions = True  # whether the position stream is still alive
     last_ms = st.time_boot_ms
+    inside_since: int | None = None  # time_boot_ms the estimate entered the goal tolerance
+    nav_limit = None if budget is None else max(kept, budget.total)
+    degraded_since: float | None = None  # wall time the accuracy first exceeded the limit
     try:
         while True:
             try:
@@ -406,19 +800,37 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
             if not st.armed:
                 reason = "the vehicle disarmed in flight" + _crash_texts(client)
                 break
-            pos = fl.world(st)
-            vel = None if st.velocity is None else ned_to_enu(st.velocity)[0]
-            if follower.reached(pos, vel):
+            reason = fl.vision_fault()
+            if reason:
                 break
+            if nav_limit is not None:
+                why = _accuracy_fault(fl, budget, nav_limit)
+                now = time.monotonic()
+                if not why:
+                    degraded_since = None
+                elif degraded_since is None:
+                    degraded_since = now
+                elif now - degraded_since >= _DEGRADED_FOR:  # EKF2's figure flickers
+                    reason = why
+                    break
+            pos = fl.world(st)
             dt = max(st.time_boot_ms - last_ms, 0) / 1000.0
             last_ms = st.time_boot_ms
+            if follower.at_end and float(np.linalg.norm(pos - tr.goal)) <= tolerance:
+                if inside_since is None:
+                    inside_since = st.time_boot_ms
+                if (st.time_boot_ms - inside_since) / 1000.0 >= dwell:
+                    break
+            else:
+                inside_since = None
             point = follower.step(pos, dt)
             fl.send(point, follower.velocity if feedforward else None)
             if on_step is not None:
                 on_step(follower, st)
-            if (st.time_boot_ms - t_arm_ms) / 1000.0 > budget:
-                reason = (f"the goal was not reached within {budget:.0f} s "
-                          f"(vehicle {float(np.linalg.norm(pos - tr.goal)):.2f} m from it)")
+            if (st.time_boot_ms - t_arm_ms) / 1000.0 > budget_s:
+                reason = (f"the goal was not reached within {budget_s:.0f} s (vehicle "
+                          f"{float(np.linalg.norm(pos - tr.goal)):.2f} m from it, tolerance "
+                          f"{tolerance:g} m held {dwell:g} s)")
                 break
             # one step per position report: the vehicle's clock sets the setpoint rate
             client.wait_position_after(last_ms, timeout=0.05)
@@ -427,7 +839,11 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
 
     if reason:
         _abort(fl, reason, hold_time, positions=positions)
-    # 3. land at the goal (PX4 AUTO.LAND, vertical; the column below the goal was verified)
+    # 3. down the verified landing column in Offboard, then Land for the last few decimetres
+    try:
+        _descend(fl, tolerance)
+    except KeyboardInterrupt:
+        _abort(fl, "interrupted (Ctrl-C) while descending", hold_time)
     fl.phase = "land"
     try:
         client.land()
@@ -437,9 +853,61 @@ def _fly(fl: _Flight, *, speed: float, acceptance: float, hold_time: float,
     except KeyboardInterrupt:
         raise FlightAbortedError("interrupted while landing: the vehicle is in AUTO.LAND, "
                                  "watch it", reason="interrupted") from None
+    fl.t_touchdown = time.monotonic()
     client.stop_stream()
     fl.phase = "done"
-    return _result(fl, t_arm_ms, st.time_boot_ms, speed, log_path)
+    return _result(fl, t_arm_ms, st.time_boot_ms, speed, log_path, budget=budget, kept=kept,
+                   tolerance=tolerance)
+
+
+def _descend(fl: _Flight, tolerance: float) -> None:
+    """Lower the setpoint down the landing column to :data:`_LAND_HEIGHT` above its bottom at
+    :data:`_DESCENT_SPEED`, and wait (up to a few seconds) for the vehicle to follow; the
+    abort rules of the flight hold throughout."""
+    client, tr = fl.client, fl.tr
+    top, bottom = tr.landing[0], tr.landing[1]
+    z_end = min(top[2], bottom[2] + _LAND_HEIGHT)
+    if top[2] - z_end < 1e-3:
+        return
+    fl.phase = "descend"
+    st = client.check_link()
+    last_ms = st.time_boot_ms
+    z = float(top[2])
+    settle_ms = None
+    while True:
+        st = client.check_link()
+        if st.custom_mode != OFFBOARD_MODE or not st.armed:
+            _abort(fl, f"the vehicle left Offboard while descending (now {st.mode}, armed "
+                   f"{st.armed})" + _crash_texts(client), 1.0)
+        why = fl.vision_fault()
+        if why:
+            _abort(fl, why, 1.0)
+        dt = max(st.time_boot_ms - last_ms, 0) / 1000.0
+        last_ms = st.time_boot_ms
+        z = max(z - _DESCENT_SPEED * dt, z_end)
+        at_end = z <= z_end
+        point = np.array([top[0], top[1], z])
+        fl.send(point, np.array([0.0, 0.0, 0.0 if at_end else -_DESCENT_SPEED]))
+        if at_end:
+            settle_ms = st.time_boot_ms if settle_ms is None else settle_ms
+            if abs(fl.world(st)[2] - z_end) <= max(tolerance, 0.1) or \
+                    (st.time_boot_ms - settle_ms) / 1000.0 > 3.0:
+                return
+        client.wait_position_after(last_ms, timeout=0.05)
+
+
+def _accuracy_fault(fl: _Flight, budget: TrackingBudget, limit: float) -> str:
+    """Why the navigation accuracy is now too poor for the margin the path keeps, or ''."""
+    got = fl.client.nav_message("ESTIMATOR_STATUS")
+    if got is None or got[0] > 2.0:
+        return ""
+    acc = NavAccuracy(float(got[1].pos_horiz_accuracy), float(got[1].pos_vert_accuracy),
+                      budget.accuracy.source)
+    now = tracking_budget(acc, budget.speed)
+    if now.total > limit + 1e-9:
+        return (f"the navigation accuracy degraded in flight: the expected tracking error is "
+                f"now {now.describe()}, more than the {limit:.3f} m the path keeps")
+    return ""
 
 
 def _crash_texts(client: OffboardClient) -> str:
@@ -457,6 +925,8 @@ def _abort(fl: _Flight, reason: str, hold_time: float, *, positions: bool = True
     fl.phase = "abort"
     landed = False
     detail = ""
+    if fl.session.vision is not None and fl.vision_fault():
+        positions = False  # PX4's estimate fades without the vision it was fusing
     if fl.setpoint is not None:  # hold where the setpoint is: no feed-forward any more
         fl.send(fl.setpoint, np.zeros(3) if fl.feedforward else None)
     try:
@@ -486,32 +956,80 @@ def _abort(fl: _Flight, reason: str, hold_time: float, *, positions: bool = True
     finally:
         client.stop_stream()
     st = client.state()
-    where = "" if st.position is None else \
-        f" at world {fl.world(st).round(2).tolist()} ({mode_name(st.custom_mode)})"
+    where = ""
+    true_ned = fl.session.truth_at(time.monotonic())
+    if true_ned is not None:
+        where = f" at world {ned_to_enu(true_ned, fl.origin)[0].round(2).tolist()} (truth)"
+    elif st.position is not None:
+        where = f" at world {fl.world(st).round(2).tolist()} ({mode_name(st.custom_mode)})"
     raise FlightAbortedError(f"flight aborted: {reason}; {detail}{where}", reason=reason,
                              landed=landed)
 
 
+def _until_touchdown(truth: np.ndarray, fl: _Flight) -> np.ndarray:
+    """The true track up to its touchdown on the surface below the goal.
+
+    A simulator that does not know the map (PX4 SIH: flat ground) lets the vehicle sink
+    through an obstacle it lands on, or 0.1-0.2 m into its ground; the flight ended when the
+    truth reached the surface it lands on, so the track is cut there."""
+    from ._model import support_height_py
+
+    goal = fl.tr.goal
+    surface = support_height_py(fl.checker.map, goal[0], goal[1], goal[2],
+                                min(GROUND_Z, float(fl.origin[2])))
+    # the landing column's end: within a cell of it horizontally, at or below its surface
+    near = np.hypot(truth[:, 0] - goal[0], truth[:, 1] - goal[1]) <= \
+        max(fl.tr.radius, 4 * float(fl.checker.map.resolution))
+    below = np.flatnonzero(near & (truth[:, 2] <= surface + 0.02))
+    past_climb = np.flatnonzero(truth[:, 2] > surface + 0.1)
+    if len(below) and len(past_climb):
+        later = below[below > past_climb[0]]
+        if len(later):
+            return truth[: later[0] + 1]
+    return truth
+
+
 def _result(fl: _Flight, t_arm_ms: int, t_end_ms: int, speed: float,
-            log_path: Path | None) -> FlightResult:
+            log_path: Path | None, *, budget: TrackingBudget | None, kept: float,
+            tolerance: float) -> FlightResult:
     a = fl.log.arrays()
     sel = (a["time_boot_ms"] >= t_arm_ms) & (a["time_boot_ms"] <= t_end_ms)
     track = np.stack([a["x"][sel], a["y"][sel], a["z"][sel]], axis=1)
     times = (a["time_boot_ms"][sel] - t_arm_ms) / 1000.0
     if len(track) == 0:
         raise FlightError("the flight log holds no position between arming and touchdown")
-    dev = polyline_distance(track, fl.tr.verified_polyline)
-    clearance = fl.checker.clearance(track)
-    height = track[:, 2] - support_heights(fl.checker.map, track, min(GROUND_Z, fl.origin[2]))
-    up = airborne(height, clearance, fl.checker.radius)
+    polyline = fl.tr.verified_polyline
+    r = fl.checker.radius
+    ground = min(GROUND_Z, fl.origin[2])
+
+    def figures(points: np.ndarray) -> tuple[float, float]:
+        dev = polyline_distance(points, polyline)
+        clearance = fl.checker.clearance(points)
+        height = points[:, 2] - support_heights(fl.checker.map, points, ground)
+        up = airborne(height, clearance, r)
+        return float(dev.max()), float(clearance[up].min() if up.any() else clearance.min())
+
+    max_dev, min_clear = figures(_until_touchdown(track, fl))
+    truth = None
+    true_dev = true_clear = math.nan
+    end = track[-1]
+    if fl.session.truth is not None:
+        _, ned = fl.session.truth_since(fl.t_arm, fl.t_touchdown)
+        if len(ned):
+            truth = _until_touchdown(ned_to_enu(ned, fl.origin), fl)
+            true_dev, true_clear = figures(truth)
+            end = truth[-1]
+            truth.setflags(write=False)
     origin = fl.origin.copy()
     for arr in (track, times, origin):
         arr.setflags(write=False)
     return FlightResult(
         flight_time_s=(t_end_ms - t_arm_ms) / 1000.0,
-        max_deviation=float(dev.max()),
-        min_clearance=float(clearance[up].min() if up.any() else clearance.min()),
+        max_deviation=max_dev, min_clearance=min_clear,
         goal_error=float(np.linalg.norm(track - fl.tr.goal, axis=1).min()),
         track=track, track_time=times, path=fl.tr.points[fl.tr.path_start:],
         trajectory=fl.tr, origin=origin, speed=speed, log_path=log_path,
-        setpoints_sent=fl.client.setpoints_sent)
+        setpoints_sent=fl.client.setpoints_sent, truth=truth, true_min_clearance=true_clear,
+        true_max_deviation=true_dev,
+        landing_error=float(np.hypot(*(end[:2] - fl.tr.goal[:2]))),
+        budget=budget, margin=kept, goal_tolerance=tolerance)

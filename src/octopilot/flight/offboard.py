@@ -65,9 +65,12 @@ _COMMAND_NAMES = {
     21: "MAV_CMD_NAV_LAND",
     176: "MAV_CMD_DO_SET_MODE",
     400: "MAV_CMD_COMPONENT_ARM_DISARM",
+    245: "MAV_CMD_PREFLIGHT_STORAGE",
     511: "MAV_CMD_SET_MESSAGE_INTERVAL",
     512: "MAV_CMD_REQUEST_MESSAGE",
 }
+#: what the autopilot says of its position accuracy (kept by the reader thread)
+_NAV_MESSAGES = ("ESTIMATOR_STATUS", "GPS_RAW_INT", "LOCAL_POSITION_NED_COV")
 _MAV_AUTOPILOT_PX4 = 12
 _MAV_TYPE_ONBOARD_CONTROLLER = 18
 _MAV_AUTOPILOT_INVALID = 8
@@ -151,7 +154,8 @@ class OffboardClient:
     command_timeout : float, command_retries : int
         Wait per COMMAND_ACK and number of sends of a command before giving up.
     target_system, target_component : int
-        The autopilot's ids (PX4: 1, 1).
+        The autopilot's ids; ``target_system`` None (default) takes the system id of the
+        first PX4 autopilot (component 1) heard: PX4 SITL instance N is system N + 1.
     on_position : callable, optional
         Called from the reader thread with each :class:`VehicleState` that carries a new
         position (the flight log).
@@ -160,7 +164,8 @@ class OffboardClient:
     def __init__(self, connect: str = DEFAULT_CONNECT, *, heartbeat_timeout: float = 10.0,
                  link_timeout: float = 2.0, setpoint_rate: float = 20.0,
                  position_rate: float = 20.0, command_timeout: float = 1.0,
-                 command_retries: int = 3, target_system: int = 1, target_component: int = 1,
+                 command_retries: int = 3, target_system: int | None = None,
+                 target_component: int = 1,
                  source_system: int = 255,
                  on_position: Callable[[VehicleState], None] | None = None) -> None:
         for name, v in (("heartbeat_timeout", heartbeat_timeout), ("link_timeout", link_timeout),
@@ -180,7 +185,8 @@ class OffboardClient:
         self.position_rate = float(position_rate)
         self.command_timeout = float(command_timeout)
         self.command_retries = int(command_retries)
-        self.target_system = int(target_system)
+        self._auto_system = target_system is None
+        self.target_system = 1 if target_system is None else int(target_system)
         self.target_component = int(target_component)
         self.source_system = int(source_system)
         self.on_position = on_position
@@ -191,6 +197,9 @@ class OffboardClient:
         self._ack_cond = threading.Condition(self._lock)
         self._acks: dict[int, tuple[int, float]] = {}
         self._params: dict[str, tuple[float | int, float]] = {}
+        self._param_types: dict[str, int] = {}
+        # latest ESTIMATOR_STATUS / GPS_RAW_INT / LOCAL_POSITION_NED_COV (wall time, message)
+        self._nav: dict[str, tuple[float, Any]] = {}
         self._statustexts: list[tuple[float, str]] = []
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -232,6 +241,13 @@ class OffboardClient:
             self._threads.append(t)
         self.set_message_interval(32, self.position_rate)  # LOCAL_POSITION_NED
         self.set_message_interval(245, 5.0)  # EXTENDED_SYS_STATE (landed state)
+        # what the autopilot says of its accuracy: asked for, not required (PX4 streams
+        # ESTIMATOR_STATUS at 1 Hz and GPS_RAW_INT at 8 Hz on its onboard link by default)
+        for mid, rate in ((230, 4.0), (24, 2.0)):  # ESTIMATOR_STATUS, GPS_RAW_INT
+            try:
+                self.set_message_interval(mid, rate)
+            except FlightError:
+                pass
         return self
 
     def _wait_first_heartbeat(self) -> None:
@@ -241,15 +257,19 @@ class OffboardClient:
             left = deadline - time.monotonic()
             if left <= 0:
                 seen = f"; heard only {', '.join(sorted(others))}" if others else ""
+                who = "" if self._auto_system else f"system {self.target_system}, "
                 self.close()
                 raise VehicleTimeoutError(
-                    f"no HEARTBEAT from a PX4 autopilot (system {self.target_system}, component "
+                    f"no HEARTBEAT from a PX4 autopilot ({who}component "
                     f"{self.target_component}) on {self.url} within {self.heartbeat_timeout:g} s"
                     f"{seen}; is PX4 (or `octopilot sim`) running and sending to this port?")
             msg = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=min(left, 0.5))
             if msg is None:
                 continue
             src = (msg.get_srcSystem(), msg.get_srcComponent())
+            if self._auto_system and src[1] == self.target_component and \
+                    msg.autopilot == _MAV_AUTOPILOT_PX4:
+                self.target_system = src[0]
             if src == (self.target_system, self.target_component) and \
                     msg.autopilot == _MAV_AUTOPILOT_PX4:
                 self._on_heartbeat(msg)
@@ -318,10 +338,15 @@ class OffboardClient:
                     del self._statustexts[:-20]
             elif kind == "PARAM_VALUE":
                 pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+                pid = pid.rstrip("\x00")
                 with self._ack_cond:
-                    self._params[pid.rstrip("\x00")] = (
+                    self._params[pid] = (
                         decode_param_value(msg.param_value, msg.param_type), time.monotonic())
+                    self._param_types[pid] = int(msg.param_type)
                     self._ack_cond.notify_all()
+            elif kind in _NAV_MESSAGES:
+                with self._lock:
+                    self._nav[kind] = (time.monotonic(), msg)
 
     def _on_heartbeat(self, msg) -> None:
         if msg.autopilot != _MAV_AUTOPILOT_PX4:
@@ -559,6 +584,70 @@ class OffboardClient:
                 if left <= 0:
                     raise VehicleTimeoutError(f"parameter {name} not received in {timeout:g} s")
                 self._ack_cond.wait(left)
+
+    def set_param(self, name: str, value: float | int, timeout: float = 1.0,
+                  retries: int = 3) -> float | int:
+        """Set one parameter (PARAM_SET, PX4's bit-packing for integers) and return the value
+        the autopilot reports back in PARAM_VALUE.
+
+        The type is the one the autopilot reported for ``name`` (read first if unknown).
+
+        Raises
+        ------
+        VehicleTimeoutError
+            No PARAM_VALUE came back.
+        CommandRejectedError
+            The value read back differs (the autopilot refused or clamped it).
+        """
+        if name not in self._param_types:
+            self.get_param(name, timeout=timeout)
+        ptype = self._param_types[name]
+        if ptype in _PARAM_TYPE_CODES:
+            raw = struct.pack(_PARAM_TYPE_CODES[ptype], int(value)).ljust(4, b"\x00")
+            wire = struct.unpack("<f", raw)[0]  # PX4's bit-packing, as decode_param_value
+        else:
+            wire = float(value)
+        for _ in range(max(int(retries), 1)):
+            sent = time.monotonic()
+            self._send(lambda mav: mav.param_set_send(
+                self.target_system, self.target_component, name.encode(), wire, ptype))
+            deadline = sent + timeout
+            with self._ack_cond:
+                while True:
+                    got = self._params.get(name)
+                    if got is not None and got[1] >= sent:
+                        break
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        got = None
+                        break
+                    self._ack_cond.wait(left)
+            if got is None:
+                continue
+            back = got[0]
+            ok = back == int(value) if ptype in _PARAM_TYPE_CODES else \
+                math.isclose(float(back), float(value), rel_tol=1e-6, abs_tol=1e-9)
+            if not ok:
+                raise CommandRejectedError(f"PARAM_SET {name} = {value}: the vehicle kept {back}")
+            return back
+        raise VehicleTimeoutError(f"PARAM_SET {name}: no PARAM_VALUE after {retries} tries")
+
+    def store_params(self) -> None:
+        """``MAV_CMD_PREFLIGHT_STORAGE`` (245): write the parameters to permanent storage now
+        (PX4 would otherwise save them a few seconds after a change)."""
+        self.command(245, 1.0, 0.0, 0.0, name="MAV_CMD_PREFLIGHT_STORAGE (write parameters)")
+
+    def nav_message(self, kind: str) -> tuple[float, Any] | None:
+        """``(wall seconds since it came, message)`` of the last ESTIMATOR_STATUS,
+        GPS_RAW_INT or LOCAL_POSITION_NED_COV, or None."""
+        with self._lock:
+            got = self._nav.get(kind)
+        return None if got is None else (time.monotonic() - got[0], got[1])
+
+    def send_message(self, fn: Callable[[Any], None]) -> None:
+        """Send one message through this link: ``fn(mav)`` with pymavlink's MAVLink object,
+        serialised with the setpoint stream (e.g. the vision forwarder's ODOMETRY)."""
+        self._send(fn)
 
     def mode_main_sub(self) -> tuple[int, int]:
         return decode_custom_mode(self.state().custom_mode)

@@ -79,7 +79,8 @@ from .frames import (
     px4_custom_mode,
 )
 
-__all__ = ["SimConfig", "SimVehicle", "SimWorld", "SimCollision", "run_sim", "parse_address"]
+__all__ = ["SimConfig", "SimVehicle", "SimWorld", "SimCollision", "SimProcess", "run_sim",
+           "parse_address", "free_udp_port"]
 
 # MAVLink enum values used here (common.xml)
 _MAV_TYPE_QUADROTOR = 2
@@ -97,6 +98,23 @@ _CMD_NAV_LAND, _CMD_DO_SET_MODE, _CMD_ARM = 21, 176, 400
 _CMD_SET_INTERVAL, _CMD_REQUEST_MESSAGE = 511, 512
 _FORCE_MAGIC = 21196
 _MSG_HEARTBEAT, _MSG_LOCAL_POSITION_NED, _MSG_EXTENDED_SYS_STATE = 0, 32, 245
+_MSG_GPS_RAW_INT, _MSG_ESTIMATOR_STATUS, _MSG_HIL_STATE_QUATERNION = 24, 230, 115
+_CMD_PREFLIGHT_STORAGE = 245
+# ESTIMATOR_STATUS flags: attitude, velocity horiz/vert, position horiz rel/abs, vert abs
+_EST_ATTITUDE_VELOCITY = 1 | 2 | 4
+_EST_POSITION = 8 | 16 | 32
+_MAV_FRAME_LOCAL_NED, _MAV_FRAME_LOCAL_FRD, _MAV_FRAME_BODY_FRD = 1, 20, 12
+#: PX4 SIH's default boot point (SIH_LOC_LAT0, SIH_LOC_LON0, SIH_LOC_H0): the sim's truth
+#: is geodetic about it, as SIH's is
+SIH_REFERENCE = tuple(float(np.float32(v)) for v in (47.397742, 8.545594, 489.4))  # float32,
+# as SIH reads its parameters
+#: EKF2 parameters the sim knows: PX4's defaults (GPS), and what ``fly --vision`` sets
+_EKF2_GPS = {"EKF2_EV_CTRL": 0, "EKF2_HGT_REF": 1, "EKF2_GPS_CTRL": 7, "EKF2_EV_DELAY": 0.0,
+             "EKF2_EVP_NOISE": 0.1, "EKF2_EVV_NOISE": 0.1, "EKF2_ACC_NOISE": 0.35,
+             "EKF2_GYR_NOISE": 0.015}
+_EKF2_VISION = {"EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 3, "EKF2_GPS_CTRL": 0, "EKF2_EV_DELAY": 0.0,
+                "EKF2_EVP_NOISE": 0.02, "EKF2_EVV_NOISE": 0.05, "EKF2_ACC_NOISE": 1.1,
+                "EKF2_GYR_NOISE": 0.09}
 _PARAM_INT32, _PARAM_REAL32 = 6, 9
 _TYPEMASK_FORCE_SET, _TYPEMASK_YAW_IGNORE = 512, 1024  # POSITION_TARGET_TYPEMASK
 
@@ -140,10 +158,25 @@ class SimConfig:
     # default rates (Hz, sim time) of PX4's "onboard" MAVLink profile for what we model
     position_rate: float = 30.0
     extended_state_rate: float = 5.0
+    estimator_rate: float = 1.0
+    gps_rate: float = 8.0
+    #: the position estimate's model (:mod:`._estimator`): ``gps`` (PX4's default: a wandering
+    #: estimate), ``vision`` (fused ODOMETRY poses, the feed ``fly --vision`` sends; none:
+    #: no position), ``exact`` (the truth)
+    nav: str = "gps"
+    nav_seed: int | None = None
+    #: where the ground truth goes (HIL_STATE_QUATERNION at 25 Hz, as PX4 SIH sends to
+    #: 19410); None: nowhere
+    truth_target: tuple[str, int] | None = ("127.0.0.1", 19410)
+    truth_rate: float = 25.0
 
     def __post_init__(self) -> None:
+        from ._estimator import NAV_MODELS
+
         if not (self.speedup > 0 and math.isfinite(self.speedup)) or self.speedup > 50:
             raise InputError(f"speedup must be in (0, 50], got {self.speedup!r}")
+        if self.nav not in NAV_MODELS:
+            raise InputError(f"nav must be one of {', '.join(NAV_MODELS)}, got {self.nav!r}")
 
 
 class SimWorld:
@@ -259,6 +292,19 @@ class SimVehicle:
             raise FlightError(f"sim cannot bind UDP {cfg.bind[0]}:{cfg.bind[1]}: {exc}") from None
         self.sock.setblocking(False)
         self.peer = cfg.target
+        self.truth_sock: socket.socket | None = None
+        self.truth_peer = cfg.truth_target
+        if cfg.truth_target is not None:
+            self.truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.truth_sock.bind((cfg.bind[0], 0))
+            self.truth_sock.setblocking(False)
+        from ._estimator import NAV_MODELS, EstimatorModel
+
+        self.estimator = EstimatorModel(NAV_MODELS[cfg.nav], cfg.nav_seed)
+        self._odom: tuple[float, np.ndarray, np.ndarray] | None = None  # t, NED pos, vel
+        self.offset = np.zeros(3)  # estimate - truth, NED
+        self.offset_rate = np.zeros(3)
+        self._position_valid = cfg.nav != "vision"
         self.model = MulticopterModel(cfg.params)
         self.world = world
         self.report = report
@@ -284,7 +330,11 @@ class SimVehicle:
             _MSG_HEARTBEAT: 1.0,
             _MSG_LOCAL_POSITION_NED: 1.0 / cfg.position_rate,
             _MSG_EXTENDED_SYS_STATE: 1.0 / cfg.extended_state_rate,
+            _MSG_ESTIMATOR_STATUS: 1.0 / cfg.estimator_rate,
+            _MSG_GPS_RAW_INT: 1.0 / cfg.gps_rate if cfg.nav == "gps" else math.inf,
+            _MSG_HIL_STATE_QUATERNION: 1.0 / cfg.truth_rate,
         }
+        self._default_intervals = dict(self._intervals)
         self._next_send = dict.fromkeys(self._intervals, 0.0)
         self._params = {
             "COM_OF_LOSS_T": (cfg.offboard_loss_timeout, _PARAM_REAL32),
@@ -297,7 +347,15 @@ class SimVehicle:
             "MPC_XY_VEL_MAX": (cfg.params.xy_vel_max, _PARAM_REAL32),
             "MPC_LAND_SPEED": (cfg.params.land_speed, _PARAM_REAL32),
             "MAV_SYS_ID": (cfg.system_id, _PARAM_INT32),
+            "SYS_AUTOSTART": (0, _PARAM_INT32),
+            "SIH_LOC_LAT0": (SIH_REFERENCE[0], _PARAM_REAL32),
+            "SIH_LOC_LON0": (SIH_REFERENCE[1], _PARAM_REAL32),
+            "SIH_LOC_H0": (SIH_REFERENCE[2], _PARAM_REAL32),
         }
+        ekf2 = _EKF2_VISION if cfg.nav == "vision" else _EKF2_GPS
+        for name, value in ekf2.items():
+            self._params[name] = (value, _PARAM_INT32 if isinstance(value, int) else
+                                  _PARAM_REAL32)
 
     def _new_parser(self):
         rx = self._ml.MAVLink(None)
@@ -327,10 +385,54 @@ class SimVehicle:
     def _local_position(self) -> None:
         if self.cfg.drop_position_after is not None and self.t >= self.cfg.drop_position_after:
             return
-        p, v = self.model.pos, self.model.vel
+        if not self._position_valid:  # PX4 sends LOCAL_POSITION_NED only while it is valid
+            return
+        p, v = self.model.pos + self.offset, self.model.vel + self.offset_rate
         self._send(self.mav.local_position_ned_encode(
             self._boot_ms(), float(p[0]), float(p[1]), float(p[2]),
             float(v[0]), float(v[1]), float(v[2])))
+
+    def _estimator_status(self) -> None:
+        m = self.estimator.model
+        flags = _EST_ATTITUDE_VELOCITY | (_EST_POSITION if self._position_valid else 0)
+        h, v = m.reported if self._position_valid else (math.inf, math.inf)
+        self._send(self.mav.estimator_status_encode(
+            int(self.t * 1e6), flags, 0.05, 0.03, 0.03, 0.05, 0.0, math.nan, float(h),
+            float(v)))
+
+    def _gps_raw(self) -> None:
+        g = self.estimator.model.gps
+        if g is None:
+            return
+        lat, lon, alt = self._geodetic(self.model.pos)
+        self._send(self.mav.gps_raw_int_encode(
+            int(self.t * 1e6), 3, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1e3)), g[0], g[1], 0, 0, 10, 0, g[2], g[3], 400, 0, 0))
+
+    def _geodetic(self, ned: np.ndarray) -> tuple[float, float, float]:
+        import pymap3d
+
+        ref = SIH_REFERENCE
+        lat, lon, alt = pymap3d.ned2geodetic(float(ned[0]), float(ned[1]), float(ned[2]),
+                                             ref[0], ref[1], ref[2])
+        return float(lat), float(lon), float(alt)
+
+    def _truth(self) -> None:
+        """HIL_STATE_QUATERNION of the true state on the truth link, as PX4 SIH sends it
+        (``time_usec`` 0, lat/lon 1e-7 deg, alt mm, velocity cm/s)."""
+        if self.truth_sock is None or self.truth_peer is None:
+            return
+        m = self.model
+        lat, lon, alt = self._geodetic(m.pos)
+        half = 0.5 * m.yaw
+        q = [math.cos(half), 0.0, 0.0, math.sin(half)]
+        msg = self.mav.hil_state_quaternion_encode(
+            0, q, 0.0, 0.0, 0.0, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1e3)), *(int(round(c * 100.0)) for c in m.vel), 0, 0, 0, 0, 0)
+        try:
+            self.truth_sock.sendto(msg.pack(self.mav), self.truth_peer)
+        except OSError:
+            pass
 
     def _extended_state(self) -> None:
         if self.landed:
@@ -365,6 +467,10 @@ class SimVehicle:
             self._on_command(msg)
         elif kind == "PARAM_REQUEST_READ" and self._for_me(msg):
             self._on_param_request(msg)
+        elif kind == "PARAM_SET" and self._for_me(msg):
+            self._on_param_set(msg)
+        elif kind == "ODOMETRY":
+            self._on_odometry(msg)
 
     def _stream_alive(self) -> bool:
         return self.t - self._sp_last < self.cfg.offboard_loss_timeout
@@ -427,23 +533,26 @@ class SimVehicle:
             if us < 0:
                 self._intervals[mid] = math.inf
             elif us == 0:  # default rate
-                self._intervals[mid] = {_MSG_HEARTBEAT: 1.0,
-                                        _MSG_LOCAL_POSITION_NED: 1.0 / self.cfg.position_rate,
-                                        _MSG_EXTENDED_SYS_STATE:
-                                            1.0 / self.cfg.extended_state_rate}[mid]
+                self._intervals[mid] = self._default_intervals[mid]
             else:
                 self._intervals[mid] = us * 1e-6
             self._next_send[mid] = self.t
             self._ack(msg, cmd, _ACCEPTED)
         elif cmd == _CMD_REQUEST_MESSAGE:
-            sender = {_MSG_HEARTBEAT: self._heartbeat,
-                      _MSG_LOCAL_POSITION_NED: self._local_position,
-                      _MSG_EXTENDED_SYS_STATE: self._extended_state}.get(int(msg.param1))
+            sender = self._senders().get(int(msg.param1))
             self._ack(msg, cmd, _ACCEPTED if sender else _UNSUPPORTED)
             if sender:
                 sender()
+        elif cmd == _CMD_PREFLIGHT_STORAGE:
+            self._ack(msg, cmd, _ACCEPTED)  # nothing to keep across runs of the sim
         else:
             self._ack(msg, cmd, _UNSUPPORTED)
+
+    def _senders(self) -> dict[int, Callable[[], None]]:
+        return {_MSG_HEARTBEAT: self._heartbeat, _MSG_LOCAL_POSITION_NED: self._local_position,
+                _MSG_EXTENDED_SYS_STATE: self._extended_state,
+                _MSG_ESTIMATOR_STATUS: self._estimator_status, _MSG_GPS_RAW_INT: self._gps_raw,
+                _MSG_HIL_STATE_QUATERNION: self._truth}
 
     def _set_mode(self, msg) -> int:
         if not int(msg.param1) & _FLAG_CUSTOM:
@@ -451,7 +560,8 @@ class SimVehicle:
             return _DENIED
         main, sub = int(msg.param2), int(msg.param3)
         if main == PX4_MAIN_OFFBOARD:
-            if self.cfg.reject_offboard or not self._offboard_available():
+            if self.cfg.reject_offboard or not self._offboard_available() or \
+                    not self._position_valid:
                 self._statustext("Switching to Offboard is currently not available")
                 return _TEMP_REJECTED
             self._enter(OFFBOARD_MODE)
@@ -468,6 +578,9 @@ class SimVehicle:
                 return _ACCEPTED
             if self.cfg.reject_arm:
                 self._statustext("Arming denied: preflight checks failed")
+                return _TEMP_REJECTED
+            if not self._position_valid:
+                self._statustext("Arming denied: Resolve system health failures first")
                 return _TEMP_REJECTED
             if self.custom_mode == OFFBOARD_MODE and not self._stream_present():
                 self._statustext("Arming denied: no offboard signal")
@@ -486,6 +599,50 @@ class SimVehicle:
         self._disarm("external command")
         return _ACCEPTED
 
+    def _on_odometry(self, msg) -> None:
+        """A vision pose (what ``fly --vision`` forwards): in ``nav=vision`` the estimate."""
+        if self.cfg.nav != "vision" or msg.frame_id not in (_MAV_FRAME_LOCAL_NED,
+                                                            _MAV_FRAME_LOCAL_FRD):
+            return
+        pos = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+        if not np.isfinite(pos).all():
+            return
+        v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+        if not np.isfinite(v).all():
+            v = np.zeros(3)
+        elif msg.child_frame_id == _MAV_FRAME_BODY_FRD:
+            from .pose import quat_rotate
+
+            q = np.array(msg.q, dtype=np.float64)
+            if np.isfinite(q).all() and abs(float(np.linalg.norm(q)) - 1.0) < 0.5:
+                v = quat_rotate(q / np.linalg.norm(q), v)
+        self._odom = (self.t, pos, v)
+
+    def _on_param_set(self, msg) -> None:
+        pid = msg.param_id
+        if isinstance(pid, bytes):
+            pid = pid.decode(errors="replace")
+        pid = pid.rstrip("\x00")
+        if pid not in self._params:
+            return  # PX4 stays silent for unknown names
+        _, ptype = self._params[pid]
+        if ptype == _PARAM_INT32:
+            value: float | int = struct.unpack("<i", struct.pack("<f", float(msg.param_value)))[0]
+        else:
+            value = float(msg.param_value)
+        self._params[pid] = (value, ptype)
+        self._send_param(pid)
+
+    def _send_param(self, pid: str) -> None:
+        names = list(self._params)
+        value, ptype = self._params[pid]
+        if ptype == _PARAM_INT32:  # PX4 sends integers bit-packed in the float field
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        else:
+            wire = float(value)
+        self._send(self.mav.param_value_encode(pid.encode(), wire, ptype, len(names),
+                                               names.index(pid)))
+
     def _on_param_request(self, msg) -> None:
         names = list(self._params)
         pid = msg.param_id
@@ -498,18 +655,12 @@ class SimVehicle:
             pid = names[msg.param_index]
         if pid not in self._params:
             return  # PX4 stays silent for unknown names
-        value, ptype = self._params[pid]
-        if ptype == _PARAM_INT32:  # PX4 sends integers bit-packed in the float field
-            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
-        else:
-            wire = float(value)
-        self._send(self.mav.param_value_encode(pid.encode(), wire, ptype, len(names),
-                                               names.index(pid)))
+        self._send_param(pid)
 
     # -- the vehicle --------------------------------------------------------------------
     def _enter(self, mode: int) -> None:
         if mode != self.custom_mode:
-            self.hold_target = self.model.pos.copy()
+            self.hold_target = self.model.pos + self.offset  # where it believes it is
             self.custom_mode = mode
             self._statustext(f"Mode: {mode_name(mode)}", 6)
 
@@ -536,18 +687,54 @@ class SimVehicle:
                 not self.airborne_since_arm:
             self._disarm("auto disarm on land")
 
+    def _navigate(self, dt: float) -> None:
+        """Step the estimator: the estimate's offset from the truth, and whether there is a
+        position at all (``nav=vision``: a pose within VISION_LOSS)."""
+        from ._estimator import VISION_LOSS
+
+        est = self.estimator
+        est.step(dt)
+        m = self.model
+        if self.cfg.nav != "vision":
+            self.offset, self.offset_rate = est.error, est.rate_error
+            return
+        odom = self._odom
+        valid = odom is not None and self.t - odom[0] <= VISION_LOSS
+        if not valid:
+            if self._position_valid:
+                self._statustext("Local position estimate invalid: no vision data", 3)
+            self._position_valid = False
+            return
+        assert odom is not None
+        self._position_valid = True
+        pose = odom[1] + odom[2] * (self.t - odom[0])
+        self.offset = pose + est.error - m.pos
+        self.offset_rate = odom[2] + est.rate_error - m.vel
+
     def _physics(self, dt: float) -> None:
         m = self.model
+        self._navigate(dt)
+        nav = {"offset": self.offset, "offset_rate": self.offset_rate}
+        if self.armed and not self._position_valid and not self.landed and \
+                self.custom_mode != LAND_MODE:
+            self._statustext("Failsafe: no local position, descending", 2)
+            self._enter(LAND_MODE)
         if not self.armed:
             m.step(dt, m.pos, thrust=False)
+        elif not self._position_valid:  # PX4's descend failsafe: level, down, no position
+            m.step(dt, [math.nan] * 3, velocity=[0.0, 0.0, m.params.land_speed],
+                   offset=None, offset_rate=np.zeros(3))
         elif self.custom_mode == OFFBOARD_MODE and self.setpoint is not None:
             m.step(dt, self.setpoint, self.setpoint_yaw, velocity=self.setpoint_velocity,
-                   acceleration=self.setpoint_acceleration)
+                   acceleration=self.setpoint_acceleration, **nav)
         elif self.custom_mode == LAND_MODE:  # hold x, y; descend at MPC_LAND_SPEED
             m.step(dt, [self.hold_target[0], self.hold_target[1], math.nan],
-                   velocity=[math.nan, math.nan, m.params.land_speed])
+                   velocity=[math.nan, math.nan, m.params.land_speed], **nav)
         else:  # Hold: where the mode was entered (on the ground: stays there)
-            m.step(dt, self.hold_target if not self.landed else m.pos)
+            if self.landed:
+                m.step(dt, m.pos)
+            else:
+                m.step(dt, self.hold_target, **nav)
         if self.world is not None:
             self._contact()
         # land detector: airborne at once when lifting off, landed after 0.5 s on the ground
@@ -591,17 +778,20 @@ class SimVehicle:
                         "disarmed")
 
     def _emit(self) -> None:
-        for mid, send in ((_MSG_HEARTBEAT, self._heartbeat),
-                          (_MSG_LOCAL_POSITION_NED, self._local_position),
-                          (_MSG_EXTENDED_SYS_STATE, self._extended_state)):
+        for mid, send in self._senders().items():
             if self.t >= self._next_send[mid]:
                 send()
                 # catch up without bursts after a stall: next slot from now
                 self._next_send[mid] = max(self._next_send[mid] + self._intervals[mid], self.t)
 
     def _receive(self, timeout: float) -> None:
-        r, _, _ = select.select([self.sock], [], [], max(timeout, 0.0))
+        socks = [self.sock] if self.truth_sock is None else [self.sock, self.truth_sock]
+        r, _, _ = select.select(socks, [], [], max(timeout, 0.0))
         if not r:
+            return
+        if self.truth_sock is not None and self.truth_sock in r:
+            self._receive_truth_link()
+        if self.sock not in r:
             return
         while True:
             try:
@@ -622,6 +812,28 @@ class SimVehicle:
             for msg in msgs:
                 if msg.get_type() != "BAD_DATA":
                     self._handle(msg)
+
+    def _receive_truth_link(self) -> None:
+        """The truth link takes MAV_CMD_SET_MESSAGE_INTERVAL for HIL_STATE_QUATERNION, as
+        SIH's does (the rate of the truth stream)."""
+        assert self.truth_sock is not None
+        while True:
+            try:
+                data, addr = self.truth_sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+            self.truth_peer = addr
+            rx = self._new_parser()
+            try:
+                msgs = rx.parse_buffer(data) or []
+            except self._ml.MAVError:
+                msgs = []
+            for msg in msgs:
+                if msg.get_type() == "COMMAND_LONG" and msg.command == _CMD_SET_INTERVAL and \
+                        int(msg.param1) == _MSG_HIL_STATE_QUATERNION and msg.param2 > 0:
+                    self._intervals[_MSG_HIL_STATE_QUATERNION] = float(msg.param2) * 1e-6
 
     def advance_to(self, t: float) -> None:
         """Step physics, mode logic and the message streams up to sim time ``t``."""
@@ -658,6 +870,84 @@ class SimVehicle:
 
     def close(self) -> None:
         self.sock.close()
+        if self.truth_sock is not None:
+            self.truth_sock.close()
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 nobody uses right now (for tests and benchmarks)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+    finally:
+        sock.close()
+
+
+class SimProcess:
+    """``octopilot sim`` in its own process on loopback ports: what tests and benchmarks fly
+    against (``with SimProcess("--map", path) as sim: fly_path(..., connect=sim.url)``).
+
+    Parameters
+    ----------
+    *flags : str, more ``octopilot sim`` options (``--map``, ``--start``, fault injection).
+    speedup : float, ``--speedup``.
+    nav : str, ``--nav`` (``exact`` by default here: the controller alone).
+    truth : bool, send the ground truth to a port of its own (:attr:`truth_url`).
+
+    Attributes
+    ----------
+    url : str, the Offboard link to give ``fly --connect``.
+    truth_url : str or None, the truth link to give ``fly --truth`` / ``--vision``.
+    """
+
+    def __init__(self, *flags: str, speedup: float = 4.0, nav: str = "exact",
+                 truth: bool = True) -> None:
+        import subprocess
+        import sys
+
+        self.client_port = free_udp_port()
+        self.truth_port = free_udp_port() if truth else None
+        cmd = [sys.executable, "-m", "octopilot", "sim", "--bind", "127.0.0.1:0", "--target",
+               f"127.0.0.1:{self.client_port}", "--speedup", f"{speedup:g}", "--nav", nav,
+               "--truth-target",
+               f"127.0.0.1:{self.truth_port}" if self.truth_port is not None else "none",
+               *flags]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()  # printed once the socket is bound
+        if not line.startswith("octopilot sim:"):
+            err = self.stderr()
+            raise FlightError(f"octopilot sim did not start: {line}{err}".strip())
+        self.banner = line.strip()
+        self.url = f"udpin:127.0.0.1:{self.client_port}"
+        self.truth_url = None if self.truth_port is None else \
+            f"udpin:127.0.0.1:{self.truth_port}"
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(5)
+
+    def stderr(self) -> str:
+        """What it printed on stderr (kills it first)."""
+        self.kill()
+        assert self.proc.stderr is not None
+        out = self.proc.stderr.read()
+        self.proc.stderr.close()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        return out
+
+    def __enter__(self) -> SimProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.kill()
 
 
 def run_sim(config: SimConfig, *, world: SimWorld | None = None,

@@ -1,0 +1,173 @@
+"""External vision, the PX4 way to fly indoors: poses from a :class:`~.pose.PoseLink` sent on
+to PX4 as ``ODOMETRY``, and EKF2 set to fuse them.
+
+What PX4 needs (PX4 user guide, "Using Vision or Motion Capture Systems"; measured on the
+SIH build in ``../shared/px4-sitl``, see its README):
+
+- ``ODOMETRY`` (MAVLink 2) at 30-50 Hz: ``frame_id`` ``MAV_FRAME_LOCAL_FRD``, ``child_frame_id``
+  ``MAV_FRAME_BODY_FRD``, ``q`` with ``w >= 0``, velocity in the body frame, ``estimator_type``
+  ``MAV_ESTIMATOR_TYPE_VISION`` (2: EKF2 ignores MOCAP-typed odometry, which PX4 routes to
+  another topic), quality 100, covariances NaN (EKF2 then uses ``EKF2_EVP_NOISE`` and
+  ``EKF2_EVV_NOISE``). ``time_usec`` is our clock: PX4 stamps a sample on arrival while its
+  time sync with us has not converged, which with ``EKF2_EV_DELAY`` 0 is what it should do.
+- Parameters (:data:`VISION_PARAMS`): ``EKF2_EV_CTRL`` 15 (horizontal and vertical position,
+  velocity, yaw), ``EKF2_HGT_REF`` 3 (height from vision; EKF2 reads it only at start, so a
+  change needs a restart of PX4), ``EKF2_GPS_CTRL`` 0 (no GPS: a GPS estimate 0.5 m off the
+  vision one would fight it), and the vision noise figures.
+- On SIH (``SYS_AUTOSTART`` 10040 or an ``SIH_*`` parameter present) also
+  :data:`SIH_IMU_PARAMS`: SIH's simulated IMU is noisier than EKF2's defaults assume. With them
+  the ground truth held a 1 m/s line within 0.16 m and a hover within 0.27 m; without them,
+  0.50 m and 0.74 m (the px4-sitl README's table).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import FlightError
+from .pose import PoseLink, PoseSample, quat_conj, quat_rotate
+
+__all__ = ["VISION_PARAMS", "SIH_IMU_PARAMS", "RESTART_PARAMS", "VisionForwarder",
+           "configure_ekf2", "ParamChange", "is_sih", "VISION_TIMEOUT"]
+
+#: EKF2 parameters for external vision (name, value)
+VISION_PARAMS: tuple[tuple[str, float], ...] = (
+    ("EKF2_EV_CTRL", 15),
+    ("EKF2_HGT_REF", 3),
+    ("EKF2_GPS_CTRL", 0),
+    ("EKF2_EV_DELAY", 0.0),
+    ("EKF2_EVP_NOISE", 0.02),
+    ("EKF2_EVV_NOISE", 0.05),
+)
+#: EKF2 IMU noise for SIH's simulated IMU (measured best tracking, px4-sitl README)
+SIH_IMU_PARAMS: tuple[tuple[str, float], ...] = (
+    ("EKF2_ACC_NOISE", 1.1),
+    ("EKF2_GYR_NOISE", 0.09),
+)
+#: parameters EKF2 reads only when it starts: a change needs a restart of PX4
+RESTART_PARAMS = ("EKF2_HGT_REF",)
+#: seconds without a pose from the vision source after which a flight is aborted (the
+#: source sends at 25-50 Hz; EKF2 itself gives up on vision after EKF2_EV... 1 s of none)
+VISION_TIMEOUT = 0.5
+_SIH_AIRFRAME = 10040
+_MAV_FRAME_LOCAL_FRD, _MAV_FRAME_BODY_FRD = 20, 12
+_MAV_ESTIMATOR_TYPE_VISION = 2
+
+
+@dataclass(frozen=True)
+class ParamChange:
+    """One parameter ``configure_ekf2`` set: name, value before, value after."""
+
+    name: str
+    before: float | int
+    after: float | int
+
+    def __str__(self) -> str:
+        return f"{self.name} {_fmt(self.before)} -> {_fmt(self.after)}"
+
+
+def _fmt(v: float | int) -> str:
+    return str(v) if isinstance(v, int) else f"{v:.4g}"
+
+
+def is_sih(client: Any) -> bool:
+    """Whether the autopilot runs PX4's SIH simulator (its airframe, or its parameters)."""
+    try:
+        if int(client.get_param("SYS_AUTOSTART", timeout=1.0)) == _SIH_AIRFRAME:
+            return True
+    except FlightError:
+        pass
+    try:
+        client.get_param("SIH_LOC_H0", timeout=0.5)
+        return True
+    except FlightError:
+        return False
+
+
+def configure_ekf2(client: Any, wanted: tuple[tuple[str, float], ...]
+                   ) -> tuple[list[ParamChange], list[str]]:
+    """Set each parameter of ``wanted`` that differs, store them, and return ``(changes,
+    names changed that need a restart)``."""
+    changes: list[ParamChange] = []
+    for name, value in wanted:
+        try:
+            before = client.get_param(name, timeout=1.0)
+        except FlightError:
+            raise FlightError(f"the autopilot has no parameter {name} (is it PX4 with EKF2?); "
+                              "cannot set it up for external vision") from None
+        same = before == int(value) if isinstance(before, int) else \
+            math.isclose(float(before), float(value), rel_tol=1e-5, abs_tol=1e-7)
+        if same:
+            continue
+        after = client.set_param(name, int(value) if isinstance(before, int) else float(value))
+        changes.append(ParamChange(name, before, after))
+    if changes:
+        try:
+            client.store_params()
+        except FlightError:
+            time.sleep(5.0)  # PX4 saves changed parameters on its own a few seconds later
+    restart = [c.name for c in changes if c.name in RESTART_PARAMS]
+    return changes, restart
+
+
+class VisionForwarder:
+    """Sends each pose of ``source`` to the autopilot as ``ODOMETRY`` (at most ``max_rate``).
+
+    Runs on the source's reader thread from :meth:`start` until :meth:`stop`. Positions are
+    sent in the source's local NED frame (PX4's local frame becomes it), velocity rotated into
+    the body frame.
+    """
+
+    def __init__(self, client: Any, source: PoseLink, *, max_rate: float = 50.0) -> None:
+        self.client = client
+        self.source = source
+        self.min_period = 1.0 / float(max_rate)
+        self._lock = threading.Lock()
+        self._active = False
+        self._t_last = -math.inf
+        self._t0 = time.monotonic()
+        self.sent = 0
+        source.subscribe(self._on_pose)
+
+    def start(self) -> None:
+        with self._lock:
+            self._active = True
+
+    def stop(self) -> None:
+        with self._lock:
+            self._active = False
+
+    @property
+    def age(self) -> float:
+        """Wall seconds since the last ODOMETRY sent (inf before the first)."""
+        with self._lock:
+            return time.monotonic() - self._t_last
+
+    def _on_pose(self, s: PoseSample) -> None:
+        with self._lock:
+            if not self._active or s.t - self._t_last < 0.9 * self.min_period:
+                return
+            self._t_last = s.t
+        nan = math.nan
+        if s.velocity is not None:
+            vb = quat_rotate(quat_conj(s.q), s.velocity)
+        else:
+            vb = np.full(3, nan)
+        rates = s.rates if s.rates is not None else np.full(3, nan)
+        usec = int((s.t - self._t0) * 1e6) + 1
+        cov = [nan] + [0.0] * 20
+        p, q = s.position, s.q
+        self.client.send_message(lambda mav: mav.odometry_send(
+            usec, _MAV_FRAME_LOCAL_FRD, _MAV_FRAME_BODY_FRD,
+            float(p[0]), float(p[1]), float(p[2]), [float(c) for c in q],
+            float(vb[0]), float(vb[1]), float(vb[2]),
+            float(rates[0]), float(rates[1]), float(rates[2]), cov, list(cov), 0,
+            _MAV_ESTIMATOR_TYPE_VISION, 100))
+        with self._lock:
+            self.sent += 1
