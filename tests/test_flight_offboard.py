@@ -116,10 +116,10 @@ def test_plan_fly_land_in_the_door_world(door_world, door_path, sim_factory, tmp
     for phase in ("prestream", "offboard", "follow", "land"):
         assert phase in set(a["phase"])
     assert np.diff(a["time_boot_ms"]).max() < 500  # no hole in the position record
-    # every setpoint streamed was on the verified take-off column or path
+    # every setpoint streamed was on the verified take-off column, path or landing column
     sp = np.stack([a["sp_x"], a["sp_y"], a["sp_z"]], axis=1)
     sp = sp[np.isfinite(sp).all(axis=1)]
-    assert polyline_distance(sp, r.trajectory.points).max() < 1e-3
+    assert polyline_distance(sp, r.trajectory.verified_polyline).max() < 1e-3
     # the landed vehicle is below the goal
     last = np.array([a["x"][-1], a["y"][-1], a["z"][-1]])
     assert np.linalg.norm(last[:2] - np.array(GOAL[:2])) <= 0.2 and last[2] < 0.05
@@ -268,8 +268,8 @@ def _hold(lock, seconds):
 
 def test_position_stream_lost_holds_then_lands(door_world, door_path, sim_factory):
     chk, _ = door_world
-    # the estimator "fails" 12 s of sim time after boot (about 3 s of wall time), mid-path
-    sim = sim_factory("--drop-position-after", "12")
+    # the estimator "fails" 4 s of sim time after arming, mid-path
+    sim = sim_factory("--drop-position-after", "4")
     with pytest.raises(FlightAbortedError,
                        match=r"no LOCAL_POSITION_NED.*held, then landed") as err:
         fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE)
@@ -328,14 +328,15 @@ def test_unsafe_path_is_refused_before_connecting(door_world):
 def test_cli_fly_path_json(door_world, sim_factory, tmp_path, capsys):
     _, bt = door_world
     path_json = tmp_path / "path.json"
+    # a 0.2 m vehicle: the 1 m door leaves it the 0.2 m tracking margin fly asks for
     assert main(["plan", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5",
-                 "--planner", planner_name(), "--radius", str(RADIUS),
+                 "--planner", planner_name(), "--radius", "0.4",
                  "-o", str(path_json)]) == 0
-    assert json.loads(path_json.read_text())["radius"] == RADIUS
+    assert json.loads(path_json.read_text())["radius"] == 0.4
     sim = sim_factory()
     log = tmp_path / "f.csv"
     png = tmp_path / "flight.png"
-    code = main(["fly", str(bt), "--path", str(path_json), "--connect", sim.url,
+    code = main(["fly", str(bt), "--path", str(path_json), "--radius", "0.2", "--connect", sim.url,
                  "--setpoint-rate", str(RATE), "--log", str(log), "--plot", str(png)])
     out = capsys.readouterr().out
     assert code == 0, out
@@ -417,7 +418,7 @@ def _flight_line(out: str) -> dict[str, float]:
     line = next(t for t in out.splitlines() if t.startswith("flight:"))
     return {"deviation": float(line.split("max distance track to path ")[1].split()[0]),
             "clearance": float(line.split("min clearance of the track ")[1].split()[0]),
-            "goal": float(line.split("closest to goal ")[1].split()[0])}
+            "goal": float(line.split("landed ")[1].split()[0])}
 
 
 def test_cli_fly_scenario_f_lands_on_the_pillar(sim_factory, tmp_path, capsys):
@@ -448,12 +449,12 @@ def test_cli_fly_scenario_f_lands_on_the_pillar(sim_factory, tmp_path, capsys):
 
 
 def test_cli_fly_names_the_collision(door_world, sim_factory, capsys):
-    # planned for radius 0.3 through the 1 m door; the simulated vehicle is 0.6 m wide
-    # around: it hits the door's side, the sim disarms it and fly's error line says so
+    # planned for radius 0.2 (and its margin) through the 1 m door; the simulated vehicle is
+    # 0.6 m round: it hits the door's side, the sim disarms it and fly's error line says so
     _, bt = door_world
     sim = sim_factory("--map", str(bt), "--start", "0,-1.5,0", "--vehicle-radius", "0.6")
     code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
-                 str(RADIUS), "--connect", sim.url, "--setpoint-rate", str(RATE)])
+                 "0.2", "--connect", sim.url, "--setpoint-rate", str(RATE)])
     err = capsys.readouterr().err
     assert code == 2, err
     assert err.startswith("octopilot: error: flight aborted: the vehicle disarmed in flight; "

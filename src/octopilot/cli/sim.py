@@ -76,7 +76,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--reject-arm", action="store_true",
                    help="fault injection: refuse arming (COMMAND_ACK 1)")
     p.add_argument("--drop-position-after", type=float, default=None, metavar="S",
-                   help="fault injection: stop sending LOCAL_POSITION_NED after S sim seconds")
+                   help="fault injection: stop sending LOCAL_POSITION_NED S sim seconds after "
+                        "arming")
     p.set_defaults(func=run)
 
 

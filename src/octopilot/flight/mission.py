@@ -92,11 +92,18 @@ __all__ = ["FlightResult", "FlightAbortedError", "MarginError", "FlightSession",
 #: estimator's error and more: ``fly`` plans with :meth:`FlightSession.budget` instead.
 TRACKING_ERROR_BOUND = 0.1
 
-#: metres: how far PX4's estimate wanders from a position setpoint it holds, per position
-#: source (95th percentile, hovers at the goal of ``bench_flight.py --px4`` flights; the
-#: px4-sitl README gives 0.15-0.23 m truth-to-setpoint with vision, 0.65-0.85 m estimate-to-
-#: setpoint with GPS). The default goal tolerance: reached when within it for ``dwell`` s.
-HOVER_ERROR = {"vision": 0.15, "gps": 0.9, "unknown": 0.9}
+#: The default goal tolerance, ``HOVER_ERROR[0] + HOVER_ERROR[1] * sigma`` metres (sigma EKF2's
+#: reported 1-sigma accuracy): how far PX4's estimate wanders from a position setpoint it
+#: holds. With vision (sigma 0.01 m) the estimate stayed within 0.11-0.15 m (95th percentile)
+#: of the goal in the test-zone flights (the px4-sitl README: 0.15-0.23 m truth to setpoint);
+#: with GPS (sigma 0.3 m) 0.65-0.85 m (the README).
+HOVER_ERROR = (0.15, 2.5)
+
+
+def goal_tolerance_for(accuracy: NavAccuracy | None) -> float:
+    """The default goal tolerance for a vehicle of this accuracy (see :data:`HOVER_ERROR`)."""
+    sigma = 0.0 if accuracy is None or not math.isfinite(accuracy.sigma) else accuracy.sigma
+    return HOVER_ERROR[0] + HOVER_ERROR[1] * min(sigma, 1.0)
 
 
 def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, *,
@@ -323,12 +330,17 @@ class FlightSession:
 
     @property
     def source(self) -> str:
-        """The position source PX4 flies on: ``"vision"`` or ``"gps"``."""
-        return "vision" if self.vision is not None else "gps"
+        """The position source PX4 flies on: ``"vision"`` (``vision`` given), ``"gps"`` (a
+        GPS with a 3D fix reporting), else ``"unknown"``."""
+        if self.vision is not None:
+            return "vision"
+        gps = self.client.nav_message("GPS_RAW_INT")
+        return "gps" if gps is not None and int(gps[1].fix_type) >= 3 else "unknown"
 
     # -- life cycle -------------------------------------------------------------------------
     def open(self) -> FlightSession:
         from .vision import (
+            SIH_CONTROL_PARAMS,
             SIH_IMU_PARAMS,
             VISION_PARAMS,
             VisionForwarder,
@@ -353,7 +365,8 @@ class FlightSession:
                 lk.wait_first(self.pose_timeout)
         if self.vision is not None:
             if self.configure:
-                wanted = VISION_PARAMS + (SIH_IMU_PARAMS if self.sih else ())
+                wanted = VISION_PARAMS + (SIH_IMU_PARAMS + SIH_CONTROL_PARAMS
+                                          if self.sih else ())
                 self.param_changes, restart = configure_ekf2(client, wanted)
                 if self.param_changes and self.progress is not None:
                     self.progress("set PX4 for external vision: " +
@@ -468,8 +481,8 @@ class FlightSession:
         if margin is not None:
             check_margin(kept, where, budget, None if margin == "auto" else float(margin),
                          radius=float(checker.radius))
-        src = self.source if self.source in HOVER_ERROR else "unknown"
-        tol = HOVER_ERROR[src] if goal_tolerance is None else float(goal_tolerance)
+        tol = goal_tolerance_for(self.accuracy) if goal_tolerance is None else \
+            float(goal_tolerance)
         if not (tol > 0 and math.isfinite(tol)):
             raise InputError(f"goal tolerance must be > 0 m, got {goal_tolerance!r}")
         takeoff = np.array([p[0, 0], p[0, 1], o[2]])
@@ -875,10 +888,20 @@ def _descend(fl: _Flight, tolerance: float) -> None:
     z = float(top[2])
     settle_ms = None
     while True:
-        st = client.check_link()
-        if st.custom_mode != OFFBOARD_MODE or not st.armed:
-            _abort(fl, f"the vehicle left Offboard while descending (now {st.mode}, armed "
-                   f"{st.armed})" + _crash_texts(client), 1.0)
+        try:
+            st = client.check_link()
+        except VehicleTimeoutError as exc:
+            if client.state().heartbeat_age <= client.link_timeout:
+                _abort(fl, f"{exc} while descending", 1.0, positions=False)
+            client.stop_stream()
+            fl.phase = "lost"
+            raise FlightAbortedError(f"flight aborted while descending: {exc}; stopped the "
+                                     "setpoint stream so the autopilot's own offboard-loss "
+                                     "failsafe takes over", reason=str(exc)) from None
+        if not st.armed:
+            _abort(fl, "the vehicle disarmed while descending" + _crash_texts(client), 1.0)
+        if st.custom_mode != OFFBOARD_MODE:
+            _abort(fl, f"the vehicle left Offboard while descending (now {st.mode})", 1.0)
         why = fl.vision_fault()
         if why:
             _abort(fl, why, 1.0)
@@ -985,7 +1008,7 @@ def _until_touchdown(truth: np.ndarray, fl: _Flight) -> np.ndarray:
     if len(below) and len(past_climb):
         later = below[below > past_climb[0]]
         if len(later):
-            return truth[: later[0] + 1]
+            return truth[: max(int(later[0]), 1)]
     return truth
 
 

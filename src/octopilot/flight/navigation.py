@@ -41,20 +41,24 @@ NAV_SIGMAS = 3.5
 
 #: metres: the navigation error seen whatever EKF2 reports, per position source. With vision
 #: (SIH's truth forwarded at 50 Hz, EKF2_EVP_NOISE 0.02) EKF2 reports 0.006-0.04 m while its
-#: estimate is 0.03 m (median), 0.06 m (95th percentile) and up to 0.091 m (3D) from the
-#: truth in flight, over 20 test-zone flights at 1 and 2 m/s: the fusion lags a moving
-#: vehicle by a few tens of milliseconds. With GPS the sigma rule above holds.
-NAV_FLOOR = {"vision": 0.09, "gps": 0.0, "unknown": 0.0}
+#: estimate is 0.03 m (median), 0.06 m (95th percentile) and up to 0.097 m (3D) from the
+#: truth, over 23 test-zone flights at 1 and 2 m/s: the fusion lags a moving vehicle by a few
+#: tens of milliseconds. With GPS the sigma rule above holds.
+NAV_FLOOR = {"vision": 0.10, "gps": 0.0, "unknown": 0.0}
 
 #: How far PX4's controller lets its estimate stray from the setpoint path (cross-track,
-#: metres): ``CONTROL_ERROR[0] + CONTROL_ERROR[1] * speed + CONTROL_JUMP * sigma``.
-#: The first two are the floor measured with a smooth estimate (vision) on the test zone's
-#: scenarios A-F: the estimate's largest distance from the path 0.16-0.22 m at 1 m/s and
-#: 0.18-0.24 m at 2 m/s (SIH's noisy IMU keeps PX4 wandering 0.1-0.2 m even in a hover:
-#: the px4-sitl README's 0.27 m hover). With GPS the estimate jumps as fixes arrive and the
-#: controller chases each jump: 0.63 m at 1 m/s with EKF2 reporting 0.29 m, the third term.
-CONTROL_ERROR = (0.17, 0.03)
-CONTROL_JUMP = 1.5
+#: metres): ``CONTROL_ERROR[0] + CONTROL_ERROR[1] * speed + CONTROL_JUMP * max(sigma -
+#: SMOOTH_SIGMA, 0)``. The first two are the floor measured with a smooth estimate (vision,
+#: SIH's controller parameters of :mod:`.vision`) on the test zone's scenarios A-F, 23
+#: flights: the estimate's largest distance from the path 0.15-0.22 m at 1 m/s and 0.16-0.24 m
+#: at 2 m/s (the truth's 0.16-0.23 and 0.16-0.26 m). SIH's noisy IMU keeps PX4 wandering
+#: 0.1-0.2 m even in a hover (the px4-sitl README's 0.27 m), so slower is hardly better.
+#: With GPS the estimate jumps as fixes arrive and the controller chases each jump: 0.63 m
+#: at 1 m/s with EKF2 reporting 0.29 m, the third term.
+CONTROL_ERROR = (0.18, 0.03)
+CONTROL_JUMP = 1.7
+#: EKF2's 1-sigma below which the estimate counts as smooth (vision reports 0.006-0.04 m)
+SMOOTH_SIGMA = 0.05
 
 
 @dataclass(frozen=True)
@@ -122,7 +126,7 @@ def tracking_budget(accuracy: NavAccuracy, speed: float) -> TrackingBudget:
     --------
     >>> b = tracking_budget(NavAccuracy(0.006, 0.004, "vision"), 1.0)
     >>> round(b.navigation, 3), round(b.control, 3), round(b.total, 3)
-    (0.09, 0.209, 0.299)
+    (0.1, 0.21, 0.31)
     >>> round(tracking_budget(NavAccuracy(0.29, 0.3, "gps"), 1.0).total, 2)
     1.7
     """
@@ -136,7 +140,8 @@ def tracking_budget(accuracy: NavAccuracy, speed: float) -> TrackingBudget:
 
 def control_error(speed: float, sigma: float) -> float:
     """The controller's part of the budget at ``speed`` m/s with EKF2 reporting ``sigma``."""
-    return CONTROL_ERROR[0] + CONTROL_ERROR[1] * speed + CONTROL_JUMP * sigma
+    return CONTROL_ERROR[0] + CONTROL_ERROR[1] * speed + \
+        CONTROL_JUMP * max(sigma - SMOOTH_SIGMA, 0.0)
 
 
 def _estimator(client: Any) -> tuple[float, Any] | None:

@@ -148,8 +148,8 @@ class SimConfig:
     #: fault injection for tests and demos: refuse OFFBOARD / arming (COMMAND_ACK 1)
     reject_offboard: bool = False
     reject_arm: bool = False
-    #: fault injection: stop sending LOCAL_POSITION_NED after this many sim seconds (an
-    #: estimator failure; HEARTBEAT and commands go on)
+    #: fault injection: stop sending LOCAL_POSITION_NED this many sim seconds after the first
+    #: arming (an estimator failure in flight; HEARTBEAT and commands go on)
     drop_position_after: float | None = None
     params: MulticopterParams = field(default_factory=MulticopterParams)
     offboard_loss_timeout: float = 1.0  # COM_OF_LOSS_T, s
@@ -316,6 +316,7 @@ class SimVehicle:
         self.airborne_since_arm = False
         self.t = 0.0  # sim time, s
         self._t_armed = 0.0
+        self._t_first_arm: float | None = None
         self._t_touchdown: float | None = None
         self._ground_since: float | None = None
         self.hold_target = np.zeros(3)
@@ -383,7 +384,8 @@ class SimVehicle:
                                              self.custom_mode, status))
 
     def _local_position(self) -> None:
-        if self.cfg.drop_position_after is not None and self.t >= self.cfg.drop_position_after:
+        if self.cfg.drop_position_after is not None and self._t_first_arm is not None and \
+                self.t >= self._t_first_arm + self.cfg.drop_position_after:
             return
         if not self._position_valid:  # PX4 sends LOCAL_POSITION_NED only while it is valid
             return
@@ -586,6 +588,8 @@ class SimVehicle:
                 self._statustext("Arming denied: no offboard signal")
                 return _TEMP_REJECTED
             self.armed = True
+            if self._t_first_arm is None:
+                self._t_first_arm = self.t
             self._crashed = False
             self.airborne_since_arm = False
             self._t_armed = self.t

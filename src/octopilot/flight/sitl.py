@@ -160,15 +160,14 @@ class PX4SITL:
         restart PX4 on them; returns what changed. Leaves PX4 running, not ready until a
         vision feed runs."""
         from .offboard import OffboardClient
-        from .vision import SIH_IMU_PARAMS, VISION_PARAMS, configure_ekf2
+        from .vision import SIH_CONTROL_PARAMS, SIH_IMU_PARAMS, VISION_PARAMS, configure_ekf2
 
         self.start(ready_timeout=timeout)
         client = OffboardClient(self.offboard_url, heartbeat_timeout=timeout)
         try:
             client.connect()
-            import json as _j  # EXPERIMENT
-            extra = tuple(_j.loads(os.environ.get("OCTO_EXTRA_PARAMS", "{}")).items())
-            changes, _ = configure_ekf2(client, VISION_PARAMS + SIH_IMU_PARAMS + extra)
+            changes, _ = configure_ekf2(client,
+                                        VISION_PARAMS + SIH_IMU_PARAMS + SIH_CONTROL_PARAMS)
         finally:
             client.close()
         self.stop()

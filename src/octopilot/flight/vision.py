@@ -17,7 +17,8 @@ SIH build in ``../shared/px4-sitl``, see its README):
 - On SIH (``SYS_AUTOSTART`` 10040 or an ``SIH_*`` parameter present) also
   :data:`SIH_IMU_PARAMS`: SIH's simulated IMU is noisier than EKF2's defaults assume. With them
   the ground truth held a 1 m/s line within 0.16 m and a hover within 0.27 m; without them,
-  0.50 m and 0.74 m (the px4-sitl README's table).
+  0.50 m and 0.74 m (the px4-sitl README's table). And :data:`SIH_CONTROL_PARAMS`, a stiffer
+  position controller for SIH's vehicle (measured below). Every change is reported.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import numpy as np
 from ..errors import FlightError
 from .pose import PoseLink, PoseSample, quat_conj, quat_rotate
 
-__all__ = ["VISION_PARAMS", "SIH_IMU_PARAMS", "RESTART_PARAMS", "VisionForwarder",
+__all__ = ["VISION_PARAMS", "SIH_IMU_PARAMS", "SIH_CONTROL_PARAMS", "RESTART_PARAMS", "VisionForwarder",
            "configure_ekf2", "ParamChange", "is_sih", "VISION_TIMEOUT"]
 
 #: EKF2 parameters for external vision (name, value)
@@ -49,6 +50,16 @@ VISION_PARAMS: tuple[tuple[str, float], ...] = (
 SIH_IMU_PARAMS: tuple[tuple[str, float], ...] = (
     ("EKF2_ACC_NOISE", 1.1),
     ("EKF2_GYR_NOISE", 0.09),
+)
+#: PX4's position controller stiffened for SIH's vehicle: with PX4's defaults the truth strayed
+#: 0.28-0.42 m from the test zone's paths at 1 m/s (estimate 0.28-0.42 m, so the controller,
+#: not the estimate), overshooting every stop by 0.25-0.4 m as the velocity integrator
+#: unwound; with these 0.16-0.26 m at 1 and 2 m/s (``benchmarks/bench_flight.py --px4``)
+SIH_CONTROL_PARAMS: tuple[tuple[str, float], ...] = (
+    ("MPC_XY_P", 1.8),
+    ("MPC_XY_VEL_P_ACC", 2.5),
+    ("MPC_XY_VEL_I_ACC", 1.0),
+    ("MPC_Z_P", 1.5),
 )
 #: parameters EKF2 reads only when it starts: a change needs a restart of PX4
 RESTART_PARAMS = ("EKF2_HGT_REF",)
