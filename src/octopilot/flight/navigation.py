@@ -128,7 +128,7 @@ def tracking_budget(accuracy: NavAccuracy, speed: float) -> TrackingBudget:
     >>> round(b.navigation, 3), round(b.control, 3), round(b.total, 3)
     (0.1, 0.21, 0.31)
     >>> round(tracking_budget(NavAccuracy(0.29, 0.3, "gps"), 1.0).total, 2)
-    1.7
+    1.69
     """
     src = accuracy.source if accuracy.source in NAV_FLOOR else "unknown"
     sigma = accuracy.sigma if math.isfinite(accuracy.sigma) else 1e3

@@ -56,7 +56,7 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     Examples
     --------
     >>> h = math.sqrt(0.5)
-    >>> quat_rotate(np.array([h, 0, 0, h]), np.array([1.0, 0, 0])).round(6).tolist()
+    >>> (quat_rotate(np.array([h, 0, 0, h]), np.array([1.0, 0, 0])).round(6) + 0.0).tolist()
     [0.0, 1.0, 0.0]
     """
     w, u = float(q[0]), np.asarray(q[1:4], dtype=np.float64)
