@@ -31,3 +31,77 @@ def octomap_tools() -> dict[str, str]:
     if missing:
         pytest.skip(f"Debian octomap-tools not installed ({', '.join(missing)} missing)")
     return tools  # type: ignore[return-value]
+
+
+def px4_sitl_dir() -> Path:
+    """``$OCTOPILOT_PX4_SITL``, defaulting to ``../shared/px4-sitl`` beside the repository."""
+    return Path(os.environ.get("OCTOPILOT_PX4_SITL", REPO.parent / "shared" / "px4-sitl"))
+
+
+@pytest.fixture(scope="session")
+def px4_root() -> Path:
+    d = px4_sitl_dir()
+    if not (d / "run.sh").is_file():
+        pytest.skip(f"the real PX4 (SITL) is not at {d} (set OCTOPILOT_PX4_SITL)")
+    return d.resolve()
+
+
+class UdpRelay:
+    """Forwards UDP datagrams arriving on ``listen`` to each of ``outs`` (loopback ports) and
+    answers go back to whoever sent last, until :meth:`cut` stops the ``cuttable`` ones: a
+    pose source that goes silent mid-flight."""
+
+    def __init__(self, listen: int, outs: list[int], cuttable: set[int] | None = None) -> None:
+        import socket
+        import threading
+
+        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.up.bind(("127.0.0.1", listen))
+        self.up.settimeout(0.05)
+        self.downs = []
+        for port in outs:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            s.settimeout(0.0)
+            self.downs.append((s, port))
+        self.cuttable = set(cuttable or ())
+        self.cut_ports: set[int] = set()
+        self.source = None
+        self.forwarded = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def cut(self) -> None:
+        self.cut_ports = set(self.cuttable)
+
+    def _run(self) -> None:
+        import socket
+
+        while not self._stop.is_set():
+            try:
+                data, addr = self.up.recvfrom(65535)
+                self.source = addr
+                for s, port in self.downs:
+                    if port not in self.cut_ports:
+                        s.sendto(data, ("127.0.0.1", port))
+                        self.forwarded += 1
+            except (socket.timeout, BlockingIOError):
+                pass
+            except OSError:
+                pass
+            for s, port in self.downs:  # commands back to the source (stream rates)
+                try:
+                    while True:
+                        data, _ = s.recvfrom(65535)
+                        if self.source is not None and port not in self.cut_ports:
+                            self.up.sendto(data, self.source)
+                except (BlockingIOError, OSError):
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(2)
+        self.up.close()
+        for s, _ in self.downs:
+            s.close()

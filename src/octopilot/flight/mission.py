@@ -149,8 +149,12 @@ def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, 
     margins = [float(margin), 0.5 * float(margin), 0.0] if margin > 0 else [0.0]
     res = None
     for m in margins:
-        res = make_planner(planner, CollisionChecker(occupancy, radius + m), **options).solve(
-            start, goal, seed=seed, time_limit=time_limit)
+        try:
+            chk = CollisionChecker(occupancy, radius + m)
+        except InputError:  # a margin beyond what the map's clearance field holds: no path
+            continue
+        res = make_planner(planner, chk, **options).solve(start, goal, seed=seed,
+                                                          time_limit=time_limit)
         if res:
             break
     assert res is not None
@@ -815,6 +819,7 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
                 break
             reason = fl.vision_fault()
             if reason:
+                _raise_if_autopilot_silent(fl)
                 break
             if nav_limit is not None:
                 why = _accuracy_fault(fl, budget, nav_limit)
@@ -904,6 +909,7 @@ def _descend(fl: _Flight, tolerance: float) -> None:
             _abort(fl, f"the vehicle left Offboard while descending (now {st.mode})", 1.0)
         why = fl.vision_fault()
         if why:
+            _raise_if_autopilot_silent(fl)
             _abort(fl, why, 1.0)
         dt = max(st.time_boot_ms - last_ms, 0) / 1000.0
         last_ms = st.time_boot_ms
@@ -917,6 +923,23 @@ def _descend(fl: _Flight, tolerance: float) -> None:
                     (st.time_boot_ms - settle_ms) / 1000.0 > 3.0:
                 return
         client.wait_position_after(last_ms, timeout=0.05)
+
+
+def _raise_if_autopilot_silent(fl: _Flight) -> None:
+    """The vision source fell silent: if the autopilot did too (PX4 SIH's truth comes from
+    PX4 itself), nobody can be commanded: stop streaming and raise at once."""
+    st = fl.client.state()
+    limit = fl.session.vision_timeout
+    # positions come at 20-30 Hz and EKF2 coasts for seconds without vision: positions gone
+    # as long as the vision source means the link or the autopilot is gone
+    if st.position_age > limit:
+        fl.client.stop_stream()
+        fl.phase = "lost"
+        msg = (f"lost the vehicle: no LOCAL_POSITION_NED for {st.position_age:.1f} s and no "
+               f"pose from the vision source either")
+        raise FlightAbortedError(f"flight aborted: {msg}; stopped advancing and stopped the "
+                                 "setpoint stream so the autopilot's own offboard-loss "
+                                 "failsafe takes over", reason=msg)
 
 
 def _accuracy_fault(fl: _Flight, budget: TrackingBudget, limit: float) -> str:

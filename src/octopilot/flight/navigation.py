@@ -212,15 +212,34 @@ def read_accuracy(client: Any, source: str, *, seconds: float = 1.0) -> NavAccur
                       "or GPS_RAW_INT in 3 s, even when asked for them)")
 
 
+#: seconds over which EKF2's reported accuracy must have stopped improving (it converges from
+#: metres to its steady figure in the first seconds after a GPS fix)
+SETTLE_S = 2.0
+
+
 def wait_for_estimate(client: Any, timeout: float,
                       progress: Callable[[str], None] | None = None) -> None:
-    """Wait until :func:`estimate_ready`; raise one clear FlightError after ``timeout`` s."""
+    """Wait until :func:`estimate_ready` and EKF2's horizontal accuracy has settled (no
+    better than 90 % of what it was :data:`SETTLE_S` earlier); raise one clear FlightError
+    after ``timeout`` s."""
     t0 = time.monotonic()
     told = False
+    history: list[tuple[float, float]] = []
     while True:
         ok, why = estimate_ready(client)
-        if ok:
+        got = _estimator(client)
+        now = time.monotonic()
+        if ok and got is None:
             return
+        if ok:
+            acc = float(got[1].pos_horiz_accuracy)
+            history.append((now, acc))
+            old = [a for t, a in history if t <= now - SETTLE_S]
+            if old and acc >= 0.9 * old[-1]:
+                return
+            why = f"EKF2's accuracy is still settling ({acc:.2f} m)"
+        else:
+            history.clear()
         waited = time.monotonic() - t0
         if waited > timeout:
             raise FlightError(f"no position estimate to fly on after {timeout:g} s: {why}")
