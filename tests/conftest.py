@@ -76,7 +76,6 @@ class UdpRelay:
         self.cut_ports = set(self.cuttable)
 
     def _run(self) -> None:
-        import socket
 
         while not self._stop.is_set():
             try:
@@ -86,7 +85,7 @@ class UdpRelay:
                     if port not in self.cut_ports:
                         s.sendto(data, ("127.0.0.1", port))
                         self.forwarded += 1
-            except (socket.timeout, BlockingIOError):
+            except (TimeoutError, BlockingIOError):
                 pass
             except OSError:
                 pass

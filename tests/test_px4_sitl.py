@@ -24,10 +24,9 @@ pytest.importorskip("pymavlink")
 pytest.importorskip("pymap3d")
 
 from conftest import UdpRelay  # noqa: E402
-
 from octopilot.flight.log import read_flight_log  # noqa: E402
 from octopilot.flight.sim import free_udp_port  # noqa: E402
-from octopilot.flight.sitl import TRUTH_PORT, PX4SITL  # noqa: E402
+from octopilot.flight.sitl import PX4SITL, TRUTH_PORT  # noqa: E402
 from octopilot.occupancy import OccupancyMap  # noqa: E402
 
 START, GOAL = "0,0,1", "0.5,6,1.5"

@@ -70,9 +70,9 @@ from .frames import (
 from .log import FlightLog
 from .navigation import (
     CONTROL_ERROR,
-    control_error,
     NavAccuracy,
     TrackingBudget,
+    control_error,
     read_accuracy,
     tracking_budget,
     wait_for_estimate,

@@ -34,8 +34,8 @@ import numpy as np
 from ..errors import FlightError
 from .pose import PoseLink, PoseSample, quat_conj, quat_rotate
 
-__all__ = ["VISION_PARAMS", "SIH_IMU_PARAMS", "SIH_CONTROL_PARAMS", "RESTART_PARAMS", "VisionForwarder",
-           "configure_ekf2", "ParamChange", "is_sih", "VISION_TIMEOUT"]
+__all__ = ["VISION_PARAMS", "SIH_IMU_PARAMS", "SIH_CONTROL_PARAMS", "RESTART_PARAMS",
+           "VisionForwarder", "configure_ekf2", "ParamChange", "is_sih", "VISION_TIMEOUT"]
 
 #: EKF2 parameters for external vision (name, value)
 VISION_PARAMS: tuple[tuple[str, float], ...] = (
