@@ -524,3 +524,105 @@ def test_contact_kernel_is_the_exact_clearance_on_the_padded_map():
             assert c == pytest.approx(d, abs=1e-9)
         else:
             assert c >= 0.5 - 1e-9
+
+
+# -- the estimate it flies on, the truth it sends ------------------------------------------------
+
+def _truth_socket():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def _recv_all(sock, rx, kind):
+    out = []
+    while select.select([sock], [], [], 0.05)[0]:
+        data, _ = sock.recvfrom(65535)
+        out += [m for m in rx.parse_buffer(data) or [] if m.get_type() == kind]
+    return out
+
+
+def test_gps_nav_flies_a_wandering_estimate_and_says_how_good_it_is():
+    pymap3d = pytest.importorskip("pymap3d")
+    from octopilot.flight.sim import SIH_REFERENCE
+
+    truth = _truth_socket()
+    lk = Link(nav="gps", nav_seed=1, truth_target=truth.getsockname())
+    rx = mavlink2.MAVLink(None)
+    try:
+        lk.drain()
+        lk.sim.advance_to(lk.sim.t + 3.0)
+        msgs = lk.drain()
+        est = [m for m in msgs if m.get_type() == "ESTIMATOR_STATUS"][-1]
+        gps = [m for m in msgs if m.get_type() == "GPS_RAW_INT"][-1]
+        pos = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
+        assert (est.pos_horiz_accuracy, est.pos_vert_accuracy) == pytest.approx((0.29, 0.30))
+        assert est.flags & (8 | 16 | 32) == 8 | 16 | 32
+        assert (gps.fix_type, gps.h_acc, gps.v_acc, gps.eph) == (3, 900, 1780, 70)
+        # the estimate is off the truth (the vehicle stands at its origin) by the model's error
+        off = np.array([pos.x, pos.y, pos.z])
+        assert off == pytest.approx(lk.sim.offset, abs=0.05)
+        assert 0.02 < np.linalg.norm(off) < 2.0
+        # the truth goes out as SIH's does: geodetic about SIH's boot point, 25 Hz
+        hil = _recv_all(truth, rx, "HIL_STATE_QUATERNION")
+        assert 70 <= len(hil) <= 80
+        lat, lon, alt = hil[-1].lat * 1e-7, hil[-1].lon * 1e-7, hil[-1].alt * 1e-3
+        ned = pymap3d.geodetic2ned(lat, lon, alt, *SIH_REFERENCE)
+        assert np.array(ned, dtype=float) == pytest.approx(lk.sim.model.pos, abs=0.02)
+        # hovering at 1 m it holds its *estimate* there: the truth is off by the error
+        offboard_armed(lk)
+        lk.stream(8.0, d=-1.0)
+        est = lk.last("LOCAL_POSITION_NED")
+        assert [est.x, est.y, est.z] == pytest.approx([0, 0, -1.0], abs=0.2)
+        assert np.linalg.norm(lk.sim.offset) > 0.02
+    finally:
+        lk.close()
+        truth.close()
+
+
+def test_vision_nav_needs_the_feed():
+    lk = Link(nav="vision")
+    try:
+        lk.drain()
+        lk.sim.advance_to(lk.sim.t + 2.0)
+        msgs = lk.drain()
+        assert not any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
+        est = [m for m in msgs if m.get_type() == "ESTIMATOR_STATUS"][-1]
+        assert not est.flags & 8
+        lk.stream(1.2)
+        assert lk.command(400, 1) == 1  # arming refused without a position
+
+        def feed(seconds, n=0.0, e=0.0, d=0.0, v=(0.0, 0.0, 0.0)):
+            t_end = lk.sim.t + seconds
+            while lk.sim.t < t_end:
+                lk.send(lk.mav.odometry_encode(0, 20, 12, n, e, d, [1, 0, 0, 0], *v, 0,
+                                               0, 0, [float("nan")] * 21,
+                                               [float("nan")] * 21, 0, 2, 100))
+                lk.setpoint(d=-1.0)
+                lk.sim.advance_to(lk.sim.t + 0.02)
+
+        feed(1.0, n=0.5)  # the vision frame says 0.5 m north of where the sim stands
+        pos = lk.last("LOCAL_POSITION_NED")
+        assert pos is not None and pos.x == pytest.approx(0.5, abs=0.1)
+        assert lk.command(176, 1, 6, 0) == 0 and lk.command(400, 1) == 0
+        # fed its own truth it flies on it; the feed stops in the air: it descends
+        for _ in range(150):
+            feed(0.02, *lk.sim.model.pos, v=tuple(lk.sim.model.vel))
+        assert lk.sim.model.pos[2] < -0.5
+        lk.stream(1.5, d=-1.0)
+        lk.drain()
+        lk.sim.advance_to(lk.sim.t + 1.0)
+        # no position: no LOCAL_POSITION_NED any more, and PX4's descend failsafe
+        assert not any(m.get_type() == "LOCAL_POSITION_NED" for m in lk.drain())
+        assert not lk.sim._position_valid and lk.sim.custom_mode == LAND_MODE
+    finally:
+        lk.close()
+
+
+def test_param_set_is_read_back(link):
+    link.drain()
+    link.send(link.mav.param_set_encode(1, 1, b"EKF2_EV_CTRL",
+                                        struct.unpack("<f", struct.pack("<i", 15))[0], 6))
+    pv = link.last("PARAM_VALUE")
+    assert pv.param_id == "EKF2_EV_CTRL"
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 15

@@ -11,8 +11,10 @@ ground truth, sampled at 50 Hz):
   0.15-0.20 m (horizontal) and 0.36 m (vertical) around offsets of 0.15-0.31 m that held
   for the whole flight; autocorrelation 0.74-0.86 after 2 s, 0.39-0.66 after 4 s, about 0.2
   after 8 s; the horizontal error 0.41 m median, 0.67 m 95th percentile, 0.81 m largest, the
-  vertical 0.31 / 0.86 / 0.97 m. Modelled per axis as two first-order Gauss-Markov processes,
-  a slow one (60 s, the offsets) and a fast one (5 s), plus 1 cm of white noise.
+  vertical 0.31 / 0.86 / 0.97 m; sample-to-sample (50 Hz) steps of 0.5-1 cm. Modelled per
+  axis as two first-order Gauss-Markov processes, a slow one (60 s, the offsets) and a fast
+  one (8 s: autocorrelation 0.88 after 1 s, 0.61 after 4 s), low-passed over 1 s (EKF2's
+  estimate is smooth at short scales), plus 0.5 cm of white noise.
   EKF2 reported 0.28-0.31 m (1-sigma) the whole time; GPS_RAW_INT eph 0.7 m, epv 1.1 m,
   h_acc 0.9 m, v_acc 1.78 m: what the sim reports.
 - ``vision`` (external vision fused, EKF2_EV_CTRL 15): the estimate follows the fused poses;
@@ -50,13 +52,14 @@ class NavModel:
     white: float
     reported: tuple[float, float]  # EKF2's pos_horiz_accuracy, pos_vert_accuracy
     gps: tuple[int, int, int, int] | None  # eph cm, epv cm, h_acc mm, v_acc mm
+    smooth: float = 1.0  # s, the low-pass on the two processes
 
 
 NAV_MODELS = {
-    "gps": NavModel("gps", (0.20, 0.28), 60.0, (0.22, 0.30), 5.0, 0.01, (0.29, 0.30),
+    "gps": NavModel("gps", (0.20, 0.28), 60.0, (0.22, 0.30), 8.0, 0.005, (0.29, 0.30),
                     (70, 110, 900, 1780)),
     "vision": NavModel("vision", (0.0, 0.0), 60.0, (0.02, 0.02), 0.5, 0.0, (0.008, 0.006),
-                       None),
+                       None, smooth=0.05),
     "exact": NavModel("exact", (0.0, 0.0), 60.0, (0.0, 0.0), 1.0, 0.0, (0.001, 0.001), None),
 }
 
@@ -75,6 +78,7 @@ class EstimatorModel:
         # start the slow process in its stationary distribution: PX4's offset at boot
         self._slow = self.rng.normal(0.0, 1.0, 3) * sig
         self._fast = np.zeros(3)
+        self._smooth = self._slow.copy()  # what EKF2's filtering makes of the two
         self._slow_sig = sig
         self._fast_sig = np.array([model.fast_sigma[0], model.fast_sigma[0],
                                    model.fast_sigma[1]])
@@ -86,15 +90,20 @@ class EstimatorModel:
             a = math.exp(-dt / tau)
             state *= a
             state += sig * math.sqrt(max(1.0 - a * a, 0.0)) * self.rng.normal(0.0, 1.0, 3)
+        # a Gauss-Markov path is rough at short scales, EKF2's estimate is not: low-pass it
+        # (1 s), which leaves the seconds-long statistics as they are
+        k = min(dt / m.smooth, 1.0)
+        self._smooth += (self._slow + self._fast - self._smooth) * k
 
     @property
     def error(self) -> np.ndarray:
         w = self.model.white
         noise = self.rng.normal(0.0, w, 3) if w > 0 else 0.0
-        return self._slow + self._fast + noise
+        return self._smooth + noise
 
     @property
     def rate_error(self) -> np.ndarray:
-        """The error's rate (NED m/s), what the estimate's velocity carries of it."""
-        m = self.model
-        return -self._fast / m.fast_tau - self._slow / m.slow_tau
+        """The estimate's velocity error (NED m/s): none modelled. PX4's velocity estimate
+        comes from the IMU and the GPS's Doppler velocity, far better than its position;
+        the position error's own rate is seconds-slow."""
+        return np.zeros(3)
