@@ -480,3 +480,133 @@ def test_cli_sim_bad_map_input(door_world, argv, msg, capsys):
     assert main(["sim", "--bind", "127.0.0.1:0", "--duration", "0.1", *argv]) == 2
     err = capsys.readouterr().err
     assert err.startswith("octopilot: error:") and msg in err, err
+
+
+# -- navigation accuracy, ground truth and external vision (fast twins of test_px4_sitl) ------
+
+def _one_error(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.startswith("octopilot: error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_cli_fly_gps_door_is_refused_before_arming(door_world, sim_factory, tmp_path, capsys):
+    # the sim's GPS-grade estimate (calibrated on PX4 SIH): the 1 m door cannot be tracked
+    _, bt = door_world
+    sim = sim_factory("--map", str(bt), "--start", "0,-1.5,0", "--nav", "gps")
+    log = tmp_path / "f.csv"
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 "0.2", "--connect", sim.url, "--truth", sim.truth_url, "--log", str(log)])
+    cap = capsys.readouterr()
+    assert code == 2, cap.out + cap.err
+    err = _one_error(cap.err)
+    assert "refusing to take off" in err and "expected tracking error" in err
+    assert "gps" in err and "--vision" in err
+    assert not log.exists() or not (read_flight_log(log)["armed"] == 1).any()
+
+
+def test_cli_fly_vision_lands_on_the_truth(door_world, sim_factory, tmp_path, capsys):
+    _, bt = door_world
+    # a 0.15 m vehicle: the 1 m door leaves it the 0.31 m PX4 needs with vision at 1 m/s
+    sim = sim_factory("--map", str(bt), "--start", "0,-1.5,0", "--nav", "vision",
+                      "--vehicle-radius", "0.15")
+    log = tmp_path / "f.csv"
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 "0.15", "--connect", sim.url, "--truth", sim.truth_url, "--vision",
+                 sim.truth_url, "--setpoint-rate", str(RATE), "--log", str(log)])
+    cap = capsys.readouterr()
+    assert code == 0, cap.out + cap.err
+    assert "vision navigation" in cap.out
+    got = _flight_line(cap.out)
+    assert "(true)" in cap.out
+    assert got["clearance"] >= 0.15 and got["goal"] <= 0.2
+    a = read_flight_log(log)
+    up = a["armed"] == 1
+    assert np.isfinite(a["true_x"][up]).all()
+    true = np.stack([a["true_x"], a["true_y"], a["true_z"]], axis=1)[up]
+    est = np.stack([a["x"], a["y"], a["z"]], axis=1)[up]
+    assert np.linalg.norm(true - est, axis=1).max() < 0.15  # vision: centimetres
+    assert "Collision" not in sim.stderr()
+
+
+def test_cli_fly_vision_source_going_silent_lands(door_world, sim_factory, capsys):
+    from conftest import UdpRelay
+
+    _, bt = door_world
+    # in real time: PX4's (and the sim's) own vision-loss failsafe runs on its clock
+    sim = sim_factory("--map", str(bt), "--start", "0,-1.5,0", "--nav", "vision",
+                      "--speedup", "1")
+    vision_port, truth_port = free_port(), free_port()
+    relay = UdpRelay(sim.truth_port, [vision_port, truth_port], cuttable={vision_port})
+
+    def cut(follower, state):
+        if follower.s > 2.0:
+            relay.cut()
+
+    try:
+        chk = CollisionChecker(OccupancyMap.load(bt), 0.2)
+        path = make_planner(planner_name(), CollisionChecker(chk.map, 0.4)).solve(
+            START, GOAL).path
+        with pytest.raises(FlightAbortedError, match=r"vision source .* went silent.*landed") \
+                as err:
+            fly_path(path, chk, connect=sim.url, vision=f"udpin:127.0.0.1:{vision_port}",
+                     truth=f"udpin:127.0.0.1:{truth_port}", setpoint_rate=RATE, on_step=cut)
+        assert err.value.landed
+    finally:
+        relay.close()
+
+
+def test_cli_fly_vision_needs_px4_restarted_for_ekf2_hgt_ref(door_world, sim_factory, capsys):
+    # the sim boots with PX4's GPS defaults: fly --vision sets EKF2 up and says to restart
+    _, bt = door_world
+    sim = sim_factory("--nav", "gps")
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 "0.2", "--connect", sim.url, "--vision", sim.truth_url])
+    err = _one_error(capsys.readouterr().err)
+    assert code == 2
+    assert "EKF2_EV_CTRL 0 -> 15" in err and "EKF2_HGT_REF 1 -> 3" in err
+    assert "restart it" in err
+
+
+def test_cli_fly_no_estimate_without_the_vision_feed(door_world, sim_factory, capsys):
+    _, bt = door_world
+    sim = sim_factory("--nav", "vision")
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 "0.2", "--connect", sim.url, "--estimate-timeout", "2"])
+    err = _one_error(capsys.readouterr().err)
+    assert code == 2 and "no position estimate to fly on after 2 s" in err
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--margin", "-1"], "--margin must be 'auto' or metres >= 0"),
+    (["--margin", "abc"], "--margin must be 'auto' or metres >= 0"),
+    (["--margin", "nan"], "--margin must be 'auto' or metres >= 0"),
+    (["--goal-tolerance", "-0.1"], "--goal-tolerance must be metres > 0"),
+    (["--dwell", "-1"], "--dwell must be seconds >= 0"),
+    (["--vision", "nope"], "--vision 'nope': expected"),
+    (["--truth", "udpin:127.0.0.1:0"], "port must be a number"),
+    (["--truth", "CONNECT"], "is the --connect link"),
+])
+def test_cli_fly_bad_navigation_input(door_world, argv, msg, capsys):
+    _, bt = door_world
+    url = f"udpin:127.0.0.1:{free_port()}"
+    argv = [url if a == "CONNECT" else a for a in argv]
+    assert main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", *argv,
+                 "--heartbeat-timeout", "0.2", "--connect", url]) == 2
+    err = _one_error(capsys.readouterr().err)
+    assert msg in err, err
+
+
+def test_cli_fly_silent_vision_source_and_low_margin(door_world, sim_factory, capsys):
+    _, bt = door_world
+    sim = sim_factory("--nav", "exact")
+    silent = f"udpin:127.0.0.1:{free_port()}"
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 "0.2", "--connect", sim.url, "--truth", silent])
+    err = _one_error(capsys.readouterr().err)
+    assert code == 2 and f"--truth {silent}: no pose" in err, err
+    # a margin below what the vehicle needs is refused before anything is planned
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 "0.2", "--connect", sim.url, "--margin", "0.05"])
+    err = _one_error(capsys.readouterr().err)
+    assert code == 2 and "--margin 0.05 m is below the expected tracking error" in err, err

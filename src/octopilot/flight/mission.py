@@ -811,15 +811,15 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
                     f"flight aborted: {exc}; stopped advancing and stopped the setpoint stream "
                     "so the autopilot's own offboard-loss failsafe takes over",
                     reason=str(exc)) from None
+            reason = fl.vision_fault()  # first: PX4's own failsafe follows from it
+            if reason:
+                _raise_if_autopilot_silent(fl)
+                break
             if st.custom_mode != OFFBOARD_MODE:
                 reason = f"the vehicle left Offboard (now {st.mode})"
                 break
             if not st.armed:
                 reason = "the vehicle disarmed in flight" + _crash_texts(client)
-                break
-            reason = fl.vision_fault()
-            if reason:
-                _raise_if_autopilot_silent(fl)
                 break
             if nav_limit is not None:
                 why = _accuracy_fault(fl, budget, nav_limit)

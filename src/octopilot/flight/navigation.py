@@ -219,9 +219,9 @@ SETTLE_S = 2.0
 
 def wait_for_estimate(client: Any, timeout: float,
                       progress: Callable[[str], None] | None = None) -> None:
-    """Wait until :func:`estimate_ready` and EKF2's horizontal accuracy has settled (no
-    better than 90 % of what it was :data:`SETTLE_S` earlier); raise one clear FlightError
-    after ``timeout`` s."""
+    """Wait until :func:`estimate_ready` and EKF2's horizontal accuracy has settled (below
+    :data:`SMOOTH_SIGMA`, or no better than 90 % of what it was :data:`SETTLE_S` earlier);
+    raise one clear FlightError after ``timeout`` s."""
     t0 = time.monotonic()
     told = False
     history: list[tuple[float, float]] = []
@@ -235,7 +235,7 @@ def wait_for_estimate(client: Any, timeout: float,
             acc = float(got[1].pos_horiz_accuracy)
             history.append((now, acc))
             old = [a for t, a in history if t <= now - SETTLE_S]
-            if old and acc >= 0.9 * old[-1]:
+            if acc < SMOOTH_SIGMA or (old and acc >= 0.9 * old[-1]):
                 return
             why = f"EKF2's accuracy is still settling ({acc:.2f} m)"
         else:

@@ -105,7 +105,8 @@ _EST_ATTITUDE_VELOCITY = 1 | 2 | 4
 _EST_POSITION = 8 | 16 | 32
 _MAV_FRAME_LOCAL_NED, _MAV_FRAME_LOCAL_FRD, _MAV_FRAME_BODY_FRD = 1, 20, 12
 #: PX4 SIH's default boot point (SIH_LOC_LAT0, SIH_LOC_LON0, SIH_LOC_H0): the sim's truth
-#: is geodetic about it, as SIH's is
+#: is geodetic about it, as SIH's is (a pose link takes its first pose, the vehicle standing
+#: at its origin, as its reference)
 SIH_REFERENCE = tuple(float(np.float32(v)) for v in (47.397742, 8.545594, 489.4))  # float32,
 # as SIH reads its parameters
 #: EKF2 parameters the sim knows: PX4's defaults (GPS), and what ``fly --vision`` sets
@@ -348,10 +349,7 @@ class SimVehicle:
             "MPC_XY_VEL_MAX": (cfg.params.xy_vel_max, _PARAM_REAL32),
             "MPC_LAND_SPEED": (cfg.params.land_speed, _PARAM_REAL32),
             "MAV_SYS_ID": (cfg.system_id, _PARAM_INT32),
-            "SYS_AUTOSTART": (0, _PARAM_INT32),
-            "SIH_LOC_LAT0": (SIH_REFERENCE[0], _PARAM_REAL32),
-            "SIH_LOC_LON0": (SIH_REFERENCE[1], _PARAM_REAL32),
-            "SIH_LOC_H0": (SIH_REFERENCE[2], _PARAM_REAL32),
+            "SYS_AUTOSTART": (0, _PARAM_INT32),  # not SIH: fly leaves SIH's tuning alone
         }
         ekf2 = _EKF2_VISION if cfg.nav == "vision" else _EKF2_GPS
         for name, value in ekf2.items():
