@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,8 @@ RES = 0.1
 WALL = (1.0, 2.0, -1.0, 1.0, 0.0, 2.0)  # a block in the way, passable around its ends
 BOUNDS = "-2,4,-2,2,0,2"
 START, GOAL = "-1,0,1", "3,0,1"
-OCTOPILOT = Path("/work/venv/bin/octopilot")
+#: the installed console script, beside the interpreter running the tests (the venv's bin)
+OCTOPILOT = Path(sys.executable).with_name("octopilot")
 
 
 def _pick_planner() -> tuple[str, list[str]]:
