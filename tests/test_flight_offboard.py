@@ -605,6 +605,11 @@ def test_cli_fly_silent_vision_source_and_low_margin(door_world, sim_factory, ca
                  "0.2", "--connect", sim.url, "--truth", silent])
     err = _one_error(capsys.readouterr().err)
     assert code == 2 and f"--truth {silent}: no pose" in err, err
+    # a link that cannot be opened (an address this machine does not have)
+    code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
+                 "0.2", "--connect", sim.url, "--vision", "udpin:192.0.2.1:19410"])
+    err = _one_error(capsys.readouterr().err)
+    assert code == 2 and "cannot open --vision link 'udpin:192.0.2.1:19410'" in err, err
     # a margin below what the vehicle needs is refused before anything is planned
     code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",
                  "0.2", "--connect", sim.url, "--margin", "0.05"])
