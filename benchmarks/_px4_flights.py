@@ -90,7 +90,6 @@ def run_case(spec: dict) -> dict:
     from octopilot.collision import CollisionChecker
     from octopilot.errors import FlightError
     from octopilot.flight import FlightSession, MarginError, plan_for_flight
-    from octopilot.flight.mission import check_margin
     from octopilot.flight.sitl import PX4SITL
     from octopilot.testzone import SCENARIOS, test_zone_map
 
@@ -123,19 +122,14 @@ def run_case(spec: dict) -> dict:
             row.update(margin_kept=kept, path_length=plan.length)
             margin = None if spec["margin"] == "none" else \
                 ("auto" if spec["margin"] == "auto" else float(spec["margin"]))
-            try:
-                if margin is not None:
-                    check_margin(kept, np.zeros(3), budget,
-                                 None if margin == "auto" else margin,
-                                 radius=spec["radius"])
+            log = tmp / "flight.csv"
+            origin = (sc.start[0], sc.start[1], 0.0)
+            try:  # what `octopilot fly` runs: it refuses before arming where it must
+                r = session.fly(plan.path, checker, origin=origin, speed=spec["speed"],
+                                margin=margin, log_path=log)
             except MarginError as exc:
                 row.update(status="refused", reason=str(exc))
                 return row
-            log = tmp / "flight.csv"
-            origin = (sc.start[0], sc.start[1], 0.0)
-            try:
-                r = session.fly(plan.path, checker, origin=origin, speed=spec["speed"],
-                                margin=margin, log_path=log)
             except FlightError as exc:
                 row.update(status="aborted", reason=str(exc))
                 return row
@@ -183,7 +177,7 @@ def sim_time(path: list, scenario: str, speed: float, radius: float) -> float:
              "--nav", "exact"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             proc.stdout.readline()
-            r = fly_path(np.array(path), CollisionChecker(occupancy, radius),
+            r = fly_path(np.array(path), CollisionChecker(occupancy, radius), margin=None,
                          connect=f"udpin:127.0.0.1:{port}", speed=speed,
                          origin=(sc.start[0], sc.start[1], 0.0))
             return r.flight_time_s

@@ -95,7 +95,7 @@ def fly_one(scenario: str, speed: float, maps: dict, tmp: Path, args) -> dict:
     sim = Sim(map_path, takeoff, args.speedup, args.vehicle_radius)
     log = tmp / f"{scenario}_{speed:g}.csv"
     try:
-        r = fly_path(plan.path, checker, connect=sim.url, speed=speed, log_path=log)
+        r = fly_path(plan.path, checker, margin=None, connect=sim.url, speed=speed, log_path=log)
         row.update(deviation=r.max_deviation, clearance=r.min_clearance,
                    goal_error=r.goal_error, flight_time=r.flight_time_s)
     except FlightError as exc:  # aborted (a crash disarms it), rejected, timed out

@@ -3,10 +3,10 @@
 For every scenario and seed ``0 .. N-1`` both planners solve the study's query on the test
 zone (0.068 m, vehicle radius 0.4 m); the script prints the success rate, median planning time,
 median relative length (length / straight line - 1) and median map queries next to the study's
-medians (``../shared/TEST_ZONE.md`` beside the repository). Times are measured after one warm-up solve per planner,
-so numba's compilation (or loading from its cache) is not counted. Besides the wall time the
-planner reports, the CPU time of the process is shown: on a shared machine it is the steadier
-figure (the planners are single-threaded).
+medians (``../shared/TEST_ZONE.md`` beside the repository). Times are measured after one
+warm-up solve per planner, so numba's compilation (or loading from its cache) is not
+counted. Besides the wall time the planner reports, the CPU time of the process is shown:
+on a shared machine it is the steadier figure (the planners are single-threaded).
 
 Usage::
 

@@ -98,7 +98,8 @@ def test_plan_fly_land_in_the_door_world(door_world, door_path, sim_factory, tmp
     chk, _ = door_world
     sim = sim_factory()
     log = tmp_path / "flight.csv"
-    r = fly_path(door_path, chk, connect=sim.url, log_path=log, setpoint_rate=RATE)
+    r = fly_path(door_path, chk, margin=None, connect=sim.url, log_path=log,
+                 setpoint_rate=RATE)
     assert r.goal_error <= 0.2
     assert r.max_deviation <= TRACKING_ERROR_BOUND
     assert r.min_clearance >= RADIUS - TRACKING_ERROR_BOUND
@@ -129,7 +130,8 @@ def test_feedforward_flight_holds_a_right_angle(sim_factory):
     chk = CollisionChecker(OccupancyMap.from_boxes([], resolution=0.1,
                                                    bounds=[-1, 5, -1, 5, 0, 3]), RADIUS)
     sim = sim_factory()
-    r = fly_path(RIGHT_ANGLE, chk, connect=sim.url, setpoint_rate=RATE, speed=1.0)
+    r = fly_path(RIGHT_ANGLE, chk, margin=None, connect=sim.url, setpoint_rate=RATE,
+                 speed=1.0)
     assert r.max_deviation <= CORNER_BOUND
     assert r.goal_error <= 0.05
 
@@ -236,7 +238,8 @@ def test_vehicle_killed_mid_flight(door_world, door_path, sim_factory):
             killed["t"] = time.monotonic()
 
     with pytest.raises(FlightAbortedError, match="lost the vehicle") as err:
-        fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE, on_step=kill_once)
+        fly_path(door_path, chk, margin=None, connect=sim.url, setpoint_rate=RATE,
+                 on_step=kill_once)
     assert "t" in killed
     assert time.monotonic() - killed["t"] < 3.0  # the issue: abort within 3 s
     assert not err.value.landed
@@ -256,7 +259,7 @@ def test_setpoint_thread_stall_leaves_offboard(door_world, door_path, sim_factor
             threading.Thread(target=_hold, args=(client._stream_gate, 0.75), daemon=True).start()
 
     with pytest.raises(FlightAbortedError, match=r"left Offboard \(now AUTO.LOITER\)") as err:
-        fly_path(door_path, chk, client=client, on_step=stall_once)
+        fly_path(door_path, chk, margin=None, client=client, on_step=stall_once)
     assert stalled.is_set()
     assert err.value.landed  # held, then landed with MAV_CMD_NAV_LAND
 
@@ -272,7 +275,7 @@ def test_position_stream_lost_holds_then_lands(door_world, door_path, sim_factor
     sim = sim_factory("--drop-position-after", "4")
     with pytest.raises(FlightAbortedError,
                        match=r"no LOCAL_POSITION_NED.*held, then landed") as err:
-        fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE)
+        fly_path(door_path, chk, margin=None, connect=sim.url, setpoint_rate=RATE)
     assert err.value.landed
 
 
@@ -282,7 +285,7 @@ def test_offboard_rejected(door_world, door_path, sim_factory):
     with pytest.raises(CommandRejectedError,
                        match=r"MAV_CMD_DO_SET_MODE to OFFBOARD \(176\).*result 1 "
                              r"\(TEMPORARILY_REJECTED\)"):
-        fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE)
+        fly_path(door_path, chk, margin=None, connect=sim.url, setpoint_rate=RATE)
 
 
 def test_arming_rejected(door_world, door_path, sim_factory):
@@ -291,7 +294,7 @@ def test_arming_rejected(door_world, door_path, sim_factory):
     with pytest.raises(CommandRejectedError,
                        match=r"MAV_CMD_COMPONENT_ARM_DISARM \(arm\) \(400\).*result 1 "
                              r"\(TEMPORARILY_REJECTED\).*preflight"):
-        fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE)
+        fly_path(door_path, chk, margin=None, connect=sim.url, setpoint_rate=RATE)
 
 
 def test_command_without_ack_retries_then_names_the_command(sim_factory):
@@ -313,7 +316,7 @@ def test_no_heartbeat_times_out(door_world, door_path):
     chk, _ = door_world
     url = f"udpin:127.0.0.1:{free_port()}"  # nobody sends there
     with pytest.raises(VehicleTimeoutError, match="no HEARTBEAT from a PX4 autopilot"):
-        fly_path(door_path, chk, connect=url, heartbeat_timeout=0.5)
+        fly_path(door_path, chk, margin=None, connect=url, heartbeat_timeout=0.5)
 
 
 def test_unsafe_path_is_refused_before_connecting(door_world):
@@ -336,7 +339,8 @@ def test_cli_fly_path_json(door_world, sim_factory, tmp_path, capsys):
     sim = sim_factory()
     log = tmp_path / "f.csv"
     png = tmp_path / "flight.png"
-    code = main(["fly", str(bt), "--path", str(path_json), "--radius", "0.2", "--connect", sim.url,
+    code = main(["fly", str(bt), "--path", str(path_json), "--radius", "0.15", "--connect",
+                 sim.url,
                  "--setpoint-rate", str(RATE), "--log", str(log), "--plot", str(png)])
     out = capsys.readouterr().out
     assert code == 0, out
@@ -370,7 +374,8 @@ def test_ctrl_c_holds_then_lands(door_world, door_path, sim_factory):
 
     with pytest.raises(FlightAbortedError, match=r"interrupted \(Ctrl-C\); held, then landed") \
             as err:
-        fly_path(door_path, chk, connect=sim.url, setpoint_rate=RATE, on_step=interrupt)
+        fly_path(door_path, chk, margin=None, connect=sim.url, setpoint_rate=RATE,
+                 on_step=interrupt)
     assert err.value.landed
 
 
@@ -433,7 +438,14 @@ def test_cli_fly_scenario_f_lands_on_the_pillar(sim_factory, tmp_path, capsys):
     sim = sim_factory("--map", str(tz), "--start", f"{sc.start[0]:g},{sc.start[1]:g},0",
                       "--vehicle-radius", f"{0.4 - TRACKING_ERROR_BOUND:g}")
     log = tmp_path / "f.csv"
-    code = main(["fly", str(tz), "--start", start, "--goal", ",".join(f"{v:g}" for v in sc.goal),
+    goal = ",".join(f"{v:g}" for v in sc.goal)
+    # the pillar's top ends 0.12 m from the goal: with the default goal tolerance (0.15 m, the
+    # landing error to expect of PX4) the vehicle might come down over its edge: refused
+    code = main(["fly", str(tz), "--start", start, "--goal", goal, "--connect", sim.url])
+    err = _one_error(capsys.readouterr().err)
+    assert code == 2 and "the surface below the goal (z 3.06 m) ends within" in err, err
+    # the sim's perfect estimate lands within centimetres: a tolerance that fits is flown
+    code = main(["fly", str(tz), "--start", start, "--goal", goal, "--goal-tolerance", "0.08",
                  "--connect", sim.url, "--setpoint-rate", str(RATE), "--log", str(log)])
     out = capsys.readouterr().out
     assert code == 0, out
@@ -549,7 +561,8 @@ def test_cli_fly_vision_source_going_silent_lands(door_world, sim_factory, capsy
             START, GOAL).path
         with pytest.raises(FlightAbortedError, match=r"vision source .* went silent.*landed") \
                 as err:
-            fly_path(path, chk, connect=sim.url, vision=f"udpin:127.0.0.1:{vision_port}",
+            fly_path(path, chk, margin=None, connect=sim.url,
+                     vision=f"udpin:127.0.0.1:{vision_port}",
                      truth=f"udpin:127.0.0.1:{truth_port}", setpoint_rate=RATE, on_step=cut)
         assert err.value.landed
     finally:

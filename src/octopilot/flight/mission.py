@@ -61,7 +61,15 @@ from .frames import (
     HOLD_MODE,
     LAND_MODE,
     OFFBOARD_MODE,
+    PX4_AUTO_LOITER,
+    PX4_MAIN_ACRO,
+    PX4_MAIN_ALTCTL,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_MANUAL,
     PX4_MAIN_OFFBOARD,
+    PX4_MAIN_POSCTL,
+    PX4_MAIN_STABILIZED,
+    decode_custom_mode,
     enu_to_ned,
     mode_name,
     ned_to_enu,
@@ -81,8 +89,8 @@ from .offboard import DEFAULT_CONNECT, OffboardClient, VehicleState
 from .pose import PoseLink, PoseSample, sih_reference
 
 __all__ = ["FlightResult", "FlightAbortedError", "MarginError", "FlightSession", "fly_path",
-           "default_origin", "plan_for_flight", "path_margin", "TRACKING_ERROR_BOUND",
-           "HOVER_ERROR"]
+           "default_origin", "plan_for_flight", "path_margin", "trajectory_margin",
+           "check_margin", "check_landing_surface", "TRACKING_ERROR_BOUND", "HOVER_ERROR"]
 
 #: Largest distance (m) between the flown track and the verified path that octopilot's own
 #: tests accept at speeds up to 2 m/s against ``octopilot sim --nav exact`` (PX4 default
@@ -157,7 +165,8 @@ def plan_for_flight(occupancy: Any, radius: float, start: object, goal: object, 
                                                           time_limit=time_limit)
         if res:
             break
-    assert res is not None
+    if res is None:
+        raise InputError(f"radius {radius:g} m is too large for this map's clearance field")
     if not res:
         return res, 0.0
     if m == margin:
@@ -175,9 +184,8 @@ def path_margin(path: object, checker: Any) -> tuple[float, np.ndarray]:
     """``(margin, where)``: the smallest clearance along ``path`` less the checker's radius
     (0 at least, rounded down to the millimetre) and the point where it is smallest.
 
-    Sampled every quarter cell with the exact clearance, so the margin is at most a quarter
-    cell optimistic between samples... and the planners' segment checks hold the radius
-    itself exactly.
+    Sampled every quarter cell with the exact clearance (1-Lipschitz), so between two samples
+    it can be up to an eighth of a cell lower: that is taken off.
     """
     from ..postprocess import oversample
 
@@ -185,10 +193,51 @@ def path_margin(path: object, checker: Any) -> tuple[float, np.ndarray]:
     pts = oversample(p, 0.25 * float(checker.map.resolution)) if len(p) > 1 else p
     c = checker.clearance(pts)
     i = int(np.argmin(c))
-    low = max(0.0, float(c[i]) - float(checker.radius))
+    low = max(0.0, float(c[i]) - float(checker.radius) - 0.125 * float(checker.map.resolution))
     if not math.isfinite(low):  # nothing blocked anywhere near
         return math.inf, pts[i].copy()
     return math.floor(low * 1000.0 + 1e-9) / 1000.0, pts[i].copy()
+
+
+def trajectory_margin(tr: Trajectory, checker: Any, skip: float | None = None
+                      ) -> tuple[float, np.ndarray]:
+    """:func:`path_margin` of everything the vehicle flies: the path and the take-off and
+    landing columns, the columns' lowest ``skip`` metres left out (default the radius plus
+    0.5 m: there the vehicle is taking off from or landing on the surface below)."""
+    r = float(checker.radius)
+    skip = r + 0.5 if skip is None else float(skip)
+    kept, where = path_margin(tr.points[tr.path_start:], checker)
+    columns = [(tr.points[0], tr.points[tr.path_start]), (tr.landing[1], tr.landing[0])]
+    for bottom, top in columns:
+        lo = np.array([bottom[0], bottom[1], bottom[2] + skip])
+        if top[2] - lo[2] > 1e-6:
+            k, w = path_margin(np.stack([lo, top]), checker)
+            if k < kept:
+                kept, where = k, w
+    return kept, where
+
+
+def check_landing_surface(occupancy: Any, goal: np.ndarray, tolerance: float) -> None:
+    """Refuse (:class:`MarginError`) a goal whose landing surface (what is below it: an
+    obstacle's top or the ground) ends within ``tolerance`` of it horizontally: the vehicle,
+    landing up to that far off, would come down over its edge."""
+    from ._model import support_heights
+
+    g = as_point(goal, "goal")
+    ground = min(GROUND_Z, float(occupancy.bounds[0, 2]))
+    s0 = float(support_heights(occupancy, g[None], ground)[0])
+    ang = np.linspace(0.0, 2.0 * math.pi, 24, endpoint=False)
+    for frac in (0.25, 0.5, 0.75, 1.0):
+        d = frac * float(tolerance)
+        ring = np.stack([g[0] + d * np.cos(ang), g[1] + d * np.sin(ang),
+                         np.full_like(ang, g[2])], axis=1)
+        s = support_heights(occupancy, ring, ground)
+        if np.abs(s - s0).max() > 0.5 * float(occupancy.resolution):
+            raise MarginError(
+                f"refusing to take off: the surface below the goal (z {s0:.2f} m) ends within "
+                f"{d:.2f} m of it, inside the expected landing error {tolerance:.2f} m; give "
+                "a goal above a wider surface (or a smaller --goal-tolerance, with an "
+                "external position source)")
 
 
 _LANDED_ON_GROUND = 1
@@ -199,6 +248,9 @@ _OFFBOARD_WAIT = 10.0  # s: OFFBOARD temporarily refused (estimate settling) is 
 _DEGRADED_FOR = 2.0
 _LAND_HEIGHT = 0.3  # m above the support surface where the Offboard descent hands over to Land
 _DESCENT_SPEED = 0.5  # m/s down the landing column in Offboard
+#: PX4 main modes in which a pilot flies: an abort commands nothing then
+_MANUAL_MAINS = (PX4_MAIN_MANUAL, PX4_MAIN_ALTCTL, PX4_MAIN_POSCTL, PX4_MAIN_ACRO,
+                 PX4_MAIN_STABILIZED)
 #: words of the STATUSTEXTs that say why a vehicle disarmed in the air (``octopilot sim``'s
 #: "Collision at ...", PX4's "Failure detector ..." and "Critical failure detected ...")
 _CRASH_WORDS = ("collision", "crash", "failure")
@@ -322,6 +374,8 @@ class FlightSession:
         self.estimate_timeout = float(estimate_timeout)
         self.pose_timeout = float(pose_timeout)
         self.vision_timeout = VISION_TIMEOUT if vision_timeout is None else float(vision_timeout)
+        if not (self.vision_timeout > 0 and math.isfinite(self.vision_timeout)):
+            raise InputError(f"vision_timeout must be > 0 s, got {vision_timeout!r}")
         self.configure = configure
         self.progress = progress
         self.param_changes: list[Any] = []
@@ -438,8 +492,13 @@ class FlightSession:
         return tracking_budget(self.accuracy, speed)
 
     def refresh_accuracy(self) -> NavAccuracy:
-        self.accuracy = read_accuracy(self.client, self.source, seconds=0.0)
-        return self.accuracy
+        """Read PX4's accuracy again (the worse of the last two ESTIMATOR_STATUS)."""
+        now = read_accuracy(self.client, self.source, seconds=0.0)
+        old = self.accuracy
+        if old is not None and old.sigma > now.sigma and now.sigma < 0.5 * old.sigma:
+            now = old  # a momentary flicker down is no reason to plan tighter
+        self.accuracy = now
+        return now
 
     # -- flying -----------------------------------------------------------------------------
     def fly(self, path: object, checker: Any, *, origin: object | None = None,
@@ -473,24 +532,32 @@ class FlightSession:
         FlightPlanError, CommandRejectedError, FlightAbortedError, VehicleTimeoutError
         """
         if not self._opened:
-            self.open()
+            self.__enter__()
         p = as_points(path, "path")
         o = default_origin(p) if origin is None else as_point(origin, "origin")
         if not (speed > 0 and math.isfinite(speed)):
             raise InputError(f"speed must be > 0 m/s, got {speed!r}")
         if not (dwell >= 0 and math.isfinite(dwell)):
             raise InputError(f"dwell must be seconds >= 0, got {dwell!r}")
+        if isinstance(margin, str) and margin.strip().lower() != "auto":
+            raise InputError(f"margin must be 'auto', metres >= 0 or None, got {margin!r}")
+        given = None if margin is None or isinstance(margin, str) else float(margin)
+        if self.accuracy is not None:
+            self.refresh_accuracy()  # planning took time: what PX4 says now
         budget = self.budget(speed) if self.accuracy is not None else None
-        kept, where = path_margin(p, checker)
+        takeoff = np.array([p[0, 0], p[0, 1], o[2]])
+        tr = build_trajectory(p, checker, takeoff=takeoff, speed=speed)
+        need = budget.total if budget is not None else 0.0
+        # the columns' lowest radius + margin (and a cell) are taking off and landing
+        kept, where = trajectory_margin(tr, checker, skip=float(checker.radius) + max(
+            need, given or 0.0) + float(checker.map.resolution))
         if margin is not None:
-            check_margin(kept, where, budget, None if margin == "auto" else float(margin),
-                         radius=float(checker.radius))
+            check_margin(kept, where, budget, given, radius=float(checker.radius))
         tol = goal_tolerance_for(self.accuracy) if goal_tolerance is None else \
             float(goal_tolerance)
         if not (tol > 0 and math.isfinite(tol)):
             raise InputError(f"goal tolerance must be > 0 m, got {goal_tolerance!r}")
-        takeoff = np.array([p[0, 0], p[0, 1], o[2]])
-        tr = build_trajectory(p, checker, takeoff=takeoff, speed=speed)
+        check_landing_surface(checker.map, tr.goal, tol)
         d = p[-1, :2] - p[0, :2]
         yaw = yaw_enu_to_ned(math.atan2(d[1], d[0])) if np.hypot(*d) > 1e-6 else 0.0
         log = FlightLog(log_path)
@@ -517,11 +584,12 @@ def check_margin(kept: float, where: np.ndarray, budget: TrackingBudget | None,
             f"refusing to fly: --margin {given:g} m is below the expected tracking error "
             f"{budget.describe()}; give --margin {math.ceil(need * 100) / 100:g} or more, "
             f"{_ways_out(budget, given)}")
+    binding_given = given is not None and (budget is None or given > budget.total)
     need = max(need, given or 0.0)
     if kept + 1e-9 < need:
         at = ", ".join(f"{c:.2f}" for c in where)
-        what = f"the expected tracking error {budget.describe()}" if budget is not None \
-            else f"--margin {need:g} m"
+        what = f"--margin {need:g} m" if binding_given or budget is None else \
+            f"the expected tracking error {budget.describe()}"
         raise MarginError(
             f"refusing to take off: the narrowest passage of the path, at ({at}), leaves "
             f"{kept:.3f} m beyond the {radius:g} m radius, less than {what}; "
@@ -633,7 +701,7 @@ def _wait(client: OffboardClient, what: str, timeout: float,
 
 def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
              origin: object | None = None, speed: float = 1.0,
-             margin: float | str | None = None, goal_tolerance: float | None = None,
+             margin: float | str | None = "auto", goal_tolerance: float | None = None,
              dwell: float = 1.0, truth: str | PoseLink | None = None,
              vision: str | PoseLink | None = None,
              log_path: str | Path | None = None, heartbeat_timeout: float = 10.0,
@@ -653,8 +721,8 @@ def fly_path(path: object, checker: Any, *, connect: str = DEFAULT_CONNECT,
         World position of the vehicle's local NED origin (where it started). Default
         :func:`default_origin`.
     speed : float, commanded speed, m/s.
-    margin : "auto", float or None (default None: no margin check; ``octopilot fly`` passes
-        "auto"), see :meth:`FlightSession.fly`.
+    margin : "auto" (default), float or None (no margin check: the controller alone), see
+        :meth:`FlightSession.fly`.
     goal_tolerance, dwell : the goal counts as reached when the estimate stays within
         ``goal_tolerance`` m of it for ``dwell`` s.
     truth, vision : pose links, see :class:`FlightSession`.
@@ -768,20 +836,24 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
             f"take-off column below the path start {tr.points[tr.path_start].round(3).tolist()}; "
             "move it there or give the right --origin")
 
-    # 1. stream the take-off point (on the ground, on the verified column) before Offboard
-    fl.phase = "prestream"
-    fl.send(tr.points[0], still)
-    client.start_stream()
-    _wait(client, "the setpoint stream to run 1.5 s", _PRESTREAM_S + 5.0,
-          lambda s: client.stream_age >= _PRESTREAM_S)
-    # 2. OFFBOARD, then arm (both raise CommandRejectedError naming the command and result)
-    fl.phase = "offboard"
-    _engage_offboard(fl)
-    _wait(client, "the HEARTBEAT to show OFFBOARD", 3.0,
-          lambda s: s.custom_mode == OFFBOARD_MODE)
-    fl.phase = "arm"
-    _retry_temporary(client.arm, "PX4 arms only when its preflight and health checks pass")
-    st = _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
+    try:
+        # 1. stream the take-off point (on the ground, on the verified column) before Offboard
+        fl.phase = "prestream"
+        fl.send(tr.points[0], still)
+        client.start_stream()
+        _wait(client, "the setpoint stream to run 1.5 s", _PRESTREAM_S + 5.0,
+              lambda s: client.stream_age >= _PRESTREAM_S)
+        # 2. OFFBOARD, then arm (both raise CommandRejectedError naming the command, result)
+        fl.phase = "offboard"
+        _engage_offboard(fl)
+        _wait(client, "the HEARTBEAT to show OFFBOARD", 3.0,
+              lambda s: s.custom_mode == OFFBOARD_MODE)
+        fl.phase = "arm"
+        _retry_temporary(client.arm, "PX4 arms only when its preflight and health checks pass")
+        st = _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
+    except BaseException:
+        _stand_down(fl)
+        raise
     t_arm_ms = st.time_boot_ms
     fl.t_arm = time.monotonic()
 
@@ -854,6 +926,10 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
             client.wait_position_after(last_ms, timeout=0.05)
     except KeyboardInterrupt:
         reason = "interrupted (Ctrl-C)"
+    except FlightAbortedError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever broke, the vehicle is held and landed
+        reason = f"internal error in the flight loop ({type(exc).__name__}: {exc})"
 
     if reason:
         _abort(fl, reason, hold_time, positions=positions)
@@ -862,6 +938,10 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
         _descend(fl, tolerance)
     except KeyboardInterrupt:
         _abort(fl, "interrupted (Ctrl-C) while descending", hold_time)
+    except FlightAbortedError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        _abort(fl, f"internal error while descending ({type(exc).__name__}: {exc})", 0.0)
     fl.phase = "land"
     try:
         client.land()
@@ -871,11 +951,27 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
     except KeyboardInterrupt:
         raise FlightAbortedError("interrupted while landing: the vehicle is in AUTO.LAND, "
                                  "watch it", reason="interrupted") from None
+    except FlightError as exc:  # Land refused, no ACK, no touchdown seen: _abort retries
+        _abort(fl, f"landing: {exc}", 0.0)
     fl.t_touchdown = time.monotonic()
     client.stop_stream()
     fl.phase = "done"
     return _result(fl, t_arm_ms, st.time_boot_ms, speed, log_path, budget=budget, kept=kept,
                    tolerance=tolerance)
+
+
+def _stand_down(fl: _Flight) -> None:
+    """Before take-off something failed: disarm a vehicle still on the ground (best effort),
+    stop the stream."""
+    client = fl.client
+    try:
+        st = client.state()
+        if st.armed and st.landed_state in (0, _LANDED_ON_GROUND):
+            client.disarm()
+    except FlightError:
+        pass
+    finally:
+        client.stop_stream()
 
 
 def _descend(fl: _Flight, tolerance: float) -> None:
@@ -888,8 +984,7 @@ def _descend(fl: _Flight, tolerance: float) -> None:
     if top[2] - z_end < 1e-3:
         return
     fl.phase = "descend"
-    st = client.check_link()
-    last_ms = st.time_boot_ms
+    last_ms = client.state().time_boot_ms
     z = float(top[2])
     settle_ms = None
     while True:
@@ -916,7 +1011,8 @@ def _descend(fl: _Flight, tolerance: float) -> None:
         z = max(z - _DESCENT_SPEED * dt, z_end)
         at_end = z <= z_end
         point = np.array([top[0], top[1], z])
-        fl.send(point, np.array([0.0, 0.0, 0.0 if at_end else -_DESCENT_SPEED]))
+        fl.send(point, np.array([0.0, 0.0, 0.0 if at_end else -_DESCENT_SPEED])
+                if fl.feedforward else None)
         if at_end:
             settle_ms = st.time_boot_ms if settle_ms is None else settle_ms
             if abs(fl.world(st)[2] - z_end) <= max(tolerance, 0.1) or \
@@ -982,10 +1078,15 @@ def _abort(fl: _Flight, reason: str, hold_time: float, *, positions: bool = True
                   lambda s: s.landed_state == _LANDED_ON_GROUND, vehicle_clock=True,
                   require_position=positions)
             detail = "disarmed, so no landing commanded; it is on the ground"
+        elif decode_custom_mode(st.custom_mode)[0] in _MANUAL_MAINS:
+            detail = (f"the pilot has it in {st.mode}: octopilot commands nothing more "
+                      "(stopped its setpoint stream)")
+            client.stop_stream()
+            raise FlightAbortedError(f"flight aborted: {reason}; {detail}", reason=reason)
         else:
             if st.custom_mode not in (OFFBOARD_MODE, HOLD_MODE, LAND_MODE):
                 try:  # in Offboard the frozen setpoint holds it where it is
-                    client.set_mode(4, 3)  # AUTO.LOITER: hold before landing
+                    client.set_mode(PX4_MAIN_AUTO, PX4_AUTO_LOITER)  # hold before landing
                 except FlightError:
                     pass
             time.sleep(hold_time)

@@ -217,6 +217,7 @@ class OffboardClient:
         self._t_pos = -math.inf
         self._t0 = time.monotonic()
         self.setpoints_sent = 0
+        self.callback_error = ""  # the last error of an on_position callback
 
     # -- life cycle -----------------------------------------------------------------------
     def connect(self) -> OffboardClient:
@@ -322,8 +323,13 @@ class OffboardClient:
                     self._boot_ms = int(msg.time_boot_ms)
                     self._t_pos = time.monotonic()
                     self._ack_cond.notify_all()
-                if self.on_position is not None:
-                    self.on_position(self.state())
+                cb = self.on_position  # read once: the flight may unset it meanwhile
+                if cb is not None:
+                    try:
+                        cb(self.state())
+                    except Exception as exc:  # noqa: BLE001 - a log that cannot be written
+                        self.callback_error = f"{type(exc).__name__}: {exc}"  # must not
+                        # stop the reader: the link would look lost
             elif kind == "EXTENDED_SYS_STATE":
                 with self._lock:
                     self._landed_state = int(msg.landed_state)
@@ -337,7 +343,8 @@ class OffboardClient:
                     self._statustexts.append((time.monotonic(), text.rstrip("\x00")))
                     del self._statustexts[:-20]
             elif kind == "PARAM_VALUE":
-                pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+                pid = msg.param_id if isinstance(msg.param_id, str) else \
+                    msg.param_id.decode(errors="replace")
                 pid = pid.rstrip("\x00")
                 with self._ack_cond:
                     self._params[pid] = (

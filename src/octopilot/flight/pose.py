@@ -142,6 +142,7 @@ class PoseLink:
         self._asked_rate = False
         self._t_open = math.inf
         self.errors = 0  # malformed or unusable messages dropped
+        self.callback_error = ""
 
     # -- life cycle -------------------------------------------------------------------------
     def open(self) -> PoseLink:
@@ -278,7 +279,10 @@ class PoseLink:
                 callbacks = list(self._callbacks)
                 self._cond.notify_all()
             for cb in callbacks:
-                cb(sample)
+                try:
+                    cb(sample)
+                except Exception as exc:  # noqa: BLE001 - one bad callback must not end the
+                    self.callback_error = f"{type(exc).__name__}: {exc}"  # link for all
 
     def _send(self, fn: Callable) -> None:
         conn = self._conn

@@ -350,6 +350,7 @@ class SimVehicle:
             "MPC_LAND_SPEED": (cfg.params.land_speed, _PARAM_REAL32),
             "MAV_SYS_ID": (cfg.system_id, _PARAM_INT32),
             "SYS_AUTOSTART": (0, _PARAM_INT32),  # not SIH: fly leaves SIH's tuning alone
+            "SYS_HITL": (0, _PARAM_INT32),
         }
         ekf2 = _EKF2_VISION if cfg.nav == "vision" else _EKF2_GPS
         for name, value in ekf2.items():

@@ -92,6 +92,8 @@ class PX4SITL:
         with GPS; a PX4 set up for vision says it only once the vision feed runs)."""
         if self.proc is not None and self.proc.poll() is None:
             return self
+        if self._out is not None:
+            self._out.close()
         self._out = open(self.output_path, "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             [str(self.root / "run.sh"), str(self.instance), str(self.workdir)],
@@ -110,9 +112,11 @@ class PX4SITL:
             if not wait_ready and _STARTED in out:
                 break
             if self.proc.poll() is not None:
+                self.stop()
                 raise FlightError(f"PX4 SITL exited with code {self.proc.returncode}: "
                                   f"{self.output()[-400:]}")
             if time.monotonic() > deadline:
+                self.stop()
                 raise FlightError(f"PX4 SITL did not get ready within {ready_timeout:g} s")
             time.sleep(0.1)
         return self
@@ -124,8 +128,11 @@ class PX4SITL:
         """SIGKILL: the autopilot dies mid-flight (fault tests)."""
         if self.alive():
             assert self.proc is not None
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                pass
 
     def stop(self, timeout: float = 10.0) -> None:
         """SIGTERM, then SIGKILL after ``timeout`` s."""
@@ -135,8 +142,11 @@ class PX4SITL:
                 os.killpg(self.proc.pid, signal.SIGTERM)
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(10)
+                try:
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                    self.proc.wait(10)
+                except (ProcessLookupError, subprocess.TimeoutExpired):
+                    pass
             except ProcessLookupError:
                 pass
         if self._out is not None:

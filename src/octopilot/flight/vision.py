@@ -63,10 +63,10 @@ SIH_CONTROL_PARAMS: tuple[tuple[str, float], ...] = (
 )
 #: parameters EKF2 reads only when it starts: a change needs a restart of PX4
 RESTART_PARAMS = ("EKF2_HGT_REF",)
-#: seconds without a pose from the vision source after which a flight is aborted (the
-#: source sends at 25-50 Hz; EKF2 itself gives up on vision after EKF2_EV... 1 s of none)
+#: seconds without a pose from the vision source after which a flight is aborted (the source
+#: sends at 25-50 Hz; EKF2 coasts on the IMU for a few seconds without it, then loses
+#: its position)
 VISION_TIMEOUT = 0.5
-_SIH_AIRFRAME = 10040
 _MAV_FRAME_LOCAL_FRD, _MAV_FRAME_BODY_FRD = 20, 12
 _MAV_ESTIMATOR_TYPE_VISION = 2
 
@@ -88,17 +88,17 @@ def _fmt(v: float | int) -> str:
 
 
 def is_sih(client: Any) -> bool:
-    """Whether the autopilot runs PX4's SIH simulator (its airframe, or its parameters)."""
-    try:
-        if int(client.get_param("SYS_AUTOSTART", timeout=1.0)) == _SIH_AIRFRAME:
-            return True
-    except FlightError:
-        pass
-    try:
-        client.get_param("SIH_LOC_H0", timeout=0.5)
-        return True
-    except FlightError:
-        return False
+    """Whether the autopilot runs PX4's SIH simulator: a SITL SIH airframe (``SYS_AUTOSTART``
+    10040-10049) or SIH on a flight controller (``SYS_HITL`` 2). Having SIH's parameters is
+    not enough: boards compile the module in."""
+    for name, ok in (("SYS_AUTOSTART", lambda v: 10040 <= int(v) <= 10049),
+                     ("SYS_HITL", lambda v: int(v) == 2)):
+        try:
+            if ok(client.get_param(name, timeout=1.0)):
+                return True
+        except FlightError:
+            pass
+    return False
 
 
 def configure_ekf2(client: Any, wanted: tuple[tuple[str, float], ...]
