@@ -73,7 +73,9 @@ def log_figures(log_path: Path, polyline: np.ndarray, goal: np.ndarray, dwell: f
     true = np.stack([a["true_x"], a["true_y"], a["true_z"]], axis=1)
     follow = a["phase"] == "follow"
     out: dict = {}
-    med, p95, mx = _stats(np.linalg.norm(est - true, axis=1)[a["armed"] == 1])
+    # in flight only: SIH puts its vehicle back at its boot point once it has landed
+    flying = np.isin(a["phase"], ("follow", "descend"))
+    med, p95, mx = _stats(np.linalg.norm(est - true, axis=1)[flying])
     out.update(nav_err_med=med, nav_err_p95=p95, nav_err_max=mx)
     if follow.any():
         _, p95, mx = _stats(polyline_distance(est[follow], polyline))

@@ -193,3 +193,17 @@ def test_npz_round_trip_and_crop(tmp_path):
     assert crop.shape == (10, 10, 10)
     assert (crop.state[:5] == UNKNOWN).all()
     np.testing.assert_array_equal(crop.state[5:], m.state[:5])
+
+
+def test_huge_extents_are_one_clear_error_without_numpy_warnings():
+    import warnings
+
+    from octopilot.errors import InputError
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "invalid value encountered in cast" fails
+        with pytest.raises(InputError, match="bounds exceed what an OctoMap"):
+            OccupancyMap.empty([-1e30, 1e30, -1, 1, 0, 1], resolution=0.05)
+        m = OccupancyMap.from_boxes([(-1e30, 1e30, -0.5, 0.5, 0, 1)], resolution=0.1,
+                                    bounds=[-1, 1, -1, 1, 0, 1])
+        assert m.state[:, 5:15, :].all()

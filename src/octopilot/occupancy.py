@@ -51,8 +51,15 @@ def _check_resolution(resolution: object) -> float:
 def _keys_for_bounds(bounds: np.ndarray, res: float) -> tuple[np.ndarray, np.ndarray]:
     """Key of the first cell and shape of the grid covering ``bounds`` (snapped outward)."""
     # a tiny tolerance keeps bounds that sit on cell faces from growing by one cell
-    lo = np.floor(bounds[0] / res + 1e-9).astype(np.int64)
-    hi = np.ceil(bounds[1] / res - 1e-9).astype(np.int64)
+    flo = np.floor(bounds[0] / res + 1e-9)
+    fhi = np.ceil(bounds[1] / res - 1e-9)
+    if not (np.all(np.abs(flo) <= KEY_CENTER) and np.all(np.abs(fhi) <= KEY_CENTER)):
+        # checked in floats: a 1e30 m box would overflow the integer cast
+        raise InputError(
+            f"bounds exceed what an OctoMap of resolution {res:g} m can hold "
+            f"(+-{KEY_CENTER * res:g} m per axis)")
+    lo = flo.astype(np.int64)
+    hi = fhi.astype(np.int64)
     hi = np.maximum(hi, lo + 1)
     cells = float(np.prod((hi - lo).astype(np.float64)))
     if cells > MAX_GRID_CELLS:
@@ -206,8 +213,10 @@ class OccupancyMap:
         state = np.array(m.state)
         for i, box in enumerate(boxes):
             b = as_bounds(box, f"box {i}")
-            lo = np.floor((b[0] - m.origin) / m.resolution).astype(np.int64)
-            hi = np.ceil((b[1] - m.origin) / m.resolution).astype(np.int64)
+            # clipped to the grid in floats first: a huge box must not overflow the cast
+            lim = np.array(m.shape, dtype=np.float64) + 1.0
+            lo = np.clip(np.floor((b[0] - m.origin) / m.resolution), -1.0, lim).astype(np.int64)
+            hi = np.clip(np.ceil((b[1] - m.origin) / m.resolution), -1.0, lim).astype(np.int64)
             lo = np.clip(lo, 0, m.shape)
             hi = np.clip(hi, 0, m.shape)
             state[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] = OCCUPIED

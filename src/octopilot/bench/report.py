@@ -454,13 +454,25 @@ def median_runs(data: BenchData) -> dict[tuple[str, str], Mapping[str, Any]]:
 
 
 def _fmt(v: float | None) -> str:
-    """Table number: integers as they are, others to 4 significant digits."""
+    """Table number for people: integers as they are, others to 4 significant digits, no
+    exponents; rounding noise (a turn of 3.5e-14 deg, a length of 2.2e-16) is 0.
+
+    Examples
+    --------
+    >>> [_fmt(x) for x in (3.479e-14, 2.22e-16, -1e-12, 0.000123, 0.4739, 12.3456, 1234.56, 7.0)]
+    ['0', '0', '0', '0.000123', '0.4739', '12.35', '1234.6', '7']
+    """
     if v is None or not math.isfinite(v):
         return "–"
+    if abs(v) < 1e-9:  # a float's rounding noise around zero
+        return "0"
     if float(v).is_integer() and abs(v) < 1e12:
         return str(int(v))
     if abs(v) >= 1000:
         return f"{v:.1f}"
+    if abs(v) < 1e-3:  # 4 significant digits, spelled out
+        digits = 3 - math.floor(math.log10(abs(v)))
+        return f"{v:.{digits}f}".rstrip("0").rstrip(".")
     return f"{v:.4g}"
 
 
