@@ -210,7 +210,10 @@ def test_ctrl_c_stops_cleanly(tiny, jobs):
     proc = subprocess.Popen(
         [sys.executable, "-m", "octopilot", "bench", "tiny.toml", "-o", str(out), "--runs",
          "5000", "--jobs", jobs, "-q", "--no-report"],
-        cwd=tiny, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        cwd=tiny, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+        # a terminal's Ctrl-C reaches a process that listens: under a background job (CI
+        # started with &) SIGINT is inherited ignored, and Python then leaves it ignored
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     results = out / "results.jsonl"
     deadline = time.monotonic() + 240
     try:
