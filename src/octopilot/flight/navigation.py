@@ -22,6 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from ..errors import FlightError
 
 __all__ = ["NavAccuracy", "TrackingBudget", "read_accuracy", "tracking_budget",
@@ -170,7 +172,7 @@ def estimate_ready(client: Any) -> tuple[bool, str]:
 
 
 def read_accuracy(client: Any, source: str, *, seconds: float = 1.0) -> NavAccuracy:
-    """What PX4 says of its accuracy: the worst ESTIMATOR_STATUS figures over ``seconds`` (at
+    """What PX4 says of its accuracy: the median ESTIMATOR_STATUS figures over ``seconds`` (at
     least one message; waits up to 3 s for it), the GPS figures from GPS_RAW_INT.
 
     Raises
@@ -180,7 +182,8 @@ def read_accuracy(client: Any, source: str, *, seconds: float = 1.0) -> NavAccur
     """
     deadline = time.monotonic() + max(seconds, 0.0)
     give_up = time.monotonic() + max(seconds, 3.0)
-    worst_h = worst_v = -math.inf
+    hs: list[float] = []
+    vs: list[float] = []
     flags = 0
     seen = set()
     while True:
@@ -190,8 +193,8 @@ def read_accuracy(client: Any, source: str, *, seconds: float = 1.0) -> NavAccur
             key = int(msg.time_usec)
             if key not in seen:
                 seen.add(key)
-                worst_h = max(worst_h, float(msg.pos_horiz_accuracy))
-                worst_v = max(worst_v, float(msg.pos_vert_accuracy))
+                hs.append(float(msg.pos_horiz_accuracy))
+                vs.append(float(msg.pos_vert_accuracy))
                 flags = int(msg.flags)
         now = time.monotonic()
         if (seen and now >= deadline) or now >= give_up:
@@ -204,7 +207,10 @@ def read_accuracy(client: Any, source: str, *, seconds: float = 1.0) -> NavAccur
         h_acc = float(m.h_acc) * 1e-3 if getattr(m, "h_acc", 0) else float(m.eph) * 1e-2
         v_acc = float(m.v_acc) * 1e-3 if getattr(m, "v_acc", 0) else float(m.epv) * 1e-2
     if seen:
-        return NavAccuracy(worst_h, worst_v, source, flags, h_acc, v_acc,
+        # the median: EKF2's figure flickers by a factor of several from one message to the
+        # next with vision (0.006-0.045 m); the in-flight check catches a lasting change
+        return NavAccuracy(float(np.median(hs)), float(np.median(vs)), source, flags, h_acc,
+                           v_acc,
                            origin="ESTIMATOR_STATUS")
     if gps is not None:
         return NavAccuracy(h_acc, v_acc, source, 0, h_acc, v_acc, origin="GPS_RAW_INT")
@@ -219,9 +225,10 @@ SETTLE_S = 2.0
 
 def wait_for_estimate(client: Any, timeout: float,
                       progress: Callable[[str], None] | None = None) -> None:
-    """Wait until :func:`estimate_ready` and EKF2's horizontal accuracy has settled (below
-    :data:`SMOOTH_SIGMA`, or no better than 90 % of what it was :data:`SETTLE_S` earlier);
-    raise one clear FlightError after ``timeout`` s."""
+    """Wait until :func:`estimate_ready` and EKF2's horizontal accuracy has settled (the best
+    of the last second no better than 90 % of the best of a second :data:`SETTLE_S` earlier:
+    it converges from metres with GPS, from decimetres with vision, after PX4 starts); raise
+    one clear FlightError after ``timeout`` s."""
     t0 = time.monotonic()
     told = False
     history: list[tuple[float, float]] = []
@@ -234,8 +241,11 @@ def wait_for_estimate(client: Any, timeout: float,
         if ok:
             acc = float(got[1].pos_horiz_accuracy)
             history.append((now, acc))
-            old = [a for t, a in history if t <= now - SETTLE_S]
-            if acc < SMOOTH_SIGMA or (old and acc >= 0.9 * old[-1]):
+            then = [a for t, a in history if now - SETTLE_S - 1.0 <= t <= now - SETTLE_S]
+            recent = [a for t, a in history if t >= now - 1.0]
+            # EKF2's figure flickers: the best of the last second against the best of a second
+            # SETTLE_S earlier
+            if then and min(recent) >= 0.9 * min(then):
                 return
             why = f"EKF2's accuracy is still settling ({acc:.2f} m)"
         else:
@@ -243,7 +253,7 @@ def wait_for_estimate(client: Any, timeout: float,
         waited = time.monotonic() - t0
         if waited > timeout:
             raise FlightError(f"no position estimate to fly on after {timeout:g} s: {why}")
-        if progress is not None and not told and waited > 1.0:
+        if progress is not None and not told and waited > SETTLE_S + 1.5:
             progress(f"waiting for PX4's position estimate ({why})")
             told = True
         client.check_link(require_position=False)
