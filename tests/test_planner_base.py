@@ -59,3 +59,55 @@ def test_stopping_conditions_are_validated(checker, kw):
 
     with pytest.raises(InputError, match=next(iter(kw))):
         make_planner("astar", checker).solve([0, 0, 1], [2, 0, 1], **kw)
+
+
+# -- compilation happens before the clock --------------------------------------------------------
+
+def _signatures():
+    import numba
+
+    from octopilot import collision, postprocess
+    from octopilot.planners import _grid_kernels, _tree_kernels
+
+    out = {}
+    for mod in (_grid_kernels, _tree_kernels, collision, postprocess):
+        for name, obj in vars(mod).items():
+            if isinstance(obj, numba.core.registry.CPUDispatcher):
+                out[f"{mod.__name__}.{name}"] = len(obj.signatures)
+    return out
+
+
+@pytest.mark.parametrize("name", ["thetastar", "astar", "rrtstar"])
+def test_prepare_compiles_everything_a_solve_runs(name, tmp_path, monkeypatch):
+    from octopilot.occupancy import OccupancyMap
+    from octopilot.planners import base
+
+    if name not in available_planners():
+        pytest.skip(f"{name} not registered")
+    monkeypatch.setattr(base, "_PREPARED", set())
+    # a map read from a file, as the CLI reads one: its arrays' kinds are the real ones
+    m = OccupancyMap.from_boxes([(2, 2.4, -1, 1.5, 0, 2), (4, 4.3, -1.5, 1, 0, 2)],
+                                resolution=0.1, bounds=[0, 6, -1.5, 1.5, 0, 2])
+    m = OccupancyMap.load(m.save(tmp_path / "m.npz"))
+    planner = make_planner(name, CollisionChecker(m, 0.3))
+    took = planner.prepare()
+    assert took > 0 and planner.prepare() == 0.0  # once per process and array kinds
+    before = _signatures()
+    res = planner.solve([0.5, 0, 1], [5.5, 0, 1], seed=1)
+    assert res, res.message
+    assert _signatures() == before  # the timed solve compiled nothing
+    assert "compile_s" not in res.stats
+
+
+def test_first_solve_reports_its_compile_time_apart(monkeypatch):
+    from octopilot.occupancy import OccupancyMap
+    from octopilot.planners import base
+
+    monkeypatch.setattr(base, "_PREPARED", set())
+    m = OccupancyMap.from_boxes([(2, 2.4, -1, 1.5, 0, 2)], resolution=0.1,
+                                bounds=[0, 4, -1.5, 1.5, 0, 2])
+    p = make_planner("thetastar", CollisionChecker(m, 0.3))
+    first = p.solve([0.5, 0, 1], [3.5, 0, 1])
+    second = p.solve([0.5, 0, 1], [3.5, 0, 1])
+    assert first.stats["compile_s"] > 0 and "compile_s" not in second.stats
+    assert p.kernels_cached()  # numba's cache holds them now

@@ -112,3 +112,36 @@ def check_output_path(text: str, flag: str) -> None:
         raise InputError(f"{flag}: output folder does not exist: {parent}")
     if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise InputError(f"{flag}: cannot write {text} (permission denied)")
+
+
+def compile_with_notice(planner) -> float:
+    """Compile the planner's kernels before it plans (so its time excludes it), saying so once
+    on stderr, with a progress bar on a terminal, when numba's cache does not hold them yet:
+    the first run on a new machine. Returns the seconds it took."""
+    import sys
+    import threading
+    import time
+
+    if not planner.kernels or planner.kernels_cached():
+        return planner.prepare()
+    est = max(float(planner.compile_estimate), 1.0)
+    print(f"octopilot: compiling octopilot's kernels for this machine, once: about {est:.0f} s",
+          file=sys.stderr, flush=True)
+    from tqdm import tqdm
+
+    done = threading.Event()
+    t0 = time.monotonic()
+    with tqdm(total=round(est), unit="s", desc="compiling", file=sys.stderr, disable=None,
+              leave=False, bar_format="{desc}: {bar} {n_fmt}/{total_fmt} s") as bar:
+        def tick() -> None:
+            while not done.wait(0.5):
+                bar.n = min(int(time.monotonic() - t0), bar.total)
+                bar.refresh()
+
+        th = threading.Thread(target=tick, daemon=True)
+        th.start()
+        try:
+            return planner.prepare()
+        finally:
+            done.set()
+            th.join(1.0)

@@ -311,9 +311,11 @@ def _plan(args: argparse.Namespace, checker: Any, start: Any, goal: Any,
 
     from ..errors import InvalidGoalError, InvalidStartError
     from ..flight.mission import plan_for_flight
-    from ..planners import PlanStatus
+    from ..planners import PlanStatus, make_planner
+    from ._common import compile_with_notice
 
     name = args.planner or _DEFAULT_PLANNER
+    compile_with_notice(make_planner(name, checker, **parse_options(args.option)))
     res, kept = plan_for_flight(checker.map, checker.radius, start, goal, planner=name,
                                 margin=margin, seed=args.seed, time_limit=args.time_limit,
                                 **parse_options(args.option))

@@ -16,7 +16,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ._common import add_planning_args, check_output_path, parse_options, point_arg
+from ._common import (
+    add_planning_args,
+    check_output_path,
+    compile_with_notice,
+    parse_options,
+    point_arg,
+)
 
 __all__ = ["register", "result_to_json", "write_result_json", "run"]
 
@@ -198,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
     checker = CollisionChecker(occupancy, radius)
     planner = make_planner(args.planner, checker, **options)
+    compile_with_notice(planner)
     result = planner.solve(start, goal, seed=args.seed, time_limit=args.time_limit)
 
     if result.status is PlanStatus.INVALID_START:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import ClassVar
 
 import numpy as np
 
@@ -82,6 +83,10 @@ class AStar(Planner):
     >>> bool(res), round(res.length, 2)  # around the wall's end at y = 0.5
     (True, 5.06)
     """
+
+    kernels: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("octopilot.planners._grid_kernels", "lattice_astar_nb"),)
+    compile_estimate: ClassVar[float] = 10.0
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.4,
                  retry_step: float | None = 0.1, goal_probe: bool = True) -> None:

@@ -58,7 +58,8 @@ class PlanResult:
     status : PlanStatus
     path : (n, 3) float64 array, start and goal included exactly; (0, 3) when not solved.
     length : float, metres (``inf`` when not solved).
-    time_s : float, wall time of the whole solve (post-processing and verification included).
+    time_s : float, wall time of the whole solve (post-processing and verification included;
+        compiling the planner's kernels for this machine excluded: ``stats["compile_s"]``).
     map_queries : int, point and segment queries the planner made (the study's "octomap checks").
     iterations : int, iterations (sampling planners) or node expansions (search planners).
     seed : int or None, the seed the planner was given.
@@ -132,12 +133,54 @@ class Planner:
     name: ClassVar[str] = "planner"
     #: whether the planner uses randomness (then ``seed`` matters)
     randomized: ClassVar[bool] = False
+    #: the compiled kernels it runs, as (module, function) names: :meth:`kernels_cached` looks
+    #: for them in numba's cache; empty for planners with nothing to compile
+    kernels: ClassVar[tuple[tuple[str, str], ...]] = ()
+    #: seconds a cold compile of those kernels took on a 2-core machine (what the CLI announces)
+    compile_estimate: ClassVar[float] = 0.0
 
     def __init__(self, checker: CollisionChecker, **options: Any) -> None:
         if not isinstance(checker, CollisionChecker):
             raise InputError(f"checker must be a CollisionChecker, got {type(checker).__name__}")
         self.checker = checker
         self.options: dict[str, Any] = dict(options)
+
+    # -- compiling, once, outside the clock -------------------------------------------------
+    def prepare(self) -> float:
+        """Compile (or load from numba's cache) every kernel a solve on this checker will run,
+        by solving a small query around a wall on a small map whose arrays are of the same
+        kinds as this checker's; once per planner class and array kinds in a process.
+
+        Returns the seconds it took (0 when it was already done). :meth:`solve` calls it
+        before its clock starts, so ``time_s`` never includes compilation.
+        """
+        if not self.kernels or getattr(self, "_warming", False):
+            return 0.0
+        key = (type(self), tuple(sorted(self.options.items(), key=str)),
+               _array_kinds(self.checker.geom))
+        if key in _PREPARED:
+            return 0.0
+        _PREPARED.add(key)
+        t0 = time.perf_counter()
+        chk, start, goal = _warmup_problem(self.checker)
+        warm = type(self)(chk, **self.options)
+        warm._warming = True
+        warm.solve(start, goal, seed=0)
+        return time.perf_counter() - t0
+
+    def kernels_cached(self) -> bool:
+        """Whether numba's cache holds this planner's kernels for this machine (some version
+        of each): False means the first solve compiles them (:attr:`compile_estimate`)."""
+        import importlib
+        import os
+
+        for mod, fn in self.kernels:
+            disp = getattr(importlib.import_module(mod), fn, None)
+            cache = getattr(disp, "_cache", None)
+            index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+            if index is None or not os.path.exists(index):
+                return False
+        return True
 
     # -- to implement -----------------------------------------------------------------------
     def _solve(
@@ -164,8 +207,10 @@ class Planner:
         """Plan from ``start`` to ``goal``; never raises for planning failures (see status).
 
         ``time_limit`` (seconds) and ``max_iterations`` stop the search; ``None`` means the
-        planner's own default. The same ``seed`` gives the same path.
+        planner's own default. The same ``seed`` gives the same path. The first solve of a
+        process compiles the kernels first (:meth:`prepare`), outside ``time_s``.
         """
+        compile_s = self.prepare()
         t0 = time.perf_counter()
         # copies: the result freezes its start and goal, never the caller's own arrays
         s = as_point(start, "start").copy()
@@ -190,6 +235,8 @@ class Planner:
             return self._result(PlanStatus.INVALID_GOAL, None, t0, q0, 0, seed, s, g, bad)
         deadline = t0 + float(time_limit) if time_limit is not None else float("inf")
         raw = self._solve(s, g, rng=rng, deadline=deadline, max_iterations=max_iterations)
+        if compile_s > 0:
+            raw.stats = {**raw.stats, "compile_s": compile_s}
         if raw.status is not PlanStatus.SOLVED:
             return self._result(raw.status, None, t0, q0, raw.iterations, seed, s, g,
                                 raw.message or f"{self.name}: {raw.status.value}",
@@ -255,6 +302,49 @@ class Planner:
 
 
 _REGISTRY: dict[str, Callable[..., Planner]] = {}
+#: (planner class, options, array kinds) already compiled in this process
+_PREPARED: set[tuple] = set()
+
+
+def _array_kinds(obj: Any) -> Any:
+    """What numba's typing sees of a (nested tuple of) arrays and scalars."""
+    if isinstance(obj, np.ndarray):
+        return ("array", obj.dtype.str, obj.ndim, bool(obj.flags.writeable),
+                bool(obj.flags.c_contiguous))
+    if isinstance(obj, tuple):
+        return tuple(_array_kinds(o) for o in obj)
+    return type(obj).__name__
+
+
+def _match_flags(warm: Any, real: Any) -> None:
+    """Make ``warm``'s arrays read-only where ``real``'s are (numba types them apart)."""
+    if isinstance(warm, np.ndarray) and isinstance(real, np.ndarray):
+        if not real.flags.writeable and warm.flags.writeable:
+            warm.setflags(write=False)
+    elif isinstance(warm, tuple) and isinstance(real, tuple):
+        for w, r in zip(warm, real, strict=False):
+            _match_flags(w, r)
+
+
+def _warmup_problem(checker: CollisionChecker) -> tuple[CollisionChecker, np.ndarray,
+                                                         np.ndarray]:
+    """A small map at the checker's resolution with a wall and a way around it (every kernel
+    of a planner runs on it), a checker of the same radius whose arrays are of the same kinds,
+    and a query around the wall."""
+    from ..occupancy import OccupancyMap
+
+    # numba types the kernels by their arrays, not by the radius: a modest one keeps the
+    # map small whatever radius (plus flight margin) the real checker has
+    res = float(checker.map.resolution)
+    r = min(float(checker.radius), 0.5)
+    unit = max(r, 4.0 * res)
+    bounds = (0.0, 10 * unit, 0.0, 7 * unit, 0.0, 6 * unit)
+    wall = (4.5 * unit, 5.5 * unit, 0.0, 3.5 * unit, 0.0, 6 * unit)
+    m = OccupancyMap.from_boxes([wall], resolution=res, bounds=bounds,
+                                unknown=checker.map.unknown)
+    chk = CollisionChecker(m, r)
+    _match_flags(chk.geom, checker.geom)
+    return chk, np.array([1.5, 1.5, 3.0]) * unit, np.array([8.5, 1.5, 3.0]) * unit
 
 
 def register_planner(name: str) -> Callable[[type[Planner]], type[Planner]]:

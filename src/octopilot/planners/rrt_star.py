@@ -105,6 +105,10 @@ class RRTStar(Planner):
     (True, True)
     """
 
+    kernels: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("octopilot.planners._tree_kernels", "grow_nb"),)
+    compile_estimate: ClassVar[float] = 20.0
+
     randomized: ClassVar[bool] = True
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.7,

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 import weakref
+from typing import ClassVar
 
 import numpy as np
 
@@ -236,6 +237,11 @@ class ThetaStar(Planner):
     >>> bool(res), round(res.length, 1)  # around the wall's end at y = 0.5
     (True, 4.5)
     """
+
+    kernels: ClassVar[tuple[tuple[str, str], ...]] = tuple(
+        ("octopilot.planners._grid_kernels", f) for f in (
+            "grid_search_nb", "polish_nb", "endpoint_links_nb", "coarse_dijkstra_nb"))
+    compile_estimate: ClassVar[float] = 30.0
 
     def __init__(self, checker: CollisionChecker, *, weight: float = 1.1, coarse: int = 4,
                  refine: bool = True) -> None:
