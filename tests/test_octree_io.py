@@ -383,3 +383,87 @@ def test_python_warnings_are_shown_after_a_read_and_no_fd_2_is_fine(tmp_path, mo
         assert "Tree size mismatch" in r.stdout
         assert r.stderr.strip().endswith("UserWarning: a Python warning after the reads"), r.stderr
         assert "ERROR" not in r.stderr
+
+
+# -- the compiled reader, against OctoMap's own --------------------------------------------------
+
+def _octomap_tree(seed: int, resolution: float = 0.1) -> octomap.OcTree:
+    """A tree OctoMap builds itself: occupied blobs, free space around, pruned (big leaves)."""
+    rng = np.random.default_rng(seed)
+    t = octomap.OcTree(resolution)
+    lo = rng.uniform(-3, 0, 3)
+    for _ in range(300):  # free points filling a box, pruned into larger leaves
+        c = lo + rng.uniform(0, 3, 3)
+        t.updateNode(c, False)
+    # a free cube of 16^3 cells on a 16-cell key boundary: OctoMap prunes it into big leaves
+    edge = 16 * resolution
+    for x in np.arange(0.5, 16) * resolution:
+        for y in np.arange(0.5, 16) * resolution:
+            for z in np.arange(0.5, 16) * resolution:
+                t.updateNode(np.array([x - edge, y, z]), False)
+    for _ in range(200):
+        c = lo + rng.uniform(0, 3, 3)
+        t.updateNode(c, True)
+    t.updateInnerOccupancy()
+    return t
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("ext", ["bt", "ot"])
+def test_compiled_reader_equals_octomap_cell_for_cell(tmp_path, seed, ext):
+    t = _octomap_tree(seed)
+    p = tmp_path / f"t.{ext}"
+    if ext == "bt":
+        assert t.writeBinary(os.fsencode(p))
+    else:
+        assert t.write(os.fsencode(p))
+    fast = OccupancyMap.from_octomap(p)
+    ref = OccupancyMap.from_octomap_library(p)
+    assert t.getNumLeafNodes() < np.count_nonzero(ref.state != UNKNOWN)  # pruned: big leaves
+    np.testing.assert_allclose(fast.bounds, ref.bounds)  # OctoMap's getMetricMin/Max
+    np.testing.assert_array_equal(fast.origin_key, ref.origin_key)
+    np.testing.assert_array_equal(fast.state, ref.state)
+    assert (fast.state == OCCUPIED).any() and (fast.state == FREE).any()
+    # and within other bounds: a part of the tree, and a box larger than it
+    for b in (ref.bounds[0] + [[0.3, 0.2, 0.1], [1.5, 1.2, 2.0]],
+              [ref.bounds[0] - 1.0, ref.bounds[1] + 0.5]):
+        f = OccupancyMap.from_octomap(p, bounds=np.array(b))
+        r = OccupancyMap.from_octomap_library(p, bounds=np.array(b))
+        np.testing.assert_array_equal(f.state, r.state)
+
+
+def test_compiled_reader_equals_octomap_on_our_own_test_zone_bt(tmp_path):
+    from octopilot.testzone import test_zone_map
+
+    p = test_zone_map(resolution=0.1).save(tmp_path / "tz.bt")
+    fast, ref = OccupancyMap.from_octomap(p), OccupancyMap.from_octomap_library(p)
+    np.testing.assert_array_equal(fast.state, ref.state)
+    np.testing.assert_allclose(fast.bounds, ref.bounds)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.sampled_from([0, 1]), data=st.data())
+def test_walk_kernel_equals_its_plain_twin(kind, data):
+    from octopilot._octree_read import walk_nb, walk_py
+
+    # records of random trees near the finest depth, so leaves land on a small grid
+    n = data.draw(st.integers(1, 60))
+    if kind == 0:
+        codes = np.array(data.draw(st.lists(st.integers(0, 0xFFFF), min_size=n, max_size=n)),
+                         dtype=np.uint32)
+        values = np.zeros(0, dtype=np.float32)
+    else:
+        codes = np.array(data.draw(st.lists(st.sampled_from([0, 0, 1, 3, 0x81, 0xFF]),
+                                            min_size=n, max_size=n)), dtype=np.uint32)
+        values = np.array(data.draw(st.lists(st.floats(-2, 2, width=32), min_size=n,
+                                             max_size=n)), dtype=np.float32)
+    okey = np.array(data.draw(st.lists(st.integers(0, 65530), min_size=3, max_size=3)),
+                    dtype=np.int64)
+    a = np.full((4, 5, 6), 2, dtype=np.uint8)
+    b = a.copy()
+    ra = walk_nb(kind, codes, values, a, okey, True)
+    rb = walk_py(kind, codes, values, b, okey, True)
+    assert ra[0] == rb[0] and ra[1] == rb[1]
+    np.testing.assert_array_equal(ra[2], rb[2])
+    np.testing.assert_array_equal(ra[3], rb[3])
+    np.testing.assert_array_equal(a, b)

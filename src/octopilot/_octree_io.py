@@ -191,6 +191,12 @@ def read_octree(path: str | os.PathLike[str]):
     tree data section that is complete and holds ``size`` nodes. Every problem is one
     :class:`MapFormatError` naming it; nothing is left on stderr.
     """
+    p, _, header, _ = _read_checked(path)
+    return _read_with_octomap(p, header)
+
+
+def _read_checked(path: str | os.PathLike[str]) -> tuple[Path, bytes, _Header, int]:
+    """The file's bytes, checked: ``(path, bytes, header, records of tree data)``."""
     p = Path(path)
     if not p.exists():
         raise MapFormatError(f"map file not found: {p}")
@@ -203,8 +209,55 @@ def read_octree(path: str | os.PathLike[str]):
     if not data:
         raise MapFormatError(f"map file is empty: {p}")
     header = _parse_header(p, data)
-    _check_tree_data(p, data, header)
-    return _read_with_octomap(p, header)
+    return p, data, header, _check_tree_data(p, data, header)
+
+
+@dataclass(frozen=True)
+class TreeData:
+    """An OctoMap file's tree, decoded for :func:`paint_tree`."""
+
+    path: Path
+    kind: int  # 0 .bt, 1 .ot
+    resolution: float
+    codes: np.ndarray
+    values: np.ndarray
+    leaves: int
+    key_min: np.ndarray  # (3,) int64, lowest key of a leaf
+    key_max: np.ndarray  # (3,) int64, one past the highest key of a leaf
+
+    @property
+    def metric_bounds(self) -> np.ndarray:
+        """(2, 3) the leaves' bounding box in metres (OctoMap's ``getMetricMin/Max``)."""
+        return np.stack([(self.key_min - KEY_CENTER) * self.resolution,
+                         (self.key_max - KEY_CENTER) * self.resolution]).astype(np.float64)
+
+
+def read_tree(path: str | os.PathLike[str]) -> TreeData:
+    """Read and check a ``.bt``/``.ot`` file and decode its tree from its bytes (compiled;
+    octomap-python is not used): one clear :class:`MapFormatError` for anything wrong."""
+    from ._octree_read import bt_records, ot_records, walk_nb
+
+    p, data, h, n = _read_checked(path)
+    body = np.frombuffer(data, dtype=np.uint8, offset=h.data_at)
+    kind = 0 if h.kind == ".bt" else 1
+    codes, values = (bt_records if kind == 0 else ot_records)(body, n)
+    if kind == 1:
+        values = np.ascontiguousarray(values)
+    dummy = np.zeros((1, 1, 1), dtype=np.uint8)
+    used, leaves, kmin, kmax = walk_nb(kind, codes, values, dummy, np.zeros(3, np.int64), False)
+    if used != n or leaves == 0:
+        raise MapFormatError(f"{p}: corrupt {h.kind}: its tree data does not decode to a tree "
+                             f"({n} records, {max(used, 0)} read, {leaves} leaves)")
+    return TreeData(p, kind, h.resolution, codes, values, int(leaves), kmin, kmax)
+
+
+def paint_tree(tree: TreeData, state: np.ndarray, origin_key: np.ndarray) -> None:
+    """Paint the tree's leaves (free 0, occupied 1) into ``state``, whose cell (0, 0, 0) is key
+    ``origin_key``; cells no leaf covers keep what they held."""
+    from ._octree_read import walk_nb
+
+    walk_nb(tree.kind, tree.codes, tree.values, state,
+            np.asarray(origin_key, dtype=np.int64), True)
 
 
 def _parse_header(p: Path, data: bytes) -> _Header:
@@ -301,13 +354,13 @@ def _parse_legacy_header(p: Path, data: bytes) -> _Header:
     return _Header(".bt", "OcTree", size, res, 16)
 
 
-def _check_tree_data(p: Path, data: bytes, h: _Header) -> None:
+def _check_tree_data(p: Path, data: bytes, h: _Header) -> int:
     """Refuse tree data that ends before the tree does, or holds another number of nodes.
 
     OctoMap reads past the end of a truncated stream without noticing. The tree is written
     depth-first in pre-order, one record per node that has children (``.bt``) or per node
     (``.ot``); it is complete after the first ``n`` records exactly when the root plus the
-    children announced by them as having records of their own is ``n``.
+    children announced by them as having records of their own is ``n``. Returns ``n``.
     """
     if h.size == 0:
         raise MapFormatError(f"{p}: the octree is empty (header size 0)")
@@ -336,6 +389,7 @@ def _check_tree_data(p: Path, data: bytes, h: _Header) -> None:
         raise MapFormatError(
             f"{p}: corrupt {h.kind}: the header says {h.size} nodes, the tree data holds {nodes}"
         )
+    return n
 
 
 def _read_with_octomap(p: Path, h: _Header):

@@ -18,7 +18,7 @@ from typing import Literal
 import numba as nb
 import numpy as np
 
-from ._octree_io import KEY_CENTER, TREE_DEPTH, read_octree, write_bt
+from ._octree_io import KEY_CENTER, TREE_DEPTH, paint_tree, read_octree, read_tree, write_bt
 from ._validate import as_bounds, as_point, as_points, as_positive
 from .errors import InputError, MapFormatError
 
@@ -226,11 +226,27 @@ class OccupancyMap:
     @classmethod
     def from_octomap(cls, path: str | os.PathLike[str], *, bounds: object = None,
                      unknown: str = "free") -> OccupancyMap:
-        """Read a real OctoMap ``.bt`` or ``.ot`` (OcTree) file through octomap-python.
+        """Read a real OctoMap ``.bt`` or ``.ot`` (OcTree) file.
 
-        Leaves at every depth fill their whole cube. ``bounds`` default to the tree's metric
-        bounding box and may be larger than the tree: cells the tree does not cover are UNKNOWN.
+        The tree is decoded from the file's bytes by compiled code (:func:`~._octree_io.
+        read_tree`; octomap-python, :meth:`from_octomap_library`, is its cross-check). Leaves
+        at every depth fill their whole cube. ``bounds`` default to the tree's metric bounding
+        box and may be larger than the tree: cells the tree does not cover are UNKNOWN.
         """
+        _check_unknown(unknown)
+        tree = read_tree(path)  # decoded from the file's bytes by a compiled walk
+        res = float(tree.resolution)
+        b = tree.metric_bounds if bounds is None else as_bounds(bounds)
+        okey, shape = _keys_for_bounds(b, res)
+        state = np.full(tuple(int(s) for s in shape), UNKNOWN, dtype=np.uint8)
+        paint_tree(tree, state, okey)
+        return cls(state, resolution=res, origin_key=okey, bounds=b, unknown=unknown)
+
+    @classmethod
+    def from_octomap_library(cls, path: str | os.PathLike[str], *, bounds: object = None,
+                             unknown: str = "free") -> OccupancyMap:
+        """:meth:`from_octomap` through OctoMap's own bindings (octomap-python), leaf by leaf:
+        about 1 us a leaf; the cross-check of the compiled reader."""
         _check_unknown(unknown)
         tree = read_octree(path)
         res = float(tree.getResolution())
