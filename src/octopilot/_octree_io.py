@@ -228,8 +228,9 @@ class TreeData:
     @property
     def metric_bounds(self) -> np.ndarray:
         """(2, 3) the leaves' bounding box in metres (OctoMap's ``getMetricMin/Max``)."""
-        return np.stack([(self.key_min - KEY_CENTER) * self.resolution,
-                         (self.key_max - KEY_CENTER) * self.resolution]).astype(np.float64)
+        b = np.stack([(self.key_min - KEY_CENTER) * self.resolution,
+                      (self.key_max - KEY_CENTER) * self.resolution]).astype(np.float64)
+        return np.round(b, 9)  # 6 * 0.1 is 0.6000000000000001; OctoMap's figure is 0.6
 
 
 def read_tree(path: str | os.PathLike[str]) -> TreeData:
