@@ -229,7 +229,8 @@ def test_review_cases_one_line_exit_2(case, map_bt, tmp_path, capsys):
                 "astar", "--option", "step=1e-7"]
         expect = "use a larger step"
     code, _, err = run(args, capsys)
-    lines = err.strip().splitlines()
+    # (the first plan on a machine also says, once, that it compiles: not an error line)
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("octopilot: compiling")]
     assert code == 2 and len(lines) == 1, err
     assert lines[0].startswith("octopilot: error: ") and expect in lines[0], lines[0]
 
