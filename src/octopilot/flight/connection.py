@@ -22,10 +22,11 @@ import re
 import socket
 import stat
 from dataclasses import dataclass
+from typing import Any
 
 from ..errors import FlightError, InputError
 
-__all__ = ["Connection", "parse_connection", "NETWORK_KINDS"]
+__all__ = ["Connection", "parse_connection", "open_mavlink", "close_mavlink", "NETWORK_KINDS"]
 
 #: the network prefixes accepted, as pymavlink spells them
 NETWORK_KINDS = ("udpin", "udpout", "udp", "tcp", "tcpin")
@@ -63,6 +64,33 @@ class Connection:
 
     def __str__(self) -> str:
         return self.text
+
+
+def open_mavlink(connection: Connection, *, source_system: int, source_component: int,
+                 what: str) -> Any:
+    """Open a checked connection with pymavlink (MAVLink 2, the common dialect); one clear
+    FlightError when pymavlink is missing or the link cannot be opened (``what`` names it)."""
+    os.environ.setdefault("MAVLINK20", "1")  # PX4's links speak MAVLink 2
+    try:
+        from pymavlink import mavutil
+    except ImportError:
+        raise FlightError("flying needs pymavlink: pip install 'octopilot[fly]'") from None
+    baud = {} if connection.baud is None else {"baud": connection.baud}
+    try:
+        return mavutil.mavlink_connection(connection.device_arg, source_system=source_system,
+                                          source_component=source_component,
+                                          dialect="common", **baud)
+    except Exception as exc:  # pymavlink raises anything from bad strings and sockets
+        raise FlightError(f"cannot open {what} {connection.text!r}: {exc}") from None
+
+
+def close_mavlink(conn: Any) -> None:
+    """Close a pymavlink connection, ignoring a socket already gone."""
+    if conn is not None:
+        try:
+            conn.close()
+        except OSError:
+            pass
 
 
 def parse_connection(text: object, name: str = "connect") -> Connection:

@@ -18,7 +18,6 @@ pymavlink is imported when a client is created, so the CLI works without it inst
 from __future__ import annotations
 
 import math
-import os
 import struct
 import threading
 import time
@@ -29,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CommandRejectedError, FlightError, InputError, VehicleTimeoutError
-from .connection import parse_connection
+from .connection import close_mavlink, open_mavlink, parse_connection
 from .frames import (
     MAV_FRAME_LOCAL_NED,
     TYPE_MASK_POSITION_YAW,
@@ -217,23 +216,13 @@ class OffboardClient:
         self._t_pos = -math.inf
         self._t0 = time.monotonic()
         self.setpoints_sent = 0
-        self.callback_error = ""  # the last error of an on_position callback
 
     # -- life cycle -----------------------------------------------------------------------
     def connect(self) -> OffboardClient:
         """Open the link, wait for the PX4 HEARTBEAT, start the threads, request positions."""
-        os.environ.setdefault("MAVLINK20", "1")  # PX4's offboard link speaks MAVLink 2
-        try:
-            from pymavlink import mavutil
-        except ImportError:
-            raise FlightError("flying needs pymavlink: pip install 'octopilot[fly]'") from None
-        baud = {} if self.connection.baud is None else {"baud": self.connection.baud}
-        try:
-            self.conn = mavutil.mavlink_connection(
-                self.connection.device_arg, source_system=self.source_system,
-                source_component=_MAV_COMP_ID_ONBOARD_COMPUTER, dialect="common", **baud)
-        except Exception as exc:  # pymavlink raises anything from bad strings and sockets
-            raise FlightError(f"cannot open MAVLink connection {self.url!r}: {exc}") from None
+        self.conn = open_mavlink(self.connection, source_system=self.source_system,
+                                 source_component=_MAV_COMP_ID_ONBOARD_COMPUTER,
+                                 what="MAVLink connection")
         self._wait_first_heartbeat()
         self._stop.clear()
         for target, name in ((self._reader, "mavlink-reader"), (self._sender, "mavlink-sender")):
@@ -284,12 +273,8 @@ class OffboardClient:
             if t is not threading.current_thread():
                 t.join(timeout=2.0)
         self._threads.clear()
-        if self.conn is not None:
-            try:
-                self.conn.close()
-            except OSError:
-                pass
-            self.conn = None
+        close_mavlink(self.conn)
+        self.conn = None
 
     def __enter__(self) -> OffboardClient:
         return self.connect()
@@ -327,9 +312,8 @@ class OffboardClient:
                 if cb is not None:
                     try:
                         cb(self.state())
-                    except Exception as exc:  # noqa: BLE001 - a log that cannot be written
-                        self.callback_error = f"{type(exc).__name__}: {exc}"  # must not
-                        # stop the reader: the link would look lost
+                    except Exception:  # noqa: BLE001, S110 - a log row that cannot be
+                        pass  # written must not stop the reader: the link would look lost
             elif kind == "EXTENDED_SYS_STATE":
                 with self._lock:
                     self._landed_state = int(msg.landed_state)

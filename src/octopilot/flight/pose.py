@@ -23,7 +23,6 @@ The reader runs in its own thread; :meth:`PoseLink.subscribe` adds a callback ru
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FlightError, InputError, VehicleTimeoutError
-from .connection import parse_connection
+from .connection import close_mavlink, open_mavlink, parse_connection
 
 __all__ = ["PoseSample", "PoseLink", "sih_reference", "quat_rotate", "quat_conj",
            "POSE_MESSAGES"]
@@ -140,30 +139,17 @@ class PoseLink:
         self._conn: Any = None
         self._sender: tuple[int, int] | None = None
         self._asked_rate = False
-        self._t_open = math.inf
         self.errors = 0  # malformed or unusable messages dropped
-        self.callback_error = ""
 
     # -- life cycle -------------------------------------------------------------------------
     def open(self) -> PoseLink:
         """Open the link and start the reader thread (raises FlightError if it cannot)."""
-        os.environ.setdefault("MAVLINK20", "1")
-        try:
-            from pymavlink import mavutil
-        except ImportError:
-            raise FlightError("flying needs pymavlink: pip install 'octopilot[fly]'") from None
         try:
             import pymap3d  # noqa: F401 - SIH's truth is geodetic: fail here, not per pose
         except ImportError:
             raise FlightError("pose links need pymap3d: pip install 'octopilot[fly]'") from None
-        baud = {} if self.connection.baud is None else {"baud": self.connection.baud}
-        try:
-            self._conn = mavutil.mavlink_connection(
-                self.connection.device_arg, source_system=255, source_component=191,
-                dialect="common", **baud)
-        except Exception as exc:  # pymavlink raises anything from bad strings and sockets
-            raise FlightError(f"cannot open {self.name} link {self.url!r}: {exc}") from None
-        self._t_open = time.monotonic()
+        self._conn = open_mavlink(self.connection, source_system=255, source_component=191,
+                                  what=f"{self.name} link")
         self._stop.clear()
         self._thread = threading.Thread(target=self._read, name=f"pose-{self.name}",
                                         daemon=True)
@@ -175,12 +161,8 @@ class PoseLink:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
         self._thread = None
-        if self._conn is not None:
-            try:
-                self._conn.close()
-            except OSError:
-                pass
-            self._conn = None
+        close_mavlink(self._conn)
+        self._conn = None
 
     def __enter__(self) -> PoseLink:
         return self.open()
@@ -227,12 +209,6 @@ class PoseLink:
                         "19410 + instance, a motion-capture bridge) sending there?")
                 self._cond.wait(left)
             return self._latest
-
-    def rate_hz(self, window: float = 2.0) -> float:
-        """Poses per second over the last ``window`` seconds (approximate)."""
-        c0, t0 = self.count, time.monotonic()
-        time.sleep(window)
-        return (self.count - c0) / max(time.monotonic() - t0, 1e-9)
 
     # -- reading ----------------------------------------------------------------------------
     def _read(self) -> None:
@@ -281,8 +257,8 @@ class PoseLink:
             for cb in callbacks:
                 try:
                     cb(sample)
-                except Exception as exc:  # noqa: BLE001 - one bad callback must not end the
-                    self.callback_error = f"{type(exc).__name__}: {exc}"  # link for all
+                except Exception:  # noqa: BLE001, S110 - one bad callback must not end
+                    pass  # the link for all the others
 
     def _send(self, fn: Callable) -> None:
         conn = self._conn
