@@ -25,13 +25,6 @@ from pathlib import Path
 
 import numpy as np
 
-RESULT_KEYS = ("case", "scenario", "mode", "radius", "speed", "status", "reason",
-               "margin_needed", "margin_kept", "nav_budget", "control_budget", "accuracy_h",
-               "accuracy_v", "flight_time", "true_max_dev", "true_min_clear", "landing_error",
-               "est_max_dev", "est_min_clear", "nav_err_med", "nav_err_p95", "nav_err_max",
-               "control_err_p95", "control_err_max", "hover_err_p95", "hover_err_max",
-               "path_length", "sim_flight_time")
-
 
 def case_id(scenario: str, mode: str, radius: float, speed: float, margin: str) -> str:
     return f"{scenario}-{mode}-r{radius:g}-v{speed:g}-m{margin}"

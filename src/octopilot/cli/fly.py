@@ -158,21 +158,19 @@ def run(args: argparse.Namespace) -> int:
     if not (args.dwell >= 0 and math.isfinite(args.dwell)):
         raise InputError(f"--dwell must be seconds >= 0, got {args.dwell:g}")
     given_margin = _parse_margin(args.margin)
-    parse_connection(args.connect, "--connect")
-    truth_url = check_pose_url(args.truth, "--truth") if args.truth else None
-    vision_url = check_pose_url(args.vision, "--vision") if args.vision else None
     connect = parse_connection(args.connect, "--connect")
-    for url, flag in ((truth_url, "--truth"), (vision_url, "--vision")):
-        c = None if url is None else parse_connection(url, flag)
-        if c is not None and (c.kind, c.port) == (connect.kind, connect.port) and \
-                c.kind != "serial":
-            raise InputError(f"{flag} {url} is the --connect link's port: poses come on a "
+    truth = check_pose_url(args.truth, "--truth") if args.truth else None
+    vision = check_pose_url(args.vision, "--vision") if args.vision else None
+    for c, flag in ((truth, "--truth"), (vision, "--vision")):
+        if c is not None and (c.kind, c.port) == (connect.kind, connect.port):
+            raise InputError(f"{flag} {c.text} is the --connect link's port: poses come on a "
                              "link of their own (PX4 SIH's ground truth: udp 19410 + instance)")
-    if truth_url and vision_url and truth_url != vision_url:
-        t, v = parse_connection(truth_url, "--truth"), parse_connection(vision_url, "--vision")
-        if (t.kind, t.port) == (v.kind, v.port):
-            raise InputError(f"--truth {truth_url} and --vision {vision_url} listen on the same "
-                             "port: give both the same URL to share one link")
+    if truth and vision and truth.text != vision.text and \
+            (truth.kind, truth.port) == (vision.kind, vision.port):
+        raise InputError(f"--truth {truth.text} and --vision {vision.text} listen on the same "
+                         "port: give both the same URL to share one link")
+    truth_url = truth.text if truth else None
+    vision_url = vision.text if vision else None
     origin = np.array(parse_floats(args.origin, 3, "--origin")) if args.origin else None
     bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") \
         if args.bounds else None

@@ -100,10 +100,3 @@ class EstimatorModel:
         w = self.model.white
         noise = self.rng.normal(0.0, w, 3) if w > 0 else 0.0
         return self._smooth + noise
-
-    @property
-    def rate_error(self) -> np.ndarray:
-        """The estimate's velocity error (NED m/s): none modelled. PX4's velocity estimate
-        comes from the IMU and the GPS's Doppler velocity, far better than its position;
-        the position error's own rate is seconds-slow."""
-        return np.zeros(3)

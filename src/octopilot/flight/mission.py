@@ -397,14 +397,7 @@ class FlightSession:
 
     # -- life cycle -------------------------------------------------------------------------
     def open(self) -> FlightSession:
-        from .vision import (
-            SIH_CONTROL_PARAMS,
-            SIH_IMU_PARAMS,
-            VISION_PARAMS,
-            VisionForwarder,
-            configure_ekf2,
-            is_sih,
-        )
+        from .vision import VisionForwarder, configure_ekf2, is_sih, vision_setup
 
         self._opened = True
         client = self.client
@@ -423,9 +416,7 @@ class FlightSession:
                 lk.wait_first(self.pose_timeout)
         if self.vision is not None:
             if self.configure:
-                wanted = VISION_PARAMS + (SIH_IMU_PARAMS + SIH_CONTROL_PARAMS
-                                          if self.sih else ())
-                self.param_changes, restart = configure_ekf2(client, wanted)
+                self.param_changes, restart = configure_ekf2(client, vision_setup(self.sih))
                 if self.param_changes and self.progress is not None:
                     self.progress("set PX4 for external vision: " +
                                   ", ".join(str(c) for c in self.param_changes))

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FlightError, InputError, VehicleTimeoutError
-from .connection import close_mavlink, open_mavlink, parse_connection
+from .connection import Connection, close_mavlink, open_mavlink, parse_connection
 
 __all__ = ["PoseSample", "PoseLink", "sih_reference", "quat_rotate", "quat_conj",
            "POSE_MESSAGES"]
@@ -324,9 +324,9 @@ def _geodetic_to_ned(lat: float, lon: float, alt: float,
     return np.array([float(n), float(e), float(d)])
 
 
-def check_pose_url(url: object, name: str) -> str:
+def check_pose_url(url: object, name: str) -> Connection:
     """Check a ``--truth``/``--vision`` connection string at the boundary (InputError)."""
     c = parse_connection(url, name)
     if c.kind == "serial":
         raise InputError(f"{name} {c.text!r}: poses come over UDP or TCP, not a serial port")
-    return c.text
+    return c

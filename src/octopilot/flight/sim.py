@@ -699,7 +699,9 @@ class SimVehicle:
         est.step(dt)
         m = self.model
         if self.cfg.nav != "vision":
-            self.offset, self.offset_rate = est.error, est.rate_error
+            # no velocity error: PX4's velocity comes from the IMU and the GPS's Doppler, far
+            # better than its position; the position error's own rate is seconds-slow
+            self.offset, self.offset_rate = est.error, np.zeros(3)
             return
         odom = self._odom
         valid = odom is not None and self.t - odom[0] <= VISION_LOSS
@@ -712,7 +714,7 @@ class SimVehicle:
         self._position_valid = True
         pose = odom[1] + odom[2] * (self.t - odom[0])
         self.offset = pose + est.error - m.pos
-        self.offset_rate = odom[2] + est.rate_error - m.vel
+        self.offset_rate = odom[2] - m.vel  # it flies on the fused velocity
 
     def _physics(self, dt: float) -> None:
         m = self.model

@@ -170,14 +170,13 @@ class PX4SITL:
         restart PX4 on them; returns what changed. Leaves PX4 running, not ready until a
         vision feed runs."""
         from .offboard import OffboardClient
-        from .vision import SIH_CONTROL_PARAMS, SIH_IMU_PARAMS, VISION_PARAMS, configure_ekf2
+        from .vision import configure_ekf2, vision_setup
 
         self.start(ready_timeout=timeout)
         client = OffboardClient(self.offboard_url, heartbeat_timeout=timeout)
         try:
             client.connect()
-            changes, _ = configure_ekf2(client,
-                                        VISION_PARAMS + SIH_IMU_PARAMS + SIH_CONTROL_PARAMS)
+            changes, _ = configure_ekf2(client, vision_setup(sih=True))
         finally:
             client.close()
         self.stop()

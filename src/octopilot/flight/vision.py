@@ -35,7 +35,8 @@ from ..errors import FlightError
 from .pose import PoseLink, PoseSample, quat_conj, quat_rotate
 
 __all__ = ["VISION_PARAMS", "SIH_IMU_PARAMS", "SIH_CONTROL_PARAMS", "RESTART_PARAMS",
-           "VisionForwarder", "configure_ekf2", "ParamChange", "is_sih", "VISION_TIMEOUT"]
+           "VisionForwarder", "configure_ekf2", "vision_setup", "ParamChange", "is_sih",
+           "VISION_TIMEOUT"]
 
 #: EKF2 parameters for external vision (name, value)
 VISION_PARAMS: tuple[tuple[str, float], ...] = (
@@ -99,6 +100,12 @@ def is_sih(client: Any) -> bool:
         except FlightError:
             pass
     return False
+
+
+def vision_setup(sih: bool) -> tuple[tuple[str, float], ...]:
+    """The parameters ``fly --vision`` sets: :data:`VISION_PARAMS`, and on SIH its IMU noise
+    and controller."""
+    return VISION_PARAMS + (SIH_IMU_PARAMS + SIH_CONTROL_PARAMS if sih else ())
 
 
 def configure_ekf2(client: Any, wanted: tuple[tuple[str, float], ...]
