@@ -3,8 +3,8 @@
 Walking the leaves through octomap-python costs about 1 us a leaf in Python (0.37 s for our
 252 k-leaf test-zone .bt against 0.010 s here, ``benchmarks/bench_startup.py``; issue 13
 reported 1.9 s for the study's 826 k-leaf octomap), so the tree data is decoded here by a
-numba kernel instead, and octomap-python stays as the cross-check the tests run. The layouts are OctoMap
-1.9/1.10's, both depth-first in pre-order from the root (depth 0, the whole key cube of
+numba kernel instead, and octomap-python stays as the cross-check the tests run. The layouts
+are OctoMap 1.9/1.10's, both depth-first in pre-order from the root (depth 0, the whole key cube of
 2**16 keys per axis); child ``i`` of a node covers its octant ``x + 2 y + 4 z`` (the key bit of
 that depth):
 
