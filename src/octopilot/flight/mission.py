@@ -382,6 +382,9 @@ class FlightSession:
         self.sih = False
         self.forwarder: Any = None
         self.accuracy: NavAccuracy | None = None
+        #: the vehicle's velocity-loop time constants (read in :meth:`open`): what the corner
+        #: speed limits and the feed-forward lead assume
+        self.velocity_lag = DEFAULT_VELOCITY_LAG
         self._opened = False
         self._truth_track: list[tuple[float, np.ndarray, np.ndarray | None]] = []
         self._truth_lock = threading.Lock()
@@ -430,6 +433,7 @@ class FlightSession:
             self.forwarder.start()
         wait_for_estimate(client, self.estimate_timeout, self.progress)
         self.accuracy = read_accuracy(client, self.source, seconds=1.0)
+        self.velocity_lag = _velocity_lag(client)
         return self
 
     def close(self) -> None:
@@ -537,7 +541,8 @@ class FlightSession:
             self.refresh_accuracy()  # planning took time: what PX4 says now
         budget = self.budget(speed) if self.accuracy is not None else None
         takeoff = np.array([p[0, 0], p[0, 1], o[2]])
-        tr = build_trajectory(p, checker, takeoff=takeoff, speed=speed)
+        tr = build_trajectory(p, checker, takeoff=takeoff, speed=speed,
+                              velocity_lag=self.velocity_lag[0])
         need = budget.total if budget is not None else 0.0
         # the columns' lowest radius + margin (and a cell) are taking off and landing
         kept, where = trajectory_margin(tr, checker, skip=float(checker.radius) + max(
@@ -616,9 +621,6 @@ class _Flight:
         self.yaw = yaw
         self.phase = "connect"
         self.setpoint: np.ndarray | None = None
-        # what the corner speed limits and the feed-forward lead assume (PX4 defaults until
-        # the vehicle tells its MPC_XY_VEL_P_ACC and MPC_Z_VEL_P_ACC)
-        self.velocity_lag = DEFAULT_VELOCITY_LAG
         self.feedforward = True
         self.t_arm = math.nan
         self.t_touchdown = math.nan
@@ -802,12 +804,6 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
          budget: TrackingBudget | None, kept: float) -> FlightResult:
     client = fl.client
     st = client.wait_position()
-    # corner speed limits and the feed-forward lead assume the vehicle's velocity loop: ask it
-    lag = _velocity_lag(client)
-    if abs(lag[0] - fl.velocity_lag[0]) > 1e-3:
-        fl.tr = build_trajectory(fl.tr.points[fl.tr.path_start:], fl.checker,
-                                 takeoff=fl.tr.points[0], speed=speed, velocity_lag=lag[0])
-    fl.velocity_lag = lag
     fl.feedforward = feedforward
     tr = fl.tr
     still = np.zeros(3) if feedforward else None
@@ -849,7 +845,7 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
     fl.t_arm = time.monotonic()
 
     follower = SetpointFollower(tr, speed=speed, acceptance=tolerance,
-                                velocity_lag=fl.velocity_lag)
+                                velocity_lag=fl.session.velocity_lag)
     fl.phase = "follow"
     # vehicle seconds before giving up on the goal: PX4's take-off ramp and the dwell included
     budget_s = 3.0 * tr.length / speed + 30.0 + dwell
