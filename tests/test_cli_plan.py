@@ -149,6 +149,22 @@ def test_plan_default_planner_is_thetastar(capsys, maps) -> None:
     assert lines[0].startswith("thetastar: solved")
 
 
+def test_plan_verbose_says_where_the_time_went(capsys, maps, planner) -> None:
+    name, extra = planner
+    rc, lines, err = _run(capsys, str(maps["ours"]), "--start", START, "--goal", GOAL,
+                          "--planner", name, "--verbose", *extra)
+    assert rc == 0 and any(": solved," in ln for ln in lines)
+    times = [ln for ln in err if ln.startswith("octopilot: time: ")]
+    assert len(times) == 1, err
+    phases = dict(p.rsplit(" ", 2)[:2] for p in times[0][len("octopilot: time: "):]
+                  .split("; total")[0].split(", "))
+    assert {"imports and arguments", "reading the map", "clearance field", "planning",
+            "output"} <= set(phases) and ({"compiling kernels", "loading kernels"} & set(phases))
+    total = float(times[0].split("; total ")[1].split()[0])
+    assert all(float(v) >= 0 for v in phases.values())
+    assert sum(float(v) for v in phases.values()) == pytest.approx(total, abs=0.01)
+
+
 def test_plan_subprocess(tmp_path, maps, planner) -> None:
     name, extra = planner
     out = tmp_path / "p.json"

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -111,3 +115,35 @@ def test_first_solve_reports_its_compile_time_apart(monkeypatch):
     second = p.solve([0.5, 0, 1], [3.5, 0, 1])
     assert first.stats["compile_s"] > 0 and "compile_s" not in second.stats
     assert p.kernels_cached()  # numba's cache holds them now
+
+
+def test_a_cold_compile_shares_the_work_with_a_helper_process(tmp_path):
+    """On a new machine (a fresh cache), thetastar's search kernels are compiled by the helper
+    process and loaded here; the kernels of its split (the coarse heuristic) are compiled here.
+    Numba's own cache counters tell which."""
+    code = """
+import json, numpy as np
+from octopilot.occupancy import OccupancyMap
+from octopilot.collision import CollisionChecker
+from octopilot.planners import make_planner, _grid_kernels as K, _compile
+m = OccupancyMap.from_boxes([(2, 2.4, -1, 1.5, 0, 2)], resolution=0.1,
+                            bounds=[0, 4, -1.5, 1.5, 0, 2])
+p = make_planner("thetastar", CollisionChecker(m, 0.3))
+assert _compile.usable() and not p.kernels_cached()
+p.prepare()
+r = p.solve([0.5, 0, 1], [3.5, 0, 1])
+count = lambda d: (sum(d._cache_hits.values()), sum(d._cache_misses.values()))
+print(json.dumps({"solved": bool(r), "compile_s": r.stats.get("compile_s", 0),
+                  "search": count(K.grid_search_nb), "coarse": count(K.coarse_dijkstra_nb)}))
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_OPT")}
+    env["OCTOPILOT_CACHE"] = str(tmp_path)
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: no helper process")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["solved"]
+    assert got["search"] == [1, 0], got  # loaded: the helper compiled it
+    assert got["coarse"] == [0, 1], got  # compiled here, while the helper searched

@@ -10,9 +10,14 @@ True
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
+import time as _time
 
-from ._numba_cache import configure as _configure_numba_cache
+#: when octopilot's import began (``plan --verbose`` reports the imports from here)
+IMPORT_T0 = _time.perf_counter()
+
+from importlib.metadata import PackageNotFoundError, version  # noqa: E402
+
+from ._numba_cache import configure as _configure_numba_cache  # noqa: E402
 
 _configure_numba_cache()  # before any module decorates a kernel
 

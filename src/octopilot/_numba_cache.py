@@ -6,6 +6,11 @@ timestamp: a kernel that inlines ``collision.segment_free_nb`` keeps the old inl
 cannot write into a read-only site-packages. So, unless the user chose ``NUMBA_CACHE_DIR``,
 kernels are cached in a user folder named after a digest of every octopilot source file and the
 numba and Python versions: any change to any source gives a fresh cache.
+
+LLVM optimises at level 1 unless the user set ``NUMBA_OPT``: measured on the test zone (A-F,
+radius 0.4 m), thetastar, astar and the RRT* family plan as fast at level 1 as at numba's
+default 3 (medians within run-to-run noise), and the first compile of ``plan`` takes about a
+quarter less. The level is part of the cache folder's name.
 """
 
 from __future__ import annotations
@@ -20,12 +25,15 @@ from pathlib import Path
 _PACKAGE = Path(__file__).resolve().parent
 #: caches of other source versions untouched for this long are removed
 _STALE_S = 7 * 86400
+#: LLVM's optimisation level for octopilot's kernels (see the module's docstring)
+_OPT_LEVEL = 1
 
 
 def _digest() -> str:
     import numba
+    from numba.core import config
 
-    h = hashlib.sha256(f"{numba.__version__} {sys.version}".encode())
+    h = hashlib.sha256(f"{numba.__version__} {sys.version} O{config.OPT!r}".encode())
     for p in sorted(_PACKAGE.rglob("*.py")):
         h.update(str(p.relative_to(_PACKAGE)).encode())
         h.update(p.read_bytes())
@@ -42,6 +50,8 @@ def configure() -> None:
     """Point numba's cache at the digest folder, before any kernel is decorated."""
     from numba.core import config
 
+    if "NUMBA_OPT" not in os.environ:
+        setattr(config, "OPT", config._OptLevel(_OPT_LEVEL))  # noqa: B010 - read per compile
     if getattr(config, "CACHE_DIR", ""):  # the user's NUMBA_CACHE_DIR wins (set at import)
         return
     root = cache_root()

@@ -55,12 +55,17 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
     Returns ``(records used, leaves, kmin (3,), kmax (3,))``: ``kmax`` exclusive keys; -1
     records when the data ends before the tree does.
     """
+    # scalar loops, not np.full / slice assignment: a quarter of this kernel's cold compile
     n = codes.shape[0]
-    kmin = np.full(3, 1 << TREE_DEPTH, dtype=np.int64)
-    kmax = np.zeros(3, dtype=np.int64)
-    keys = np.zeros((TREE_DEPTH + 1, 3), dtype=np.int64)
-    bits = np.zeros(TREE_DEPTH + 1, dtype=np.uint32)
-    nxt = np.zeros(TREE_DEPTH + 1, dtype=np.int64)
+    kmin = np.empty(3, dtype=np.int64)
+    kmax = np.empty(3, dtype=np.int64)
+    for a in range(3):
+        kmin[a] = 1 << TREE_DEPTH
+        kmax[a] = 0
+    keys = np.empty((TREE_DEPTH + 1, 3), dtype=np.int64)
+    keys[0, 0], keys[0, 1], keys[0, 2] = 0, 0, 0
+    bits = np.empty(TREE_DEPTH + 1, dtype=np.uint32)
+    nxt = np.empty(TREE_DEPTH + 1, dtype=np.int64)
     nx, ny, nz = state.shape
     leaves = 0
     if n == 0:
@@ -68,11 +73,15 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
     pos = 1
     if kind == 1 and codes[0] == 0:  # an .ot root without children: one leaf, everything
         leaves = 1
-        kmin[:] = 0
-        kmax[:] = 1 << TREE_DEPTH
+        for a in range(3):
+            kmin[a] = 0
+            kmax[a] = 1 << TREE_DEPTH
         if paint:
             v = OCC_CODE if values[0] >= 0.0 else FREE_CODE
-            state[:, :, :] = v
+            for a in range(nx):
+                for b in range(ny):
+                    for c in range(nz):
+                        state[a, b, c] = v
         return 1, leaves, kmin, kmax
     sp = 0
     bits[0] = codes[0]

@@ -38,6 +38,7 @@ import math
 import numba as nb
 import numpy as np
 
+from ._jit import helper
 from ._validate import as_point, as_points, as_radius
 from .occupancy import BOUNDS_SLACK, OccupancyMap
 
@@ -65,7 +66,7 @@ SEGMENT_TOL_CELLS = 0.25
 # 12 deltas i8[:] (offsets as flat-index steps)  13 blocked flat b1[:]  14 reach (max |offset|)
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _cube_dist(px, py, pz, ox, oy, oz, res, i, j, k):
     """Exact distance from point p to the cube of cell (i, j, k)."""
     lo = ox + i * res
@@ -150,7 +151,7 @@ def clearance_nb(geom, x, y, z, cap):
     return best if best < rest else rest
 
 
-@nb.njit(cache=True)
+@helper
 def _in_bounds(geom, x, y, z):
     # a nanometre of slack: 0 + 3 * 0.1 is 0.30000000000000004, and a lattice node on the face
     # of bounds [0, 0.3] must not count as outside
@@ -160,7 +161,7 @@ def _in_bounds(geom, x, y, z):
             and (bmin[2] - t <= z <= bmax[2] + t))
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _field_bounds(geom, x, y, z):
     """Lower and upper bounds on the distance from (x, y, z) to the nearest blocked cube, from
     the field at the point's cell (``-1, -1`` inside a blocked cell). The point must be inside

@@ -21,6 +21,7 @@ import math
 import numba as nb
 import numpy as np
 
+from ._jit import helper
 from ._validate import as_points, rng_from_seed
 from .collision import CollisionChecker, segment_free_nb
 from .errors import InputError, UnsafePathError
@@ -38,7 +39,7 @@ def _checked(chk: CollisionChecker, a: np.ndarray, b: np.ndarray, count: bool = 
                              np.asarray(b, dtype=np.float64).reshape(-1, 3), count=count)
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _sight(geom, p, i, j):  # pragma: no cover - compiled
     # the field look-ups settle most blocked candidates before any sphere tracing
     if surely_blocked_nb(geom, p[i, 0], p[i, 1], p[i, 2], p[j, 0], p[j, 1], p[j, 2]):

@@ -47,7 +47,35 @@ def register(subparsers: Any) -> None:
     p.add_argument("--plot", action="append", default=[], metavar="FILE.png|FILE.html",
                    help="draw the map with the path: .png top view coloured by height, .html "
                         "interactive 3D view (self-contained); may be given twice for both")
+    p.add_argument("--verbose", action="store_true",
+                   help="print where the wall time went (imports, reading the map, the "
+                        "clearance field, compiling or loading kernels, planning, output)")
     p.set_defaults(func=run)
+
+
+class _Clock:
+    """Wall time per phase, for ``--verbose``."""
+
+    def __init__(self) -> None:
+        import time
+
+        from .. import IMPORT_T0
+
+        self.t = time.perf_counter()
+        self.phases: list[tuple[str, float]] = [("imports and arguments", self.t - IMPORT_T0)]
+        self.t0 = IMPORT_T0
+
+    def lap(self, name: str) -> None:
+        import time
+
+        now = time.perf_counter()
+        self.phases.append((name, now - self.t))
+        self.t = now
+
+    def report(self) -> str:
+        total = self.t - self.t0
+        parts = ", ".join(f"{name} {s:.3f} s" for name, s in self.phases)
+        return f"octopilot: time: {parts}; total {total:.3f} s (from octopilot's import)"
 
 
 def _json_value(v: Any) -> Any:
@@ -170,13 +198,12 @@ def _summary(result: Any) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``octopilot plan`` (see :func:`register` for the arguments)."""
-    import numpy as np
 
     from .._validate import as_bounds, as_radius, parse_floats
     from ..collision import CollisionChecker
-    from ..errors import InputError, InvalidGoalError, InvalidStartError, MapFormatError
+    from ..errors import InputError, MapFormatError
     from ..occupancy import OccupancyMap
-    from ..planners import PlanStatus, available_planners, make_planner
+    from ..planners import available_planners, make_planner
 
     # all the cheap checks first, so a typo fails before a big map is read
     start = point_arg(args.start, "--start")
@@ -201,11 +228,32 @@ def run(args: argparse.Namespace) -> int:
     if map_path.suffix.lower() not in (".bt", ".ot", ".npz"):
         raise MapFormatError(f"{map_path}: map must be a .bt, .ot or .npz file")
 
+    from ..planners import _compile, get_planner
+
+    clock = _Clock()
+    _compile.prestart(get_planner(args.planner))  # a cold compile's helper starts up meanwhile
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
-    checker = CollisionChecker(occupancy, radius)
+    clock.lap("reading the map")
+    checker = CollisionChecker(occupancy, radius)  # computes the clearance field
+    clock.lap("clearance field")
     planner = make_planner(args.planner, checker, **options)
-    compile_with_notice(planner)
+    compiled = compile_with_notice(planner)
+    clock.lap("compiling kernels" if compiled > 1.0 else "loading kernels")
     result = planner.solve(start, goal, seed=args.seed, time_limit=args.time_limit)
+    clock.lap("planning")
+    try:
+        return _finish(args, result, occupancy, radius, plots, map_path, start, goal)
+    finally:
+        clock.lap("output")
+        if args.verbose:
+            print(clock.report(), file=sys.stderr)
+
+
+def _finish(args, result, occupancy, radius, plots, map_path, start, goal) -> int:
+    import numpy as np
+
+    from ..errors import InvalidGoalError, InvalidStartError
+    from ..planners import PlanStatus
 
     if result.status is PlanStatus.INVALID_START:
         raise InvalidStartError(result.message + _unknown_hint(occupancy, start))

@@ -29,6 +29,7 @@ import math
 import numba as nb
 import numpy as np
 
+from .._jit import helper
 from ..collision import clearance_nb, point_free_nb, segment_free_nb
 
 SQRT3 = math.sqrt(3.0)
@@ -57,12 +58,12 @@ MAX_LINK = 8
 
 # -- heap -------------------------------------------------------------------------------------
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _less(f1, t1, f2, t2):
     return f1 < f2 or (f1 == f2 and t1 < t2)
 
 
-@nb.njit(cache=True)
+@helper
 def heap_push(hf, ht, hn, hp, hg, size, f, tie, node, par, g):
     i = size
     while i > 0:
@@ -83,7 +84,7 @@ def heap_push(hf, ht, hn, hp, hg, size, f, tie, node, par, g):
     return size + 1
 
 
-@nb.njit(cache=True)
+@helper
 def heap_pop(hf, ht, hn, hp, hg, size):
     """Remove the root (read it before calling); returns the new size."""
     size -= 1
@@ -142,7 +143,7 @@ OCTILE_EXCESS = math.sqrt(1.0 + (math.sqrt(2.0) - 1.0) ** 2
                           + (math.sqrt(3.0) - math.sqrt(2.0)) ** 2) - 1.0
 
 
-@nb.njit(cache=True)
+@helper
 def lattice_h(x, y, z, goal, step, octile):
     """The lattice A*'s heuristic at (x, y, z): the Euclidean distance to the goal, or with
     ``octile`` the larger of it and the 26-connected lattice distance less
@@ -168,7 +169,7 @@ def lattice_h(x, y, z, goal, step, octile):
     return h if h > e else e
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _off_index(da, db, dc):
     """Index into :data:`OFFS26` of the offset ``(da, db, dc)`` (each in -1..1, not all 0)."""
     p = (da + 1) * 9 + (db + 1) * 3 + (dc + 1)
@@ -436,7 +437,7 @@ def lattice_astar_py(geom, start, goal, step, imin, dims, max_iter=None, octile=
 UNSET = 255  #: a cell level not computed yet (levels are filled on first use)
 
 
-@nb.njit(cache=True)
+@helper
 def _classify(geom, i, j, k):
     """The level of cell (i, j, k) (see the module docstring; level 2 asks for
     ``r + tol + h*sqrt(3)``, so that :func:`segment_free_nb`, a quarter cell cautious, also
@@ -468,7 +469,7 @@ def _classify(geom, i, j, k):
     return 2 if c >= r2 else (1 if c >= r else 0)
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _level(geom, levels, i, j, k):
     """``levels[i, j, k]``, computed and kept on first use."""
     v = levels[i, j, k]
@@ -586,7 +587,7 @@ def los_nb(geom, levels, ax, ay, az, bx, by, bz, a_cell, b_cell, strict):
     return _end_pieces_free(geom, ax, ay, az, bx, by, bz, a_cell, b_cell)
 
 
-@nb.njit(cache=True)
+@helper
 def _end_pieces_free(geom, ax, ay, az, bx, by, bz, a_cell, b_cell):
     """Exact check of the pieces of a-b inside the cells of its ends that are not centres
     (every other cell is known wholly free): a cell's part of the segment lies within one
@@ -745,7 +746,9 @@ def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
     sx, sy, sz = start[0], start[1], start[2]
     f0 = d0 + _dist(origin[0] + (i + 0.5) * cres, origin[1] + (j + 0.5) * cres,
                     origin[2] + (k + 0.5) * cres, sx, sy, sz)
-    size = heap_push(hf, ht, hn, hp, hg, 0, f0, 0, i * cyz + j * cz + k, -1, d0)
+    # typed zeros: a literal argument compiles the callee once more for that literal
+    size = heap_push(hf, ht, hn, hp, hg, np.int64(0), f0, np.int64(0), i * cyz + j * cz + k,
+                     np.int64(-1), d0)
     tie = 1
     cap = hf.shape[0]
     while size > 0:
@@ -778,12 +781,12 @@ def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
                 dist[a, b, c] = d2
                 f2 = d2 + _dist(origin[0] + (a + 0.5) * cres, origin[1] + (b + 0.5) * cres,
                                 origin[2] + (c + 0.5) * cres, sx, sy, sz)
-                size = heap_push(hf, ht, hn, hp, hg, size, f2, tie, n2, -1, d2)
+                size = heap_push(hf, ht, hn, hp, hg, size, f2, tie, n2, np.int64(-1), d2)
                 tie += 1
     return np.inf
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _heuristic(hfield, cres, hfloor, origin, x, y, z, gx, gy, gz, sx, sy, sz):
     """Distance to the goal: the Euclidean distance, or with a coarse field (``cres > 0``) the
     least ``field[c] + |p - centre(c)|`` over the 8 coarse centres around p (no plateaus),
@@ -824,7 +827,7 @@ def _heuristic(hfield, cres, hfloor, origin, x, y, z, gx, gy, gz, sx, sy, sz):
 
 # -- any-angle (Lazy Theta*) and grid (A* / Dijkstra) search on the cells -------------------
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _node_xyz(node, n_cells, nyz, nz, origin, res, start, goal):
     if node == n_cells:
         return start[0], start[1], start[2]
@@ -837,7 +840,7 @@ def _node_xyz(node, n_cells, nyz, nz, origin, res, start, goal):
     return origin[0] + (i + 0.5) * res, origin[1] + (j + 0.5) * res, origin[2] + (k + 0.5) * res
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _dist(ax, ay, az, bx, by, bz):
     dx = ax - bx
     dy = ay - by
@@ -887,7 +890,7 @@ def grid_search_init_nb(geom, levels, start, goal, slink, scell, g, parent, flag
     st[ST_TIE] = tie
 
 
-@nb.njit(cache=True)
+@helper
 def _edge_ok(geom, levels, nyz, nz, a, b, ax, ay, az, bx, by, bz, st):
     """Whether the grid edge between neighbouring cells a and b is free."""
     ny = nyz // nz
@@ -959,7 +962,7 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
         else:
             si = sj = sk = 0
         if theta:
-            p = parent[node]
+            p = np.int64(parent[node])
             px, py, pz = _node_xyz(p, n_cells, nyz, nz, origin, res, start, goal)
             st[ST_LOS] += 1
             res_los = los_nb(geom, levels, px, py, pz, sx, sy, sz, p < n_cells, node < n_cells,
@@ -1036,7 +1039,7 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
         st[ST_ITER] += 1
         # relax the neighbours: from the parent (any-angle, checked lazily) or from the node
         if theta:
-            p = parent[node]
+            p = np.int64(parent[node])
         else:
             p = node
         gp = np.float64(g[p])
@@ -1256,6 +1259,36 @@ def grid_search_py(geom, levels, start, goal, theta, weight, max_iter=None, hfie
 
 # -- refinement: shortcutting and vertex polishing ------------------------------------------
 
+@helper
+def _rows(dst, d0, src, s0, n):
+    """``dst[d0:d0 + n] = src[s0:s0 + n]`` for (m, 3) arrays, written out: numba compiles an
+    array-to-array assignment with its shape checks and their error texts (measured: about
+    3 s of a cold ``plan``), a loop of scalars in a fraction of that."""
+    for t in range(n):
+        dst[d0 + t, 0] = src[s0 + t, 0]
+        dst[d0 + t, 1] = src[s0 + t, 1]
+        dst[d0 + t, 2] = src[s0 + t, 2]
+
+
+@helper
+def _grown(out, m, need):
+    """``out`` if it holds ``need`` rows, else a copy of its first ``m`` rows with room for
+    twice ``need``."""
+    if need <= out.shape[0]:
+        return out
+    grown = np.empty((2 * need, 3))
+    _rows(grown, 0, out, 0, m)
+    return grown
+
+
+@helper
+def _head(out, m):
+    """A copy of the first ``m`` rows of ``out``."""
+    res = np.empty((m, 3))
+    _rows(res, 0, out, 0, m)
+    return res
+
+
 @nb.njit(cache=True)
 def shortcut_greedy_nb(geom, path):
     """From each kept vertex jump to the furthest later vertex in sight (consecutive vertices
@@ -1280,7 +1313,7 @@ def shortcut_greedy_nb(geom, path):
         i = j
     out = np.empty((m, 3))
     for t in range(m):
-        out[t] = path[keep[t]]
+        _rows(out, t, path, keep[t], 1)
     return out, q
 
 
@@ -1290,8 +1323,11 @@ def shortcut_optimal_nb(geom, path):
     consecutive vertices taken as joined): dynamic programming over every pair in sight.
     O(n^2) segment checks. Returns (path, segment checks)."""
     n = path.shape[0]
-    best = np.full(n, np.inf)
-    prev = np.full(n, -1, np.int64)
+    best = np.empty(n)
+    prev = np.empty(n, np.int64)
+    for i in range(n):
+        best[i] = np.inf
+        prev[i] = -1
     best[0] = 0.0
     q = 0
     for j in range(1, n):
@@ -1315,12 +1351,12 @@ def shortcut_optimal_nb(geom, path):
     out = np.empty((m, 3))
     j = n - 1
     for t in range(m - 1, -1, -1):
-        out[t] = path[j]
+        _rows(out, t, path, j, 1)
         j = prev[j]
     return out, q
 
 
-@nb.njit(cache=True)
+@helper
 def _piece_free(geom, path, s, u0, u1):
     ax = path[s, 0] + u0 * (path[s + 1, 0] - path[s, 0])
     ay = path[s, 1] + u0 * (path[s + 1, 1] - path[s, 1])
@@ -1346,10 +1382,7 @@ def subdivide_nb(geom, path, spacing):
         d = _dist(path[s, 0], path[s, 1], path[s, 2], path[s + 1, 0], path[s + 1, 1],
                   path[s + 1, 2])
         k = max(1, int(math.ceil(d / spacing - 1e-9)))
-        if m + k + 1 > out.shape[0]:
-            grown = np.empty((2 * (m + k + 1), 3))
-            grown[:m] = out[:m]
-            out = grown
+        out = _grown(out, m, m + k + 1)
         for c in range(3):
             out[m, c] = path[s, c]
         m += 1
@@ -1374,8 +1407,8 @@ def subdivide_nb(geom, path, spacing):
                 out[m, c] = path[s, c] + u * (path[s + 1, c] - path[s, c])
             m += 1
             u_prev = u
-    out[m] = path[n - 1]
-    return out[:m + 1].copy(), q
+    _rows(out, m, path, n - 1, 1)
+    return _head(out, m + 1), q
 
 
 @nb.njit(cache=True)
@@ -1391,41 +1424,35 @@ def make_checked_nb(geom, path, max_depth):
     stack_b = np.empty((max_depth + 2, 3))
     stack_d = np.empty(max_depth + 2, np.int64)
     for s in range(n - 1):
-        stack_a[0] = path[s]
-        stack_b[0] = path[s + 1]
+        _rows(stack_a, 0, path, s, 1)
+        _rows(stack_b, 0, path, s + 1, 1)
         stack_d[0] = 0
         top = 1
         while top > 0:
             top -= 1
-            a = stack_a[top].copy()
-            b = stack_b[top].copy()
+            ax, ay, az = stack_a[top, 0], stack_a[top, 1], stack_a[top, 2]
+            bx, by, bz = stack_b[top, 0], stack_b[top, 1], stack_b[top, 2]
             depth = stack_d[top]
             q += 1
-            if segment_free_nb(geom, a[0], a[1], a[2], b[0], b[1], b[2]):
-                if m + 2 > out.shape[0]:
-                    grown = np.empty((2 * out.shape[0] + 2, 3))
-                    grown[:m] = out[:m]
-                    out = grown
-                out[m] = a
+            if segment_free_nb(geom, ax, ay, az, bx, by, bz):
+                out = _grown(out, m, m + 2)
+                out[m, 0], out[m, 1], out[m, 2] = ax, ay, az
                 m += 1
                 continue
             if depth >= max_depth:
                 return path, q, False
-            mid = 0.5 * (a + b)
+            mx, my, mz = 0.5 * (ax + bx), 0.5 * (ay + by), 0.5 * (az + bz)
             # second half below the first so the first is handled first
-            stack_a[top] = mid
-            stack_b[top] = b
+            stack_a[top, 0], stack_a[top, 1], stack_a[top, 2] = mx, my, mz
+            stack_b[top, 0], stack_b[top, 1], stack_b[top, 2] = bx, by, bz
             stack_d[top] = depth + 1
-            stack_a[top + 1] = a
-            stack_b[top + 1] = mid
+            stack_a[top + 1, 0], stack_a[top + 1, 1], stack_a[top + 1, 2] = ax, ay, az
+            stack_b[top + 1, 0], stack_b[top + 1, 1], stack_b[top + 1, 2] = mx, my, mz
             stack_d[top + 1] = depth + 1
             top += 2
-    if m + 1 > out.shape[0]:
-        grown = np.empty((m + 1, 3))
-        grown[:m] = out[:m]
-        out = grown
-    out[m] = path[n - 1]
-    return out[:m + 1].copy(), q, True
+    out = _grown(out, m, m + 1)
+    _rows(out, m, path, n - 1, 1)
+    return _head(out, m + 1), q, True
 
 
 @nb.njit(cache=True)

@@ -28,6 +28,7 @@ import math
 import numba as nb
 import numpy as np
 
+from .._jit import helper
 from ..collision import point_free_nb, segment_free_nb
 
 __all__ = ["Tree", "grow_nb", "grow_py", "nearest_nb", "near_nb", "surely_blocked_nb"]
@@ -47,7 +48,7 @@ P_STEP, P_RMAX, P_GAMMA = 0, 1, 2
 P_IMIN, P_ISTOP, P_GOAL_EVERY = 0, 1, 2
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _cell(x, lo, inv, dim):  # pragma: no cover - compiled
     c = int(math.floor((x - lo) * inv))
     if c < 0:
@@ -57,7 +58,7 @@ def _cell(x, lo, inv, dim):  # pragma: no cover - compiled
     return c
 
 
-@nb.njit(cache=True)
+@helper
 def _grid_insert(cell_head, cell_next, glo, inv_cell, gdims, bbox, pos,
                  n):  # pragma: no cover - compiled
     i = _cell(pos[n, 0], glo[0], inv_cell, gdims[0])
@@ -74,7 +75,7 @@ def _grid_insert(cell_head, cell_next, glo, inv_cell, gdims, bbox, pos,
     cell_head[flat] = n
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _scan_bucket(pos, cell_head, cell_next, flat, x, y, z, best, bi):  # pragma: no cover
     q = cell_head[flat]
     while q >= 0:
@@ -89,7 +90,7 @@ def _scan_bucket(pos, cell_head, cell_next, flat, x, y, z, best, bi):  # pragma:
     return best, bi
 
 
-@nb.njit(cache=True)
+@helper
 def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
     """Whether some point of segment a-b is certainly in collision, by field look-ups alone.
 
@@ -127,7 +128,7 @@ def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compi
     return False
 
 
-@nb.njit(cache=True, inline="always")
+@helper
 def _edge_free(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
     if surely_blocked_nb(geom, ax, ay, az, bx, by, bz):
         return False

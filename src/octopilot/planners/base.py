@@ -163,18 +163,55 @@ class Planner:
         _PREPARED.add(key)
         t0 = time.perf_counter()
         chk, start, goal = _warmup_problem(self.checker)
+        split = self._compile_split()
+        if split is not None and not self.kernels_cached():
+            self._compile_in_two(chk, *split, start, goal)
         warm = type(self)(chk, **self.options)
         warm._warming = True
         warm.solve(start, goal, seed=0)
         return time.perf_counter() - t0
 
+    def _compile_split(self) -> tuple[str, dict[str, Any], Callable[..., None]] | None:
+        """How a cold compile splits over two processes (see :mod:`._compile`): the planner
+        and options a helper process solves the warm-up problem with, and what this process
+        runs meanwhile on ``(checker, start, goal)`` of that problem: the kernels the helper's
+        solve leaves out, and first those it reaches last. None: one process."""
+        return None
+
+    @classmethod
+    def _has_compile_split(cls) -> bool:
+        return cls._compile_split is not Planner._compile_split
+
+    def _compile_in_two(self, chk, helper_planner, helper_options, own_share, start,
+                        goal) -> None:
+        from . import _compile
+
+        helper = _compile.take()
+        if helper is None:
+            return
+        try:
+            sent = helper.send({
+                "planner": helper_planner, "options": helper_options,
+                "resolution": float(chk.map.resolution), "radius": float(chk.radius),
+                "unknown": chk.map.unknown, "kinds": _array_kinds(chk.geom)})
+            own_share(chk, start, goal)
+            if sent:
+                helper.wait()
+        finally:
+            helper.close()
+
     def kernels_cached(self) -> bool:
         """Whether numba's cache holds this planner's kernels for this machine (some version
         of each): False means the first solve compiles them (:attr:`compile_estimate`)."""
+        return self.kernels_cached_for_class()
+
+    @classmethod
+    def kernels_cached_for_class(cls) -> bool:
+        """:meth:`kernels_cached`, before a planner is made."""
         import importlib
         import os
 
-        for mod, fn in self.kernels:
+        for mod, fn in cls.kernels:
             disp = getattr(importlib.import_module(mod), fn, None)
             cache = getattr(disp, "_cache", None)
             index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
@@ -316,14 +353,15 @@ def _array_kinds(obj: Any) -> Any:
     return type(obj).__name__
 
 
-def _match_flags(warm: Any, real: Any) -> None:
-    """Make ``warm``'s arrays read-only where ``real``'s are (numba types them apart)."""
-    if isinstance(warm, np.ndarray) and isinstance(real, np.ndarray):
-        if not real.flags.writeable and warm.flags.writeable:
+def _match_kinds(warm: Any, kinds: Any) -> None:
+    """Make ``warm``'s arrays read-only where ``kinds`` (of :func:`_array_kinds`) says the real
+    ones are (numba types them apart)."""
+    if isinstance(warm, np.ndarray) and isinstance(kinds, tuple) and kinds[:1] == ("array",):
+        if not kinds[3] and warm.flags.writeable:
             warm.setflags(write=False)
-    elif isinstance(warm, tuple) and isinstance(real, tuple):
-        for w, r in zip(warm, real, strict=False):
-            _match_flags(w, r)
+    elif isinstance(warm, tuple) and isinstance(kinds, tuple):
+        for w, k in zip(warm, kinds, strict=False):
+            _match_kinds(w, k)
 
 
 def _warmup_problem(checker: CollisionChecker) -> tuple[CollisionChecker, np.ndarray,
@@ -331,20 +369,33 @@ def _warmup_problem(checker: CollisionChecker) -> tuple[CollisionChecker, np.nda
     """A small map at the checker's resolution with a wall and a way around it (every kernel
     of a planner runs on it), a checker of the same radius whose arrays are of the same kinds,
     and a query around the wall."""
+    return _warmup_for(float(checker.map.resolution), float(checker.radius),
+                       checker.map.unknown, _array_kinds(checker.geom))
+
+
+def _warmup_for(res: float, radius: float, unknown: str,
+                kinds: Any) -> tuple[CollisionChecker, np.ndarray, np.ndarray]:
+    """:func:`_warmup_problem` from figures a helper process is given."""
     from ..occupancy import OccupancyMap
 
     # numba types the kernels by their arrays, not by the radius: a modest one keeps the
     # map small whatever radius (plus flight margin) the real checker has
-    res = float(checker.map.resolution)
-    r = min(float(checker.radius), 0.5)
+    r = min(float(radius), 0.5)
     unit = max(r, 4.0 * res)
     bounds = (0.0, 10 * unit, 0.0, 7 * unit, 0.0, 6 * unit)
     wall = (4.5 * unit, 5.5 * unit, 0.0, 3.5 * unit, 0.0, 6 * unit)
-    m = OccupancyMap.from_boxes([wall], resolution=res, bounds=bounds,
-                                unknown=checker.map.unknown)
+    m = OccupancyMap.from_boxes([wall], resolution=res, bounds=bounds, unknown=unknown)
     chk = CollisionChecker(m, r)
-    _match_flags(chk.geom, checker.geom)
+    _match_kinds(chk.geom, kinds)
     return chk, np.array([1.5, 1.5, 3.0]) * unit, np.array([8.5, 1.5, 3.0]) * unit
+
+
+def warmup_detour(chk: CollisionChecker, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """A free path round the wall of :func:`_warmup_for`'s problem (for its radius), for a
+    planner's share of a compile in two processes to post-process."""
+    unit = float(chk.map.bounds[1, 0] - chk.map.bounds[0, 0]) / 10.0
+    return np.array([start, [4.0 * unit, 5.5 * unit, start[2]],
+                     [6.0 * unit, 5.5 * unit, start[2]], goal])
 
 
 def register_planner(name: str) -> Callable[[type[Planner]], type[Planner]]:

@@ -36,7 +36,7 @@ from ..collision import CollisionChecker
 from ..errors import InputError
 from ..postprocess import oversample, shortcut
 from ._tree_kernels import Tree
-from .base import Planner, PlanStatus, RawPlan, path_length, register_planner
+from .base import Planner, PlanStatus, RawPlan, path_length, register_planner, warmup_detour
 
 __all__ = ["RRTStar", "RRTStarOpt", "default_gamma"]
 
@@ -107,7 +107,7 @@ class RRTStar(Planner):
 
     kernels: ClassVar[tuple[tuple[str, str], ...]] = (
         ("octopilot.planners._tree_kernels", "grow_nb"),)
-    compile_estimate: ClassVar[float] = 20.0
+    compile_estimate: ClassVar[float] = 9.0
 
     randomized: ClassVar[bool] = True
 
@@ -199,6 +199,9 @@ class RRTStarOpt(RRTStar):
         The options of :class:`RRTStar`.
     """
 
+    kernels: ClassVar[tuple[tuple[str, str], ...]] = (
+        *RRTStar.kernels, ("octopilot.postprocess", "_shortcut_nb"))
+
     def __init__(self, checker: CollisionChecker, *, spacing: float = 0.7,
                  filter_spacing: float = 0.1, filter_passes: int = 2,
                  **rrt_options: Any) -> None:
@@ -209,6 +212,21 @@ class RRTStarOpt(RRTStar):
         self.filter_passes = _count("filter_passes", filter_passes, 1)
         self.options.update(spacing=spacing, filter_spacing=filter_spacing,
                             filter_passes=filter_passes)
+
+    def _compile_split(self):
+        # the helper grows plain RRT* trees; this process compiles the filter meanwhile
+        mine = ("spacing", "filter_spacing", "filter_passes")
+        return "rrtstar", {k: v for k, v in self.options.items() if k not in mine}, \
+            self._compile_own_share
+
+    def _compile_own_share(self, chk: CollisionChecker, start: np.ndarray,
+                           goal: np.ndarray) -> None:
+        path = warmup_detour(chk, start, goal)
+        for k in range(2):
+            path = shortcut(oversample(path, self.filter_spacing, checker=chk), chk,
+                            reverse=k % 2 == 1)
+        path = oversample(path, self.spacing, checker=chk)
+        chk.segments_free(path[:-1], path[1:], count=False)  # as Planner.verify does
 
     def _solve(self, start: np.ndarray, goal: np.ndarray, *, rng: np.random.Generator,
                deadline: float, max_iterations: int | None) -> RawPlan:

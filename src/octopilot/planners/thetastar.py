@@ -32,7 +32,7 @@ import numpy as np
 from ..collision import CollisionChecker
 from ..errors import InputError
 from . import _grid_kernels as K
-from .base import Planner, PlanStatus, RawPlan, path_length, register_planner
+from .base import Planner, PlanStatus, RawPlan, path_length, register_planner, warmup_detour
 
 __all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
 
@@ -241,7 +241,7 @@ class ThetaStar(Planner):
     kernels: ClassVar[tuple[tuple[str, str], ...]] = tuple(
         ("octopilot.planners._grid_kernels", f) for f in (
             "grid_search_nb", "polish_nb", "endpoint_links_nb", "coarse_dijkstra_nb"))
-    compile_estimate: ClassVar[float] = 30.0
+    compile_estimate: ClassVar[float] = 14.0
 
     def __init__(self, checker: CollisionChecker, *, weight: float = 1.1, coarse: int = 4,
                  refine: bool = True) -> None:
@@ -258,6 +258,22 @@ class ThetaStar(Planner):
         self.coarse = int(coarse)
         self.refine = bool(refine)
         self._ws: _Workspace | None = None
+
+    def _compile_split(self):
+        # the helper searches without the coarse heuristic (its hfield argument is of the same
+        # type); this process compiles that heuristic, then the verification and refinement
+        # the helper reaches last
+        return self.name, {**self.options, "coarse": 0}, self._compile_own_share
+
+    def _compile_own_share(self, chk: CollisionChecker, start: np.ndarray,
+                           goal: np.ndarray) -> None:
+        if self.coarse > 0:
+            coarse_distances(chk, start, goal, self.coarse)
+        around = warmup_detour(chk, start, goal)
+        chk.segments_free(around[:-1], around[1:], count=False)  # as Planner.verify does
+        if self.refine:
+            refine_path(chk.geom, around)
+        K.make_checked_nb(chk.geom, around, 8)
 
     def _solve(self, start, goal, *, rng, deadline, max_iterations) -> RawPlan:
         chk = self.checker
