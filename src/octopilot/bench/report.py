@@ -238,13 +238,24 @@ _REQUIRED = ("scenario", "planner", "status")
 #: the fields of ``suite.json`` the report reads (all optional), of its scenarios and planners
 _SUITE_FIELDS: dict[str, _Check] = {
     "name": _string, "map": _string, "unknown": _string, "radius": _number, "seed": _integer,
-    "bounds": _bounds, "scenarios": _objects, "planners": _objects,
+    "bounds": _bounds, "scenarios": _objects, "planners": _objects, "engines": _objects,
 }
 _SUITE_ITEMS: tuple[tuple[str, str, dict[str, _Check]], ...] = (
     ("scenarios", "id", {"id": _name, "start": _point, "goal": _point, "bounds": _bounds,
                          "description": _string}),
     ("planners", "name", {"name": _name}),
 )
+
+
+def engine_text(e: Mapping[str, Any]) -> str:
+    """``ray on 2 workers (local instance)``, ``2 local processes``, ``one process``."""
+    name, n = str(e.get("name", "?")), e.get("workers", "?")
+    if name == "ray":
+        where = e.get("address", "local")
+        return f"Ray on {n} workers ({'a local instance' if where == 'local' else where})"
+    if name == "processes":
+        return f"{n} local processes"
+    return "one process"
 
 
 def _check_fields(obj: Mapping[str, Any], checks: Mapping[str, _Check], where: str,
@@ -785,6 +796,9 @@ def write_report(run_dir: str | os.PathLike[str], *, views: bool = True) -> Path
                      f"Python {machine.get('python', '?')}, {machine.get('platform', '?')}"
                      + (f" (hosts: {', '.join(hosts)})" if len(hosts) > 1 else
                         f" (host {hosts[0]})" if hosts else "") + ".")
+    engines = [e for e in data.suite.get("engines", []) if isinstance(e, Mapping)]
+    if engines:
+        facts.append("Run by " + "; then ".join(engine_text(e) for e in engines) + ".")
     if versions:
         facts.append(f"octopilot {', '.join(versions)}.")
     if stamps:

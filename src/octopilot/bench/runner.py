@@ -27,7 +27,7 @@ import sys
 import time
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -89,6 +89,8 @@ class BenchRun:
     skipped: int
     completed: int
     elapsed_s: float
+    #: what ran the runs: ``{"name": "serial" | "processes" | "ray", "workers": n, ...}``
+    engine: Mapping[str, Any] = field(default_factory=dict)
 
 
 def _stable_int(text: str) -> int:
@@ -439,6 +441,8 @@ def run_bench(
     progress: bool = True,
     warmup: bool = True,
     map_path: str | os.PathLike[str] | None = None,
+    ray: bool = False,
+    ray_address: str | None = None,
 ) -> BenchRun:
     """Run ``suite`` and append one record per run to ``out_dir/results.jsonl``.
 
@@ -457,6 +461,9 @@ def run_bench(
     progress : bool, show a progress bar on stderr.
     warmup : bool, solve a tiny query with every planner before timing (keep it on).
     map_path : path, optional, a ``.bt`` to use instead of resolving the suite's map or world.
+    ray : bool, run the runs as Ray tasks (:mod:`.ray_engine`): on a local Ray instance with
+        ``jobs`` workers (``jobs`` 1: one per CPU), or on the cluster at ``ray_address``.
+    ray_address : str, optional, ``HOST:PORT`` or ``ray://HOST:PORT`` of a Ray cluster.
 
     Raises
     ------
@@ -505,29 +512,49 @@ def run_bench(
     for sc in suite.scenarios:
         check_endpoints(sc, ctx.checker(sc), f"suite {suite.name}")
 
-    out.mkdir(parents=True, exist_ok=True)
-    if discard:
-        results.unlink()
-    _write_suite_json(suite_json, suite, specs, mpath, seed, previous)
-    completed = 0
-    bar = _progress_bar(total, total - len(tasks), suite.name, progress)
+    pool = None
+    if ray and tasks:
+        from .ray_engine import RayPool
+
+        pool = RayPool(job, jobs if jobs > 1 else None, ray_address)  # refuses a bad address
+        engine = {"name": "ray", "workers": pool.workers, "address": pool.address}
+    elif jobs > 1 and len(tasks) > 1:
+        engine = {"name": "processes", "workers": min(jobs, len(tasks))}
+    else:
+        engine = {"name": "serial", "workers": 1}
     try:
-        with results.open("a", encoding="utf-8") as fh:
-            for rec in _records(ctx, job, tasks, jobs):
-                fh.write(json.dumps(rec, allow_nan=False) + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-                completed += 1
-                bar.update(1)
+        out.mkdir(parents=True, exist_ok=True)
+        if discard:
+            results.unlink()
+        _write_suite_json(suite_json, suite, specs, mpath, seed, previous, engine)
+        completed = 0
+        bar = _progress_bar(total, total - len(tasks), suite.name, progress)
+        try:
+            with results.open("a", encoding="utf-8") as fh:
+                for rec in _records(ctx, job, tasks, jobs, pool):
+                    fh.write(json.dumps(rec, allow_nan=False) + "\n")
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                    completed += 1
+                    bar.update(1)
+        finally:
+            bar.close()
     finally:
-        bar.close()
+        if pool is not None:
+            pool.close()
     return BenchRun(out_dir=out, results=results, suite=suite, map_path=mpath, total=total,
                     skipped=total - len(tasks), completed=completed,
-                    elapsed_s=time.perf_counter() - t0)
+                    elapsed_s=time.perf_counter() - t0, engine=engine)
 
 
-def _records(ctx: _Context, job: _Job, tasks: list[Task], jobs: int) -> Iterable[dict[str, Any]]:
+def _records(ctx: _Context, job: _Job, tasks: list[Task], jobs: int,
+             pool: Any = None) -> Iterable[dict[str, Any]]:
     if not tasks:
+        return
+    if pool is not None:
+        from .ray_engine import ray_records
+
+        yield from ray_records(pool, tasks)
         return
     if jobs == 1 or len(tasks) == 1:
         if job.warmup:
@@ -593,7 +620,8 @@ def _check_same_study(suite_json: Path, suite: Suite, specs: Sequence[PlannerSpe
 
 
 def _write_suite_json(path: Path, suite: Suite, specs: Sequence[PlannerSpec], map_path: Path,
-                      seed: int, previous: Mapping[str, Any] | None = None) -> None:
+                      seed: int, previous: Mapping[str, Any] | None = None,
+                      engine: Mapping[str, Any] | None = None) -> None:
     d = suite.to_dict()
     d["map"] = str(map_path)
     planners = [s.to_dict() for s in specs]
@@ -603,6 +631,11 @@ def _write_suite_json(path: Path, suite: Suite, specs: Sequence[PlannerSpec], ma
     d["planners"] = planners
     d["seed"] = seed
     d["octopilot_version"] = _version()
+    # every session that added runs to the folder, in order (a resumed study may mix engines)
+    engines = list((previous or {}).get("engines", [])) if previous else []
+    if engine:
+        engines.append(dict(engine))
+    d["engines"] = engines
     tmp = path.with_name(path.name + ".part")
     tmp.write_text(json.dumps(d, indent=2) + "\n", encoding="utf-8")
     os.replace(tmp, path)

@@ -36,6 +36,10 @@ def register(subparsers: Any) -> None:
                    help="base seed the runs' seeds are derived from (default: 0)")
     p.add_argument("--jobs", type=_positive_int, default=1, metavar="J",
                    help="parallel worker processes (default: 1; timings are fairest with 1)")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the runs as Ray tasks: on a local Ray instance (--jobs workers, "
+                        "default one per CPU), or on the cluster at ADDRESS (HOST:PORT of its "
+                        "head, or ray://HOST:PORT); needs octopilot[cluster]")
     p.add_argument("--resume", action="store_true",
                    help="skip runs already recorded in DIR/results.jsonl")
     p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
@@ -97,9 +101,12 @@ def run(args: argparse.Namespace) -> int:
     if args.planners:
         planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     res = run_bench(suite, args.output, runs=args.runs, planners=planners, seed=args.seed,
-                    jobs=args.jobs, resume=args.resume, progress=not args.quiet)
-    print(f"{res.completed} runs done ({res.skipped} already recorded) in {res.elapsed_s:.1f} s; "
-          f"records: {res.results}")
+                    jobs=args.jobs, resume=args.resume, progress=not args.quiet,
+                    ray=args.ray is not None, ray_address=args.ray or None)
+    from ..bench.report import engine_text
+
+    print(f"{res.completed} runs done ({res.skipped} already recorded) in {res.elapsed_s:.1f} s "
+          f"by {engine_text(res.engine)}; records: {res.results}")
     if not args.no_report:
         report = write_report_or_say(res.out_dir)
         if report is not None:
