@@ -48,7 +48,19 @@ def main() -> None:
         tmp = Path(d)
         t_jobs, r_jobs = timed(suite, tmp / "jobs2", jobs=2)
         t_ray, r_ray = timed(suite, tmp / "ray", jobs=2, ray=True)
-        rows = [("--jobs 2", t_jobs, r_jobs), ("--ray (local, 2 workers)", t_ray, r_ray)]
+        # Ray's own start-up apart: the same runs on an instance started beforehand
+        import ray
+
+        t0 = time.perf_counter()
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+        t_init = time.perf_counter() - t0
+        try:
+            t_up, r_up = timed(suite, tmp / "ray-up", jobs=2, ray=True)
+        finally:
+            ray.shutdown()
+        rows = [("--jobs 2", t_jobs, r_jobs), ("--ray (local, 2 workers)", t_ray, r_ray),
+                ("--ray, Ray already up", t_up, r_up)]
         if args.serial:
             t_one, r_one = timed(suite, tmp / "serial", jobs=1)
             rows.append(("serial", t_one, r_one))
@@ -57,11 +69,12 @@ def main() -> None:
             print(f"{name:28s} {r.completed:5d} {t:8.1f}")
         base = records(r_jobs.results)
         same = records(r_ray.results) == base
-        print(f"ray / jobs 2: {t_ray / t_jobs:.2f}x (target <= {TARGET}); records identical to "
+        print(f"ray / jobs 2: {t_ray / t_jobs:.2f}x (target <= {TARGET}); with Ray already up: "
+              f"{t_up / t_jobs:.2f}x (starting Ray took {t_init:.1f} s); records identical to "
               f"--jobs 2 but for timings: {'yes' if same else 'NO'}")
         if args.serial:
             print("records identical to serial but for timings: "
-                  f"{'yes' if records(rows[2][2].results) == records(r_ray.results) else 'NO'}")
+                  f"{'yes' if records(rows[3][2].results) == records(r_ray.results) else 'NO'}")
         if not same:
             sys.exit(1)
 
