@@ -103,3 +103,18 @@ def test_an_address_nothing_answers_on_is_one_line(tiny):  # noqa: F811
     assert len(lines) == 1 and lines[0].startswith("octopilot: error: --ray 127.0.0.1:9: "
                                                    "cannot reach a Ray cluster there"), r.stderr
     assert not (tiny / "out" / "results.jsonl").exists()
+
+
+def test_resume_on_ray_runs_only_what_is_missing(tiny, ray_local):  # noqa: F811
+    suite = load_suite(tiny / "tiny.toml")
+    serial = run_bench(suite, tiny / "serial", seed=5, progress=False)
+    results = tiny / "serial" / "results.jsonl"
+    full = _by_key(results)
+    lines = results.read_text().splitlines(keepends=True)
+    results.write_text("".join(lines[:2]) + lines[2][:17])  # two runs and a half-written one
+    res = run_bench(suite, tiny / "serial", seed=5, jobs=2, ray=True, resume=True,
+                    progress=False)
+    assert (res.skipped, res.completed) == (2, 2) and serial.completed == 4
+    assert _by_key(results) == full
+    sj = json.loads((tiny / "serial" / "suite.json").read_text())
+    assert [e["name"] for e in sj["engines"]] == ["serial", "ray"]
