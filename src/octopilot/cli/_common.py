@@ -114,6 +114,33 @@ def check_output_path(text: str, flag: str) -> None:
         raise InputError(f"{flag}: cannot write {text} (permission denied)")
 
 
+def add_rerun_args(p: argparse.ArgumentParser, what: str) -> None:
+    """``--rerun``, ``--rerun-connect ADDR``, ``--rerun-save F.rrd`` (extra ``viz``)."""
+    g = p.add_argument_group("live view (rerun; pip install 'octopilot[viz]')")
+    g.add_argument("--rerun", action="store_true",
+                   help=f"stream {what} to the rerun viewer on this machine (127.0.0.1:9876)")
+    g.add_argument("--rerun-connect", metavar="ADDR",
+                   help="stream to the rerun viewer at HOST:PORT (or its rerun+http:// URL)")
+    g.add_argument("--rerun-save", metavar="FILE.rrd", help="save the stream as an .rrd file")
+
+
+def open_liveview(args: argparse.Namespace):
+    """The :class:`~octopilot.liveview.LiveView` the arguments ask for, or None; a viewer
+    that does not answer is refused here, before any work."""
+    connect = args.rerun_connect
+    if connect is None and args.rerun:
+        from ..liveview import DEFAULT_ADDRESS
+
+        connect = DEFAULT_ADDRESS
+    if connect is None and args.rerun_save is None:
+        return None
+    if args.rerun_save is not None:
+        check_output_path(args.rerun_save, "--rerun-save")
+    from ..liveview import LiveView
+
+    return LiveView(connect=connect, save=args.rerun_save)
+
+
 def compile_with_notice(planner) -> float:
     """Compile the planner's kernels before it plans (so its time excludes it), saying so once
     on stderr, with a progress bar on a terminal, when numba's cache does not hold them yet:

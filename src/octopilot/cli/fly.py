@@ -13,7 +13,13 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ._common import add_planning_args, check_output_path, parse_options
+from ._common import (
+    add_planning_args,
+    add_rerun_args,
+    check_output_path,
+    open_liveview,
+    parse_options,
+)
 
 __all__ = ["register", "run", "read_path_json"]
 
@@ -76,6 +82,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--setpoint-rate", type=float, default=20.0, metavar="HZ",
                    help="setpoint stream rate, Hz (default 20; PX4 needs more than 2)")
     p.add_argument("--log", metavar="FLIGHT.csv", help="write the flight log (CSV)")
+    add_rerun_args(p, "the map, the plan and the flight")
     p.add_argument("--plot", metavar="FILE.png|FILE.html",
                    help="draw the map, the path and the flown track: .png top view or .html "
                         "interactive 3D view")
@@ -129,6 +136,17 @@ def _parse_margin(text: str) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``octopilot fly`` (see :func:`register`); a live view is closed (flushed) however
+    the flight ends."""
+    opened: list[Any] = []
+    try:
+        return _run(args, opened)
+    finally:
+        for live in opened:
+            live.close()
+
+
+def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     """Run ``octopilot fly`` (see :func:`register`)."""
     import sys
 
@@ -188,6 +206,9 @@ def run(args: argparse.Namespace) -> int:
     map_path = Path(args.map)
     if not map_path.is_file():
         raise MapFormatError(f"map file not found: {map_path}")
+    live = open_liveview(args)
+    if live is not None:
+        opened.append(live)
 
     if args.path is not None:
         path, json_radius, planner = read_path_json(args.path)
@@ -232,10 +253,14 @@ def run(args: argparse.Namespace) -> int:
             kept = path_margin(path, checker)[0]
             print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
                   f"{path_length(path):.3f} m; keeps {kept:.3f} m beyond the radius")
+        if live is not None:
+            live.map(occupancy)
+            live.plan(path, radius=radius)
         result = session.fly(path, checker, origin=origin, speed=args.speed,
                              margin="auto" if given_margin is None else given_margin,
                              goal_tolerance=args.goal_tolerance, dwell=args.dwell,
-                             log_path=args.log)
+                             log_path=args.log,
+                             listeners=[live.flight_row] if live is not None else [])
     truth = result.truth is not None
     which = "true" if truth else "estimated"
     dev = result.true_max_deviation if truth else result.max_deviation

@@ -18,8 +18,10 @@ from typing import Any
 
 from ._common import (
     add_planning_args,
+    add_rerun_args,
     check_output_path,
     compile_with_notice,
+    open_liveview,
     parse_options,
     point_arg,
 )
@@ -47,6 +49,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--plot", action="append", default=[], metavar="FILE.png|FILE.html",
                    help="draw the map with the path: .png top view coloured by height, .html "
                         "interactive 3D view (self-contained); may be given twice for both")
+    add_rerun_args(p, "the map and the path")
     p.add_argument("--verbose", action="store_true",
                    help="print where the wall time went (imports, reading the map, the "
                         "clearance field, compiling or loading kernels, planning, output)")
@@ -198,6 +201,15 @@ def _summary(result: Any) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``octopilot plan`` (see :func:`register` for the arguments)."""
+    opened: list[Any] = []
+    try:
+        return _run(args, opened)
+    finally:
+        for live in opened:  # a live view is flushed however the command ends
+            live.close()
+
+
+def _run(args: argparse.Namespace, opened: list[Any]) -> int:
 
     from .._validate import as_bounds, as_radius, parse_floats
     from ..collision import CollisionChecker
@@ -227,6 +239,9 @@ def run(args: argparse.Namespace) -> int:
         raise MapFormatError(f"map file not found: {map_path}")
     if map_path.suffix.lower() not in (".bt", ".ot", ".npz"):
         raise MapFormatError(f"{map_path}: map must be a .bt, .ot or .npz file")
+    live = open_liveview(args)
+    if live is not None:
+        opened.append(live)
 
     from ..planners import _compile, get_planner
 
@@ -242,6 +257,9 @@ def run(args: argparse.Namespace) -> int:
     result = planner.solve(start, goal, seed=args.seed, time_limit=args.time_limit)
     clock.lap("planning")
     try:
+        if live is not None:
+            live.map(occupancy)
+            live.plan(result.path, radius=radius)
         return _finish(args, result, occupancy, radius, plots, map_path, start, goal)
     finally:
         clock.lap("output")

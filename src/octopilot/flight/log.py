@@ -15,6 +15,7 @@ import csv
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +32,16 @@ COLUMNS = ("t", "time_boot_ms", "phase", "mode", "armed", "landed_state",
 
 
 class FlightLog:
-    """Collects the rows in memory and, when ``path`` is given, writes them to a CSV file."""
+    """Collects the rows in memory and, when ``path`` is given, writes them to a CSV file;
+    each of ``listeners`` is called with every row as a dict (:data:`COLUMNS` as keys), after
+    it is recorded (a live view, a bag writer); a listener that raises is dropped, with its
+    error kept in :attr:`listener_errors`, so it never stops a flight."""
 
-    def __init__(self, path: str | Path | None = None) -> None:
+    def __init__(self, path: str | Path | None = None, *,
+                 listeners: Sequence[Callable[[dict[str, Any]], None]] = ()) -> None:
         self.path = Path(path) if path is not None else None
+        self.listeners = list(listeners)
+        self.listener_errors: list[str] = []
         self._lock = threading.Lock()
         self._rows: list[tuple] = []
         self._t0 = time.monotonic()
@@ -70,6 +77,14 @@ class FlightLog:
                 self._writer.writerow(["" if isinstance(v, float) and math.isnan(v) else
                                        (f"{v:.4f}" if isinstance(v, float) else v) for v in row])
                 self._file.flush()
+        if self.listeners:
+            d = dict(zip(COLUMNS, row, strict=True))
+            for fn in list(self.listeners):
+                try:
+                    fn(d)
+                except Exception as exc:  # noqa: BLE001 - a viewer must never stop a flight
+                    self.listeners.remove(fn)
+                    self.listener_errors.append(f"{type(exc).__name__}: {exc}")
 
     @property
     def t0(self) -> float:

@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -501,7 +501,8 @@ class FlightSession:
             goal_tolerance: float | None = None, dwell: float = 1.0,
             log_path: str | Path | None = None, hold_time: float = 1.0,
             feedforward: bool = True,
-            on_step: Callable[[SetpointFollower, VehicleState], None] | None = None
+            on_step: Callable[[SetpointFollower, VehicleState], None] | None = None,
+            listeners: Sequence[Callable[[dict[str, Any]], None]] = ()
             ) -> FlightResult:
         """Verify ``path`` (world ENU) against ``checker``, check its margin, fly it, land.
 
@@ -519,6 +520,7 @@ class FlightSession:
         goal_tolerance : float, optional, metres; default :data:`HOVER_ERROR` of the source.
         dwell : float, seconds the estimate must stay within the tolerance of the goal.
         log_path, hold_time, feedforward, on_step : see :func:`fly_path`.
+        listeners : callables given each flight-log row as a dict (:class:`FlightLog`).
 
         Raises
         ------
@@ -556,7 +558,7 @@ class FlightSession:
         check_landing_surface(checker.map, tr.goal, tol)
         d = p[-1, :2] - p[0, :2]
         yaw = yaw_enu_to_ned(math.atan2(d[1], d[0])) if np.hypot(*d) > 1e-6 else 0.0
-        log = FlightLog(log_path)
+        log = FlightLog(log_path, listeners=listeners)
         fl = _Flight(self, checker, tr, o, log, yaw)
         self.client.on_position = fl.record
         try:

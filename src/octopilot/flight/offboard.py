@@ -216,6 +216,8 @@ class OffboardClient:
         self._t_pos = -math.inf
         self._t0 = time.monotonic()
         self.setpoints_sent = 0
+        #: ``time.monotonic()`` of every setpoint sent (the stream's timing, for its jitter)
+        self.setpoint_times: list[float] = []
 
     # -- life cycle -----------------------------------------------------------------------
     def connect(self) -> OffboardClient:
@@ -388,6 +390,7 @@ class OffboardClient:
         with self._lock:
             self.setpoints_sent += 1
             self._t_setpoint_sent = time.monotonic()
+            self.setpoint_times.append(self._t_setpoint_sent)
 
     # -- state ----------------------------------------------------------------------------
     def state(self) -> VehicleState:
