@@ -1,0 +1,290 @@
+"""Simulated range sensors ray-cast against a ground-truth map: a depth camera and a lidar.
+
+Rays are cast through the map's grid by exact voxel traversal (Amanatides & Woo 1987, "A fast
+voxel traversal algorithm for ray tracing") to the first occupied cell, with leaps: where the
+map's clearance field says the nearest occupied cell centre is ``c`` metres away, no occupied
+cell can start within ``c - sqrt(3)/2 cell`` of the ray's point, so the walk jumps that far and
+resumes the exact traversal from there (sphere tracing, Hart 1996, on the distance transform).
+The range is the distance to where the ray enters the first occupied cell, plus a ten-thousandth
+of a cell, so the returned point lies in the cell it hit, not on its boundary; unknown cells do
+not stop rays (they are what a sensor would see through in the truth map: nothing).
+
+Frames (right-handed): the sensor looks along its body ``+x``, ``+y`` left, ``+z`` up (FLU,
+REP 103); a pose is a world position and a 3x3 rotation body -> world (:func:`rotation`).
+
+- :class:`DepthCamera`: pinhole, default 424 x 240 px over 87 x 58 deg, 0.2-8 m, 15 Hz, the
+  Intel RealSense D435's depth noise as the issue states it, 2% of the depth at 1 sigma
+  (``sigma = 0.02 z``, Gaussian, on the depth along the optical axis); pixels beyond the range
+  report no depth (NaN). The D435's own figure is under 2% at 2 m, growing as ``z^2``; the
+  linear model is the stated simplification.
+- :class:`Lidar`: 16 beams over +-15 deg, 0.2 deg azimuth steps (28,800 rays), 30 m, 10 Hz, no
+  noise unless asked (``sigma`` metres, Gaussian on the range).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from ._validate import as_point, rng_from_seed
+from .errors import InputError
+
+__all__ = ["DepthCamera", "Lidar", "SensorFrame", "cast_rays", "cast_rays_py", "rotation"]
+
+SQRT3 = math.sqrt(3.0)
+
+
+def rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """Body (FLU) -> world (ENU) rotation of yaw about z, then pitch about y (positive: nose
+    down), then roll about x, in radians."""
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cr, sr = math.cos(roll), math.sin(roll)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return rz @ ry @ rx
+
+
+@nb.njit(cache=True, nogil=True)
+def _cast_nb(occ, clear, origin, res, o, dirs, max_range, out):  # pragma: no cover - compiled
+    """Range of each ray (``inf``: nothing within ``max_range`` or the grid)."""
+    nx, ny, nz = occ.shape
+    # from a point of cell (i, j, k) to the nearest occupied cell's boundary: at least its
+    # clearance (centre to centre) less half a diagonal at each end
+    leap_tol = SQRT3 * res
+    for r in range(dirs.shape[0]):
+        d0, d1, d2 = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        out[r] = np.inf
+        t = 0.0
+        while t < max_range:
+            # (re)start the exact traversal at the ray's point t
+            px, py, pz = o[0] + t * d0, o[1] + t * d1, o[2] + t * d2
+            i = int(math.floor((px - origin[0]) / res))
+            j = int(math.floor((py - origin[1]) / res))
+            k = int(math.floor((pz - origin[2]) / res))
+            if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
+                break  # left the map
+            if occ[i, j, k]:
+                out[r] = t
+                break
+            si = 1 if d0 > 0.0 else -1
+            sj = 1 if d1 > 0.0 else -1
+            sk = 1 if d2 > 0.0 else -1
+            inf = np.inf
+            ti = ((origin[0] + (i + (si > 0)) * res - px) / d0 + t) if d0 != 0.0 else inf
+            tj = ((origin[1] + (j + (sj > 0)) * res - py) / d1 + t) if d1 != 0.0 else inf
+            tk = ((origin[2] + (k + (sk > 0)) * res - pz) / d2 + t) if d2 != 0.0 else inf
+            di = res / abs(d0) if d0 != 0.0 else inf
+            dj = res / abs(d1) if d1 != 0.0 else inf
+            dk = res / abs(d2) if d2 != 0.0 else inf
+            restart = False
+            while True:
+                leap = clear[i, j, k] - leap_tol
+                if leap > 2.0 * res:  # open space: jump, then restart the traversal there
+                    t = max(t, 0.0) + leap
+                    restart = True
+                    break
+                # Amanatides & Woo: cross the nearest cell boundary
+                if ti <= tj and ti <= tk:
+                    t = ti
+                    ti += di
+                    i += si
+                elif tj <= tk:
+                    t = tj
+                    tj += dj
+                    j += sj
+                else:
+                    t = tk
+                    tk += dk
+                    k += sk
+                if t >= max_range or i < 0 or j < 0 or k < 0 or i >= nx or j >= ny \
+                        or k >= nz:
+                    break
+                if occ[i, j, k]:
+                    out[r] = t
+                    break
+            if not restart:
+                break
+        if out[r] > max_range:
+            out[r] = np.inf
+        else:
+            out[r] += 1e-4 * res  # inside the cell hit, not on its face
+
+
+def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
+    """Plain twin of :func:`cast_rays`: fixed steps of a hundredth of a cell (slow)."""
+    occ = occupancy.state == 1
+    res = occupancy.resolution
+    out = np.full(len(dirs), np.inf)
+    step = res / 100.0
+    ts = np.arange(0.0, max_range, step)
+    for r, d in enumerate(np.asarray(dirs, float)):
+        p = o[None, :] + ts[:, None] * d[None, :]
+        idx = np.floor((p - occupancy.origin) / res).astype(np.int64)
+        inside = ((idx >= 0) & (idx < np.array(occupancy.shape))).all(axis=1)
+        stop = np.argmin(inside) if not inside.all() else len(ts)
+        hit = occ[idx[:stop, 0], idx[:stop, 1], idx[:stop, 2]]
+        if hit.any():
+            out[r] = ts[int(np.argmax(hit))]
+    return out
+
+
+def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float) -> np.ndarray:
+    """Ranges (metres, ``inf`` for no return) of unit rays ``dirs`` (n, 3) from ``origin``
+    against the occupied cells of ``occupancy``."""
+    o = as_point(origin, "sensor origin")
+    if not occupancy.contains(o):
+        raise InputError(f"sensor origin {o.round(3).tolist()} is outside the map")
+    d = np.ascontiguousarray(dirs, dtype=np.float64).reshape(-1, 3)
+    out = np.empty(len(d))
+    occ = occupancy.state == 1
+    # the clearance field is to blocked cells; here only occupied cells stop a ray, and
+    # unknown ones counted as blocked only make leaps shorter (still exact)
+    clear = occupancy.clearance_field
+    _cast_nb(occ, clear, occupancy.origin, float(occupancy.resolution), o, d,
+             float(max_range), out)
+    return out
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    """One frame of a sensor.
+
+    Attributes
+    ----------
+    origin : (3,) float64, the sensor's world position.
+    rotation : (3, 3) float64, body -> world.
+    points : (m, 3) float64, world positions of the returns.
+    points_body : (m, 3) float64, the same in the sensor's frame (FLU).
+    misses : (k, 3) float64, world unit directions of the rays with no return within range
+        (a mapper clears along them up to the range and marks nothing).
+    max_range : float.
+    depth : (h, w) float32 depth image (NaN: no return), depth cameras only.
+    """
+
+    origin: np.ndarray
+    rotation: np.ndarray
+    points: np.ndarray
+    points_body: np.ndarray
+    misses: np.ndarray
+    max_range: float
+    depth: np.ndarray | None = field(default=None)
+
+
+class _Sensor:
+    min_range: float
+    max_range: float
+    rate_hz: float
+
+    def _body_dirs(self) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _frame(self, occupancy, position, rot, ranges, dirs_w, dirs_b):
+        ok = np.isfinite(ranges) & (ranges >= self.min_range)
+        pts_b = dirs_b[ok] * ranges[ok, None]
+        pts_w = position[None, :] + dirs_w[ok] * ranges[ok, None]
+        misses = dirs_w[~np.isfinite(ranges)]
+        return pts_w, pts_b, misses, ok
+
+
+class DepthCamera(_Sensor):
+    """A pinhole depth camera (see the module docstring for the defaults and noise model).
+
+    Examples
+    --------
+    >>> from octopilot.occupancy import OccupancyMap
+    >>> m = OccupancyMap.from_boxes([(3, 3.5, -2, 2, 0, 2)], resolution=0.1,
+    ...                             bounds=[0, 4, -2, 2, 0, 2])
+    >>> f = DepthCamera(width=32, height=24, noise=0.0).frame(m, [1, 0, 1])
+    >>> round(float(f.depth[12, 16]), 2)  # the wall's face at x = 3
+    2.0
+    """
+
+    def __init__(self, *, width: int = 424, height: int = 240, hfov_deg: float = 87.0,
+                 vfov_deg: float = 58.0, min_range: float = 0.2, max_range: float = 8.0,
+                 rate_hz: float = 15.0, noise: float = 0.02) -> None:
+        if width < 1 or height < 1:
+            raise InputError(f"camera size must be >= 1 x 1 px, got {width} x {height}")
+        if not (0 < hfov_deg < 180 and 0 < vfov_deg < 180):
+            raise InputError("camera fields of view must be in (0, 180) degrees")
+        if not (0 <= min_range < max_range) or not math.isfinite(max_range):
+            raise InputError(f"camera range must be 0 <= min < max, got {min_range}..{max_range}")
+        if not (noise >= 0 and math.isfinite(noise)):
+            raise InputError(f"camera noise must be >= 0, got {noise}")
+        self.width, self.height = int(width), int(height)
+        self.fx = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
+        self.fy = 0.5 * height / math.tan(math.radians(vfov_deg) / 2)
+        self.cx, self.cy = 0.5 * width, 0.5 * height
+        self.min_range, self.max_range = float(min_range), float(max_range)
+        self.rate_hz = float(rate_hz)
+        self.noise = float(noise)
+        u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+        # optical ray of each pixel in FLU: forward 1, left -(u - cx)/fx, up -(v - cy)/fy
+        ray = np.stack([np.ones_like(u), -(u - self.cx) / self.fx, -(v - self.cy) / self.fy],
+                       axis=-1).reshape(-1, 3)
+        self._ray_z = ray  # forward component 1: depth = t along this un-normalised ray
+        self._norm = np.linalg.norm(ray, axis=1)
+        self._dirs = ray / self._norm[:, None]
+
+    def frame(self, occupancy, position: object, rot: object = None, *,
+              seed: int | np.random.Generator | None = None) -> SensorFrame:
+        """The frame seen from ``position`` with body -> world rotation ``rot`` (default:
+        looking along +x)."""
+        p = as_point(position, "camera position")
+        r = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
+        dirs_w = self._dirs @ r.T
+        ranges = cast_rays(occupancy, p, dirs_w, self.max_range * float(self._norm.max()))
+        depth = ranges / self._norm  # along the optical axis
+        if self.noise > 0:
+            rng = rng_from_seed(seed)
+            depth = depth + rng.normal(0.0, 1.0, depth.shape) * self.noise * np.where(
+                np.isfinite(depth), depth, 0.0)
+        depth = np.where((depth >= self.min_range) & (depth <= self.max_range), depth, np.nan)
+        ranges = depth * self._norm
+        ok = np.isfinite(ranges)
+        pts_b = self._ray_z[ok] * depth[ok, None]
+        pts_w = p[None, :] + pts_b @ r.T
+        misses = dirs_w[~ok]
+        return SensorFrame(p, r, pts_w, pts_b, misses, self.max_range,
+                           depth.reshape(self.height, self.width).astype(np.float32))
+
+
+class Lidar(_Sensor):
+    """A spinning multi-beam lidar (see the module docstring for the defaults)."""
+
+    def __init__(self, *, beams: int = 16, vfov_deg: float = 30.0, az_step_deg: float = 0.2,
+                 min_range: float = 0.2, max_range: float = 30.0, rate_hz: float = 10.0,
+                 noise: float = 0.0) -> None:
+        if beams < 1 or not (0 < az_step_deg <= 360):
+            raise InputError("lidar needs >= 1 beam and an azimuth step in (0, 360] deg")
+        if not (0 <= min_range < max_range) or not math.isfinite(max_range):
+            raise InputError(f"lidar range must be 0 <= min < max, got {min_range}..{max_range}")
+        self.min_range, self.max_range = float(min_range), float(max_range)
+        self.rate_hz = float(rate_hz)
+        self.noise = float(noise)
+        el = np.radians(np.linspace(-vfov_deg / 2, vfov_deg / 2, beams)) if beams > 1 \
+            else np.zeros(1)
+        az = np.radians(np.arange(0.0, 360.0, az_step_deg))
+        a, e = np.meshgrid(az, el)
+        self._dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)],
+                              axis=-1).reshape(-1, 3)
+
+    def frame(self, occupancy, position: object, rot: object = None, *,
+              seed: int | np.random.Generator | None = None) -> SensorFrame:
+        p = as_point(position, "lidar position")
+        r = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
+        dirs_w = self._dirs @ r.T
+        ranges = cast_rays(occupancy, p, dirs_w, self.max_range)
+        if self.noise > 0:
+            rng = rng_from_seed(seed)
+            ranges = ranges + rng.normal(0.0, self.noise, ranges.shape)
+        ranges = np.where((ranges >= self.min_range) & (ranges <= self.max_range), ranges,
+                          np.inf)
+        ok = np.isfinite(ranges)
+        pts_b = self._dirs[ok] * ranges[ok, None]
+        return SensorFrame(p, r, p[None, :] + dirs_w[ok] * ranges[ok, None], pts_b,
+                           dirs_w[~ok], self.max_range)
