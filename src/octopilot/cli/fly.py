@@ -81,7 +81,10 @@ def register(subparsers: Any) -> None:
                    help="seconds to wait for the autopilot's HEARTBEAT (default 10)")
     p.add_argument("--setpoint-rate", type=float, default=20.0, metavar="HZ",
                    help="setpoint stream rate, Hz (default 20; PX4 needs more than 2)")
-    p.add_argument("--log", metavar="FLIGHT.csv", help="write the flight log (CSV)")
+    p.add_argument("--log", metavar="FLIGHT.csv|FLIGHT.mcap|FLIGHT.db3",
+                   help="write the flight log: CSV, or a ROS 2 bag (PoseStamped and Odometry "
+                        "of the estimate, setpoints, truth, with the plan and the map; pip "
+                        "install 'octopilot[ros]')")
     add_rerun_args(p, "the map, the plan and the flight")
     p.add_argument("--plot", metavar="FILE.png|FILE.html",
                    help="draw the map, the path and the flown track: .png top view or .html "
@@ -209,6 +212,12 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     live = open_liveview(args)
     if live is not None:
         opened.append(live)
+    bag = None
+    if args.log is not None and Path(args.log).suffix.lower() in (".mcap", ".db3"):
+        from ..bags import BagWriter
+
+        bag = BagWriter(args.log)  # here: a missing rosbags fails before any flying
+        opened.append(bag)
 
     if args.path is not None:
         path, json_radius, planner = read_path_json(args.path)
@@ -253,14 +262,20 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
             kept = path_margin(path, checker)[0]
             print(f"path from {args.path}: {planner}, {len(path)} waypoints, "
                   f"{path_length(path):.3f} m; keeps {kept:.3f} m beyond the radius")
-        if live is not None:
-            live.map(occupancy)
-            live.plan(path, radius=radius)
+        listeners = []
+        for sink in (live, bag):
+            if sink is not None:
+                sink.map(occupancy)
+                if sink is live:
+                    live.plan(path, radius=radius)
+                else:
+                    sink.plan(path)
+                listeners.append(sink.flight_row)
         result = session.fly(path, checker, origin=origin, speed=args.speed,
                              margin="auto" if given_margin is None else given_margin,
                              goal_tolerance=args.goal_tolerance, dwell=args.dwell,
-                             log_path=args.log,
-                             listeners=[live.flight_row] if live is not None else [])
+                             log_path=None if bag is not None else args.log,
+                             listeners=listeners)
     truth = result.truth is not None
     which = "true" if truth else "estimated"
     dev = result.true_max_deviation if truth else result.max_deviation

@@ -45,7 +45,10 @@ def register(subparsers: Any) -> None:
         p, points_required=True, planner_default="thetastar",
         planner_help="planner registry name (default: thetastar; an unknown name lists them)",
         radius_default="0.4", radius_help="vehicle radius in metres (default: 0.4)")
-    p.add_argument("-o", "--output", metavar="PATH.json", help="write the result as JSON")
+    p.add_argument("-o", "--output", metavar="PATH.json|PATH.mcap|PATH.db3",
+                   help="write the result as JSON, or as a ROS 2 bag (nav_msgs/Path, the map "
+                        "as octomap_msgs/Octomap and PointCloud2; pip install "
+                        "'octopilot[ros]')")
     p.add_argument("--plot", action="append", default=[], metavar="FILE.png|FILE.html",
                    help="draw the map with the path: .png top view coloured by height, .html "
                         "interactive 3D view (self-contained); may be given twice for both")
@@ -277,7 +280,17 @@ def _finish(args, result, occupancy, radius, plots, map_path, start, goal) -> in
         raise InvalidStartError(result.message + _unknown_hint(occupancy, start))
     if result.status is PlanStatus.INVALID_GOAL:
         raise InvalidGoalError(result.message + _unknown_hint(occupancy, goal))
-    if args.output is not None:
+    if args.output is not None and Path(args.output).suffix.lower() in (".mcap", ".db3"):
+        from ..bags import BagWriter
+
+        bag = BagWriter(args.output)
+        try:
+            bag.map(occupancy)
+            if len(result.path):
+                bag.plan(result.path)
+        finally:
+            bag.close()
+    elif args.output is not None:
         write_result_json(args.output, result, radius)
     if plots:
         _draw(plots, occupancy, result, map_path)
