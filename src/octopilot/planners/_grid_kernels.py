@@ -813,7 +813,9 @@ def _heuristic(hfield, cres, hfloor, origin, x, y, z, gx, gy, gz, sx, sy, sz):
             for c in range(k0, k0 + 2):
                 if c < 0 or c >= cz:
                     continue
-                d = hfield[a, b, c]
+                # as float64 in both: a float32 plus a float stays float32 in NumPy 2 (the
+                # slow twin runs this as Python), while numba widens it
+                d = np.float64(hfield[a, b, c])
                 if d == np.inf:
                     continue
                 d += _dist(x, y, z, origin[0] + (a + 0.5) * cres, origin[1] + (b + 0.5) * cres,
