@@ -48,3 +48,21 @@ def test_max_range_rays_clear_and_mark_nothing(tmp_path):
     assert tree.getNumLeafNodes() > 0
     node = tree.search(np.array([2.05, 0.05, 1.05]))
     assert node is not None and not tree.isNodeOccupied(node)
+
+
+def test_more_scans_than_the_stamps_count_still_match_octomap(tmp_path):
+    """The per-scan stamps are a byte and wrap every 255 scans: 300 scans still give
+    OctoMap's map."""
+    rng = np.random.default_rng(5)
+    bounds = [0, 3, 0, 3, 0, 2]
+    ours = MapBuilder(bounds, 0.1, discretize=False)
+    tree = octomap.OcTree(0.1)
+    for _ in range(300):
+        o = rng.uniform([0.2, 0.2, 0.2], [2.8, 2.8, 1.8])
+        pts = rng.uniform([0.05, 0.05, 0.05], [2.95, 2.95, 1.95], size=(8, 3))
+        ours.insert(o, pts)
+        tree.insertPointCloud(pts, o)
+    assert tree.writeBinary(str(tmp_path / "ref.bt").encode())
+    ref = OccupancyMap.from_octomap(tmp_path / "ref.bt", bounds=bounds)
+    got = ours.occupancy()
+    assert ours.scans == 300 and (got.state == ref.state).all()
