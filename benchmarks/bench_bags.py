@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from octopilot.bags import cloud_message, typestore
+from octopilot.bags import cloud_message, odometry_message, typestore
 from octopilot.occupancy import OCCUPIED, OccupancyMap
 from octopilot.sensors import DepthCamera, rotation
 from octopilot.testzone import test_zone_map
@@ -38,23 +38,6 @@ def pose_at(t: float) -> tuple[np.ndarray, float]:
     return np.array([-8.0 + 16.0 * t / 60.0, 3.0 * math.sin(t / 9.0) - 2.0, 1.2]), 0.35 * t
 
 
-def odom(T, ns, pos, yaw):
-    q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
-    V = T["geometry_msgs/msg/Vector3"]
-    h = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
-        sec=int(ns // 10**9), nanosec=int(ns % 10**9)), frame_id="map")
-    pose = T["geometry_msgs/msg/Pose"](
-        position=T["geometry_msgs/msg/Point"](x=pos[0], y=pos[1], z=pos[2]),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
-    return T["nav_msgs/msg/Odometry"](
-        header=h, child_frame_id="base_link",
-        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-        twist=T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](linear=V(x=0.0, y=0.0, z=0.0),
-                                               angular=V(x=0.0, y=0.0, z=0.0)),
-            covariance=np.zeros(36)))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -65,7 +48,6 @@ def main() -> None:
     cam = DepthCamera()
     exact = DepthCamera(noise=0.0)  # the true cells each pixel sees, for the found share
     ts = typestore()
-    T = ts.types
     frames = int(round(args.seconds * 15))
     hit = np.zeros(truth.shape, bool)
     with tempfile.TemporaryDirectory() as d:
@@ -79,7 +61,8 @@ def main() -> None:
                 t = (k - 0.5) / 30.0
                 pos, yaw = pose_at(t)
                 ns = int((1000 + t) * 1e9)
-                w.write(oc, ns, ts.serialize_cdr(odom(T, ns, pos, yaw),
+                q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+                w.write(oc, ns, ts.serialize_cdr(odometry_message(ts, ns, pos, q),
                                                  "nav_msgs/msg/Odometry"))
             for k in tqdm(range(frames), desc="writing depth frames"):
                 t = k / 15.0

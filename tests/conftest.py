@@ -104,3 +104,14 @@ class UdpRelay:
         self.up.close()
         for s, _ in self.downs:
             s.close()
+
+
+@pytest.fixture(scope="session")
+def door_bt(tmp_path_factory) -> Path:
+    """A .bt of a wall at x 1.5..1.7 with a 1 m door at y -0.5..0.5 (the flight tests' door
+    world), for the tests that fly it against ``octopilot sim`` and record the flight."""
+    from octopilot.occupancy import OccupancyMap
+
+    m = OccupancyMap.from_boxes([(1.5, 1.7, -3, -0.5, 0, 3), (1.5, 1.7, 0.5, 3, 0, 3)],
+                                resolution=0.1, bounds=[-1, 5, -3, 3, 0, 3])
+    return m.save(tmp_path_factory.mktemp("door") / "door.bt")

@@ -15,33 +15,13 @@ from rosbags.highlevel import AnyReader  # noqa: E402
 from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
-from octopilot.bags import cloud_message, typestore  # noqa: E402
+from octopilot.bags import cloud_message, odometry_message, typestore  # noqa: E402
 from octopilot.cli import main  # noqa: E402
 from octopilot.occupancy import OCCUPIED, OccupancyMap  # noqa: E402
 from octopilot.sensors import DepthCamera, rotation  # noqa: E402
 from octopilot.testzone import test_zone_map  # noqa: E402
 
 FRAMES = 45  # 3 s at 15 Hz
-
-
-def _header(T, ns, frame):
-    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
-        sec=int(ns // 10**9), nanosec=int(ns % 10**9)), frame_id=frame)
-
-
-def _odom(T, ns, pos, yaw):
-    q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
-    V = T["geometry_msgs/msg/Vector3"]
-    pose = T["geometry_msgs/msg/Pose"](
-        position=T["geometry_msgs/msg/Point"](x=pos[0], y=pos[1], z=pos[2]),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
-    return T["nav_msgs/msg/Odometry"](
-        header=_header(T, ns, "map"), child_frame_id="base_link",
-        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-        twist=T["geometry_msgs/msg/TwistWithCovariance"](
-            twist=T["geometry_msgs/msg/Twist"](linear=V(x=0.0, y=0.0, z=0.0),
-                                               angular=V(x=0.0, y=0.0, z=0.0)),
-            covariance=np.zeros(36)))
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +31,6 @@ def depth_bag(tmp_path_factory):
     truth = test_zone_map()
     cam = DepthCamera(width=212, height=120, noise=0.0)
     ts = typestore()
-    T = ts.types
     d = tmp_path_factory.mktemp("bag")
     hit = np.zeros(truth.shape, bool)
 
@@ -65,7 +44,9 @@ def depth_bag(tmp_path_factory):
             t = (k - 0.5) / 30.0
             pos, yaw = pose_at(t)
             ns = int((50 + t) * 1e9)
-            w.write(oc, ns, ts.serialize_cdr(_odom(T, ns, pos, yaw), "nav_msgs/msg/Odometry"))
+            q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+            w.write(oc, ns, ts.serialize_cdr(odometry_message(ts, ns, pos, q),
+                                             "nav_msgs/msg/Odometry"))
         for k in range(FRAMES):
             t = k / 15.0
             pos, yaw = pose_at(t)
@@ -163,13 +144,11 @@ def test_plan_writes_a_bag_with_path_map_and_cloud(tmp_path, capsys, suffix):
     assert cloud.width == (m.state == OCCUPIED).sum()
 
 
-def test_fly_logs_a_bag_of_its_flight(tmp_path, capsys):
+def test_fly_logs_a_bag_of_its_flight(door_bt, tmp_path, capsys):
     pytest.importorskip("pymavlink")
     from test_flight_offboard import RATE, Sim
 
-    m = OccupancyMap.from_boxes([(1.5, 1.7, -3, -0.5, 0, 3), (1.5, 1.7, 0.5, 3, 0, 3)],
-                                resolution=0.1, bounds=[-1, 5, -3, 3, 0, 3])
-    bt = m.save(tmp_path / "door.bt")
+    bt = door_bt
     bag = tmp_path / "flight.mcap"
     with Sim("--map", str(bt), "--start", "0,-1.5,0", "--vehicle-radius", "0.2") as sim:
         code = main(["fly", str(bt), "--start", "0,-1.5,1", "--goal", "4,1.5,1.5", "--radius",

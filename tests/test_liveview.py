@@ -14,16 +14,7 @@ pytest.importorskip("pymavlink")
 from octopilot.cli import main  # noqa: E402
 from octopilot.flight.log import read_flight_log  # noqa: E402
 from octopilot.liveview import entity_paths  # noqa: E402
-from octopilot.occupancy import OccupancyMap  # noqa: E402
 from test_flight_offboard import RATE, Sim  # noqa: E402
-
-WALL = (1.5, 1.7, -3, -0.5, 0, 3), (1.5, 1.7, 0.5, 3, 0, 3)
-
-
-@pytest.fixture(scope="module")
-def door_bt(tmp_path_factory):
-    m = OccupancyMap.from_boxes(list(WALL), resolution=0.1, bounds=[-1, 5, -3, 3, 0, 3])
-    return m.save(tmp_path_factory.mktemp("door") / "door.bt")
 
 
 def test_plan_saves_the_map_and_the_path(door_bt, tmp_path, capsys):

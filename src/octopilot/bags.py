@@ -44,7 +44,7 @@ import numpy as np
 from .errors import InputError, MapFormatError
 
 __all__ = ["BagWriter", "BagError", "BagConversion", "bag_to_map", "cloud_message",
-           "cloud_points", "is_bag_path", "typestore"]
+           "cloud_points", "is_bag_path", "odometry_message", "typestore"]
 
 OCTOMAP_MSG = """std_msgs/Header header
 bool binary
@@ -112,7 +112,6 @@ class BagWriter:
         self._w.open()
         self._conns: dict[str, Any] = {}
         self._t0_wall = time.time()
-        self._t0_mono: float | None = None
         self.messages = 0
         self._closed = False
 
@@ -129,18 +128,10 @@ class BagWriter:
         self.messages += 1
 
     def _header(self, stamp_ns: int) -> Any:
-        T = self.ts.types
-        return T["std_msgs/msg/Header"](
-            stamp=T["builtin_interfaces/msg/Time"](sec=int(stamp_ns // 10**9),
-                                                   nanosec=int(stamp_ns % 10**9)),
-            frame_id=FRAME)
+        return _header(self.ts.types, stamp_ns, FRAME)
 
     def _pose(self, p: np.ndarray, q: tuple[float, float, float, float] = (0, 0, 0, 1)):
-        T = self.ts.types
-        return T["geometry_msgs/msg/Pose"](
-            position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
-            orientation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]),
-                                                          z=float(q[2]), w=float(q[3])))
+        return _pose(self.ts.types, p, q)
 
     def _now_ns(self) -> int:
         return int(time.time() * 1e9)
@@ -162,8 +153,6 @@ class BagWriter:
 
     def map(self, occupancy: Any, *, stamp_ns: int | None = None) -> None:
         """The map as ``octomap_msgs/msg/Octomap`` and as a cloud of occupied cell centres."""
-        from .occupancy import OCCUPIED
-
         T = self.ts.types
         ns = self._now_ns() if stamp_ns is None else int(stamp_ns)
         h = self._header(ns)
@@ -173,7 +162,7 @@ class BagWriter:
         self._write(f"{PREFIX}/octomap", T["octomap_msgs/msg/Octomap"](
             header=h, binary=True, id="OcTree", resolution=float(occupancy.resolution),
             data=np.frombuffer(data, dtype=np.int8).copy()), ns)
-        centres = occupancy.cell_centers(np.argwhere(occupancy.state == OCCUPIED))
+        centres = occupancy.cell_centers(np.argwhere(occupancy.occupied))
         self._write(f"{PREFIX}/map_cloud", _cloud(T, h, centres.astype(np.float32)), ns)
 
     def flight_row(self, row: Mapping[str, Any]) -> None:
@@ -184,20 +173,10 @@ class BagWriter:
         h = self._header(ns)
         pos = np.array([row["x"], row["y"], row["z"]], dtype=np.float64)
         if np.isfinite(pos).all():
-            pose = self._pose(pos)
-            self._write(f"{PREFIX}/pose", T["geometry_msgs/msg/PoseStamped"](header=h,
-                                                                             pose=pose), ns)
+            self._write(f"{PREFIX}/pose", T["geometry_msgs/msg/PoseStamped"](
+                header=h, pose=self._pose(pos)), ns)
             vel = np.nan_to_num(np.array([row["vx"], row["vy"], row["vz"]], dtype=np.float64))
-            V = T["geometry_msgs/msg/Vector3"]
-            odom = T["nav_msgs/msg/Odometry"](
-                header=h, child_frame_id="base_link",
-                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose,
-                                                               covariance=np.zeros(36)),
-                twist=T["geometry_msgs/msg/TwistWithCovariance"](
-                    twist=T["geometry_msgs/msg/Twist"](linear=V(x=vel[0], y=vel[1], z=vel[2]),
-                                                       angular=V(x=0.0, y=0.0, z=0.0)),
-                    covariance=np.zeros(36)))
-            self._write(f"{PREFIX}/odom", odom, ns)
+            self._write(f"{PREFIX}/odom", odometry_message(self.ts, ns, pos, velocity=vel), ns)
         for key, topic in (("sp", "setpoint"), ("true", "truth")):
             p = np.array([row[f"{key}_x"], row[f"{key}_y"], row[f"{key}_z"]], dtype=np.float64)
             if np.isfinite(p).all():
@@ -229,12 +208,39 @@ def _cloud(T: Any, header: Any, pts: np.ndarray) -> Any:
         is_dense=True)
 
 
+def _header(T: Any, stamp_ns: int, frame: str) -> Any:
+    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
+        sec=int(stamp_ns // 10**9), nanosec=int(stamp_ns % 10**9)), frame_id=frame)
+
+
+def _pose(T: Any, p: Any, q: Any = (0.0, 0.0, 0.0, 1.0)) -> Any:
+    return T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]),
+                                                      z=float(q[2]), w=float(q[3])))
+
+
 def cloud_message(ts: Any, points: np.ndarray, stamp_ns: int, frame: str) -> Any:
     """A ``sensor_msgs/msg/PointCloud2`` (float32 x, y, z) of ``points`` in ``frame``."""
+    return _cloud(ts.types, _header(ts.types, stamp_ns, frame), points)
+
+
+def odometry_message(ts: Any, stamp_ns: int, position: Any, quaternion: Any = (0, 0, 0, 1),
+                     *, velocity: Any = (0.0, 0.0, 0.0), frame: str = FRAME,
+                     child: str = "base_link") -> Any:
+    """A ``nav_msgs/msg/Odometry``: ``child`` at ``position`` / ``quaternion`` (x, y, z, w) in
+    ``frame``, moving at ``velocity`` (no covariance)."""
     T = ts.types
-    h = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
-        sec=int(stamp_ns // 10**9), nanosec=int(stamp_ns % 10**9)), frame_id=frame)
-    return _cloud(T, h, points)
+    V = T["geometry_msgs/msg/Vector3"]
+    v = [float(c) for c in velocity]
+    return T["nav_msgs/msg/Odometry"](
+        header=_header(T, stamp_ns, frame), child_frame_id=child,
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=_pose(T, position, quaternion),
+                                                       covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=V(x=v[0], y=v[1], z=v[2]),
+                                               angular=V(x=0.0, y=0.0, z=0.0)),
+            covariance=np.zeros(36)))
 
 
 # -- reading ------------------------------------------------------------------------------------
@@ -391,6 +397,7 @@ def bag_to_map(bag: str | Path, *, cloud_topic: str, pose_topic: str | None = No
         skipped = 0
         n_points = 0
         t_first, t_last = math.inf, -math.inf
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)  # of every origin and point used
         msgs = reader.messages(connections=cloud_c)
         total = sum(c.msgcount for c in cloud_c)
         it = progress(msgs, total) if progress is not None else msgs
@@ -411,6 +418,8 @@ def bag_to_map(bag: str | Path, *, cloud_topic: str, pose_topic: str | None = No
                 p, q = P[j], Q[j]
             pts = cloud_points(msg)
             world = pts @ _quat_matrix(q).T + p
+            lo = np.minimum(np.minimum(lo, world.min(axis=0) if len(world) else p), p)
+            hi = np.maximum(np.maximum(hi, world.max(axis=0) if len(world) else p), p)
             if discretize:  # now (MapBuilder would do the same): a frame's memory is its cells
                 keys = unique_cells(np.floor(world.astype(np.float32).astype(np.float64)
                                              * (1.0 / resolution))).astype(np.int32)
@@ -424,13 +433,8 @@ def bag_to_map(bag: str | Path, *, cloud_topic: str, pose_topic: str | None = No
     if not frames:
         raise BagError(f"{bag}: no {cloud_topic} frame has a pose within {tolerance:g} s "
                        f"({skipped} skipped)")
-    scale = resolution if discretize else 1.0
-    if bounds is None:
-        lo = np.min([np.minimum(k.min(axis=0) * scale, o) if len(k) else o
-                     for o, k in frames], axis=0)
-        hi = np.max([np.maximum((k.max(axis=0) + 1) * scale, o) if len(k) else o
-                     for o, k in frames], axis=0)
-        b = [lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]]
+    if bounds is None:  # a cell beyond the highest point, so its own cell is inside
+        b = [lo[0], hi[0] + resolution, lo[1], hi[1] + resolution, lo[2], hi[2] + resolution]
     else:
         b = bounds
     builder = MapBuilder(b, resolution, max_range=max_range, discretize=discretize)

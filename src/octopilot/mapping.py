@@ -28,6 +28,7 @@ import numba as nb
 import numpy as np
 
 from ._jit import helper
+from ._octree_io import KEY_CENTER
 from ._validate import as_bounds, as_point
 from .errors import InputError
 from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
@@ -36,7 +37,6 @@ __all__ = ["MapBuilder", "PROB_HIT", "PROB_MISS", "CLAMP_MIN", "CLAMP_MAX"]
 
 PROB_HIT, PROB_MISS = 0.7, 0.4
 CLAMP_MIN, CLAMP_MAX = 0.12, 0.97
-KEY_CENTER = 1 << 15  # OctoMap's key of coordinate 0 (tree depth 16)
 
 
 def unique_cells(keys: np.ndarray) -> np.ndarray:
@@ -58,6 +58,28 @@ def _key(coord, inv):
     single precision), times the inverse resolution, floored, offset to the key centre, so
     a point on a cell boundary lands where OctoMap puts it."""
     return int(math.floor(np.float64(np.float32(coord)) * inv)) + KEY_CENTER
+
+
+@helper
+def _axis_start(key, d, o, res):
+    """One axis of OctoMap's traversal start: (step, t to the first border, t per cell), with
+    OctoMap's mix of precisions (the border in double plus a float half cell)."""
+    if d == 0:
+        return 0, np.inf, np.inf
+    step = 1 if d > 0 else -1
+    border = (key - KEY_CENTER + 0.5) * res + np.float64(np.float32(step * res * 0.5))
+    return step, (border - np.float64(o)) / np.float64(d), res / abs(np.float64(d))
+
+
+@helper
+def _push(buf, n, value):
+    """``buf`` with ``value`` at index ``n``, doubled first when full."""
+    if n >= buf.shape[0]:
+        g = np.empty(2 * buf.shape[0] + 16, np.int64)
+        g[:n] = buf[:n]
+        buf = g
+    buf[n] = value
+    return buf
 
 
 @nb.njit(cache=True)
@@ -96,51 +118,21 @@ def _insert_nb(L, seen, stamp_free, stamp_occ, scan, okey, res, o, pts, max_rang
             a, b, c = kx - okey[0], ky - okey[1], kz - okey[2]
             if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and stamp_occ[a, b, c] != scan:
                 stamp_occ[a, b, c] = scan
-                if no >= occ_buf.shape[0]:
-                    g = np.empty(2 * occ_buf.shape[0] + 16, np.int64)
-                    g[:no] = occ_buf[:no]
-                    occ_buf = g
-                occ_buf[no] = (a * ny + b) * nz + c
+                occ_buf = _push(occ_buf, no, (a * ny + b) * nz + c)
                 no += 1
         if kx == ox and ky == oy and kz == oz:
             continue
         # OctoMap's computeRayKeys: the start cell, then every cell crossed before the end
         dx, dy, dz = vx / length, vy / length, vz / length  # float32, as OctoMap's
         cx, cy, cz = ox, oy, oz
-        sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
-        sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
-        sz = 1 if dz > 0 else (-1 if dz < 0 else 0)
-        inf = np.inf
-        if sx != 0:
-            border = (cx - KEY_CENTER + 0.5) * res + np.float64(np.float32(sx * res * 0.5))
-            tmx = (border - np.float64(o0)) / np.float64(dx)
-            tdx = res / abs(np.float64(dx))
-        else:
-            tmx = inf
-            tdx = inf
-        if sy != 0:
-            border = (cy - KEY_CENTER + 0.5) * res + np.float64(np.float32(sy * res * 0.5))
-            tmy = (border - np.float64(o1)) / np.float64(dy)
-            tdy = res / abs(np.float64(dy))
-        else:
-            tmy = inf
-            tdy = inf
-        if sz != 0:
-            border = (cz - KEY_CENTER + 0.5) * res + np.float64(np.float32(sz * res * 0.5))
-            tmz = (border - np.float64(o2)) / np.float64(dz)
-            tdz = res / abs(np.float64(dz))
-        else:
-            tmz = inf
-            tdz = inf
+        sx, tmx, tdx = _axis_start(cx, dx, o0, res)
+        sy, tmy, tdy = _axis_start(cy, dy, o1, res)
+        sz, tmz, tdz = _axis_start(cz, dz, o2, res)
         while True:
             a, b, c = cx - okey[0], cy - okey[1], cz - okey[2]
             if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and stamp_free[a, b, c] != scan:
                 stamp_free[a, b, c] = scan
-                if nf >= free_buf.shape[0]:
-                    g = np.empty(2 * free_buf.shape[0] + 16, np.int64)
-                    g[:nf] = free_buf[:nf]
-                    free_buf = g
-                free_buf[nf] = (a * ny + b) * nz + c
+                free_buf = _push(free_buf, nf, (a * ny + b) * nz + c)
                 nf += 1
             if tmx < tmy:
                 if tmx < tmz:

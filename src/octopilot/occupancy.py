@@ -365,6 +365,13 @@ class OccupancyMap:
         return self.unknown == "occupied"
 
     @cached_property
+    def occupied(self) -> np.ndarray:
+        """(nx, ny, nz) bool, read-only: the OCCUPIED cells (what stops a sensor's ray)."""
+        o = self.state == OCCUPIED
+        o.setflags(write=False)
+        return o
+
+    @cached_property
     def blocked(self) -> np.ndarray:
         """(nx, ny, nz) bool: cells the vehicle may not touch."""
         b = self.state == OCCUPIED

@@ -30,11 +30,10 @@ import numba as nb
 import numpy as np
 
 from ._validate import as_point, rng_from_seed
+from .collision import SQRT3
 from .errors import InputError
 
 __all__ = ["DepthCamera", "Lidar", "SensorFrame", "cast_rays", "cast_rays_py", "rotation"]
-
-SQRT3 = math.sqrt(3.0)
 
 
 def rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
@@ -117,7 +116,7 @@ def _cast_nb(occ, clear, origin, res, o, dirs, max_range, out):  # pragma: no co
 
 def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
     """Plain twin of :func:`cast_rays`: fixed steps of a hundredth of a cell (slow)."""
-    occ = occupancy.state == 1
+    occ = occupancy.occupied
     res = occupancy.resolution
     out = np.full(len(dirs), np.inf)
     step = res / 100.0
@@ -141,7 +140,7 @@ def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float) -> 
         raise InputError(f"sensor origin {o.round(3).tolist()} is outside the map")
     d = np.ascontiguousarray(dirs, dtype=np.float64).reshape(-1, 3)
     out = np.empty(len(d))
-    occ = occupancy.state == 1
+    occ = occupancy.occupied  # computed once per map, not per frame
     # the clearance field is to blocked cells; here only occupied cells stop a ray, and
     # unknown ones counted as blocked only make leaps shorter (still exact)
     clear = occupancy.clearance_field
@@ -175,23 +174,7 @@ class SensorFrame:
     depth: np.ndarray | None = field(default=None)
 
 
-class _Sensor:
-    min_range: float
-    max_range: float
-    rate_hz: float
-
-    def _body_dirs(self) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def _frame(self, occupancy, position, rot, ranges, dirs_w, dirs_b):
-        ok = np.isfinite(ranges) & (ranges >= self.min_range)
-        pts_b = dirs_b[ok] * ranges[ok, None]
-        pts_w = position[None, :] + dirs_w[ok] * ranges[ok, None]
-        misses = dirs_w[~np.isfinite(ranges)]
-        return pts_w, pts_b, misses, ok
-
-
-class DepthCamera(_Sensor):
+class DepthCamera:
     """A pinhole depth camera (see the module docstring for the defaults and noise model).
 
     Examples
@@ -253,7 +236,7 @@ class DepthCamera(_Sensor):
                            depth.reshape(self.height, self.width).astype(np.float32))
 
 
-class Lidar(_Sensor):
+class Lidar:
     """A spinning multi-beam lidar (see the module docstring for the defaults)."""
 
     def __init__(self, *, beams: int = 16, vfov_deg: float = 30.0, az_step_deg: float = 0.2,
