@@ -68,4 +68,14 @@ __all__ = [
     "InvalidGoalError",
     "PlanningTimeoutError",
     "UnsafePathError",
+    "explore",
 ]
+
+
+def explore(truth, start, goal, **options):  # noqa: ANN001, ANN003, ANN201 - see the target
+    """Fly to ``goal`` through ``truth`` seen only by a simulated sensor, building the map in
+    flight: :func:`octopilot.flight.explore.explore` (imported on first use, as the flight
+    modules are)."""
+    from .flight.explore import explore as _explore
+
+    return _explore(truth, start, goal, **options)

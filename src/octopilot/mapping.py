@@ -33,7 +33,7 @@ from ._validate import as_bounds, as_point
 from .errors import InputError
 from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
-__all__ = ["MapBuilder", "PROB_HIT", "PROB_MISS", "CLAMP_MIN", "CLAMP_MAX"]
+__all__ = ["MapBuilder", "LiveMap", "PROB_HIT", "PROB_MISS", "CLAMP_MIN", "CLAMP_MAX"]
 
 PROB_HIT, PROB_MISS = 0.7, 0.4
 CLAMP_MIN, CLAMP_MAX = 0.12, 0.97
@@ -83,10 +83,44 @@ def _push(buf, n, value):
 
 
 @nb.njit(cache=True)
-def _insert_nb(L, seen, stamp_free, stamp_occ, scan, okey, res, o, pts, max_range,
-               hit, miss, lo, hi, free_buf, occ_buf):  # pragma: no cover - compiled
-    """One scan into log-odds ``L`` (flat), ``seen`` (flat); returns the cells updated
-    (free, occupied) and the buffers (grown if needed)."""
+def _discrete_nb(pts, stamp_end, scan, okey, res):  # pragma: no cover - compiled
+    """OctoMap's ``computeDiscreteUpdate``: each point moved to the centre of its cell, a
+    cell's second point dropped (``stamp_end``): 1 ms a depth frame where ``np.unique`` on
+    the packed keys took 7 ms. Points outside the grid are all kept, flagged in the second
+    array (the caller drops their repeats: a repeat's ray is the same, but all of it is
+    walked)."""
+    nx, ny, nz = stamp_end.shape
+    inv = 1.0 / res
+    out = np.empty_like(pts)
+    outside = np.zeros(pts.shape[0], np.bool_)
+    n = 0
+    for r in range(pts.shape[0]):
+        kx = math.floor(pts[r, 0] * inv)
+        ky = math.floor(pts[r, 1] * inv)
+        kz = math.floor(pts[r, 2] * inv)
+        a = kx + KEY_CENTER - okey[0]
+        b = ky + KEY_CENTER - okey[1]
+        c = kz + KEY_CENTER - okey[2]
+        if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz:
+            if stamp_end[a, b, c] == scan:
+                continue
+            stamp_end[a, b, c] = scan
+        else:
+            outside[n] = True
+        out[n, 0] = np.float64(np.float32((kx + 0.5) * res))
+        out[n, 1] = np.float64(np.float32((ky + 0.5) * res))
+        out[n, 2] = np.float64(np.float32((kz + 0.5) * res))
+        n += 1
+    return out[:n], outside[:n]
+
+
+@nb.njit(cache=True)
+def _traverse_nb(stamp_free, stamp_occ, scan, okey, res, o, pts, max_range, free_buf,
+                 occ_buf):  # pragma: no cover - compiled
+    """The cells one scan observes: returns how many free and occupied (their flat indices
+    first in the buffers) and the buffers (grown if needed). The updates are
+    :func:`_apply_nb`'s (kept apart: with them and the discretisation in one kernel the
+    traversal ran 2.5x slower at LLVM level 1)."""
     nx, ny, nz = stamp_free.shape
     nf = 0
     no = 0
@@ -153,20 +187,38 @@ def _insert_nb(L, seen, stamp_free, stamp_occ, scan, okey, res, o, pts, max_rang
             # rounding can step past the end cell: stop at the ray's length
             if min(tmx, min(tmy, tmz)) > length:
                 break
+    return nf, no, free_buf, occ_buf
+
+
+@nb.njit(cache=True)
+def _apply_nb(L, state, stamp_occ, scan, free_buf, nf, occ_buf, no, hit, miss, lo, hi,
+              flips):  # pragma: no cover - compiled
+    """The log-odds updates of one traversed scan (occupied wins within it); returns how many
+    cells changed between occupied and not (their flat indices first in ``flips``) and
+    ``flips`` (grown if needed)."""
     flat_occ = stamp_occ.reshape(-1)
+    nflip = 0
     for q in range(no):
         idx = occ_buf[q]
-        v = L[idx] + hit
-        L[idx] = min(max(v, lo), hi)
-        seen[idx] = 1
+        was = state[idx] == OCCUPIED
+        v = min(max(L[idx] + hit, lo), hi)
+        L[idx] = v
+        state[idx] = OCCUPIED if v > 0.0 else FREE
+        if was != (v > 0.0):
+            flips = _push(flips, nflip, idx)
+            nflip += 1
     for q in range(nf):
         idx = free_buf[q]
         if flat_occ[idx] == scan:
             continue  # occupied wins within a scan
-        v = L[idx] + miss
-        L[idx] = min(max(v, lo), hi)
-        seen[idx] = 1
-    return nf, no, free_buf, occ_buf
+        was = state[idx] == OCCUPIED
+        v = min(max(L[idx] + miss, lo), hi)
+        L[idx] = v
+        state[idx] = OCCUPIED if v > 0.0 else FREE
+        if was != (v > 0.0):
+            flips = _push(flips, nflip, idx)
+            nflip += 1
+    return nflip, flips
 
 
 class MapBuilder:
@@ -209,23 +261,41 @@ class MapBuilder:
         self.max_range = float(max_range) if max_range is not None else -1.0
         self.discretize = bool(discretize)
         self.logodds = np.zeros(n, np.float32)
-        self.seen = np.zeros(n, np.uint8)
-        # which scan last marked a cell (free / occupied), modulo 255: a byte a cell keeps
-        # the traversal's random accesses in cache (measured: int32 stamps took 1.15x as long)
+        #: (n,) uint8, FREE / OCCUPIED / UNKNOWN of each cell (flat, C order of ``shape``):
+        #: occupied above probability 0.5, free where observed, unknown where never observed
+        self.state = np.full(n, UNKNOWN, np.uint8)
+        # which scan last marked a cell (free / occupied / end cell), modulo 255: a byte a
+        # cell keeps the traversal's random accesses in cache (measured: int32 stamps took
+        # 1.15x as long)
         self._stamp_free = np.zeros(self.shape, np.uint8)
         self._stamp_occ = np.zeros(self.shape, np.uint8)
+        self._stamp_end = np.zeros(self.shape, np.uint8)
         self._scan = 0
         self._free_buf = np.empty(1 << 16, np.int64)
         self._occ_buf = np.empty(1 << 14, np.int64)
+        self._flips = np.empty(1 << 12, np.int64)
         self.hit, self.miss = _logodds(PROB_HIT), _logodds(PROB_MISS)
         self.lo, self.hi = _logodds(CLAMP_MIN), _logodds(CLAMP_MAX)
         self.scans = 0
+        self._nflip = 0
+
+    @property
+    def seen(self) -> np.ndarray:
+        """(n,) bool, flat: cells observed at least once."""
+        return self.state != UNKNOWN
+
+    @property
+    def flipped(self) -> np.ndarray:
+        """Flat indices of the cells the last :meth:`insert` turned occupied or back (what a
+        distance field must update; read :attr:`state` for which way)."""
+        return self._flips[:self._nflip]
 
     def insert(self, origin: object, points: np.ndarray, *,
                misses: np.ndarray | None = None) -> tuple[int, int]:
         """Integrate one scan: sensor ``origin`` (3,), world ``points`` (n, 3) (NaN rows are
         dropped); ``misses`` (k, 3) unit directions of no-return rays, cleared up to
-        ``max_range``. Returns (free, occupied) cells updated."""
+        ``max_range``. Returns (free, occupied) cells updated; :attr:`flipped` lists the cells
+        whose occupancy changed."""
         o = as_point(origin, "sensor origin")
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         p = p[np.isfinite(p).all(axis=1)]
@@ -235,31 +305,331 @@ class MapBuilder:
         # OctoMap holds coordinates as single-precision floats: so do its rays here
         p = p.astype(np.float32).astype(np.float64)
         o = o.astype(np.float32).astype(np.float64)
-        if self.discretize and len(p):
-            # OctoMap's computeDiscreteUpdate: one point per cell, at its centre, then the
-            # range cut as for any point
-            keys = unique_cells(np.floor(p * (1.0 / self.resolution)))
-            p = ((keys + 0.5) * self.resolution).astype(np.float32).astype(np.float64)
         self._scan += 1
         if self._scan > 255:  # the byte wraps: start the stamps afresh
             self._stamp_free[...] = 0
             self._stamp_occ[...] = 0
+            self._stamp_end[...] = 0
             self._scan = 1
         self.scans += 1
-        nf, no, self._free_buf, self._occ_buf = _insert_nb(
-            self.logodds, self.seen, self._stamp_free, self._stamp_occ, self._scan,
-            self.origin_key, self.resolution, o, np.ascontiguousarray(p),
-            self.max_range, self.hit, self.miss, self.lo, self.hi, self._free_buf,
-            self._occ_buf)
+        p = np.ascontiguousarray(p)
+        if self.discretize:
+            p, out = _discrete_nb(p, self._stamp_end, self._scan, self.origin_key,
+                                  self.resolution)
+            if out.any():  # cell centres: their keys come back exactly
+                keys = unique_cells(np.floor(p[out] * (1.0 / self.resolution)))
+                far = ((keys + 0.5) * self.resolution).astype(np.float32).astype(np.float64)
+                p = np.ascontiguousarray(np.vstack([p[~out], far]))
+        nf, no, self._free_buf, self._occ_buf = _traverse_nb(
+            self._stamp_free, self._stamp_occ, self._scan, self.origin_key, self.resolution,
+            o, p, self.max_range, self._free_buf, self._occ_buf)
+        self._nflip, self._flips = _apply_nb(
+            self.logodds, self.state, self._stamp_occ, self._scan, self._free_buf, nf,
+            self._occ_buf, no, self.hit, self.miss, self.lo, self.hi, self._flips)
         return int(nf), int(no)
+
+    def mark_free(self, cells: np.ndarray) -> None:
+        """Declare flat cell indices observed free where nothing was observed yet (what an
+        operator vouches for, e.g. the take-off column); observed cells are left as they
+        are."""
+        idx = np.asarray(cells, dtype=np.int64).ravel()
+        idx = idx[self.state[idx] == UNKNOWN]
+        self.state[idx] = FREE
+        self.logodds[idx] = np.minimum(self.logodds[idx], np.float32(self.miss))
 
     def occupancy(self, *, unknown: str = "free") -> OccupancyMap:
         """The map so far: occupied above probability 0.5, free where observed, unknown where
         never observed."""
-        state = np.full(self.shape, UNKNOWN, np.uint8)
-        seen = self.seen.reshape(self.shape).astype(bool)
-        L = self.logodds.reshape(self.shape)
-        state[seen & (L > 0)] = OCCUPIED
-        state[seen & (L <= 0)] = FREE
-        return OccupancyMap(state, resolution=self.resolution, origin_key=self.origin_key,
+        return OccupancyMap(self.state.reshape(self.shape).copy(), resolution=self.resolution, origin_key=self.origin_key,
                             bounds=self.bounds, unknown=unknown)
+
+
+@nb.njit(cache=True)
+def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, offdist, cap,
+                     mark, epoch, dirty):  # pragma: no cover - compiled
+    """Bring the capped distance field up to date after ``flips`` (cells that turned occupied
+    or back); returns how many cells it rewrote and ``dirty`` (grown if needed).
+
+    ``field`` holds, per cell, the distance from its centre to the nearest blocked cell
+    centre when that is below ``cap``, else ``cap``; ``offsets`` are every offset closer than
+    ``cap`` sorted by ``offdist`` (float32 metres). A cell that turned blocked lowers the field
+    within ``cap`` of it (a ball of minima). A cell that turned free can only raise the cells
+    whose value is its distance from them (it was their nearest); those alone are recomputed,
+    by scanning the sorted offsets to the first blocked cell."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    nq = offsets.shape[0]
+    for q in range(nflip):
+        f = flips[q]
+        blocked[f] = state[f] == OCCUPIED or veto[f] != 0
+    nd = 0
+    for q in range(nflip):
+        f = flips[q]
+        if blocked[f]:
+            continue
+        i = f // (ny * nz)
+        j = (f // nz) % ny
+        k = f % nz
+        for t in range(nq):
+            a = i + offsets[t, 0]
+            b = j + offsets[t, 1]
+            c = k + offsets[t, 2]
+            if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
+                continue
+            x = (a * ny + b) * nz + c
+            if field[x] == offdist[t] and mark[x] != epoch:
+                mark[x] = epoch
+                dirty = _push(dirty, nd, x)
+                nd += 1
+    for q in range(nd):
+        x = dirty[q]
+        i = x // (ny * nz)
+        j = (x // nz) % ny
+        k = x % nz
+        best = cap
+        for t in range(nq):
+            if offdist[t] >= best:
+                break
+            a = i + offsets[t, 0]
+            b = j + offsets[t, 1]
+            c = k + offsets[t, 2]
+            if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
+                continue
+            if blocked[(a * ny + b) * nz + c]:
+                best = offdist[t]  # sorted: the first blocked cell is the nearest
+                break
+        field[x] = best
+    n = nd
+    for q in range(nflip):
+        f = flips[q]
+        if not blocked[f]:
+            continue
+        i = f // (ny * nz)
+        j = (f // nz) % ny
+        k = f % nz
+        for t in range(nq):
+            a = i + offsets[t, 0]
+            b = j + offsets[t, 1]
+            c = k + offsets[t, 2]
+            if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
+                continue
+            x = (a * ny + b) * nz + c
+            if offdist[t] < field[x]:
+                field[x] = offdist[t]
+                n += 1
+    return n, dirty
+
+
+@helper
+def _ball_cell_dist(px, py, pz, ox, oy, oz, res, a, b, c):
+    lo = ox + a * res
+    dx = max(lo - px, 0.0, px - (lo + res))
+    lo = oy + b * res
+    dy = max(lo - py, 0.0, py - (lo + res))
+    lo = oz + c * res
+    dz = max(lo - pz, 0.0, pz - (lo + res))
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@nb.njit(cache=True)
+def known_free_reach_nb(state, origin, res, pts, arc, s0, s1, radius,
+                        offsets):  # pragma: no cover - compiled
+    """How far along the polyline ``pts`` (cumulative length ``arc``) from arc length ``s0``
+    towards ``s1`` a ball of ``radius`` can slide into cells observed FREE only: the largest
+    ``s`` (``s0 <= s <= s1``) it reaches. A cell not observed free that the ball at ``s0``
+    already touches does not stop it while the ball moves no nearer to that cell (the vehicle
+    may always back away from what it has just seen beside it). Samples every quarter cell
+    and widens the ball by half that step, so the continuous sweep between samples is
+    covered; ``offsets`` reach ``radius`` plus two cells."""
+    nx, ny, nz = state.shape
+    step = 0.25 * res
+    rr = radius + 0.5 * step
+    n = pts.shape[0]
+    seg = 0
+    s = s0
+    last_ok = s0
+    qx, qy, qz = 0.0, 0.0, 0.0
+    first = True
+    while True:
+        while seg < n - 2 and arc[seg + 1] < s:
+            seg += 1
+        ln = arc[seg + 1] - arc[seg]
+        u = 0.0 if ln <= 0.0 else min(max((s - arc[seg]) / ln, 0.0), 1.0)
+        px = pts[seg, 0] + u * (pts[seg + 1, 0] - pts[seg, 0])
+        py = pts[seg, 1] + u * (pts[seg + 1, 1] - pts[seg, 1])
+        pz = pts[seg, 2] + u * (pts[seg + 1, 2] - pts[seg, 2])
+        if first:
+            qx, qy, qz = px, py, pz
+        i = int(math.floor((px - origin[0]) / res))
+        j = int(math.floor((py - origin[1]) / res))
+        k = int(math.floor((pz - origin[2]) / res))
+        ox, oy, oz = origin[0], origin[1], origin[2]
+        for t in range(offsets.shape[0]):
+            a = i + offsets[t, 0]
+            b = j + offsets[t, 1]
+            c = k + offsets[t, 2]
+            d = _ball_cell_dist(px, py, pz, ox, oy, oz, res, a, b, c)
+            if d >= rr:
+                continue
+            if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and state[a, b, c] == FREE:
+                continue
+            if not first:
+                d0 = _ball_cell_dist(qx, qy, qz, ox, oy, oz, res, a, b, c)
+                if d0 < rr and d >= d0 - 1e-12:
+                    continue  # touched at s0 already, and no nearer now
+            if first:
+                continue  # the ball at s0 is where the vehicle is: only moving on counts
+            return last_ok
+        first = False
+        last_ok = s
+        if s >= s1:
+            return s1
+        s = min(s + step, s1)
+
+
+def _offsets_within(cells: float) -> tuple[np.ndarray, np.ndarray]:
+    """Integer offsets strictly within ``cells`` of the origin, sorted by length (cells)."""
+    n = int(math.ceil(cells))
+    ax = np.arange(-n, n + 1)
+    g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    d = np.sqrt((g.astype(np.float64) ** 2).sum(axis=1))
+    keep = d < cells
+    order = np.argsort(d[keep], kind="stable")
+    return np.ascontiguousarray(g[keep][order], dtype=np.int64), d[keep][order]
+
+
+class LiveMap:
+    """A vehicle's own map while it is built: :class:`MapBuilder`'s cells, the
+    :class:`~octopilot.occupancy.OccupancyMap` planners read (unknown counted free: the
+    optimistic map) and its clearance field, kept up to date frame by frame.
+
+    The field is capped at ``field_cap`` metres: exact (as ``edt`` computes it) wherever the
+    nearest occupied cell centre is closer, ``field_cap`` elsewhere, which is all a
+    :class:`~octopilot.collision.CollisionChecker` of radius ``r`` needs while ``field_cap``
+    exceeds ``r`` plus its margins (:meth:`cap_for`). Each :meth:`insert` updates only what
+    the cells that changed can reach (:func:`_field_update_nb`), never the whole grid; a
+    checker built on :attr:`map` sees every update (it reads the same arrays).
+
+    Parameters
+    ----------
+    bounds, resolution, max_range, discretize : as :class:`MapBuilder`.
+    field_cap : float, metres.
+    """
+
+    def __init__(self, bounds: object, resolution: float, *, field_cap: float,
+                 max_range: float = -1.0, discretize: bool = True) -> None:
+        self.builder = MapBuilder(bounds, resolution, max_range=max_range,
+                                  discretize=discretize)
+        b = self.builder
+        if not (field_cap > resolution and math.isfinite(field_cap)):
+            raise InputError(f"field cap must exceed the resolution, got {field_cap!r}")
+        self.field_cap = float(np.float32(field_cap))
+        offsets, d = _offsets_within(field_cap / b.resolution)
+        self._offsets = offsets
+        self._offdist = (d * b.resolution).astype(np.float32)
+        n = b.state.size
+        self._blocked = np.zeros(n, np.bool_)
+        self._veto = np.zeros(n, np.uint8)
+        self._field = np.full(n, self.field_cap, np.float32)
+        self._mark = np.zeros(n, np.uint32)
+        self._epoch = 0
+        self._dirty = np.empty(1 << 12, np.int64)
+        self.map = OccupancyMap(b.state.reshape(b.shape), resolution=b.resolution,
+                                origin_key=b.origin_key, bounds=b.bounds, unknown="free")
+        # the planners' views of the arrays this class updates (read-only to them)
+        for name, arr in (("blocked", self._blocked), ("occupied", self._blocked),
+                          ("clearance_field", self._field)):
+            v = arr.reshape(b.shape).view()
+            v.setflags(write=False)
+            self.map.__dict__[name] = v
+        self._reach_offsets = np.zeros((0, 3), np.int64)  # per radius: known_free_reach
+        self._reach_radius = math.nan
+        self.last_update = 0
+
+    @staticmethod
+    def cap_for(radius: float, resolution: float) -> float:
+        """The smallest field cap a checker of ``radius`` on this grid is exact with: its
+        radius and margin (a quarter cell), four margins of sphere-tracing step, and twice the
+        bound's slack (a cell's half diagonal at each end)."""
+        tol = 0.25 * resolution
+        return float(radius + 5.0 * tol + 2.0 * math.sqrt(3.0) * resolution)
+
+    @property
+    def resolution(self) -> float:
+        return self.builder.resolution
+
+    def insert(self, origin: object, points: np.ndarray, *,
+               misses: np.ndarray | None = None) -> int:
+        """Integrate one scan (:meth:`MapBuilder.insert`) and update the field; returns the
+        number of cells whose occupancy changed."""
+        b = self.builder
+        b.insert(origin, points, misses=misses)
+        flips = b.flipped
+        self._update(flips)
+        return len(flips)
+
+    def _update(self, flips: np.ndarray) -> None:
+        if len(flips):
+            b = self.builder
+            self._epoch += 1
+            self.last_update, self._dirty = _field_update_nb(
+                self._field, self._blocked, b.state, self._veto, np.array(b.shape, np.int64),
+                flips, len(flips), self._offsets, self._offdist, np.float32(self.field_cap),
+                self._mark, np.uint32(self._epoch), self._dirty)
+
+    def veto(self, cells: np.ndarray) -> int:
+        """Count flat cell indices blocked for planning from now on, whatever is observed
+        there (cells a sensor cannot observe from where the vehicle can be: a plan through
+        them would wait for ever); the built map is not changed. Returns how many were not
+        blocked yet."""
+        idx = np.unique(np.asarray(cells, dtype=np.int64).ravel())
+        idx = idx[~self._blocked[idx]]
+        self._veto[idx] = 1
+        self._update(np.ascontiguousarray(idx))
+        return len(idx)
+
+    def mark_free(self, cells: np.ndarray) -> None:
+        """:meth:`MapBuilder.mark_free` (unknown cells only: the field does not change)."""
+        self.builder.mark_free(cells)
+
+    def cells_near_segment(self, a: object, b: object, radius: float) -> np.ndarray:
+        """Flat indices of the grid cells whose cube comes within ``radius`` of segment a-b."""
+        pa, pb = as_point(a, "a"), as_point(b, "b")
+        bl = self.builder
+        res = bl.resolution
+        org = (bl.origin_key - KEY_CENTER) * res
+        lo = np.floor((np.minimum(pa, pb) - radius - org) / res).astype(int)
+        hi = np.floor((np.maximum(pa, pb) + radius - org) / res).astype(int)
+        lo = np.maximum(lo, 0)
+        hi = np.minimum(hi, np.array(bl.shape) - 1)
+        if np.any(hi < lo):
+            return np.zeros(0, np.int64)
+        ax = [np.arange(lo[d], hi[d] + 1) for d in range(3)]
+        ijk = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)
+        cmin = org + ijk * res
+        # the segment sampled every tenth of a cell, the ball widened by half that: the
+        # distance to a cube changes no faster than the point moves, so no cube is missed
+        length = float(np.linalg.norm(pb - pa))
+        n = max(2, int(math.ceil(length / (0.1 * res))) + 1)
+        reach = radius + 0.5 * length / (n - 1)
+        keep = np.zeros(len(ijk), bool)
+        for t in np.linspace(0.0, 1.0, n):
+            p = pa + t * (pb - pa)
+            d = np.maximum(np.maximum(cmin - p, p - (cmin + res)), 0.0)
+            keep |= (d * d).sum(axis=1) < reach * reach
+        sel = ijk[keep]
+        return (sel[:, 0] * bl.shape[1] + sel[:, 1]) * bl.shape[2] + sel[:, 2]
+
+    def known_free_reach(self, path: np.ndarray, arc: np.ndarray, s0: float, s1: float,
+                         radius: float) -> float:
+        """:func:`known_free_reach_nb` on this map: how far along ``path`` from ``s0`` (up to
+        ``s1``) a ball of ``radius`` stays in cells observed free."""
+        if radius != self._reach_radius:
+            self._reach_offsets = _offsets_within(radius / self.resolution + 2.0)[0]
+            self._reach_radius = radius
+        bl = self.builder
+        org = (bl.origin_key - KEY_CENTER) * bl.resolution
+        return float(known_free_reach_nb(
+            bl.state.reshape(bl.shape), org.astype(np.float64), bl.resolution,
+            np.ascontiguousarray(path, dtype=np.float64),
+            np.ascontiguousarray(arc, dtype=np.float64), float(s0), float(s1), float(radius),
+            self._reach_offsets))

@@ -132,9 +132,25 @@ def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
     return out
 
 
-def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float) -> np.ndarray:
+#: rays per thread below which one thread casts them all
+_THREAD_MIN_RAYS = 8192
+_POOL: list = []
+
+
+def _pool(n: int):
+    """A thread pool of ``n`` workers, made once (the cast kernel releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if not _POOL or _POOL[0][0] != n:
+        _POOL[:] = [(n, ThreadPoolExecutor(max_workers=n, thread_name_prefix="octopilot-rays"))]
+    return _POOL[0][1]
+
+
+def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float, *,
+              threads: int | None = None) -> np.ndarray:
     """Ranges (metres, ``inf`` for no return) of unit rays ``dirs`` (n, 3) from ``origin``
-    against the occupied cells of ``occupancy``."""
+    against the occupied cells of ``occupancy``; ``threads`` (default: the machine's cores, at
+    most 4) share the rays of a large frame: 1.9x on this 2-core machine's depth frames."""
     o = as_point(origin, "sensor origin")
     if not occupancy.contains(o):
         raise InputError(f"sensor origin {o.round(3).tolist()} is outside the map")
@@ -144,8 +160,19 @@ def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float) -> 
     # the clearance field is to blocked cells; here only occupied cells stop a ray, and
     # unknown ones counted as blocked only make leaps shorter (still exact)
     clear = occupancy.clearance_field
-    _cast_nb(occ, clear, occupancy.origin, float(occupancy.resolution), o, d,
-             float(max_range), out)
+    import os
+
+    n = max(1, min(4, os.cpu_count() or 1)) if threads is None else max(1, int(threads))
+    n = min(n, max(1, len(d) // _THREAD_MIN_RAYS))
+    args = (occ, clear, occupancy.origin, float(occupancy.resolution), o)
+    if n == 1:
+        _cast_nb(*args, d, float(max_range), out)
+        return out
+    cuts = np.linspace(0, len(d), n + 1).astype(int)
+    jobs = [_pool(n).submit(_cast_nb, *args, d[a:b], float(max_range), out[a:b])
+            for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+    for j in jobs:
+        j.result()
     return out
 
 
@@ -205,12 +232,16 @@ class DepthCamera:
         self.min_range, self.max_range = float(min_range), float(max_range)
         self.rate_hz = float(rate_hz)
         self.noise = float(noise)
+        #: half the vertical field of view, rad (how steeply up and down it sees)
+        self.half_vfov = math.radians(vfov_deg) / 2
         u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
         # optical ray of each pixel in FLU: forward 1, left -(u - cx)/fx, up -(v - cy)/fy
         ray = np.stack([np.ones_like(u), -(u - self.cx) / self.fx, -(v - self.cy) / self.fy],
                        axis=-1).reshape(-1, 3)
         self._ray_z = ray  # forward component 1: depth = t along this un-normalised ray
         self._norm = np.linalg.norm(ray, axis=1)
+        self._inv_norm = 1.0 / self._norm
+        self._norm_max = float(self._norm.max())
         self._dirs = ray / self._norm[:, None]
 
     def frame(self, occupancy, position: object, rot: object = None, *,
@@ -220,18 +251,19 @@ class DepthCamera:
         p = as_point(position, "camera position")
         r = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
         dirs_w = self._dirs @ r.T
-        ranges = cast_rays(occupancy, p, dirs_w, self.max_range * float(self._norm.max()))
-        depth = ranges / self._norm  # along the optical axis
+        ranges = cast_rays(occupancy, p, dirs_w, self.max_range * self._norm_max)
+        depth = ranges * self._inv_norm  # along the optical axis
         if self.noise > 0:
             rng = rng_from_seed(seed)
-            depth = depth + rng.normal(0.0, 1.0, depth.shape) * self.noise * np.where(
-                np.isfinite(depth), depth, 0.0)
-        depth = np.where((depth >= self.min_range) & (depth <= self.max_range), depth, np.nan)
-        ranges = depth * self._norm
-        ok = np.isfinite(ranges)
-        pts_b = self._ray_z[ok] * depth[ok, None]
+            hit = np.flatnonzero(np.isfinite(depth))
+            d = depth[hit]
+            depth[hit] = d + rng.standard_normal(len(hit)) * (self.noise * d)
+        ok = (depth >= self.min_range) & (depth <= self.max_range)  # NaN and inf fail
+        dk = depth[ok]
+        pts_b = self._ray_z[ok] * dk[:, None]
         pts_w = p[None, :] + pts_b @ r.T
         misses = dirs_w[~ok]
+        depth[~ok] = np.nan
         return SensorFrame(p, r, pts_w, pts_b, misses, self.max_range,
                            depth.reshape(self.height, self.width).astype(np.float32))
 
@@ -249,6 +281,8 @@ class Lidar:
         self.min_range, self.max_range = float(min_range), float(max_range)
         self.rate_hz = float(rate_hz)
         self.noise = float(noise)
+        #: half the vertical field of view, rad (how steeply up and down it sees)
+        self.half_vfov = math.radians(vfov_deg) / 2 if beams > 1 else 0.0
         el = np.radians(np.linspace(-vfov_deg / 2, vfov_deg / 2, beams)) if beams > 1 \
             else np.zeros(1)
         az = np.radians(np.arange(0.0, 360.0, az_step_deg))

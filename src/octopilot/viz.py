@@ -364,6 +364,7 @@ def plot_3d_html(
     colors: Mapping[str, str] | None = None,
     max_faces: int = 100_000,
     include_plotlyjs: bool | str = True,
+    overlay: Any = None,
 ) -> Path:
     """Write an interactive 3D view (plotly) of the occupied voxels and the paths.
 
@@ -381,6 +382,9 @@ def plot_3d_html(
     include_plotlyjs : bool or str
         ``True`` embeds plotly.js (self-contained, works offline); ``"directory"`` writes it once
         as ``plotly.min.js`` beside the HTML (for reports with many views).
+    overlay : OccupancyMap, optional
+        A second map drawn translucent grey under the first (``explore``: the truth under the
+        map the vehicle built).
 
     Returns
     -------
@@ -401,6 +405,13 @@ def plot_3d_html(
     _, res, _ = _map_arrays(occupancy)
     verts, tris, k = surface_mesh(occupancy, max_faces=int(max_faces))
     traces: list[Any] = []
+    if overlay is not None:
+        ov, ot, ok = surface_mesh(overlay, max_faces=int(max_faces))
+        if len(ot):
+            traces.append(go.Mesh3d(
+                x=ov[:, 0], y=ov[:, 1], z=ov[:, 2], i=ot[:, 0], j=ot[:, 1], k=ot[:, 2],
+                color="#9a9a9a", opacity=0.25, flatshading=True, showlegend=True,
+                name=f"truth ({overlay.resolution * ok:.3g} m voxels)", hoverinfo="skip"))
     if len(tris):
         traces.append(go.Mesh3d(
             x=verts[:, 0], y=verts[:, 1], z=verts[:, 2],

@@ -18,7 +18,8 @@ from ..errors import OctopilotError
 __all__ = ["main", "build_parser"]
 
 # Subcommand modules, in the order `octopilot --help` lists them.
-_COMMANDS = ("demo", "convert", "info", "check", "plan", "bench", "report", "fly", "sim")
+_COMMANDS = ("demo", "convert", "info", "check", "plan", "bench", "report", "fly", "explore",
+             "sim")
 
 
 class _Parser(argparse.ArgumentParser):

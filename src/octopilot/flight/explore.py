@@ -1,0 +1,945 @@
+"""Fly to a goal through a world never seen before: sense, map, replan, never enter the unseen.
+
+The vehicle starts with an empty map. Each sensor frame (:mod:`octopilot.sensors`, ray-cast
+against the ground-truth map from the vehicle's *true* pose, as a real camera sees from where
+the vehicle really is) is integrated at the vehicle's *estimated* pose into its own map
+(:class:`~octopilot.mapping.LiveMap`: OctoMap's sensor model, the clearance field updated for
+the cells that changed). Plans are made on that map with unknown space free (optimistic).
+
+Safety rule (stated, and checked by :meth:`Explorer.setpoint_gate` on every setpoint):
+
+- the setpoint only moves along the current plan, and only as far as a ball of the vehicle's
+  radius plus its tracking budget stays inside cells the map has *observed free*
+  (:meth:`~octopilot.mapping.LiveMap.known_free_reach`);
+- its speed is at most ``sqrt(2 a d)``, ``d`` the observed-free distance left ahead and ``a``
+  the braking the explorer counts on (1 m/s^2, a third of PX4's ``MPC_ACC_HOR``): wherever
+  it is, it can stop inside observed-free space;
+- with a depth camera the vehicle yaws to look along the path and does not advance while the
+  path ahead lies more than 25 degrees off its heading (the camera sees 43.5 degrees to
+  each side); where nothing ahead can be observed it stops, turns a full circle to look, and
+  then plans through observed-free space only;
+- the take-off column above the start, and a ball around the start (:func:`start_room`:
+  1.4 m for the depth camera and a 0.45 m ball at 0.1 m), are the one space taken on trust: the operator puts the vehicle where it can take
+  off and start moving (a forward camera cannot see straight up, nor the top, bottom and
+  sides of the vehicle's own ball until it has moved most of a metre). They are marked
+  observed free before the flight, where the first frames have not seen otherwise.
+
+Replanning: when a frame makes the rest of the plan collide on the vehicle's map, every
+``replan_period`` seconds of vehicle time (the map grew), and when the setpoint is held.
+Every replan is bounded by the planner's ``time_limit``. When the optimistic map has no path
+twice in a row, the goal is unreachable: the vehicle stops where it is (observed free), and
+lands.
+
+Attitude: the vehicle's heading is read from the truth's attitude (an autopilot's attitude
+estimate is within a degree or two; the position estimate is what matters and is used).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._validate import as_point, as_radius
+from ..errors import FlightError, InputError, PlanningError, VehicleTimeoutError
+from ..occupancy import OccupancyMap
+
+__all__ = ["Explorer", "ExploreResult", "explore", "make_sensor", "SENSORS",
+           "quaternion_to_enu_rotation"]
+
+SENSORS = ("depth", "lidar")
+#: braking the safety rule counts on, m/s^2 (PX4's MPC_ACC_HOR is 3)
+BRAKE = 1.0
+#: heading error beyond which a depth-camera vehicle turns before it advances, rad
+TURN_FIRST = math.radians(25.0)
+#: how far ahead along the plan the vehicle looks (its yaw target), m
+LOOK_AHEAD = 1.5
+
+
+def start_room(radius: float, resolution: float, half_vfov: float) -> float:
+    """Radius of the ball around the start taken on trust: the cells the vehicle's ball
+    touches reach ``radius + sqrt(3) res`` above and below it, and a sensor that sees at most
+    ``half_vfov`` up or down observes the top of that from ``(radius + sqrt(3) res) / tan``
+    away only. 1.4 m for a 0.45 m ball at 0.1 m with the depth camera (29 deg)."""
+    reach = radius + math.sqrt(3.0) * resolution
+    return reach / math.sin(max(half_vfov, math.radians(5.0))) + resolution
+_LANDED_ON_GROUND = 1
+
+
+def make_sensor(kind: str, *, max_range: float | None = None, fov_deg: float | None = None,
+                noise: float | None = None, seed: int | None = None) -> Any:
+    """The sensor named ``kind`` (``depth`` or ``lidar``) with the issue's defaults."""
+    from ..sensors import DepthCamera, Lidar
+
+    if kind not in SENSORS:
+        raise InputError(f"unknown sensor {kind!r}: choose depth or lidar")
+    for name, v in (("sensor range", max_range), ("field of view", fov_deg)):
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise InputError(f"the {name} must be positive, got {v!r}")
+    if kind == "depth":
+        kw: dict[str, Any] = {}
+        if max_range is not None:
+            kw["max_range"] = max_range
+        if fov_deg is not None:
+            if fov_deg >= 180:
+                raise InputError(f"a depth camera's field of view must be below 180 deg, got "
+                                 f"{fov_deg:g}")
+            kw["hfov_deg"] = fov_deg
+            kw["vfov_deg"] = fov_deg * 58.0 / 87.0
+        if noise is not None:
+            kw["noise"] = noise
+        return DepthCamera(**kw)
+    kw = {}
+    if max_range is not None:
+        kw["max_range"] = max_range
+    if fov_deg is not None:
+        kw["vfov_deg"] = fov_deg
+    if noise is not None:
+        kw["noise"] = noise
+    return Lidar(**kw)
+
+
+def quaternion_to_enu_rotation(q: np.ndarray) -> np.ndarray:
+    """Body FLU -> world ENU rotation from a PX4 attitude ``(w, x, y, z)``, body FRD -> NED."""
+    w, x, y, z = (float(v) for v in q)
+    r = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+    ned_to_enu = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    flu_to_frd = np.diag([1.0, -1.0, -1.0])
+    return ned_to_enu @ r @ flu_to_frd
+
+
+def _yaw_of(rot: np.ndarray) -> float:
+    return math.atan2(rot[1, 0], rot[0, 0])
+
+
+def _wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+def _arc(path: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+
+
+def _point_at(path: np.ndarray, arc: np.ndarray, s: float) -> np.ndarray:
+    s = min(max(s, 0.0), float(arc[-1]))
+    i = int(np.searchsorted(arc, s, side="right") - 1)
+    i = min(max(i, 0), len(path) - 2)
+    ln = arc[i + 1] - arc[i]
+    u = 0.0 if ln <= 0 else (s - arc[i]) / ln
+    return path[i] + u * (path[i + 1] - path[i])
+
+
+def _on_polyline(p: np.ndarray, poly: np.ndarray, tol: float = 1e-6) -> bool:
+    a, b = poly[:-1], poly[1:]
+    d = b - a
+    ln2 = np.maximum((d * d).sum(axis=1), 1e-18)
+    u = np.clip(((p - a) * d).sum(axis=1) / ln2, 0.0, 1.0)
+    return bool((np.linalg.norm(a + u[:, None] * d - p, axis=1) <= tol).any())
+
+
+@dataclass(frozen=True)
+class ExploreResult:
+    """What one exploration flight did.
+
+    Attributes
+    ----------
+    status : ``"reached"`` (at the goal, landed), ``"unreachable"`` (the map proved no way to
+        the goal: stopped in observed-free space, landed), ``"stuck"`` (no way through
+        observed space could be seen), ``"timeout"``.
+    message : str, one line saying what happened.
+    flight_time_s : float, vehicle seconds from arming to touchdown.
+    path_length : float, metres flown (the truth's track when there is one, else the
+        estimate's).
+    replans : int, plans made after the first.
+    plans : tuple of (n, 3) arrays, every plan adopted, in order (world ENU).
+    track : (n, 3) estimated positions (world ENU) from arming on; ``truth`` the true ones
+        (or None without a truth link).
+    true_min_clearance : float, smallest clearance of the airborne true track to the
+        ground-truth map (nan without truth); ``min_clearance`` the same of the estimate.
+    frame_ms : (k, 3) per sensor frame: ray casting, map update (with the clearance field),
+        total, milliseconds.
+    replan_ms : (m,) milliseconds per replan.
+    frames : int; frame_rate : float, frames per vehicle second in flight.
+    built_map : OccupancyMap, the vehicle's map at the end (unknown cells UNKNOWN).
+    map_path : Path or None, where the built map was written (``.bt``).
+    log_path : Path or None.
+    radius, speed : float.
+    """
+
+    status: str
+    message: str
+    flight_time_s: float
+    path_length: float
+    replans: int
+    plans: tuple[np.ndarray, ...]
+    track: np.ndarray
+    truth: np.ndarray | None
+    true_min_clearance: float
+    min_clearance: float
+    frame_ms: np.ndarray
+    replan_ms: np.ndarray
+    frames: int
+    frame_rate: float
+    built_map: OccupancyMap
+    map_path: Path | None = None
+    log_path: Path | None = None
+    radius: float = math.nan
+    speed: float = math.nan
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def reached(self) -> bool:
+        return self.status == "reached"
+
+
+def check_ends(truth: OccupancyMap, start: np.ndarray, goal: np.ndarray,
+               radius: float) -> None:
+    """Start and goal inside the map and clear of the truth's obstacles for ``radius``
+    (:class:`~octopilot.errors.InputError` naming which and why): the truth's own words,
+    before anything flies."""
+    from ..collision import CollisionChecker
+
+    tchk = CollisionChecker(truth, radius)
+    for what, p in (("start", start), ("goal", goal)):
+        if not truth.contains(p):
+            lo, hi = truth.bounds
+            raise InputError(f"the {what} {p.round(3).tolist()} is outside the map (x "
+                             f"{lo[0]:g}..{hi[0]:g}, y {lo[1]:g}..{hi[1]:g}, z "
+                             f"{lo[2]:g}..{hi[2]:g})")
+        if not tchk.point_free(p, count=False):
+            c = float(tchk.clearance(p.reshape(1, 3))[0])
+            raise InputError(f"the {what} {p.round(3).tolist()} is inside an obstacle of the "
+                             f"truth for radius {radius:g} m (clearance {c:.3f} m)")
+
+
+class Explorer:
+    """The exploring vehicle's mind: its sensor, its map, its plan and its setpoint.
+
+    Usable without a vehicle: :meth:`sense` takes a pose, :meth:`advance` gives the next
+    setpoint; :func:`explore` drives it with PX4 over MAVLink.
+
+    Parameters
+    ----------
+    truth : OccupancyMap, what the sensor sees (never read by the planning side).
+    start, goal : (3,) world ENU; the vehicle takes off below ``start``.
+    sensor : DepthCamera or Lidar.
+    radius : float, the vehicle's radius, m.
+    margin : float, metres added to the radius for planning and for the observed-free ball
+        (the tracking budget).
+    speed : float, m/s.
+    resolution : float, the vehicle map's cell (default the truth's).
+    planner : str, registry name (default ``thetastar``); ``time_limit`` s bounds each replan.
+    replan_period : float, vehicle seconds between periodic replans.
+    ground : float, world z the vehicle stands on at the start.
+    map_range : float, metres: returns beyond are cut (they clear, mark nothing); default
+        the sensor's range.
+    """
+
+    def __init__(self, truth: OccupancyMap, start: object, goal: object, *, sensor: Any,
+                 radius: float = 0.4, margin: float = 0.05, speed: float = 1.0,
+                 resolution: float | None = None, planner: str = "thetastar",
+                 time_limit: float = 0.3, replan_period: float = 2.0, ground: float = 0.0,
+                 map_range: float | None = None, seed: int | None = 0,
+                 planner_options: dict[str, Any] | None = None) -> None:
+        from ..collision import CollisionChecker
+        from ..mapping import LiveMap
+        from ..planners import get_planner
+
+        if not isinstance(truth, OccupancyMap):
+            raise InputError(f"expected an OccupancyMap truth, got {type(truth).__name__}")
+        self.truth = truth
+        self.radius = as_radius(radius, "radius")
+        if not (margin >= 0 and math.isfinite(margin)):
+            raise InputError(f"margin must be metres >= 0, got {margin!r}")
+        self.margin = float(margin)
+        if not (speed > 0 and math.isfinite(speed)):
+            raise InputError(f"speed must be > 0 m/s, got {speed!r}")
+        self.speed = float(speed)
+        if not (time_limit > 0 and math.isfinite(time_limit)):
+            raise InputError(f"time limit must be > 0 s, got {time_limit!r}")
+        self.time_limit = float(time_limit)
+        self.replan_period = float(replan_period)
+        get_planner(planner)  # unknown names fail here, with the list
+        self.planner_name = planner
+        self.planner_options = dict(planner_options or {})
+        self.sensor = sensor
+        self.start = as_point(start, "start")
+        self.goal = as_point(goal, "goal")
+        res = truth.resolution if resolution is None else float(resolution)
+        self.r_plan = self.radius + self.margin
+        #: the radius plans keep (that of the observed-free ball: doors a vehicle fits through
+        #: with a few centimetres to spare must stay open to it)
+        self.r_search = self.r_plan
+        b = truth.bounds
+        rng = float(sensor.max_range if map_range is None else map_range)
+        if not (rng > 0 and math.isfinite(rng)):
+            raise InputError(f"the mapping range must be positive, got {map_range!r}")
+        self.live = LiveMap(np.stack([b[0], b[1]], axis=1).ravel(), res,
+                            field_cap=LiveMap.cap_for(self.r_search, res) + 0.05,
+                            max_range=rng, discretize=True)
+        check_ends(truth, self.start, self.goal, self.radius)
+        self.ground = float(ground)
+        self.takeoff = np.array([self.start[0], self.start[1], self.ground])
+        self.rng = np.random.default_rng(seed)
+        # the take-off column and room to start moving, taken on trust (module docstring)
+        self.live.mark_free(self.live.cells_near_segment(
+            self.takeoff, self.start, self.r_plan + 0.5 * res))
+        self.trusted_room = start_room(self.r_plan, res, float(sensor.half_vfov))
+        self.live.mark_free(self.live.cells_near_segment(self.start, self.start,
+                                                         self.trusted_room))
+        self.checker = CollisionChecker(self.live.map, self.r_search)
+        self.path: np.ndarray = np.stack([self.start, self.start])
+        self.arc = _arc(self.path)
+        self.s = 0.0  # setpoint's arc length on the plan
+        self.v = 0.0  # setpoint's speed
+        self.plans: list[np.ndarray] = []
+        self.replan_ms: list[float] = []
+        self.frame_ms: list[tuple[float, float, float]] = []
+        self.t_plan = -math.inf
+        self.no_path = 0
+        self.status = "exploring"
+        self.message = ""
+        self.need_replan = True
+        self.hold_since: float | None = None
+        self.look_until: float | None = None
+        self.look_yaw = 0.0
+        self.known_only = False
+        self.looked = False
+        self.vetoed = 0
+        #: setpoints sent (each observed free when sent): the way back when the map changes
+        #: around the vehicle
+        self.history: list[np.ndarray] = [self.start.copy()]
+        self.retreating = False
+        self.retreats = 0
+        self.yaw_target = math.atan2(self.goal[1] - self.start[1], self.goal[0] - self.start[0])
+        self.heading = self.yaw_target
+
+    def warm_up(self) -> float:
+        """Compile (or load) every kernel a flight runs, on small problems, before the clock
+        starts; returns the seconds it took."""
+        from ..collision import CollisionChecker
+        from ..mapping import LiveMap
+        from ..planners import make_planner
+
+        t0 = time.perf_counter()
+        make_planner(self.planner_name, CollisionChecker(self.live.map, self.r_plan),
+                     **self.planner_options).prepare()
+        small = LiveMap([0, 2, 0, 2, 0, 2], 0.1, field_cap=0.5, max_range=1.5)
+        small.insert([0.5, 1.0, 1.0], np.array([[1.55, 1.0, 1.0], [1.55, 1.2, 1.0]]))
+        small.insert([0.5, 1.0, 1.0], np.array([[1.95, 1.0, 1.0]]))
+        small.known_free_reach(np.array([[0.5, 1.0, 1.0], [1.0, 1.0, 1.0]]),
+                               np.array([0.0, 0.5]), 0.0, 0.5, 0.3)
+        return time.perf_counter() - t0
+
+    # -- sensing --------------------------------------------------------------------------
+    def sense(self, true_position: object, true_rotation: np.ndarray,
+              est_position: object | None = None) -> tuple[float, float]:
+        """One sensor frame from the true pose, integrated at the estimated one; returns
+        (ray casting ms, map update ms). A frame whose sensor lies outside the map is
+        skipped (0, 0)."""
+        p = np.asarray(true_position, dtype=np.float64).reshape(3)
+        rot = np.asarray(true_rotation, dtype=np.float64).reshape(3, 3)
+        self.heading = _yaw_of(rot)
+        if not self.truth.contains(p) or not self.live.map.contains(p):
+            return 0.0, 0.0
+        t0 = time.perf_counter()
+        fr = self.sensor.frame(self.truth, p, rot, seed=self.rng)
+        t1 = time.perf_counter()
+        est = p if est_position is None else np.asarray(est_position, dtype=np.float64)
+        shift = est - p
+        self.live.insert(est, fr.points + shift, misses=fr.misses)
+        t2 = time.perf_counter()
+        ms = (1e3 * (t1 - t0), 1e3 * (t2 - t1))
+        self.frame_ms.append((ms[0], ms[1], ms[0] + ms[1]))
+        if self.status == "exploring" and not self._rest_free():
+            self.need_replan = True
+        return ms
+
+    def _rest_free(self) -> bool:
+        """Whether the plan from the setpoint on is still collision-free on the map."""
+        if self.arc[-1] <= 0:
+            return True
+        here = _point_at(self.path, self.arc, self.s)
+        i = int(np.searchsorted(self.arc, self.s, side="right"))
+        rest = np.vstack([here, self.path[i:]]) if i < len(self.path) else np.stack(
+            [here, self.path[-1]])
+        if len(rest) < 2:
+            return True
+        return bool(self.checker.segments_free(rest[:-1], rest[1:], count=False).all())
+
+    # -- planning ---------------------------------------------------------------------------
+    @property
+    def setpoint(self) -> np.ndarray:
+        return _point_at(self.path, self.arc, self.s)
+
+    def replan(self, t: float) -> bool:
+        """Plan from the setpoint to the goal on the vehicle's map; adopt it when found.
+        Returns whether a new plan was adopted."""
+        from ..collision import CollisionChecker
+        from ..planners import make_planner
+
+        here = self.setpoint
+        self.t_plan = t
+        self.need_replan = False
+        t0 = time.perf_counter()
+        if self.known_only:
+            occ = self.live.map.with_unknown("occupied")
+            chk = CollisionChecker(occ, self.r_search)
+        else:
+            chk = CollisionChecker(self.live.map, self.r_search)
+        lead: list[np.ndarray] = []
+        if not chk.point_free(here, count=False):
+            out = self._escape_point(chk, here)
+            if out is None:
+                self.replan_ms.append(1e3 * (time.perf_counter() - t0))
+                self._retreat()
+                return False
+            lead, here = [self.setpoint], out
+        try:
+            pl = make_planner(self.planner_name, chk, **self.planner_options)
+            res = pl.solve(here, self.goal, seed=int(self.rng.integers(1 << 31)),
+                           time_limit=self.time_limit)
+        except PlanningError:
+            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
+            return False
+        self.replan_ms.append(1e3 * (time.perf_counter() - t0))
+        if res.status.name == "NO_PATH":
+            self.no_path += 1
+            if self.no_path >= 2 and not self.known_only:
+                self.status = "unreachable"
+                self.message = (f"goal unreachable: the map built so far has no path for radius "
+                                f"{self.r_plan:g} m; stopped at {here.round(2).tolist()}")
+            elif self.known_only:
+                self.status = "stuck"
+                self.message = ("stuck: no way to the goal through observed-free space, and "
+                                "nothing more can be seen from here")
+            return False
+        if not res:
+            return False
+        self.no_path = 0
+        self.path = np.ascontiguousarray(np.vstack([*lead, res.path]) if lead else res.path,
+                                         dtype=np.float64)
+        self.arc = _arc(self.path)
+        self.s = 0.0
+        self.plans.append(self.path.copy())
+        return True
+
+    # -- the setpoint -------------------------------------------------------------------------
+    def reach(self, s_to: float) -> float:
+        """How far along the plan from the setpoint the vehicle's ball stays observed free."""
+        return self.live.known_free_reach(self.path, self.arc, self.s, min(s_to, self.arc[-1]),
+                                          self.r_plan)
+
+    def setpoint_gate(self, point: np.ndarray, previous: np.ndarray | None = None) -> bool:
+        """Whether moving the setpoint from ``previous`` to ``point`` keeps the vehicle's ball
+        in observed-free cells (:meth:`~octopilot.mapping.LiveMap.known_free_reach`; cells
+        it touches at ``previous`` only while it moves no nearer to them); ``point`` on the
+        take-off column (taken on trust) or on the way back (:meth:`_retreat`) passes."""
+        if self.retreating and _on_polyline(point, self.retreat_path):
+            return True
+        c0, c1 = self.takeoff, self.start
+        if abs(point[0] - c0[0]) <= 1e-9 and abs(point[1] - c0[1]) <= 1e-9 and \
+                min(c0[2], c1[2]) - 1e-9 <= point[2] <= max(c0[2], c1[2]) + 1e-9:
+            return True
+        a = point if previous is None else np.asarray(previous, dtype=np.float64)
+        p = np.stack([a, point])
+        arc = _arc(p)
+        return self.live.known_free_reach(p, arc, 0.0, float(arc[-1]), self.r_plan) >= \
+            float(arc[-1]) - 1e-9 and (previous is not None or self._ball_free(point))
+
+    def _ball_free(self, point: np.ndarray) -> bool:
+        """Whether every cell the vehicle's ball at ``point`` touches is observed free."""
+        lv = self.live
+        cells = lv.cells_near_segment(point, point, self.r_plan + 0.125 * lv.resolution)
+        return bool(np.all(lv.builder.state[cells] == 0))
+
+    def advance(self, t: float, dt: float, position: np.ndarray) -> tuple[np.ndarray, float,
+                                                                         np.ndarray]:
+        """The next setpoint ``(point, yaw, velocity)`` (world ENU) after ``dt`` vehicle
+        seconds, the vehicle (estimated) at ``position``."""
+        if self.status != "exploring":
+            self.v = 0.0
+            return self.setpoint, self.yaw_target, np.zeros(3)
+        if self.retreating and self.s >= self.arc[-1] - 1e-9:
+            self.retreating = False
+            self.need_replan = True
+        if not self.retreating and not self.at_goal() and (
+                self.need_replan or t - self.t_plan >= self.replan_period):
+            self.replan(t)
+        length = float(self.arc[-1])
+        stop = self.v * self.v / (2.0 * BRAKE)
+        s_free = length if self.retreating else self.reach(self.s + stop + 2.0)
+        avail = max(0.0, s_free - self.s)
+        v_safe = math.sqrt(2.0 * BRAKE * avail)
+        # look along the plan
+        here = self.setpoint
+        ahead = _point_at(self.path, self.arc, self.s + LOOK_AHEAD) - here
+        if self.look_until is not None:
+            if t < self.look_until:
+                self.yaw_target = self.look_yaw + 2.0 * math.pi * (
+                    1.0 - (self.look_until - t) / 6.0)
+                v_safe = 0.0
+            else:
+                self.look_until = None
+                self.need_replan = True
+        elif math.hypot(ahead[0], ahead[1]) > 0.2 and not self.retreating:
+            self.yaw_target = math.atan2(ahead[1], ahead[0])
+        err = abs(_wrap(self.yaw_target - self.heading))
+        v_turn = self.speed if self.sensor_kind == "lidar" or err <= 0.5 * TURN_FIRST else (
+            0.0 if err >= TURN_FIRST else self.speed * (TURN_FIRST - err) / (0.5 * TURN_FIRST))
+        v_goal = math.sqrt(2.0 * BRAKE * max(0.0, length - self.s))
+        target = min(self.speed, v_safe, v_turn, v_goal, self._corner_limit())
+        a = BRAKE * dt
+        self.v = min(target, self.v + a) if target >= self.v else max(target, self.v - 2 * a)
+        self.v = min(self.v, v_safe)
+        self.s = min(self.s + self.v * dt, s_free if s_free >= self.s else self.s, length)
+        if self.v < 0.02 and not (self.s >= length - 1e-6 and float(
+                np.linalg.norm(self.path[-1] - self.goal)) < 1e-6):
+            if self.hold_since is None:
+                self.hold_since = t
+            elif t - self.hold_since > 1.0 and self.look_until is None and err < TURN_FIRST:
+                self.hold_since = t
+                if self._veto_unobservable(position, s_free):
+                    self.need_replan = True
+                elif not self.looked:
+                    self.looked = True
+                    self.look_until, self.look_yaw = t + 6.0, self.heading
+                else:
+                    self.status = "stuck"
+                    self.message = ("stuck: the way ahead stays unobserved (nothing to veto, "
+                                    "a look around did not show it)")
+            elif t - self.t_plan > 0.5:
+                self.need_replan = True
+        else:
+            self.hold_since = None
+        point = self.setpoint
+        if not self.retreating and (not self.history or float(
+                np.linalg.norm(point - self.history[-1])) >= 0.5 * self.live.resolution):
+            self.history.append(point.copy())
+            del self.history[:-400]
+        tangent = _point_at(self.path, self.arc, self.s + 0.05) - point
+        n = float(np.linalg.norm(tangent))
+        vel = tangent / n * self.v if n > 1e-9 else np.zeros(3)
+        return point, self.yaw_target, vel
+
+    def _escape_point(self, chk: Any, here: np.ndarray) -> np.ndarray | None:
+        """A point within 0.3 m from which a plan can start, reached from ``here`` by moving
+        away from the cells that crowd it (the observed-free rule of :meth:`setpoint_gate`):
+        a cell of depth noise beside the vehicle must not end its flight."""
+        dirs = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                         if (i, j, k) != (0, 0, 0)], dtype=np.float64)
+        dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+        g = self.goal - here
+        order = np.argsort(-(dirs @ (g / max(float(np.linalg.norm(g)), 1e-9))))
+        for step in (0.05, 0.1, 0.2, 0.3):
+            for d in dirs[order]:
+                p = here + step * d
+                if chk.point_free(p, count=False) and self.setpoint_gate(p, here):
+                    return p
+        return None
+
+    def _retreat(self) -> None:
+        """Back along the setpoints already flown to the nearest one whose ball is observed
+        free and from which a plan can start: the vehicle's own way there, the one space it
+        has been through (a new obstacle cell near the setpoint, a cell of depth noise, must
+        not leave it stuck). Holds where it is when no such point is within 400 setpoints."""
+        from ..collision import CollisionChecker
+
+        chk = CollisionChecker(self.live.map, self.r_search)
+        here = self.setpoint
+        way = [here]
+        for p in reversed(self.history):
+            way.append(p)
+            if self._ball_free(p) and chk.point_free(p, count=False):
+                break
+        else:
+            return
+        path = np.array(way)
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-9])
+        path = path[keep]
+        if len(path) < 2:
+            return
+        self.path, self.arc, self.s = np.ascontiguousarray(path), _arc(path), 0.0
+        self.retreating = True
+        self.retreats += 1
+        self.retreat_path = self.path
+
+    def _veto_unobservable(self, camera: np.ndarray, s_free: float) -> bool:
+        """Veto (for planning) the unknown cells the plan needs next that the sensor cannot
+        observe from ``camera``: steeper above or below than its vertical field of view. True
+        when it vetoed any."""
+        lv = self.live
+        b = lv.builder
+        s0 = max(self.s, s_free)
+        s1 = min(s0 + 1.0, float(self.arc[-1]))
+        a, c = _point_at(self.path, self.arc, s0), _point_at(self.path, self.arc, s1)
+        cells = lv.cells_near_segment(a, c, self.r_plan + 0.25 * lv.resolution)
+        cells = cells[b.state[cells] == 2]  # UNKNOWN
+        if len(cells) == 0:
+            return False
+        ijk = np.stack(np.unravel_index(cells, b.shape), axis=1)
+        org = lv.map.origin
+        d = org + (ijk + 0.5) * lv.resolution - camera
+        elev = np.arctan2(np.abs(d[:, 2]), np.hypot(d[:, 0], d[:, 1]))
+        steep = cells[elev > float(self.sensor.half_vfov) - math.radians(2.0)]
+        n = lv.veto(steep) if len(steep) else 0
+        self.vetoed += n
+        return n > 0
+
+    @property
+    def sensor_kind(self) -> str:
+        return "lidar" if type(self.sensor).__name__ == "Lidar" else "depth"
+
+    def _corner_limit(self) -> float:
+        """Slower into a bend of the plan: the speed whose braking reaches the bend's speed
+        (speed times the cosine of half the turn, at least a fifth) by the bend."""
+        i = int(np.searchsorted(self.arc, self.s, side="right"))
+        best = self.speed
+        for j in range(i, min(i + 3, len(self.path) - 1)):
+            u = self.path[j] - self.path[j - 1]
+            w = self.path[j + 1] - self.path[j]
+            nu, nw = np.linalg.norm(u), np.linalg.norm(w)
+            if nu < 1e-9 or nw < 1e-9:
+                continue
+            turn = math.acos(min(1.0, max(-1.0, float(u @ w) / (nu * nw))))
+            vc = self.speed * max(0.2, math.cos(0.5 * turn) ** 2)
+            d = max(0.0, self.arc[j] - self.s)
+            best = min(best, math.sqrt(vc * vc + 2.0 * BRAKE * d))
+        return best
+
+    def at_goal(self) -> bool:
+        return self.status == "exploring" and self.s >= self.arc[-1] - 1e-6 and \
+            float(np.linalg.norm(self.path[-1] - self.goal)) < 1e-6
+
+    def built_map(self) -> OccupancyMap:
+        return self.live.builder.occupancy(unknown="free")
+
+
+def explore(truth: OccupancyMap, start: object, goal: object, *,
+            connect: str = "udpin:0.0.0.0:14540", truth_link: str | None = None,
+            vision: str | None = None, sensor: str | Any = "depth", radius: float = 0.4,
+            speed: float = 1.0, origin: object | None = None,
+            resolution: float | None = None, planner: str = "thetastar",
+            time_limit: float = 0.3, replan_period: float = 2.0,
+            map_range: float | None = None, margin: float | str = "auto",
+            map_out: str | Path | None = None, log_path: str | Path | None = None,
+            timeout: float | None = None, seed: int | None = 0,
+            progress: Callable[[str], None] | None = None,
+            listeners: Sequence[Callable[[dict[str, Any]], None]] = (),
+            heartbeat_timeout: float = 10.0) -> ExploreResult:
+    """Fly from ``start`` to ``goal`` (world ENU) through ``truth``, seen only by the sensor.
+
+    The vehicle (PX4 or ``octopilot sim --map TRUTH``) stands on the ground below ``start``
+    (its local origin ``origin``, default that ground point at z = 0). ``truth_link`` is
+    required: the sensor sees from the true pose (PX4 SIH's and the sim's
+    HIL_STATE_QUATERNION). ``vision`` flies PX4 on an external position source as ``fly
+    --vision`` does. ``margin`` ``"auto"``: the tracking budget PX4's accuracy implies at
+    ``speed``. Returns an :class:`ExploreResult`; ``progress`` is told a line now and then.
+    """
+    from .log import FlightLog
+    from .mission import FlightSession
+
+    if truth_link is None:
+        raise InputError("explore needs the vehicle's true pose (--truth URL): the simulated "
+                         "sensor sees from where the vehicle really is")
+    sens = make_sensor(sensor) if isinstance(sensor, str) else sensor
+    from ..planners import get_planner
+
+    s = as_point(start, "start")
+    o = np.array([s[0], s[1], 0.0]) if origin is None else as_point(origin, "origin")
+    # what the explorer checks, before touching the vehicle
+    if not isinstance(truth, OccupancyMap):
+        raise InputError(f"expected an OccupancyMap truth, got {type(truth).__name__}")
+    check_ends(truth, s, as_point(goal, "goal"), as_radius(radius, "radius"))
+    get_planner(planner)
+    if margin != "auto" and not (isinstance(margin, int | float) and margin >= 0):
+        raise InputError(f"margin must be 'auto' or metres >= 0, got {margin!r}")
+    out = None if map_out is None else Path(map_out)
+    if out is not None and out.suffix.lower() not in (".bt", ".npz"):
+        raise InputError(f"--map-out must end in .bt or .npz, got {out.name!r}")
+    session = FlightSession(connect, truth=truth_link, vision=vision,
+                            heartbeat_timeout=heartbeat_timeout, progress=progress)
+    with session:
+        if margin == "auto":
+            m = session.budget(speed).total if session.accuracy is not None else 0.05
+        else:
+            m = float(margin)
+        explorer = Explorer(truth, start, goal, sensor=sens, radius=radius, margin=m,
+                            speed=speed, resolution=resolution, planner=planner,
+                            time_limit=time_limit, replan_period=replan_period,
+                            ground=o[2], map_range=map_range, seed=seed)
+        log = FlightLog(log_path, listeners=listeners)
+        try:
+            return _drive(explorer, session, o, log, timeout=timeout, progress=progress,
+                          map_out=out)
+        finally:
+            session.client.on_position = None
+            log.close()
+
+
+class _ExploreFlight:
+    """The flight's state as :func:`~.mission._abort` and the log read it."""
+
+    def __init__(self, session: Any, explorer: Explorer, origin: np.ndarray, log: Any) -> None:
+        self.session = session
+        self.client = session.client
+        self.explorer = explorer
+        self.checker = explorer.checker
+        self.origin = origin
+        self.log = log
+        self.yaw = 0.0
+        self.phase = "connect"
+        self.setpoint: np.ndarray | None = None
+        self.feedforward = True
+        self.t_arm = math.nan
+        self.t_touchdown = math.nan
+        self.trusted: tuple[np.ndarray, np.ndarray] | None = None  # take-off column
+
+    def record(self, st: Any) -> None:
+        from .mission import _Flight
+
+        _Flight.record(self, st)  # type: ignore[arg-type]
+
+    def world(self, st: Any) -> np.ndarray:
+        from .frames import ned_to_enu
+
+        return ned_to_enu(st.position, self.origin)[0]
+
+    def vision_fault(self) -> str:
+        from .mission import _Flight
+
+        return _Flight.vision_fault(self)  # type: ignore[arg-type]
+
+    def send(self, world_point: np.ndarray, world_velocity: np.ndarray | None,
+             yaw_enu: float | None = None) -> None:
+        """Stream a setpoint: only where the vehicle's ball is in observed-free space (the
+        safety rule's one gate)."""
+        from .frames import enu_to_ned, yaw_enu_to_ned
+
+        p = np.asarray(world_point, dtype=np.float64)
+        holding = self.setpoint is not None and bool(np.all(p == self.setpoint))
+        if not holding and not self.explorer.setpoint_gate(p, self.setpoint):
+            raise FlightError(f"internal error: setpoint {p.round(3).tolist()} is not in "
+                              "observed-free space; refusing to send it")
+        if yaw_enu is not None:
+            self.yaw = yaw_enu_to_ned(yaw_enu)
+        self.setpoint = p.copy()
+        vel = None if world_velocity is None else enu_to_ned(world_velocity)[0]
+        self.client.set_setpoint(enu_to_ned(p, self.origin)[0], self.yaw, velocity=vel)
+
+
+def _true_pose(session: Any, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The latest true pose (world ENU position moved on by its velocity, rotation)."""
+    from .frames import ned_to_enu
+
+    s = session.truth.latest if session.truth is not None else None
+    if s is None:
+        return None
+    age = max(0.0, time.monotonic() - s.t)
+    if age > 0.5:
+        return None
+    ned = s.position if s.velocity is None else s.position + s.velocity * age
+    return ned_to_enu(ned, origin)[0], quaternion_to_enu_rotation(s.q)
+
+
+def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
+           timeout: float | None, progress: Callable[[str], None] | None,
+           map_out: Path | None) -> ExploreResult:
+    from .mission import (
+        _PRESTREAM_S,
+        _abort,
+        _crash_texts,
+        _engage_offboard,
+        _retry_temporary,
+        _stand_down,
+        _wait,
+    )
+    from .frames import OFFBOARD_MODE
+
+    client = session.client
+    fl = _ExploreFlight(session, ex, origin, log)
+    client.on_position = fl.record
+    st = client.wait_position()
+    if st.armed or st.landed_state not in (0, _LANDED_ON_GROUND):
+        raise FlightError(f"the vehicle is already {'armed' if st.armed else 'in the air'} "
+                          f"(mode {st.mode}); octopilot flies from the ground, disarmed")
+    pose = _true_pose(session, origin)
+    if pose is None:
+        raise FlightError(f"no true pose from {session.truth.url}: explore's sensor needs it")
+    here = pose[0]
+    off = float(np.hypot(*(here[:2] - ex.takeoff[:2])))
+    if off > 0.3:
+        raise FlightError(f"the vehicle stands at world {here.round(2).tolist()}, {off:.2f} m "
+                          f"from the ground below the start {ex.start.round(2).tolist()}; move "
+                          "it there or give the right --origin")
+    rate = float(ex.sensor.rate_hz)
+    ground_pt = np.array([here[0], here[1], ex.ground]) if abs(here[2] - ex.ground) < 0.3 \
+        else ex.takeoff
+    ex.warm_up()
+    ex.sense(pose[0], pose[1], fl.world(st))  # a first look from the ground
+    ex.replan(0.0)
+    fl.yaw = 0.0
+    try:
+        fl.phase = "prestream"
+        fl.send(ex.takeoff if ex.setpoint_gate(ex.takeoff) else ground_pt, np.zeros(3),
+                ex.yaw_target)
+        client.start_stream()
+        _wait(client, "the setpoint stream to run 1.5 s", _PRESTREAM_S + 5.0,
+              lambda s: client.stream_age >= _PRESTREAM_S)
+        fl.phase = "offboard"
+        _engage_offboard(fl)  # type: ignore[arg-type]
+        _wait(client, "the HEARTBEAT to show OFFBOARD", 3.0,
+              lambda s: s.custom_mode == OFFBOARD_MODE)
+        fl.phase = "arm"
+        _retry_temporary(client.arm, "PX4 arms only when its preflight and health checks pass")
+        st = _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
+    except BaseException:
+        _stand_down(fl)  # type: ignore[arg-type]
+        raise
+    t_arm_ms = st.time_boot_ms
+    fl.t_arm = time.monotonic()
+    straight = float(np.linalg.norm(ex.goal - ex.start))
+    budget_s = timeout if timeout is not None else 4.0 * straight / ex.speed + 60.0
+    last_ms = st.time_boot_ms
+    last_frame_ms = -10 ** 9
+    reason = ""
+    inside_since: int | None = None
+    last_print = time.monotonic()
+    tol = max(0.15, ex.margin + 0.05)
+    z = ex.ground
+    fl.phase = "takeoff"
+    try:
+        while True:
+            try:
+                st = client.check_link()
+            except VehicleTimeoutError as exc:
+                reason = str(exc)
+                break
+            why = fl.vision_fault()
+            if why:
+                reason = why
+                break
+            if st.custom_mode != OFFBOARD_MODE:
+                reason = f"the vehicle left Offboard (now {st.mode})"
+                break
+            if not st.armed:
+                reason = "the vehicle disarmed in flight" + _crash_texts(client)
+                break
+            t = (st.time_boot_ms - t_arm_ms) / 1000.0
+            dt = max(st.time_boot_ms - last_ms, 0) / 1000.0
+            last_ms = st.time_boot_ms
+            pos = fl.world(st)
+            if st.time_boot_ms - last_frame_ms >= 1000.0 / rate:
+                pose = _true_pose(session, origin)
+                if pose is not None:
+                    last_frame_ms = st.time_boot_ms
+                    ex.sense(pose[0], pose[1], pos)
+            if fl.phase == "takeoff":
+                z = min(z + min(ex.speed, 1.0) * dt, float(ex.start[2]))
+                fl.send(np.array([ex.start[0], ex.start[1], z]),
+                        np.array([0.0, 0.0, 0.0 if z >= ex.start[2] else min(ex.speed, 1.0)]),
+                        ex.yaw_target)
+                if z >= ex.start[2] and abs(pos[2] - ex.start[2]) < 0.3:
+                    fl.phase = "explore"
+                    ex.t_plan = -math.inf  # plan again from the air, with what it saw
+            else:
+                point, yaw, vel = ex.advance(t, dt, pos)
+                fl.send(point, vel, yaw)
+                if ex.status != "exploring":
+                    break
+                if ex.at_goal() and float(np.linalg.norm(pos - ex.goal)) <= tol:
+                    inside_since = st.time_boot_ms if inside_since is None else inside_since
+                    if (st.time_boot_ms - inside_since) / 1000.0 >= 0.5:
+                        ex.status = "reached"
+                        ex.message = "reached the goal"
+                        break
+                else:
+                    inside_since = None
+            if t > budget_s:
+                ex.status = "timeout"
+                ex.message = (f"the goal was not reached within {budget_s:.0f} s (setpoint "
+                              f"{float(np.linalg.norm(ex.setpoint - ex.goal)):.2f} m from it)")
+                break
+            if progress is not None and time.monotonic() - last_print >= 2.0:
+                last_print = time.monotonic()
+                progress(f"t {t:5.1f} s  at {np.round(pos, 1).tolist()}  "
+                         f"{float(np.linalg.norm(pos - ex.goal)):.1f} m to go  "
+                         f"plans {len(ex.plans)}  frames {len(ex.frame_ms)}")
+            client.wait_position_after(last_ms, timeout=0.05)
+    except KeyboardInterrupt:
+        reason = "interrupted (Ctrl-C)"
+    except Exception as exc:  # noqa: BLE001 - whatever broke, the vehicle is held and landed
+        reason = f"internal error in the explore loop ({type(exc).__name__}: {exc})"
+    if reason:
+        _abort(fl, reason, 1.0)  # type: ignore[arg-type]
+    # hold a moment where it stopped, then land straight down (PX4's Land)
+    fl.phase = "land"
+    try:
+        if fl.setpoint is not None:
+            fl.send(fl.setpoint, np.zeros(3))
+        time.sleep(0.5)
+        client.land()
+        st = _wait(client, "touchdown and auto-disarm", 10.0 + float(ex.goal[2]) / 0.3,
+                   lambda s: s.landed_state == _LANDED_ON_GROUND and not s.armed,
+                   vehicle_clock=True)
+    except FlightError as exc:
+        _abort(fl, f"landing: {exc}", 0.0)  # type: ignore[arg-type]
+    fl.t_touchdown = time.monotonic()
+    client.stop_stream()
+    fl.phase = "done"
+    return _result(ex, fl, t_arm_ms, st.time_boot_ms, map_out)
+
+
+def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
+            map_out: Path | None) -> ExploreResult:
+    from ..collision import CollisionChecker
+    from ._model import GROUND_Z, airborne, support_heights
+    from .frames import ned_to_enu
+
+    a = fl.log.arrays()
+    sel = (a["time_boot_ms"] >= t_arm_ms) & (a["time_boot_ms"] <= t_end_ms)
+    track = np.stack([a["x"][sel], a["y"][sel], a["z"][sel]], axis=1)
+    chk = CollisionChecker(ex.truth, ex.radius)
+    ground = min(GROUND_Z, float(fl.origin[2]))
+
+    def min_clear(points: np.ndarray) -> float:
+        if len(points) == 0:
+            return math.nan
+        c = chk.clearance(points)
+        up = airborne(points[:, 2] - support_heights(ex.truth, points, ground), c, ex.radius)
+        return float(c[up].min() if up.any() else c.min())
+
+    truth = None
+    true_clear = math.nan
+    _, ned = fl.session.truth_since(fl.t_arm, fl.t_touchdown)
+    if len(ned):
+        truth = ned_to_enu(ned, fl.origin)
+        true_clear = min_clear(truth)
+        truth.setflags(write=False)
+    flown = truth if truth is not None else track
+    length = float(np.linalg.norm(np.diff(flown, axis=0), axis=1).sum()) if len(flown) > 1 \
+        else 0.0
+    built = ex.built_map()
+    if map_out is not None:
+        built.save(map_out)
+    fm = np.array(ex.frame_ms, dtype=np.float64).reshape(-1, 3)
+    t_flight = (t_end_ms - t_arm_ms) / 1000.0
+    in_air = max(t_flight, 1e-9)
+    track.setflags(write=False)
+    return ExploreResult(
+        status=ex.status, message=ex.message, flight_time_s=t_flight, path_length=length,
+        replans=max(0, len(ex.plans) - 1), plans=tuple(ex.plans), track=track, truth=truth,
+        true_min_clearance=true_clear, min_clearance=min_clear(track), frame_ms=fm,
+        replan_ms=np.array(ex.replan_ms, dtype=np.float64), frames=len(fm),
+        frame_rate=len(fm) / in_air, built_map=built, map_path=map_out,
+        log_path=fl.log.path, radius=ex.radius, speed=ex.speed,
+        stats={"margin": ex.margin, "resolution": ex.live.resolution})
