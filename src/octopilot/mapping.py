@@ -36,6 +36,8 @@ from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 __all__ = ["MapBuilder", "LiveMap", "PROB_HIT", "PROB_MISS", "CLAMP_MIN", "CLAMP_MAX"]
 
 PROB_HIT, PROB_MISS = 0.7, 0.4
+#: rays per traversal below which a scan is not shared between two
+_THREAD_MIN_POINTS = 4096
 CLAMP_MIN, CLAMP_MAX = 0.12, 0.97
 
 
@@ -114,7 +116,7 @@ def _discrete_nb(pts, stamp_end, scan, okey, res):  # pragma: no cover - compile
     return out[:n], outside[:n]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _traverse_nb(stamp_free, stamp_occ, scan, okey, res, o, pts, max_range, free_buf,
                  occ_buf):  # pragma: no cover - compiled
     """The cells one scan observes: returns how many free and occupied (their flat indices
@@ -190,35 +192,52 @@ def _traverse_nb(stamp_free, stamp_occ, scan, okey, res, o, pts, max_range, free
     return nf, no, free_buf, occ_buf
 
 
+@helper
+def _update_cell(L, state, idx, dv, lo, hi, flips, nflip):
+    was = state[idx] == OCCUPIED
+    v = min(max(L[idx] + dv, lo), hi)
+    L[idx] = v
+    state[idx] = OCCUPIED if v > 0.0 else FREE
+    if was != (v > 0.0):
+        flips = _push(flips, nflip, idx)
+        nflip += 1
+    return flips, nflip
+
+
 @nb.njit(cache=True)
-def _apply_nb(L, state, stamp_occ, scan, free_buf, nf, occ_buf, no, hit, miss, lo, hi,
-              flips):  # pragma: no cover - compiled
-    """The log-odds updates of one traversed scan (occupied wins within it); returns how many
-    cells changed between occupied and not (their flat indices first in ``flips``) and
-    ``flips`` (grown if needed)."""
-    flat_occ = stamp_occ.reshape(-1)
+def _apply_nb(L, state, stamp_occ, stamp_free, scan, free0, nf0, occ0, no0, free1, nf1, occ1,
+              no1, hit, miss, lo, hi, flips):  # pragma: no cover - compiled
+    """The log-odds updates of one traversed scan, from one traversal (``*0``) or two that
+    shared its rays (``*1``, their own stamps): a cell once, occupied winning within the scan
+    (the first traversal's stamps mark what is done). Returns how many cells changed between
+    occupied and not (their flat indices first in ``flips``), ``flips`` (grown if needed),
+    and how many distinct cells the scan saw free and occupied."""
+    so = stamp_occ.reshape(-1)
+    sf = stamp_free.reshape(-1)
     nflip = 0
-    for q in range(no):
-        idx = occ_buf[q]
-        was = state[idx] == OCCUPIED
-        v = min(max(L[idx] + hit, lo), hi)
-        L[idx] = v
-        state[idx] = OCCUPIED if v > 0.0 else FREE
-        if was != (v > 0.0):
-            flips = _push(flips, nflip, idx)
-            nflip += 1
-    for q in range(nf):
-        idx = free_buf[q]
-        if flat_occ[idx] == scan:
+    nf, no = nf0, no0  # distinct cells the scan saw free / occupied
+    for q in range(no0):
+        flips, nflip = _update_cell(L, state, occ0[q], hit, lo, hi, flips, nflip)
+    for q in range(no1):
+        idx = occ1[q]
+        if so[idx] == scan:
+            continue
+        so[idx] = scan
+        no += 1
+        flips, nflip = _update_cell(L, state, idx, hit, lo, hi, flips, nflip)
+    for q in range(nf0):
+        idx = free0[q]
+        if so[idx] == scan:
             continue  # occupied wins within a scan
-        was = state[idx] == OCCUPIED
-        v = min(max(L[idx] + miss, lo), hi)
-        L[idx] = v
-        state[idx] = OCCUPIED if v > 0.0 else FREE
-        if was != (v > 0.0):
-            flips = _push(flips, nflip, idx)
-            nflip += 1
-    return nflip, flips
+        flips, nflip = _update_cell(L, state, idx, miss, lo, hi, flips, nflip)
+    for q in range(nf1):
+        idx = free1[q]
+        if sf[idx] != scan:
+            nf += 1
+        if so[idx] == scan or sf[idx] == scan:
+            continue  # occupied, or done by the first traversal
+        flips, nflip = _update_cell(L, state, idx, miss, lo, hi, flips, nflip)
+    return nflip, flips, nf, no
 
 
 class MapBuilder:
@@ -231,6 +250,9 @@ class MapBuilder:
     resolution : float, metres.
     max_range : float, rays are cut at this range (default: no limit).
     discretize : bool, one ray per end cell per scan (OctoMap's ``discretize``).
+    threads : int or None, 1 (default) or 2: two traversals share the rays of a large scan,
+        each with its own stamps, merged so that the map is the same cell for cell (1.3x on
+        this 2-core machine's depth frames); None: 2 where the machine has two cores.
 
     Examples
     --------
@@ -244,7 +266,7 @@ class MapBuilder:
     """
 
     def __init__(self, bounds: object, resolution: float, *, max_range: float = -1.0,
-                 discretize: bool = True) -> None:
+                 discretize: bool = True, threads: int | None = 1) -> None:
         b = as_bounds(bounds, "bounds")
         if not (resolution > 0 and math.isfinite(resolution)):
             raise InputError(f"resolution must be > 0, got {resolution!r}")
@@ -260,6 +282,10 @@ class MapBuilder:
         self.bounds = b
         self.max_range = float(max_range) if max_range is not None else -1.0
         self.discretize = bool(discretize)
+        from ._threads import workers
+
+        #: traversals sharing a scan's rays (1 or 2; two halves of a large scan run at once)
+        self.threads = min(2, workers(threads))
         self.logodds = np.zeros(n, np.float32)
         #: (n,) uint8, FREE / OCCUPIED / UNKNOWN of each cell (flat, C order of ``shape``):
         #: occupied above probability 0.5, free where observed, unknown where never observed
@@ -273,6 +299,8 @@ class MapBuilder:
         self._scan = 0
         self._free_buf = np.empty(1 << 16, np.int64)
         self._occ_buf = np.empty(1 << 14, np.int64)
+        # the second traversal's own stamps and buffers (made when first needed)
+        self._second: list[np.ndarray] = []
         self._flips = np.empty(1 << 12, np.int64)
         self.hit, self.miss = _logodds(PROB_HIT), _logodds(PROB_MISS)
         self.lo, self.hi = _logodds(CLAMP_MIN), _logodds(CLAMP_MAX)
@@ -310,6 +338,8 @@ class MapBuilder:
             self._stamp_free[...] = 0
             self._stamp_occ[...] = 0
             self._stamp_end[...] = 0
+            for a in self._second[:2]:
+                a[...] = 0
             self._scan = 1
         self.scans += 1
         p = np.ascontiguousarray(p)
@@ -320,12 +350,32 @@ class MapBuilder:
                 keys = unique_cells(np.floor(p[out] * (1.0 / self.resolution)))
                 far = ((keys + 0.5) * self.resolution).astype(np.float32).astype(np.float64)
                 p = np.ascontiguousarray(np.vstack([p[~out], far]))
-        nf, no, self._free_buf, self._occ_buf = _traverse_nb(
-            self._stamp_free, self._stamp_occ, self._scan, self.origin_key, self.resolution,
-            o, p, self.max_range, self._free_buf, self._occ_buf)
-        self._nflip, self._flips = _apply_nb(
-            self.logodds, self.state, self._stamp_occ, self._scan, self._free_buf, nf,
-            self._occ_buf, no, self.hit, self.miss, self.lo, self.hi, self._flips)
+        n_threads = self.threads if len(p) >= 2 * _THREAD_MIN_POINTS else 1
+        if n_threads == 1:
+            nf, no, self._free_buf, self._occ_buf = _traverse_nb(
+                self._stamp_free, self._stamp_occ, self._scan, self.origin_key,
+                self.resolution, o, p, self.max_range, self._free_buf, self._occ_buf)
+            nf1 = no1 = 0
+            free1 = occ1 = self._free_buf[:0]
+        else:
+            from ._threads import pool
+
+            if not self._second:
+                self._second = [np.zeros(self.shape, np.uint8), np.zeros(self.shape, np.uint8),
+                                np.empty(1 << 16, np.int64), np.empty(1 << 14, np.int64)]
+            s2 = self._second
+            half = len(p) // 2
+            job = pool(2).submit(_traverse_nb, s2[0], s2[1], self._scan, self.origin_key,
+                                 self.resolution, o, p[half:], self.max_range, s2[2], s2[3])
+            nf, no, self._free_buf, self._occ_buf = _traverse_nb(
+                self._stamp_free, self._stamp_occ, self._scan, self.origin_key,
+                self.resolution, o, p[:half], self.max_range, self._free_buf, self._occ_buf)
+            nf1, no1, s2[2], s2[3] = job.result()
+            free1, occ1 = s2[2], s2[3]
+        self._nflip, self._flips, nf, no = _apply_nb(
+            self.logodds, self.state, self._stamp_occ, self._stamp_free, self._scan,
+            self._free_buf, nf, self._occ_buf, no, free1, nf1, occ1, no1, self.hit, self.miss,
+            self.lo, self.hi, self._flips)
         return int(nf), int(no)
 
     def mark_free(self, cells: np.ndarray) -> None:
@@ -511,14 +561,16 @@ class LiveMap:
 
     Parameters
     ----------
-    bounds, resolution, max_range, discretize : as :class:`MapBuilder`.
+    bounds, resolution, max_range, discretize, threads : as :class:`MapBuilder` (two
+        traversals share a large scan by default here).
     field_cap : float, metres.
     """
 
     def __init__(self, bounds: object, resolution: float, *, field_cap: float,
-                 max_range: float = -1.0, discretize: bool = True) -> None:
+                 max_range: float = -1.0, discretize: bool = True,
+                 threads: int | None = None) -> None:
         self.builder = MapBuilder(bounds, resolution, max_range=max_range,
-                                  discretize=discretize)
+                                  discretize=discretize, threads=threads)
         b = self.builder
         if not (field_cap > resolution and math.isfinite(field_cap)):
             raise InputError(f"field cap must exceed the resolution, got {field_cap!r}")

@@ -134,16 +134,6 @@ def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
 
 #: rays per thread below which one thread casts them all
 _THREAD_MIN_RAYS = 8192
-_POOL: list = []
-
-
-def _pool(n: int):
-    """A thread pool of ``n`` workers, made once (the cast kernel releases the GIL)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    if not _POOL or _POOL[0][0] != n:
-        _POOL[:] = [(n, ThreadPoolExecutor(max_workers=n, thread_name_prefix="octopilot-rays"))]
-    return _POOL[0][1]
 
 
 def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float, *,
@@ -160,16 +150,15 @@ def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float, *,
     # the clearance field is to blocked cells; here only occupied cells stop a ray, and
     # unknown ones counted as blocked only make leaps shorter (still exact)
     clear = occupancy.clearance_field
-    import os
+    from ._threads import pool, workers
 
-    n = max(1, min(4, os.cpu_count() or 1)) if threads is None else max(1, int(threads))
-    n = min(n, max(1, len(d) // _THREAD_MIN_RAYS))
+    n = min(workers(threads), max(1, len(d) // _THREAD_MIN_RAYS))
     args = (occ, clear, occupancy.origin, float(occupancy.resolution), o)
     if n == 1:
         _cast_nb(*args, d, float(max_range), out)
         return out
     cuts = np.linspace(0, len(d), n + 1).astype(int)
-    jobs = [_pool(n).submit(_cast_nb, *args, d[a:b], float(max_range), out[a:b])
+    jobs = [pool(n).submit(_cast_nb, *args, d[a:b], float(max_range), out[a:b])
             for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
     for j in jobs:
         j.result()

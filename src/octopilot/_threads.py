@@ -1,0 +1,25 @@
+"""One small thread pool for the kernels that release the GIL (ray casting, map updates):
+made once, on first use, with as many workers as asked (at most the machine's cores, 4)."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+__all__ = ["pool", "workers"]
+
+_POOL: list[tuple[int, ThreadPoolExecutor]] = []
+
+
+def workers(requested: int | None = None) -> int:
+    """Threads to use: ``requested``, or the machine's cores, at most 4."""
+    if requested is not None:
+        return max(1, int(requested))
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def pool(n: int) -> ThreadPoolExecutor:
+    """The pool of ``n`` workers (made again only when ``n`` changes)."""
+    if not _POOL or _POOL[0][0] != n:
+        _POOL[:] = [(n, ThreadPoolExecutor(max_workers=n, thread_name_prefix="octopilot"))]
+    return _POOL[0][1]

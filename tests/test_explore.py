@@ -1,0 +1,215 @@
+"""Exploration: the map built in flight, its incremental clearance field, the observed-free
+rule, and flights through unseen worlds against ``octopilot sim`` over real MAVLink."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import edt
+import numpy as np
+import pytest
+
+from octopilot.flight.explore import Explorer, explore, make_sensor
+from octopilot.flight.sim import SimProcess
+from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb, _offsets_within
+from octopilot.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from octopilot.sensors import DepthCamera, rotation
+from octopilot.testzone import test_zone_map
+
+
+def _frames(n=30, seed=0):
+    truth = test_zone_map(0.1)
+    cam = DepthCamera()
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        p = np.array([1.5 + 0.1 * i, 2.0 - 0.05 * i, 1.0 + 0.02 * i])
+        out.append((p, cam.frame(truth, p, rotation(0.5 * np.sin(i / 4.0), 0.1), seed=rng)))
+    return truth, out
+
+
+def test_incremental_field_equals_a_full_distance_transform():
+    """After every frame, the field kept by LiveMap is edt's, capped, in every cell; cells
+    turned both ways (occupied and back) on the way."""
+    truth, frames = _frames()
+    cap = LiveMap.cap_for(0.45, 0.1) + 0.05
+    lm = LiveMap(truth.bounds.T.ravel(), 0.1, field_cap=cap, max_range=5.0)
+    was_occ = np.zeros(lm.builder.state.size, bool)
+    back = 0
+    for k, (p, f) in enumerate(frames):
+        lm.insert(p, f.points, misses=f.misses)
+        occ = lm.builder.state == OCCUPIED
+        back += int(np.count_nonzero(was_occ & ~occ))
+        was_occ |= occ
+        if k % 10 == 9 or k == len(frames) - 1:
+            blocked = lm.map.blocked
+            assert np.array_equal(blocked.ravel(), occ)
+            full = edt.edt((~blocked).view(np.uint8), anisotropy=(0.1,) * 3,
+                           black_border=False).astype(np.float32)
+            want = np.minimum(full, np.float32(lm.field_cap))
+            got = lm.map.clearance_field
+            assert np.abs(got - want).max() <= 2e-6
+    assert back > 0  # noise freed some cells it had marked: the removal path was exercised
+
+
+def test_two_traversals_build_the_same_map_as_one():
+    truth, frames = _frames(12, seed=3)
+    b1 = MapBuilder(truth.bounds.T.ravel(), 0.1, max_range=5.0, threads=1)
+    b2 = MapBuilder(truth.bounds.T.ravel(), 0.1, max_range=5.0, threads=2)
+    for p, f in frames:
+        r1 = b1.insert(p, f.points, misses=f.misses)
+        r2 = b2.insert(p, f.points, misses=f.misses)
+        assert r1 == r2
+        assert np.array_equal(np.sort(b1.flipped), np.sort(b2.flipped))
+    assert np.array_equal(b1.logodds, b2.logodds)
+    assert np.array_equal(b1.state, b2.state)
+
+
+def _reach_brute(state, origin, res, a, b, radius, step):
+    """Walk a-b in steps; stop where a cell not FREE within radius + step/2 comes nearer
+    than at a (the rule of known_free_reach_nb), by brute force over all cells."""
+    idx = np.argwhere(np.ones(state.shape, bool))
+    lo = origin + idx * res
+    bad = state[tuple(idx.T)] != FREE
+    rr = radius + 0.5 * step
+
+    def dist(p):
+        d = np.maximum(np.maximum(lo - p, p - (lo + res)), 0.0)
+        return np.sqrt((d * d).sum(axis=1))
+
+    d0 = dist(a)
+    length = float(np.linalg.norm(b - a))
+    s, last = 0.0, 0.0
+    while True:
+        if s > 0:
+            d = dist(a + (b - a) * (s / length))
+            stop = bad & (d < rr) & ~((d0 < rr) & (d >= d0 - 1e-12))
+            if stop.any():
+                return last
+        last = s
+        if s >= length:
+            return length
+        s = min(s + step, length)
+
+
+def test_known_free_reach_matches_brute_force():
+    rng = np.random.default_rng(7)
+    res = 0.1
+    state = np.full((30, 30, 20), FREE, np.uint8)
+    state[rng.random(state.shape) < 0.004] = OCCUPIED
+    state[rng.random(state.shape) < 0.004] = UNKNOWN
+    state[:, :, :2] = UNKNOWN
+    origin = np.zeros(3)
+    offsets = _offsets_within(0.3 / res + 2.0)[0]
+    for _ in range(25):
+        a = rng.uniform([0.5, 0.5, 0.5], [2.5, 2.5, 1.5])
+        b = rng.uniform([0.5, 0.5, 0.5], [2.5, 2.5, 1.5])
+        path = np.stack([a, b])
+        arc = np.array([0.0, float(np.linalg.norm(b - a))])
+        got = known_free_reach_nb(state, origin, res, path, arc, 0.0, arc[1], 0.3, offsets)
+        want = _reach_brute(state, origin, res, a, b, 0.3, 0.25 * res)
+        assert got == pytest.approx(want, abs=1e-9)
+
+
+def _corridor(tmp_path, *, sealed: bool):
+    """A 10 x 4 x 2.4 m corridor, a wall across it at x = 4 with a 1.6 m gap (or none)."""
+    boxes = [(-1, 11, -2.2, -2.0, 0, 2.4), (-1, 11, 2.0, 2.2, 0, 2.4),
+             (4.0, 4.3, -2.0, -0.4 if not sealed else 2.0, 0, 2.4)]
+    if not sealed:
+        boxes.append((4.0, 4.3, 1.2, 2.0, 0, 2.4))
+    m = OccupancyMap.from_boxes(boxes, resolution=0.1, bounds=[-1, 11, -2.2, 2.2, 0, 2.4])
+    path = tmp_path / ("sealed.npz" if sealed else "gap.npz")
+    m.save(path)
+    return m, path
+
+
+def _fly(path, truth, start, goal, **kw):
+    with SimProcess("--map", str(path), "--start", f"{start[0]},{start[1]},0",
+                    speedup=2.0, nav="vision") as sim:
+        return explore(truth, start, goal, connect=sim.url, truth_link=sim.truth_url,
+                       vision=sim.truth_url, margin=0.05, **kw)
+
+
+def test_explore_through_a_gap_it_has_never_seen(tmp_path):
+    truth, path = _corridor(tmp_path, sealed=False)
+    res = _fly(path, truth, np.array([0.0, -1.0, 1.0]), np.array([8.0, -1.0, 1.0]),
+               map_out=tmp_path / "built.bt")
+    assert res.status == "reached", res.message
+    assert res.replans >= 1  # the wall came into view: the straight plan was replaced
+    assert res.truth is not None and res.true_min_clearance >= 0.4
+    # the flown track went through the gap (y between -0.4 and 1.2 at the wall)
+    at_wall = res.truth[np.abs(res.truth[:, 0] - 4.15) < 0.05]
+    assert len(at_wall) and np.all((at_wall[:, 1] > -0.4) & (at_wall[:, 1] < 1.2))
+    # the cells the built map calls occupied against the truth: with 2% depth noise at 1
+    # sigma and OctoMap's one hit per scan, outliers stand in front of surfaces seen at a
+    # grazing angle; measured on this flight and its offline twin: 83-86% within one cell
+    # (diagonals included), all within three
+    built = OccupancyMap.load(tmp_path / "built.bt")
+    occ = np.argwhere(built.state == OCCUPIED)
+    assert len(occ) > 500
+    centres = built.origin + (occ + 0.5) * built.resolution
+    t_idx = np.floor((centres - truth.origin) / truth.resolution).astype(int)
+    dist = edt.edt((truth.state != OCCUPIED).view(np.uint8), black_border=False)
+    d = dist[tuple(np.clip(t_idx, 0, np.array(truth.shape) - 1).T)]
+    assert np.mean(d <= np.sqrt(3) + 1e-6) >= 0.8
+    assert d.max() <= 3.0 + 1e-6
+    assert len(res.frame_ms) == res.frames > 20
+
+
+def test_explore_ends_stopped_when_the_goal_is_sealed_off(tmp_path):
+    truth, path = _corridor(tmp_path, sealed=True)
+    res = _fly(path, truth, np.array([0.0, -1.0, 1.0]), np.array([8.0, -1.0, 1.0]))
+    assert res.status == "unreachable", res.message
+    assert "goal unreachable" in res.message
+    assert res.true_min_clearance >= 0.4
+    assert res.truth[:, 0].max() < 4.0 - 0.4  # never went near the wall's far side
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "octopilot", "explore", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--sensor", "sonar"], "unknown sensor"),
+    (["--fov", "0"], "field of view must be positive"),
+    (["--range", "-3"], "sensor range must be positive"),
+    (["--start", "0,-1.9,1"], "inside an obstacle of the truth"),
+    (["--goal", "30,0,1"], "outside the map"),
+])
+def test_explore_bad_input_is_one_line(tmp_path, extra, words):
+    _, path = _corridor(tmp_path, sealed=False)
+    args = [str(path), "--start", "0,-1,1", "--goal", "8,-1,1", "--connect",
+            "udpin:127.0.0.1:9", "--heartbeat-timeout", "1"]
+    for i in range(0, len(extra), 2):
+        if extra[i] in args:
+            args[args.index(extra[i]) + 1] = extra[i + 1]
+        else:
+            args += extra[i:i + 2]
+    r = _cli(*args)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], r.stderr
+
+
+def test_explorer_rule_holds_on_its_own():
+    """Without a vehicle: from a pose, the explorer plans, and its setpoint never advances
+    past what its map has observed free (the first frame sees 8 m ahead: it may go about
+    that far, not beyond)."""
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 12, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (10, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.05, map_range=5.0)
+    ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
+    assert ex.replan(0.0)
+    prev = ex.setpoint.copy()
+    t = 0.0
+    for _ in range(600):
+        t += 1 / 30
+        point, _, _ = ex.advance(t, 1 / 30, prev)
+        assert ex.setpoint_gate(point, prev)
+        prev = point
+    # no frame since the first: the setpoint stopped inside the observed 5 m
+    assert 3.0 < prev[0] < 5.0
+    assert ex.v < 0.05
