@@ -213,3 +213,20 @@ def test_explorer_rule_holds_on_its_own():
     # no frame since the first: the setpoint stopped inside the observed 5 m
     assert 3.0 < prev[0] < 5.0
     assert ex.v < 0.05
+
+
+def test_explore_cli_against_the_sim(tmp_path):
+    """The command as a user runs it: sealed corridor, exit 1, its summary, the built map and
+    the 3D view written."""
+    _, path = _corridor(tmp_path, sealed=True)
+    with SimProcess("--map", str(path), "--start", "0,-1,0", speedup=2.0, nav="vision") as sim:
+        r = _cli(str(path), "--start", "0,-1,1", "--goal", "8,-1,1", "--connect", sim.url,
+                 "--truth", sim.truth_url, "--vision", sim.truth_url, "--margin", "0.05",
+                 "--map-out", str(tmp_path / "built.bt"), "--plot", str(tmp_path / "x.html"))
+    assert r.returncode == 1, r.stdout + r.stderr
+    out = r.stdout
+    assert "unreachable: goal unreachable" in out
+    assert "frame integration (ray casting + map + clearance): median" in out
+    assert "true smallest clearance" in out and "WARNING" not in out
+    assert (tmp_path / "built.bt").stat().st_size > 1000
+    assert "plotly" in (tmp_path / "x.html").read_text()[:200000].lower()

@@ -568,7 +568,7 @@ class LiveMap:
 
     def __init__(self, bounds: object, resolution: float, *, field_cap: float,
                  max_range: float = -1.0, discretize: bool = True,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, plan_bounds: object = None) -> None:
         self.builder = MapBuilder(bounds, resolution, max_range=max_range,
                                   discretize=discretize, threads=threads)
         b = self.builder
@@ -585,8 +585,9 @@ class LiveMap:
         self._mark = np.zeros(n, np.uint32)
         self._epoch = 0
         self._dirty = np.empty(1 << 12, np.int64)
+        pb = b.bounds if plan_bounds is None else as_bounds(plan_bounds, "plan bounds")
         self.map = OccupancyMap(b.state.reshape(b.shape), resolution=b.resolution,
-                                origin_key=b.origin_key, bounds=b.bounds, unknown="free")
+                                origin_key=b.origin_key, bounds=pb, unknown="free")
         # the planners' views of the arrays this class updates (read-only to them)
         for name, arr in (("blocked", self._blocked), ("occupied", self._blocked),
                           ("clearance_field", self._field)):

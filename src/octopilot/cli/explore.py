@@ -76,6 +76,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--origin", metavar="X,Y,Z",
                    help="world position of the vehicle's local origin (default: the ground "
                         "point below --start)")
+    p.add_argument("--ceiling", type=float, default=None, metavar="Z",
+                   help="world z plans stay below (default 1.5 m above the higher of start and "
+                        "goal: the camera cannot see what a steep climb enters)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="vehicle seconds before giving up (default 4x the straight line at "
                         "--speed, plus 60)")
@@ -153,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
                   map_range=args.map_range, margin=margin, map_out=args.map_out,
                   log_path=args.log, timeout=args.timeout, seed=args.seed,
                   progress=lambda line: print(line, flush=True),
-                  heartbeat_timeout=args.heartbeat_timeout)
+                  heartbeat_timeout=args.heartbeat_timeout, ceiling=args.ceiling)
     fm = res.frame_ms
     print(f"{res.status}: {res.message}")
     print(f"flight {res.flight_time_s:.1f} s, {res.path_length:.2f} m flown, "

@@ -69,6 +69,10 @@ def start_room(radius: float, resolution: float, half_vfov: float) -> float:
     reach = radius + math.sqrt(3.0) * resolution
     return reach / math.sin(max(half_vfov, math.radians(5.0))) + resolution
 _LANDED_ON_GROUND = 1
+#: how far above the higher of start and goal plans may rise by default, m: the camera sees
+#: 29 deg up, so a plan over the unseen (optimistic: unknown is free) climbs into what it
+#: cannot observe, up to the map's top, where it waits
+CEILING = 1.5
 
 
 def make_sensor(kind: str, *, max_range: float | None = None, fov_deg: float | None = None,
@@ -164,7 +168,9 @@ class ExploreResult:
     track : (n, 3) estimated positions (world ENU) from arming on; ``truth`` the true ones
         (or None without a truth link).
     true_min_clearance : float, smallest clearance of the airborne true track to the
-        ground-truth map (nan without truth); ``min_clearance`` the same of the estimate.
+        ground-truth map from take-off to the stop before landing (nan without truth; the
+        landing's own is ``stats["landing_min_clearance"]``); ``min_clearance`` the same of
+        the estimate over the whole flight.
     frame_ms : (k, 3) per sensor frame: ray casting, map update (with the clearance field),
         total, milliseconds.
     replan_ms : (m,) milliseconds per replan.
@@ -242,6 +248,8 @@ class Explorer:
     ground : float, world z the vehicle stands on at the start.
     map_range : float, metres: returns beyond are cut (they clear, mark nothing); default
         the sensor's range.
+    ceiling : float, world z plans stay below (default :data:`CEILING` above the higher of
+        start and goal, at most the map's top).
     """
 
     def __init__(self, truth: OccupancyMap, start: object, goal: object, *, sensor: Any,
@@ -249,7 +257,8 @@ class Explorer:
                  resolution: float | None = None, planner: str = "thetastar",
                  time_limit: float = 0.3, replan_period: float = 2.0, ground: float = 0.0,
                  map_range: float | None = None, seed: int | None = 0,
-                 planner_options: dict[str, Any] | None = None) -> None:
+                 planner_options: dict[str, Any] | None = None,
+                 ceiling: float | None = None) -> None:
         from ..collision import CollisionChecker
         from ..mapping import LiveMap
         from ..planners import get_planner
@@ -283,9 +292,19 @@ class Explorer:
         rng = float(sensor.max_range if map_range is None else map_range)
         if not (rng > 0 and math.isfinite(rng)):
             raise InputError(f"the mapping range must be positive, got {map_range!r}")
+        top = max(self.start[2], self.goal[2]) + CEILING if ceiling is None else float(ceiling)
+        if not (math.isfinite(top) and top > max(self.start[2], self.goal[2])):
+            raise InputError(f"the ceiling must lie above the start and the goal, got {top!r}")
+        top = min(top, float(b[1, 2]))
+        self.ceiling = top
+        pb = np.stack([b[0], b[1]], axis=1).ravel()
+        pb[5] = top
+        # nor below the ground the vehicle stands on (a world may have no floor cells)
+        pb[4] = min(max(pb[4], float(ground) + self.r_plan),
+                    min(self.start[2], self.goal[2]))
         self.live = LiveMap(np.stack([b[0], b[1]], axis=1).ravel(), res,
                             field_cap=LiveMap.cap_for(self.r_search, res) + 0.05,
-                            max_range=rng, discretize=True)
+                            max_range=rng, discretize=True, plan_bounds=pb)
         check_ends(truth, self.start, self.goal, self.radius)
         self.ground = float(ground)
         self.takeoff = np.array([self.start[0], self.start[1], self.ground])
@@ -312,7 +331,6 @@ class Explorer:
         self.hold_since: float | None = None
         self.look_until: float | None = None
         self.look_yaw = 0.0
-        self.known_only = False
         self.looked = False
         self.vetoed = 0
         #: setpoints sent (each observed free when sent): the way back when the map changes
@@ -391,11 +409,7 @@ class Explorer:
         self.t_plan = t
         self.need_replan = False
         t0 = time.perf_counter()
-        if self.known_only:
-            occ = self.live.map.with_unknown("occupied")
-            chk = CollisionChecker(occ, self.r_search)
-        else:
-            chk = CollisionChecker(self.live.map, self.r_search)
+        chk = CollisionChecker(self.live.map, self.r_search)
         lead: list[np.ndarray] = []
         if not chk.point_free(here, count=False):
             out = self._escape_point(chk, here)
@@ -414,14 +428,10 @@ class Explorer:
         self.replan_ms.append(1e3 * (time.perf_counter() - t0))
         if res.status.name == "NO_PATH":
             self.no_path += 1
-            if self.no_path >= 2 and not self.known_only:
+            if self.no_path >= 2:
                 self.status = "unreachable"
                 self.message = (f"goal unreachable: the map built so far has no path for radius "
                                 f"{self.r_plan:g} m; stopped at {here.round(2).tolist()}")
-            elif self.known_only:
-                self.status = "stuck"
-                self.message = ("stuck: no way to the goal through observed-free space, and "
-                                "nothing more can be seen from here")
             return False
         if not res:
             return False
@@ -574,24 +584,34 @@ class Explorer:
         self.retreat_path = self.path
 
     def _veto_unobservable(self, camera: np.ndarray, s_free: float) -> bool:
-        """Veto (for planning) the unknown cells the plan needs next that the sensor cannot
-        observe from ``camera``: steeper above or below than its vertical field of view. True
-        when it vetoed any."""
+        """Veto (for planning) the unknown cells that hold the plan up: those the plan needs
+        in the next metre that lie steeper above or below ``camera`` than the sensor's
+        vertical field of view (never observable from the plan), else those where the ball
+        first meets unknown space (hidden behind something: a corner the plan hugs, whose far
+        side the camera sees only once the vehicle is past it). The next plan then swings
+        wide enough to see. Cells inside the vehicle's ball now are never vetoed.
+        True when it vetoed any."""
         lv = self.live
         b = lv.builder
+        res = lv.resolution
         s0 = max(self.s, s_free)
         s1 = min(s0 + 1.0, float(self.arc[-1]))
         a, c = _point_at(self.path, self.arc, s0), _point_at(self.path, self.arc, s1)
-        cells = lv.cells_near_segment(a, c, self.r_plan + 0.25 * lv.resolution)
+        cells = lv.cells_near_segment(a, c, self.r_plan + 0.25 * res)
         cells = cells[b.state[cells] == 2]  # UNKNOWN
+        here = lv.cells_near_segment(self.setpoint, self.setpoint, self.r_plan - 0.5 * res)
+        cells = np.setdiff1d(cells, here)
         if len(cells) == 0:
             return False
         ijk = np.stack(np.unravel_index(cells, b.shape), axis=1)
-        org = lv.map.origin
-        d = org + (ijk + 0.5) * lv.resolution - camera
+        d = lv.map.origin + (ijk + 0.5) * res - camera
         elev = np.arctan2(np.abs(d[:, 2]), np.hypot(d[:, 0], d[:, 1]))
-        steep = cells[elev > float(self.sensor.half_vfov) - math.radians(2.0)]
-        n = lv.veto(steep) if len(steep) else 0
+        pick = cells[elev > float(self.sensor.half_vfov) - math.radians(2.0)]
+        if len(pick) == 0:  # hidden, not out of view: the cells where the ball meets them
+            m = _point_at(self.path, self.arc, min(s0 + 0.25, float(self.arc[-1])))
+            near = lv.cells_near_segment(a, m, self.r_plan + 0.25 * res)
+            pick = np.intersect1d(cells, near)
+        n = lv.veto(pick) if len(pick) else 0
         self.vetoed += n
         return n > 0
 
@@ -635,7 +655,7 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
             timeout: float | None = None, seed: int | None = 0,
             progress: Callable[[str], None] | None = None,
             listeners: Sequence[Callable[[dict[str, Any]], None]] = (),
-            heartbeat_timeout: float = 10.0) -> ExploreResult:
+            heartbeat_timeout: float = 10.0, ceiling: float | None = None) -> ExploreResult:
     """Fly from ``start`` to ``goal`` (world ENU) through ``truth``, seen only by the sensor.
 
     The vehicle (PX4 or ``octopilot sim --map TRUTH``) stands on the ground below ``start``
@@ -676,7 +696,7 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
         explorer = Explorer(truth, start, goal, sensor=sens, radius=radius, margin=m,
                             speed=speed, resolution=resolution, planner=planner,
                             time_limit=time_limit, replan_period=replan_period,
-                            ground=o[2], map_range=map_range, seed=seed)
+                            ground=o[2], map_range=map_range, seed=seed, ceiling=ceiling)
         log = FlightLog(log_path, listeners=listeners)
         try:
             return _drive(explorer, session, o, log, timeout=timeout, progress=progress,
@@ -702,6 +722,7 @@ class _ExploreFlight:
         self.feedforward = True
         self.t_arm = math.nan
         self.t_touchdown = math.nan
+        self.t_land = math.nan
         self.trusted: tuple[np.ndarray, np.ndarray] | None = None  # take-off column
 
     def record(self, st: Any) -> None:
@@ -882,6 +903,7 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
     if reason:
         _abort(fl, reason, 1.0)  # type: ignore[arg-type]
     # hold a moment where it stopped, then land straight down (PX4's Land)
+    fl.t_land = time.monotonic()
     fl.phase = "land"
     try:
         if fl.setpoint is not None:
@@ -919,11 +941,15 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
         return float(c[up].min() if up.any() else c.min())
 
     truth = None
-    true_clear = math.nan
-    _, ned = fl.session.truth_since(fl.t_arm, fl.t_touchdown)
+    true_clear = landing_clear = math.nan
+    t_ned, ned = fl.session.truth_since(fl.t_arm, fl.t_touchdown)
     if len(ned):
         truth = ned_to_enu(ned, fl.origin)
-        true_clear = min_clear(truth)
+        flying = t_ned < fl.t_land
+        # in flight (take-off to the stop before landing): what the safety rule answers for;
+        # PX4's Land puts it down straight below, a surface it may sit on
+        true_clear = min_clear(truth[flying]) if flying.any() else math.nan
+        landing_clear = min_clear(truth[~flying]) if (~flying).any() else math.nan
         truth.setflags(write=False)
     flown = truth if truth is not None else track
     length = float(np.linalg.norm(np.diff(flown, axis=0), axis=1).sum()) if len(flown) > 1 \
@@ -942,4 +968,7 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
         replan_ms=np.array(ex.replan_ms, dtype=np.float64), frames=len(fm),
         frame_rate=len(fm) / in_air, built_map=built, map_path=map_out,
         log_path=fl.log.path, radius=ex.radius, speed=ex.speed,
-        stats={"margin": ex.margin, "resolution": ex.live.resolution})
+        stats={"margin": ex.margin, "resolution": ex.live.resolution,
+               "vetoed_cells": ex.vetoed, "retreats": ex.retreats,
+               "landing_min_clearance": landing_clear,
+               "trusted_room": ex.trusted_room})

@@ -1,0 +1,320 @@
+"""Exploration against ``octopilot sim --map TRUTH --nav vision``: flights through unseen
+worlds, beside the same flights on the full map.
+
+Worlds (truth maps at 0.1 m): the test zone (scenarios A-F, F on its 5 m-tall bounds), the
+shared maze and warehouse worlds (``OCTOPILOT_SHARED_WORLDS``, default ``../shared/worlds``),
+each with 10 seeded random start/goal pairs (both ends at least 5 m apart and 0.6 m clear,
+1-2.5 m above the floor). A 0.4 m vehicle at 1 m/s, depth camera (424 x 240, 87 x 58 deg,
+2% noise), margin 0.15 m (PX4's calibrated budget at 1 m/s is 0.24 m; the sim's
+controller overshoots a setpoint that stops by up to about 0.3 m), from an empty map, sim at real time (``--speedup``).
+
+Per flight, in its own sim process:
+- **full map**: thetastar on the truth for radius + margin, flown with ``fly_path`` (what
+  ``octopilot fly`` runs, vision as position source, no margin check: the sim's controller);
+  a pair with no such path counts as "no path" on the full map;
+- **explore**: :func:`octopilot.flight.explore.explore` with the same sim and vehicle.
+
+Printed: each flight's outcome, flight times and their ratio, replans, the true smallest
+clearance; then the success rate, the median time ratio, the median and 95th percentile of
+frame integration (ray casting + map update + clearance update) and the median replanning
+time, OctoMap's own ``insertPointCloud`` on one frame beside ours, and how many of the built
+maps' occupied cells lie within one cell of an occupied truth cell.
+
+Results go to ``--out`` (JSON lines, one per flight) as they come; a second run resumes.
+
+``--px4 SCENARIO`` instead flies one test-zone scenario against the real PX4 (SIH, in
+``../shared/px4-sitl``), EKF2 on external vision (SIH's ground truth fed back, as ``fly
+--vision``), margin ``auto`` (PX4's tracking budget), and prints the same figures; SIH knows
+no obstacles, so the clearance is the truth track's against the truth map.
+
+Run: ``python benchmarks/bench_explore.py [--worlds testzone,maze,warehouse] [--pairs 10]
+[--out DIR] [--speedup 1] [--px4 A]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import edt
+import numpy as np
+from tqdm import tqdm
+
+from octopilot.collision import CollisionChecker
+from octopilot.errors import OctopilotError
+from octopilot.flight import fly_path, plan_for_flight
+from octopilot.flight.explore import explore
+from octopilot.flight.sim import SimProcess
+from octopilot.occupancy import OCCUPIED, OccupancyMap
+from octopilot.testzone import SCENARIOS, STUDY_BOUNDS, STUDY_BOUNDS_F, test_zone_map
+
+RADIUS, MARGIN, SPEED, RES = 0.4, 0.15, 1.0, 0.1
+
+
+def shared_worlds() -> Path:
+    return Path(os.environ.get("OCTOPILOT_SHARED_WORLDS",
+                               Path(__file__).resolve().parents[2] / "shared" / "worlds"))
+
+
+def truth_maps(names: list[str], tmp: Path) -> dict[str, tuple[OccupancyMap, Path]]:
+    from octopilot.world.convert import world_to_map
+
+    out = {}
+    for name in names:
+        if name == "testzone":
+            for tag, b in (("testzone", STUDY_BOUNDS), ("testzone-F", STUDY_BOUNDS_F)):
+                m = test_zone_map(RES, bounds=b)
+                p = tmp / f"{tag}.npz"
+                m.save(p)
+                out[tag] = (m, p)
+        else:
+            world = shared_worlds() / name / f"{name}.world"
+            m = world_to_map(world, resolution=RES, model_paths=[shared_worlds() / "models"],
+                             env={}).map
+            p = tmp / f"{name}.npz"
+            m.save(p)
+            out[name] = (m, p)
+    return out
+
+
+def support(m: OccupancyMap, p: np.ndarray) -> float:
+    """World z of the surface below ``p`` the vehicle stands on (a floor slab, or z = 0)."""
+    from octopilot.flight._model import support_height_py
+
+    return float(support_height_py(m, float(p[0]), float(p[1]), float(p[2]), 0.0))
+
+
+def random_pairs(m: OccupancyMap, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    chk = CollisionChecker(m, RADIUS)
+    rng = np.random.default_rng(seed)
+    lo, hi = m.bounds[0].copy(), m.bounds[1].copy()
+    lo[2], hi[2] = 1.0, min(2.5, hi[2] - 0.7)
+    pts = []
+    while len(pts) < 4000:
+        p = rng.uniform(lo, hi)
+        p[0:2] = rng.uniform(lo[0:2] + 0.7, hi[0:2] - 0.7)
+        if chk.point_free(p, count=False) and chk.clearance(p[None])[0] >= 0.6:
+            # the ground below must be free too: the vehicle takes off there
+            ground = support(m, p)
+            col = np.linspace([p[0], p[1], ground + RADIUS + 0.05], p, 8)
+            if chk.points_free(col, count=False).all():
+                pts.append(p)
+    pairs = []
+    i = 0
+    while len(pairs) < n and i < len(pts) - 1:
+        a, b = pts[i], pts[i + 1]
+        i += 2
+        if np.linalg.norm(b - a) >= 5.0:
+            pairs.append((a, b))
+    return pairs
+
+
+def cases(maps: dict, n_pairs: int) -> list[tuple[str, str, np.ndarray, np.ndarray]]:
+    out = []
+    for tag, (m, _) in maps.items():
+        if tag == "testzone":
+            out += [(tag, k, np.array(s.start, float), np.array(s.goal, float))
+                    for k, s in SCENARIOS.items() if k != "F"]
+        elif tag == "testzone-F":
+            s = SCENARIOS["F"]
+            out.append((tag, "F", np.array(s.start, float), np.array(s.goal, float)))
+        else:
+            out += [(tag, f"pair{i}", a, b)
+                    for i, (a, b) in enumerate(random_pairs(m, n_pairs, seed=11))]
+    return out
+
+
+def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float) -> dict:
+    # the same ceiling and floor as explore's plans (1.5 m above the higher end; the ground)
+    b = m.bounds.copy()
+    b[1, 2] = min(b[1, 2], max(start[2], goal[2]) + 1.5)
+    b[0, 2] = min(max(b[0, 2], support(m, start) + RADIUS + MARGIN), start[2], goal[2])
+    res, kept = plan_for_flight(m.cropped(b.T.ravel()), RADIUS, start, goal, margin=MARGIN,
+                                seed=0)
+    if not res or kept < MARGIN - 1e-9:
+        return {"full": "no path", "full_time": None}
+    chk = CollisionChecker(m, RADIUS)
+    o = np.array([start[0], start[1], support(m, start)])
+    with SimProcess("--map", str(path), "--start", f"{o[0]},{o[1]},{o[2]}",
+                    speedup=speedup, nav="vision") as sim:
+        fr = fly_path(res.path, chk, connect=sim.url, truth=sim.truth_url,
+                      vision=sim.truth_url, speed=SPEED, margin=None, origin=o)
+    return {"full": "flown", "full_time": fr.flight_time_s,
+            "full_length": float(res.length), "full_clearance": fr.true_min_clearance}
+
+
+def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
+                out_bt: Path) -> dict:
+    o = np.array([start[0], start[1], support(m, start)])
+    with SimProcess("--map", str(path), "--start", f"{o[0]},{o[1]},{o[2]}",
+                    speedup=speedup, nav="vision") as sim:
+        r = explore(m, start, goal, connect=sim.url, truth_link=sim.truth_url,
+                    vision=sim.truth_url, radius=RADIUS, speed=SPEED, margin=MARGIN,
+                    map_out=out_bt, origin=o)
+    built = r.built_map
+    occ = np.argwhere(built.state == OCCUPIED)
+    c = built.origin + (occ + 0.5) * built.resolution
+    ti = np.clip(np.floor((c - m.origin) / m.resolution).astype(int), 0,
+                 np.array(m.shape) - 1)
+    dist = edt.edt((m.state != OCCUPIED).view(np.uint8), black_border=False)
+    d = dist[tuple(ti.T)] if len(occ) else np.zeros(0)
+    return {"explore": r.status, "message": r.message, "explore_time": r.flight_time_s,
+            "explore_length": r.path_length, "replans": r.replans,
+            "explore_clearance": r.true_min_clearance,
+            "landing_clearance": r.stats.get("landing_min_clearance"), "frames": r.frames,
+            "frame_rate": r.frame_rate, "frame_ms": r.frame_ms[:, 2].round(2).tolist(),
+            "cast_ms": r.frame_ms[:, 0].round(2).tolist(),
+            "replan_ms": r.replan_ms.round(2).tolist(), "occupied": int(len(occ)),
+            "within_one": int(np.count_nonzero(d <= np.sqrt(3) + 1e-6)),
+            "within_two": int(np.count_nonzero(d <= 2 * np.sqrt(3) + 1e-6))}
+
+
+def octomap_frame_time(m: OccupancyMap) -> float | None:
+    """Seconds octomap-python's insertPointCloud takes for one full depth frame at 0.1 m."""
+    try:
+        import octomap
+    except ImportError:
+        return None
+    from octopilot.sensors import DepthCamera, rotation
+
+    f = DepthCamera().frame(m, [0.0, 0.0, 1.0], rotation(0.6), seed=0)
+    tree = octomap.OcTree(RES)
+    t0 = time.perf_counter()
+    tree.insertPointCloud(f.points.astype(np.float64), np.array([0.0, 0.0, 1.0]),
+                          maxrange=5.0)
+    return time.perf_counter() - t0
+
+
+def fly_px4(scenario: str, out: Path) -> None:
+    """One explore flight of a test-zone scenario on PX4 SITL with vision (see the module)."""
+    import shutil
+    import tempfile
+
+    from _px4_flights import vision_template
+    from octopilot.flight.sitl import PX4SITL, find_px4_sitl
+
+    root = find_px4_sitl(Path(__file__).resolve().parents[2] / "shared" / "px4-sitl")
+    if root is None:
+        raise SystemExit("no PX4 SITL found (../shared/px4-sitl)")
+    sc = SCENARIOS[scenario]
+    m = test_zone_map(RES, bounds=sc.bounds)
+    bson = vision_template(root, out / "px4-vision-template", 4)
+    work = Path(tempfile.mkdtemp(prefix="bench-explore-px4-"))
+    shutil.copy(bson, work / "parameters.bson")
+    with PX4SITL(root, 4, work) as sitl:
+        sitl.start(wait_ready=False)
+        s, g = np.array(sc.start, float), np.array(sc.goal, float)
+        r = explore(m, s, g, connect=sitl.offboard_url, truth_link=sitl.truth_url,
+                    vision=sitl.truth_url, radius=RADIUS, speed=SPEED, margin="auto",
+                    map_out=out / f"px4-{scenario}.bt", log_path=out / f"px4-{scenario}.csv",
+                    progress=lambda line: print(line, flush=True))
+    fm = r.frame_ms[:, 2]
+    print(f"PX4 SITL (SIH, vision), scenario {scenario}: {r.status} ({r.message}); flight "
+          f"{r.flight_time_s:.1f} s, {r.path_length:.2f} m flown, {r.replans} replans, margin "
+          f"{r.stats['margin']:.3f} m, true smallest clearance {r.true_min_clearance:.3f} m "
+          f"(radius {RADIUS}), frames {r.frames} ({r.frame_rate:.1f} Hz), integration median "
+          f"{np.median(fm):.1f} ms, replanning median {np.median(r.replan_ms):.1f} ms")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--worlds", default="testzone,maze,warehouse")
+    ap.add_argument("--pairs", type=int, default=10)
+    ap.add_argument("--out", default="bench_explore_out")
+    ap.add_argument("--speedup", type=float, default=1.0)
+    ap.add_argument("--px4", metavar="SCENARIO", default=None)
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.px4:
+        fly_px4(args.px4, out)
+        return
+    rec_path = out / "flights.jsonl"
+    done = {}
+    if rec_path.exists():
+        for line in rec_path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a half-written last line: run it again
+            done[(r["world"], r["case"])] = r
+    maps = truth_maps(args.worlds.split(","), out)
+    todo = cases(maps, args.pairs)
+    with rec_path.open("a") as fh:
+        for world, case, s, g in tqdm(todo, desc="flights", unit="flight"):
+            if (world, case) in done:
+                continue
+            m, p = maps[world]
+            rec = {"world": world, "case": case, "start": s.tolist(), "goal": g.tolist()}
+            try:
+                rec.update(fly_full(m, p, s, g, args.speedup))
+            except OctopilotError as exc:
+                rec.update({"full": "failed", "full_error": str(exc), "full_time": None})
+            try:
+                rec.update(fly_explore(m, p, s, g, args.speedup, out / f"{world}-{case}.bt"))
+            except OctopilotError as exc:
+                rec.update({"explore": "failed", "message": str(exc)})
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            done[(world, case)] = rec
+    report(list(done.values()), maps)
+
+
+def report(recs: list[dict], maps: dict) -> None:
+    print(f"\n{'world':11s} {'case':6s} {'full map':>9s} {'explore':>12s} {'ratio':>6s} "
+          f"{'replans':>7s} {'clear':>6s} {'Hz':>5s}  message")
+    ratios, ok, n_ok_target = [], 0, 0
+    frames, casts, replans = [], [], []
+    occ = one = two = 0
+    for r in recs:
+        ft, et = r.get("full_time"), r.get("explore_time")
+        ratio = et / ft if ft and et and r.get("explore") == "reached" else None
+        if ratio is not None:
+            ratios.append(ratio)
+        good = (r.get("explore") == "reached") or (
+            r.get("explore") == "unreachable" and r.get("full") == "no path")
+        n_ok_target += good
+        ok += r.get("explore") == "reached"
+        frames += r.get("frame_ms", [])
+        casts += r.get("cast_ms", [])
+        replans += r.get("replan_ms", [])
+        occ += r.get("occupied", 0)
+        one += r.get("within_one", 0)
+        two += r.get("within_two", 0)
+        full = f"{ft:7.1f} s" if ft else f"{r.get('full', '?'):>9s}"
+        ex = f"{r.get('explore', '?')[:5]} {et:5.1f}" if et else f"{r.get('explore', '?'):>12s}"
+        print(f"{r['world']:11s} {r['case']:6s} {full:>9s} {ex:>12s} "
+              f"{ratio if ratio else float('nan'):6.2f} {r.get('replans', 0):7d} "
+              f"{r.get('explore_clearance', float('nan')):6.3f} "
+              f"{r.get('frame_rate', float('nan')):5.1f}  {r.get('message', '')[:70]}")
+    n = len(recs)
+    clear = [r.get("explore_clearance", np.nan) for r in recs]
+    print(f"\nflights {n}: reached {ok}; as the target asks (reached, or unreachable where the "
+          f"full map has no path either) {n_ok_target}/{n}")
+    print(f"true smallest clearance over all explore flights: {np.nanmin(clear):.3f} m "
+          f"(radius {RADIUS} m)")
+    if ratios:
+        print(f"flight time explore / full map: median {np.median(ratios):.2f}x (target "
+              f"<= 1.5x), max {max(ratios):.2f}x over {len(ratios)} reached flights")
+    if frames:
+        print(f"frame integration (cast + map + clearance): median {np.median(frames):.1f} ms "
+              f"(target < 30), 95th percentile {np.percentile(frames, 95):.1f} ms (target < 60)"
+              f"; ray casting alone median {np.median(casts):.1f} ms")
+    if replans:
+        print(f"replanning: median {np.median(replans):.1f} ms (target < 50), 95th "
+              f"percentile {np.percentile(replans, 95):.1f} ms, over {len(replans)} plans")
+    tz = maps.get("testzone", next(iter(maps.values())))[0]
+    t_oct = octomap_frame_time(tz)
+    if t_oct is not None and frames:
+        print(f"octomap-python insertPointCloud, one 424x240 frame at {RES} m: "
+              f"{1e3 * t_oct:.0f} ms ({1e3 * t_oct / np.median(frames):.0f}x our whole frame)")
+    if occ:
+        print(f"built maps: {occ} occupied cells, {100 * one / occ:.1f}% within one cell of an "
+              f"occupied truth cell, {100 * two / occ:.1f}% within two")
+
+
+if __name__ == "__main__":
+    main()
