@@ -511,7 +511,11 @@ class Explorer:
         a = BRAKE * dt
         self.v = min(target, self.v + a) if target >= self.v else max(target, self.v - 2 * a)
         self.v = min(self.v, v_safe)
-        self.s = min(self.s + self.v * dt, s_free if s_free >= self.s else self.s, length)
+        # a step never passes a vertex: the move from one setpoint to the next is then a
+        # straight piece of the plan, the very segment the gate checks
+        k = int(np.searchsorted(self.arc, self.s, side="right"))
+        nxt = float(self.arc[k]) if k < len(self.arc) else length
+        self.s = min(self.s + self.v * dt, max(s_free, self.s), length, nxt)
         if self.v < 0.02 and not (self.s >= length - 1e-6 and float(
                 np.linalg.norm(self.path[-1] - self.goal)) < 1e-6):
             if self.hold_since is None:
