@@ -204,13 +204,16 @@ def fly_px4(scenario: str, out: Path) -> None:
     bson = vision_template(root, out / "px4-vision-template", 4)
     work = Path(tempfile.mkdtemp(prefix="bench-explore-px4-"))
     shutil.copy(bson, work / "parameters.bson")
-    with PX4SITL(root, 4, work) as sitl:
+    sitl = PX4SITL(root, 4, work)
+    try:  # set up for vision, PX4 is ready only once the vision feed runs: no waiting
         sitl.start(wait_ready=False)
         s, g = np.array(sc.start, float), np.array(sc.goal, float)
         r = explore(m, s, g, connect=sitl.offboard_url, truth_link=sitl.truth_url,
                     vision=sitl.truth_url, radius=RADIUS, speed=SPEED, margin="auto",
                     map_out=out / f"px4-{scenario}.bt", log_path=out / f"px4-{scenario}.csv",
                     progress=lambda line: print(line, flush=True))
+    finally:
+        sitl.stop()
     fm = r.frame_ms[:, 2]
     print(f"PX4 SITL (SIH, vision), scenario {scenario}: {r.status} ({r.message}); flight "
           f"{r.flight_time_s:.1f} s, {r.path_length:.2f} m flown, {r.replans} replans, margin "
