@@ -57,6 +57,10 @@ SENSORS = ("depth", "lidar")
 BRAKE = 1.0
 #: heading error beyond which a depth-camera vehicle turns before it advances, rad
 TURN_FIRST = math.radians(25.0)
+#: a new way leaving the current motion by more than this is taken from a stop, rad
+BRAKE_TURN = math.radians(45.0)
+#: speed under which the vehicle counts as stopped (and a setpoint as not moving), m/s
+BRAKED = 0.15
 #: how far ahead along the plan the vehicle looks (its yaw target), m
 LOOK_AHEAD = 1.5
 
@@ -338,6 +342,9 @@ class Explorer:
         self.history: list[np.ndarray] = [self.start.copy()]
         self.retreating = False
         self.retreats = 0
+        self.braking = False
+        self.brake_since = -math.inf
+        self.last_dir: np.ndarray | None = None  # unit direction the setpoint last moved in
         self.yaw_target = math.atan2(self.goal[1] - self.start[1], self.goal[0] - self.start[0])
         self.heading = self.yaw_target
 
@@ -441,6 +448,7 @@ class Explorer:
         self.arc = _arc(self.path)
         self.s = 0.0
         self.plans.append(self.path.copy())
+        self._brake_if_turning(t)
         return True
 
     # -- the setpoint -------------------------------------------------------------------------
@@ -472,19 +480,29 @@ class Explorer:
         cells = lv.cells_near_segment(point, point, self.r_plan + 0.125 * lv.resolution)
         return bool(np.all(lv.builder.state[cells] == 0))
 
-    def advance(self, t: float, dt: float, position: np.ndarray) -> tuple[np.ndarray, float,
-                                                                         np.ndarray]:
+    def advance(self, t: float, dt: float, position: np.ndarray,
+                velocity: np.ndarray | None = None) -> tuple[np.ndarray, float, np.ndarray]:
         """The next setpoint ``(point, yaw, velocity)`` (world ENU) after ``dt`` vehicle
-        seconds, the vehicle (estimated) at ``position``."""
+        seconds, the vehicle (estimated) at ``position`` moving at ``velocity``."""
         if self.status != "exploring":
             self.v = 0.0
             return self.setpoint, self.yaw_target, np.zeros(3)
+        if self.braking:
+            # a new way that turns back on the motion: the setpoint waits, no feed-forward,
+            # until the vehicle has stopped (else it runs on past the setpoint by its stopping
+            # distance, towards whatever made the way turn)
+            speed = 0.0 if velocity is None else float(np.linalg.norm(velocity))
+            if speed > BRAKED and t - self.brake_since < 3.0:
+                return self.setpoint, self.yaw_target, np.zeros(3)
+            self.braking = False
         if self.retreating and self.s >= self.arc[-1] - 1e-9:
             self.retreating = False
             self.need_replan = True
         if not self.retreating and not self.at_goal() and (
                 self.need_replan or t - self.t_plan >= self.replan_period):
             self.replan(t)
+        if self.braking:
+            return self.setpoint, self.yaw_target, np.zeros(3)
         length = float(self.arc[-1])
         stop = self.v * self.v / (2.0 * BRAKE)
         s_free = length if self.retreating else self.reach(self.s + stop + 2.0)
@@ -536,6 +554,9 @@ class Explorer:
         else:
             self.hold_since = None
         point = self.setpoint
+        step = point - here
+        if float(np.linalg.norm(step)) > 1e-6:
+            self.last_dir = step / float(np.linalg.norm(step))
         if not self.retreating and (not self.history or float(
                 np.linalg.norm(point - self.history[-1])) >= 0.5 * self.live.resolution):
             self.history.append(point.copy())
@@ -544,6 +565,18 @@ class Explorer:
         n = float(np.linalg.norm(tangent))
         vel = tangent / n * self.v if n > 1e-9 else np.zeros(3)
         return point, self.yaw_target, vel
+
+    def _brake_if_turning(self, t: float) -> None:
+        """Stop first when the new way leaves at more than :data:`BRAKE_TURN` from the
+        current motion at speed (see :meth:`advance`)."""
+        if self.v < BRAKED or self.last_dir is None:
+            return
+        d = _point_at(self.path, self.arc, 0.05) - self.path[0]
+        n = float(np.linalg.norm(d))
+        if n < 1e-9 or float(d @ self.last_dir) / n < math.cos(BRAKE_TURN):
+            self.braking = True
+            self.brake_since = t
+            self.v = 0.0
 
     def _escape_point(self, chk: Any, here: np.ndarray) -> np.ndarray | None:
         """A point within 0.3 m from which a plan can start, reached from ``here`` by moving
@@ -585,6 +618,7 @@ class Explorer:
         self.path, self.arc, self.s = np.ascontiguousarray(path), _arc(path), 0.0
         self.retreating = True
         self.retreats += 1
+        self._brake_if_turning(self.t_plan)
         self.retreat_path = self.path
 
     def _veto_unobservable(self, camera: np.ndarray, s_free: float) -> bool:
@@ -779,6 +813,7 @@ def _true_pose(session: Any, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
            timeout: float | None, progress: Callable[[str], None] | None,
            map_out: Path | None) -> ExploreResult:
+    from .frames import ned_to_enu
     from .mission import (
         _PRESTREAM_S,
         _abort,
@@ -877,7 +912,8 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
                     fl.phase = "explore"
                     ex.t_plan = -math.inf  # plan again from the air, with what it saw
             else:
-                point, yaw, vel = ex.advance(t, dt, pos)
+                point, yaw, vel = ex.advance(t, dt, pos, ned_to_enu(st.velocity)[0]
+                                             if st.velocity is not None else None)
                 fl.send(point, vel, yaw)
                 if ex.status != "exploring":
                     break
