@@ -30,6 +30,7 @@ import numpy as np
 from ._jit import helper
 from ._octree_io import KEY_CENTER
 from ._validate import as_bounds, as_point
+from .collision import _cube_dist
 from .errors import InputError
 from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
@@ -469,17 +470,6 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
     return n, dirty
 
 
-@helper
-def _ball_cell_dist(px, py, pz, ox, oy, oz, res, a, b, c):
-    lo = ox + a * res
-    dx = max(lo - px, 0.0, px - (lo + res))
-    lo = oy + b * res
-    dy = max(lo - py, 0.0, py - (lo + res))
-    lo = oz + c * res
-    dz = max(lo - pz, 0.0, pz - (lo + res))
-    return math.sqrt(dx * dx + dy * dy + dz * dz)
-
-
 @nb.njit(cache=True)
 def known_free_reach_nb(state, origin, res, pts, arc, s0, s1, radius,
                         offsets):  # pragma: no cover - compiled
@@ -517,13 +507,13 @@ def known_free_reach_nb(state, origin, res, pts, arc, s0, s1, radius,
             a = i + offsets[t, 0]
             b = j + offsets[t, 1]
             c = k + offsets[t, 2]
-            d = _ball_cell_dist(px, py, pz, ox, oy, oz, res, a, b, c)
+            d = _cube_dist(px, py, pz, ox, oy, oz, res, a, b, c)
             if d >= rr:
                 continue
             if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and state[a, b, c] == FREE:
                 continue
             if not first:
-                d0 = _ball_cell_dist(qx, qy, qz, ox, oy, oz, res, a, b, c)
+                d0 = _cube_dist(qx, qy, qz, ox, oy, oz, res, a, b, c)
                 if d0 < rr and d >= d0 - 1e-12:
                     continue  # touched at s0 already, and no nearer now
             if first:

@@ -140,7 +140,8 @@ def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float, *,
               threads: int | None = None) -> np.ndarray:
     """Ranges (metres, ``inf`` for no return) of unit rays ``dirs`` (n, 3) from ``origin``
     against the occupied cells of ``occupancy``; ``threads`` (default: the machine's cores, at
-    most 4) share the rays of a large frame: 1.9x on this 2-core machine's depth frames."""
+    most 4) share the rays of a large frame: 1.5-1.65x on this 2-core machine's depth frames
+    (17.8 -> 10.8 ms and 15.9 -> 10.6 ms a frame, measured)."""
     o = as_point(origin, "sensor origin")
     if not occupancy.contains(o):
         raise InputError(f"sensor origin {o.round(3).tolist()} is outside the map")

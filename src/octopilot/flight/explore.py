@@ -761,7 +761,6 @@ class _ExploreFlight:
         self.t_arm = math.nan
         self.t_touchdown = math.nan
         self.t_land = math.nan
-        self.trusted: tuple[np.ndarray, np.ndarray] | None = None  # take-off column
 
     def record(self, st: Any) -> None:
         from .mission import _Flight
