@@ -6,7 +6,8 @@ shared maze and warehouse worlds (``OCTOPILOT_SHARED_WORLDS``, default ``../shar
 each with 10 seeded random start/goal pairs (both ends at least 5 m apart and 0.6 m clear,
 1-2.5 m above the floor). A 0.4 m vehicle at 1 m/s, depth camera (424 x 240, 87 x 58 deg,
 2% noise), margin 0.15 m (PX4's calibrated budget at 1 m/s is 0.24 m; the sim's
-controller overshoots a setpoint that stops by up to about 0.3 m), from an empty map, sim at real time (``--speedup``).
+controller overshoots a setpoint that stops by up to about 0.3 m), from an empty map, sim
+at real time (``--speedup``).
 
 Per flight, in its own sim process:
 - **full map**: thetastar on the truth for radius + margin, flown with ``fly_path`` (what

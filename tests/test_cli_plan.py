@@ -303,3 +303,39 @@ def test_plan_passes_planner_options(capsys, tmp_path, maps) -> None:
     rc, _, err = _run(capsys, str(maps["ours"]), "--start", START, "--goal", GOAL,
                       "--option", "i_min")
     assert rc == 2 and err == ["octopilot: error: --option must be NAME=VALUE, got 'i_min'"]
+
+
+def test_the_console_lets_numbas_blas_probe_fail_and_blas_still_works() -> None:
+    """The console entry imports numba's arraymath with scipy's BLAS hidden (0.15-0.22 s of a
+    warm plan); scipy.linalg stays unimported, and a kernel that calls np.dot still gets it."""
+    code = """
+import sys
+from octopilot.cli import _import_arraymath_without_blas_probe
+_import_arraymath_without_blas_probe()
+import numba, numpy as np
+import numba.np.arraymath as am
+assert not am._HAVE_BLAS
+assert "scipy.linalg" not in sys.modules and "scipy.linalg.cython_blas" not in sys.modules
+dot = numba.njit(lambda a, b: np.dot(a, b))
+assert dot(np.ones(3), np.arange(3.0)) == 3.0
+import scipy.linalg.cython_blas  # importable again
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_plan_subprocess_no_path_exits_1_with_its_outputs(tmp_path, maps) -> None:
+    """A quick command ends without the interpreter's teardown: its exit code, its line on
+    stderr and the files it wrote (JSON, a PNG) are all there."""
+    out, png = tmp_path / "p.json", tmp_path / "nopath.png"
+    proc = subprocess.run(
+        [str(OCTOPILOT), "plan", str(maps["sealed"]), "--start", "-1,0,1", "--goal", "2.8,0,1",
+         "-o", str(out), "--plot", str(png)],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stdout == "" and proc.stderr.startswith("octopilot: no path: ")
+    assert json.loads(out.read_text())["status"] == "no_path"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 1000

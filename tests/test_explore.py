@@ -12,7 +12,7 @@ import pytest
 
 from octopilot.flight.explore import Explorer, explore, make_sensor
 from octopilot.flight.sim import SimProcess
-from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb, _offsets_within
+from octopilot.mapping import LiveMap, MapBuilder, _offsets_within, known_free_reach_nb
 from octopilot.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from octopilot.sensors import DepthCamera, rotation
 from octopilot.testzone import test_zone_map

@@ -147,3 +147,34 @@ print(json.dumps({"solved": bool(r), "compile_s": r.stats.get("compile_s", 0),
     assert got["solved"]
     assert got["search"] == [1, 0], got  # loaded: the helper compiled it
     assert got["coarse"] == [0, 1], got  # compiled here, while the helper searched
+
+
+def test_a_helper_started_before_the_map_is_read_serves_the_default_options(tmp_path):
+    """plan starts the compile helper on the warm-up problem of the default options before it
+    reads the map; the planner's prepare takes that helper when its options are the defaults
+    and starts another for other options (the first is stopped)."""
+    from octopilot.occupancy import OccupancyMap
+    from octopilot.planners import _compile
+    from octopilot.planners.base import _array_kinds
+
+    if not _compile.usable():
+        pytest.skip("one core or no numba cache folder: no helper process")
+    m = OccupancyMap.from_boxes([(2, 2.4, -1, 1.5, 0, 2)], resolution=0.1,
+                                bounds=[0, 4, -1.5, 1.5, 0, 2])
+    chk = CollisionChecker(m, 0.3)
+    job = {"planner": "thetastar", "options": None, "resolution": 0.1, "radius": 0.3,
+           "unknown": "free", "kinds": _array_kinds(chk.geom)}
+    early = _compile.Helper()
+    early.send({**job, "resolution": None, "kinds": None})  # as prestart sends it
+    _compile._pending = early
+    try:
+        assert _compile.take(job) is early  # the map's resolution and arrays do not matter
+        assert early.wait(120)  # it solved its warm-up problem (from the cache, here)
+        _compile._pending = early
+        other = _compile.take({**job, "options": {"weight": 2.0, "coarse": 4, "refine": True}})
+        assert other is not None and other is not early and other.job["options"]["weight"] == 2.0
+        assert other.proc.pid != early.proc.pid and other.wait(120)
+        other.close()
+    finally:
+        _compile._pending = None
+        early.close()

@@ -391,8 +391,8 @@ class MapBuilder:
     def occupancy(self, *, unknown: str = "free") -> OccupancyMap:
         """The map so far: occupied above probability 0.5, free where observed, unknown where
         never observed."""
-        return OccupancyMap(self.state.reshape(self.shape).copy(), resolution=self.resolution, origin_key=self.origin_key,
-                            bounds=self.bounds, unknown=unknown)
+        return OccupancyMap(self.state.reshape(self.shape).copy(), resolution=self.resolution,
+                            origin_key=self.origin_key, bounds=self.bounds, unknown=unknown)
 
 
 @nb.njit(cache=True)

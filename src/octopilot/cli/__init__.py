@@ -8,18 +8,25 @@ which adds its parser and sets ``func`` (``args -> int`` exit code). Every
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
 from ..errors import OctopilotError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "console", "build_parser"]
 
 # Subcommand modules, in the order `octopilot --help` lists them.
 _COMMANDS = ("demo", "convert", "info", "check", "plan", "bench", "report", "fly", "explore",
              "sim")
+
+
+#: commands whose process ends at once when they are done (see :func:`console`): they write
+#: only through files they close themselves
+_QUICK_EXIT = frozenset({"plan", "check", "info"})
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,6 +63,47 @@ def _glue_negative_values(argv: list[str]) -> list[str]:
         out.append(tok)
         i += 1
     return out
+
+
+def console() -> NoReturn:
+    """The ``octopilot`` console script and ``python -m octopilot``: :func:`main`, made quick to
+    start and to end.
+
+    * numba's first kernel (compiled or loaded) imports ``numba.np.arraymath``, whose import
+      probes for BLAS by importing ``scipy.linalg`` (0.15-0.22 s of a 1.3 s warm ``plan`` on
+      this machine). Its only use of the answer is to let ``np.convolve``-like inner products
+      call BLAS; octopilot's kernels have none, so here the probe is let fail (the module is
+      imported with ``scipy.linalg.cython_blas`` hidden, then unhidden: ``np.dot`` in a kernel
+      still finds BLAS, which it looks up on its own when it compiles).
+    * A quick command (:data:`_QUICK_EXIT`) ends, after the exit handlers and a flush, without
+      the interpreter's teardown of its modules (0.2 s after a ``plan``: numba's and LLVM's
+      objects).
+    """
+    _import_arraymath_without_blas_probe()
+    argv = sys.argv[1:]
+    code = main(argv)
+    if _command_of(argv) in _QUICK_EXIT:
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
+def _import_arraymath_without_blas_probe() -> None:
+    name = "scipy.linalg.cython_blas"
+    if "numba.np.arraymath" in sys.modules or name in sys.modules:
+        return
+    sys.modules[name] = None  # type: ignore[assignment] - makes its import raise ImportError
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        if sys.modules.get(name, 0) is None:
+            del sys.modules[name]
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

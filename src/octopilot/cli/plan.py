@@ -249,7 +249,8 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     from ..planners import _compile, get_planner
 
     clock = _Clock()
-    _compile.prestart(get_planner(args.planner))  # a cold compile's helper starts up meanwhile
+    # a cold compile's helper starts on the warm-up problem while the map is read
+    _compile.prestart(get_planner(args.planner), radius, defaults=not options)
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
     clock.lap("reading the map")
     checker = CollisionChecker(occupancy, radius)  # computes the clearance field

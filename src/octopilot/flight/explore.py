@@ -19,9 +19,10 @@ Safety rule (stated, and checked by :meth:`Explorer.setpoint_gate` on every setp
   each side); where nothing ahead can be observed it stops, turns a full circle to look, and
   then plans through observed-free space only;
 - the take-off column above the start, and a ball around the start (:func:`start_room`:
-  1.4 m for the depth camera and a 0.45 m ball at 0.1 m), are the one space taken on trust: the operator puts the vehicle where it can take
-  off and start moving (a forward camera cannot see straight up, nor the top, bottom and
-  sides of the vehicle's own ball until it has moved most of a metre). They are marked
+  1.4 m for the depth camera and a 0.45 m ball at 0.1 m), are the one space taken on trust:
+  the operator puts the vehicle where it can take off and start moving (a forward camera
+  cannot see straight up, nor the top, bottom and sides of the vehicle's own ball until it
+  has moved most of a metre). They are marked
   observed free before the flight, where the first frames have not seen otherwise.
 
 Replanning: when a frame makes the rest of the plan collide on the vehicle's map, every
@@ -812,7 +813,7 @@ def _true_pose(session: Any, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
            timeout: float | None, progress: Callable[[str], None] | None,
            map_out: Path | None) -> ExploreResult:
-    from .frames import ned_to_enu
+    from .frames import OFFBOARD_MODE, ned_to_enu
     from .mission import (
         _PRESTREAM_S,
         _abort,
@@ -822,7 +823,6 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
         _stand_down,
         _wait,
     )
-    from .frames import OFFBOARD_MODE
 
     client = session.client
     fl = _ExploreFlight(session, ex, origin, log)

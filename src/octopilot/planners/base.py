@@ -163,42 +163,57 @@ class Planner:
         _PREPARED.add(key)
         t0 = time.perf_counter()
         chk, start, goal = _warmup_problem(self.checker)
-        split = self._compile_split()
-        if split is not None and not self.kernels_cached():
-            self._compile_in_two(chk, *split, start, goal)
+        if self._has_compile_split() and not self.kernels_cached():
+            self._compile_in_two(chk, start, goal)
         warm = type(self)(chk, **self.options)
         warm._warming = True
         warm.solve(start, goal, seed=0)
         return time.perf_counter() - t0
 
-    def _compile_split(self) -> tuple[str, dict[str, Any], Callable[..., None]] | None:
+    def _helper_job(self) -> tuple[str, dict[str, Any]] | None:
         """How a cold compile splits over two processes (see :mod:`._compile`): the planner
-        and options a helper process solves the warm-up problem with, and what this process
-        runs meanwhile on ``(checker, start, goal)`` of that problem: the kernels the helper's
-        solve leaves out, and first those it reaches last. None: one process."""
+        and options a helper process solves the warm-up problem with (its own search and the
+        path's verification; not the endpoint checks, which this process compiles). None: one
+        process."""
         return None
+
+    def _compile_own_share(self, chk: CollisionChecker, start: np.ndarray,
+                           goal: np.ndarray) -> None:
+        """What this process runs meanwhile on ``(checker, start, goal)`` of the warm-up
+        problem: the endpoint checks, the kernels the helper's job leaves out, then those the
+        helper reaches last, last first (each kernel is compiled by whichever process gets
+        there first)."""
+        chk.point_free(start, count=False)  # as solve checks the ends
 
     @classmethod
     def _has_compile_split(cls) -> bool:
-        return cls._compile_split is not Planner._compile_split
+        return cls._helper_job is not Planner._helper_job
 
-    def _compile_in_two(self, chk, helper_planner, helper_options, own_share, start,
-                        goal) -> None:
+    def _compile_in_two(self, chk, start, goal) -> None:
         from . import _compile
 
-        helper = _compile.take()
+        defaults = type(self)(chk).options == self.options
+        job = {"planner": self.name, "options": None if defaults else dict(self.options),
+               "resolution": float(chk.map.resolution), "radius": float(chk.radius),
+               "unknown": chk.map.unknown, "kinds": _array_kinds(chk.geom)}
+        helper = _compile.take(job)
         if helper is None:
             return
         try:
-            sent = helper.send({
-                "planner": helper_planner, "options": helper_options,
-                "resolution": float(chk.map.resolution), "radius": float(chk.radius),
-                "unknown": chk.map.unknown, "kinds": _array_kinds(chk.geom)})
-            own_share(chk, start, goal)
-            if sent:
-                helper.wait()
+            self._compile_own_share(chk, start, goal)
+            helper.wait()
         finally:
             helper.close()
+
+    def _warm_solve(self, start: np.ndarray, goal: np.ndarray) -> None:
+        """A compile helper's warm-up: :meth:`_solve` and :meth:`verify`, without the
+        endpoint checks (see :meth:`_helper_job`)."""
+        raw = self._solve(start, goal, rng=rng_from_seed(0), deadline=float("inf"),
+                          max_iterations=None)
+        if raw.status is PlanStatus.SOLVED and raw.path is not None:
+            path = np.array(raw.path, dtype=np.float64).reshape(-1, 3)
+            path[0], path[-1] = start, goal
+            self.verify(path)
 
     def kernels_cached(self) -> bool:
         """Whether numba's cache holds this planner's kernels for this machine (some version

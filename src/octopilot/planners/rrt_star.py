@@ -213,14 +213,14 @@ class RRTStarOpt(RRTStar):
         self.options.update(spacing=spacing, filter_spacing=filter_spacing,
                             filter_passes=filter_passes)
 
-    def _compile_split(self):
+    def _helper_job(self):
         # the helper grows plain RRT* trees; this process compiles the filter meanwhile
         mine = ("spacing", "filter_spacing", "filter_passes")
-        return "rrtstar", {k: v for k, v in self.options.items() if k not in mine}, \
-            self._compile_own_share
+        return "rrtstar", {k: v for k, v in self.options.items() if k not in mine}
 
     def _compile_own_share(self, chk: CollisionChecker, start: np.ndarray,
                            goal: np.ndarray) -> None:
+        super()._compile_own_share(chk, start, goal)
         path = warmup_detour(chk, start, goal)
         for k in range(2):
             path = shortcut(oversample(path, self.filter_spacing, checker=chk), chk,

@@ -202,6 +202,21 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
     return code, path, int(st[K.ST_ITER]), int(st[K.ST_EXACT]) + q1 + q2, int(st[K.ST_LOS])
 
 
+def compile_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, *,
+                   theta: bool, weight: float) -> None:
+    """Compile (or load) :func:`~._grid_kernels.grid_search_nb` for the arguments
+    :func:`grid_search` gives it, by one call on an empty heap (it returns at once): a cold
+    compile's helper starts with this kernel, the largest (5 s of a 15 s compile)."""
+    levels = cell_levels(checker)
+    ws = _Workspace(levels.size)
+    link = np.zeros((1, 1, 1), np.uint8)
+    cell = np.zeros(3, np.int64)
+    hfield = np.zeros((1, 1, 1), np.float32)
+    K.grid_search_nb(checker.geom, levels, start, goal, link, cell, link, cell, theta,  # type: ignore[call-arg]
+                     weight, hfield, 0.0, np.inf, ws.g, ws.parent, ws.flags, *ws.heap, ws.st,
+                     _BUDGET, np.iinfo(np.int64).max)
+
+
 @register_planner("thetastar")
 class ThetaStar(Planner):
     """Lazy Theta* on the full-resolution grid, then shortcutting and vertex polishing.
@@ -241,7 +256,7 @@ class ThetaStar(Planner):
     kernels: ClassVar[tuple[tuple[str, str], ...]] = tuple(
         ("octopilot.planners._grid_kernels", f) for f in (
             "grid_search_nb", "polish_nb", "endpoint_links_nb", "coarse_dijkstra_nb"))
-    compile_estimate: ClassVar[float] = 14.0
+    compile_estimate: ClassVar[float] = 10.0
 
     def __init__(self, checker: CollisionChecker, *, weight: float = 1.1, coarse: int = 4,
                  refine: bool = True) -> None:
@@ -259,21 +274,37 @@ class ThetaStar(Planner):
         self.refine = bool(refine)
         self._ws: _Workspace | None = None
 
-    def _compile_split(self):
+    def _helper_job(self):
         # the helper searches without the coarse heuristic (its hfield argument is of the same
-        # type); this process compiles that heuristic, then the verification and refinement
-        # the helper reaches last
-        return self.name, {**self.options, "coarse": 0}, self._compile_own_share
+        # type), then refines and verifies; this process compiles the endpoint checks and that
+        # heuristic, then what the helper reaches last, last first
+        return self.name, {**self.options, "coarse": 0}
+
+    def _warm_solve(self, start: np.ndarray, goal: np.ndarray) -> None:
+        compile_search(self.checker, start, goal, theta=True, weight=self.weight)
+        super()._warm_solve(start, goal)
 
     def _compile_own_share(self, chk: CollisionChecker, start: np.ndarray,
                            goal: np.ndarray) -> None:
+        # the helper compiles the search, then runs _solve forward: the sight check, the
+        # endpoint links, the search's set-up, make_checked, the refinement, the verification
+        # (this process: those last first, down to the set-up)
+        super()._compile_own_share(chk, start, goal)
         if self.coarse > 0:
             coarse_distances(chk, start, goal, self.coarse)
         around = warmup_detour(chk, start, goal)
         chk.segments_free(around[:-1], around[1:], count=False)  # as Planner.verify does
-        if self.refine:
-            refine_path(chk.geom, around)
+        if self.refine:  # refine_path's kernels, last first
+            p = np.ascontiguousarray(around, dtype=np.float64)
+            K.polish_nb(chk.geom, p.copy(), 1, 1e-3, 1e-4)
+            K.subdivide_nb(chk.geom, p, 0.5)
+            K.shortcut_greedy_nb(chk.geom, p)
         K.make_checked_nb(chk.geom, around, 8)
+        levels = cell_levels(chk)  # the search's set-up, on links of the right kinds
+        ws = _Workspace(levels.size)
+        K.grid_search_init_nb(chk.geom, levels, start, goal, np.zeros((1, 1, 1), np.uint8),  # type: ignore[call-arg]
+                              np.zeros(3, np.int64), ws.g, ws.parent, ws.flags, *ws.heap, ws.st,
+                              self.weight, np.zeros((1, 1, 1), np.float32), 0.0, np.inf)
 
     def _solve(self, start, goal, *, rng, deadline, max_iterations) -> RawPlan:
         chk = self.checker
