@@ -5,14 +5,14 @@ Worlds (truth maps at 0.1 m): the test zone (scenarios A-F, F on its 5 m-tall bo
 shared maze and warehouse worlds (``OCTOPILOT_SHARED_WORLDS``, default ``../shared/worlds``),
 each with 10 seeded random start/goal pairs (both ends at least 5 m apart and 0.6 m clear,
 1-2.5 m above the floor). A 0.4 m vehicle at 1 m/s, depth camera (424 x 240, 87 x 58 deg,
-2% noise), margin 0.15 m (PX4's calibrated budget at 1 m/s is 0.24 m; the sim's
-controller overshoots a setpoint that stops by up to about 0.3 m), from an empty map, sim
-at real time (``--speedup``).
+2% noise), margin ``auto`` (explore's default: the tracking budget the vehicle's reported
+accuracy implies at that speed, 0.31 m on the sim with vision at 1 m/s; ``--margin M`` for
+another), from an empty map, sim at real time (``--speedup``).
 
 Per flight, in its own sim process:
-- **full map**: thetastar on the truth for radius + margin, flown with ``fly_path`` (what
-  ``octopilot fly`` runs, vision as position source, no margin check: the sim's controller);
-  a pair with no such path counts as "no path" on the full map;
+- **full map**: thetastar on the truth for radius + the explore flight's margin, flown with
+  ``fly_path`` (what ``octopilot fly`` runs, vision as position source, no margin check: the
+  sim's controller); a pair with no such path counts as "no path" on the full map;
 - **explore**: :func:`octopilot.flight.explore.explore` with the same sim and vehicle.
 
 Printed: each flight's outcome, flight times and their ratio, replans, the true smallest
@@ -52,7 +52,7 @@ from octopilot.flight.sim import SimProcess
 from octopilot.occupancy import OCCUPIED, OccupancyMap
 from octopilot.testzone import SCENARIOS, STUDY_BOUNDS, STUDY_BOUNDS_F, test_zone_map
 
-RADIUS, MARGIN, SPEED, RES = 0.4, 0.15, 1.0, 0.1
+RADIUS, SPEED, RES = 0.4, 1.0, 0.1
 
 
 def shared_worlds() -> Path:
@@ -128,14 +128,14 @@ def cases(maps: dict, n_pairs: int) -> list[tuple[str, str, np.ndarray, np.ndarr
     return out
 
 
-def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float) -> dict:
+def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float, margin: float) -> dict:
     # the same ceiling and floor as explore's plans (1.5 m above the higher end; the ground)
     b = m.bounds.copy()
     b[1, 2] = min(b[1, 2], max(start[2], goal[2]) + 1.5)
-    b[0, 2] = min(max(b[0, 2], support(m, start) + RADIUS + MARGIN), start[2], goal[2])
-    res, kept = plan_for_flight(m.cropped(b.T.ravel()), RADIUS, start, goal, margin=MARGIN,
+    b[0, 2] = min(max(b[0, 2], support(m, start) + RADIUS + margin), start[2], goal[2])
+    res, kept = plan_for_flight(m.cropped(b.T.ravel()), RADIUS, start, goal, margin=margin,
                                 seed=0)
-    if not res or kept < MARGIN - 1e-9:
+    if not res or kept < margin - 1e-9:
         return {"full": "no path", "full_time": None}
     chk = CollisionChecker(m, RADIUS)
     o = np.array([start[0], start[1], support(m, start)])
@@ -148,12 +148,12 @@ def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float) -> dict:
 
 
 def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
-                out_bt: Path) -> dict:
+                out_bt: Path, margin: float | str) -> dict:
     o = np.array([start[0], start[1], support(m, start)])
     with SimProcess("--map", str(path), "--start", f"{o[0]},{o[1]},{o[2]}",
                     speedup=speedup, nav="vision") as sim:
         r = explore(m, start, goal, connect=sim.url, truth_link=sim.truth_url,
-                    vision=sim.truth_url, radius=RADIUS, speed=SPEED, margin=MARGIN,
+                    vision=sim.truth_url, radius=RADIUS, speed=SPEED, margin=margin,
                     map_out=out_bt, origin=o)
     built = r.built_map
     occ = np.argwhere(built.state == OCCUPIED)
@@ -162,7 +162,8 @@ def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
                  np.array(m.shape) - 1)
     dist = edt.edt((m.state != OCCUPIED).view(np.uint8), black_border=False)
     d = dist[tuple(ti.T)] if len(occ) else np.zeros(0)
-    return {"explore": r.status, "message": r.message, "explore_time": r.flight_time_s,
+    return {"explore": r.status, "message": r.message, "margin": r.stats["margin"],
+            "explore_time": r.flight_time_s,
             "explore_length": r.path_length, "replans": r.replans,
             "explore_clearance": r.true_min_clearance,
             "landing_clearance": r.stats.get("landing_min_clearance"), "frames": r.frames,
@@ -230,7 +231,9 @@ def main() -> None:
     ap.add_argument("--out", default="bench_explore_out")
     ap.add_argument("--speedup", type=float, default=1.0)
     ap.add_argument("--px4", metavar="SCENARIO", default=None)
+    ap.add_argument("--margin", default="auto", help="explore's margin: auto or metres")
     args = ap.parse_args()
+    margin = args.margin if args.margin == "auto" else float(args.margin)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.px4:
@@ -254,13 +257,16 @@ def main() -> None:
             m, p = maps[world]
             rec = {"world": world, "case": case, "start": s.tolist(), "goal": g.tolist()}
             try:
-                rec.update(fly_full(m, p, s, g, args.speedup))
-            except OctopilotError as exc:
-                rec.update({"full": "failed", "full_error": str(exc), "full_time": None})
-            try:
-                rec.update(fly_explore(m, p, s, g, args.speedup, out / f"{world}-{case}.bt"))
+                rec.update(fly_explore(m, p, s, g, args.speedup, out / f"{world}-{case}.bt",
+                                       margin))
             except OctopilotError as exc:
                 rec.update({"explore": "failed", "message": str(exc)})
+            # the full-map flight plans with the margin the explore flight used
+            full_margin = rec.get("margin", 0.31 if margin == "auto" else margin)
+            try:
+                rec.update(fly_full(m, p, s, g, args.speedup, full_margin))
+            except OctopilotError as exc:
+                rec.update({"full": "failed", "full_error": str(exc), "full_time": None})
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             done[(world, case)] = rec

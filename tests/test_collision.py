@@ -173,6 +173,9 @@ def test_segments_are_conservative_and_tight(args):
     free = chk.segments_free(a, b)
     for i in range(len(a)):
         lower, upper = segment_min_distance_naive(m, a[i], b[i])
+        if free[i] and lower < radius <= upper:
+            # the sampled bound is res / 40 loose: sample finer before calling it a miss
+            lower, upper = segment_min_distance_naive(m, a[i], b[i], m.resolution / 4000)
         if free[i]:
             assert lower >= radius - 1e-9, (i, lower)  # never free when it comes within r
         else:
