@@ -53,3 +53,23 @@ def test_a_lidar_in_a_box_sees_its_walls():
     assert np.all(np.abs(r - 4.9) < 1e-3)  # on the walls' inner faces
     with pytest.raises(InputError, match="outside the map"):
         Lidar().frame(m, [9, 0, 2])
+
+
+@pytest.mark.parametrize("sensor", [DepthCamera(width=64, height=36, noise=0.0),
+                                    Lidar(beams=8, az_step_deg=2.0)])
+def test_a_shorter_cast_range_keeps_the_near_returns_and_turns_the_far_ones_into_misses(sensor):
+    """Frames cast only as far as the mapper looks (explore's cast_limit): returns within the
+    range are the same points, those beyond it come back as misses."""
+    m = OccupancyMap.from_boxes([(2.0, 2.3, -3, 3, 0, 3), (5.0, 5.3, -9, 9, 0, 3)],
+                                resolution=0.1, bounds=[-6, 6, -9, 9, 0, 3])
+    p, rot = [0.0, 1.5, 1.5], rotation(0.0)
+    full = sensor.frame(m, p, rot)
+    near = sensor.frame(m, p, rot, cast_range=3.0)
+    r_full = np.linalg.norm(full.points - p, axis=1)
+    assert (r_full < 3.0).any() and (r_full > 3.5).any()  # both walls in view
+    # the camera's range is depth along its axis, the lidar's along each beam
+    measure = full.points_body[:, 0] if isinstance(sensor, DepthCamera) else r_full
+    keep = full.points[measure <= 3.0]
+    np.testing.assert_allclose(np.sort(near.points, axis=0), np.sort(keep, axis=0), atol=1e-9)
+    assert len(near.misses) == len(full.misses) + len(full.points) - len(keep)
+    assert sensor.cast_limit(3.0) >= 3.0

@@ -30,7 +30,7 @@ import numpy as np
 from ._jit import helper
 from ._octree_io import KEY_CENTER
 from ._validate import as_bounds, as_point
-from .collision import _cube_dist
+from .collision import _cube_dist, _first_at_least
 from .errors import InputError
 from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
@@ -396,17 +396,21 @@ class MapBuilder:
 
 
 @nb.njit(cache=True)
-def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, offdist, cap,
-                     mark, epoch, dirty):  # pragma: no cover - compiled
+def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, offdist, deltas,
+                     reach, cap, mark, epoch, dirty):  # pragma: no cover - compiled
     """Bring the capped distance field up to date after ``flips`` (cells that turned occupied
     or back); returns how many cells it rewrote and ``dirty`` (grown if needed).
 
     ``field`` holds, per cell, the distance from its centre to the nearest blocked cell
     centre when that is below ``cap``, else ``cap``; ``offsets`` are every offset closer than
-    ``cap`` sorted by ``offdist`` (float32 metres). A cell that turned blocked lowers the field
-    within ``cap`` of it (a ball of minima). A cell that turned free can only raise the cells
-    whose value is its distance from them (it was their nearest); those alone are recomputed,
-    by scanning the sorted offsets to the first blocked cell."""
+    ``cap`` sorted by ``offdist`` (float32 metres), ``deltas`` the same as flat-index steps,
+    ``reach`` their largest component. A cell that turned blocked lowers the field within
+    ``cap`` of it (a ball of minima). A cell that turned free can only raise the cells whose
+    value is its distance from them (it was their nearest); those alone are recomputed, by
+    scanning the sorted offsets from that distance on (nothing was blocked nearer) to the
+    first blocked cell; cells of this batch that turned blocked nearer lower them after.
+    A cell at least ``reach`` from every face of the grid takes its ball by flat steps, with
+    no bounds checks (most cells: three quarters of the update's time went to them)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     nq = offsets.shape[0]
     for q in range(nflip):
@@ -417,35 +421,29 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
         f = flips[q]
         if blocked[f]:
             continue
-        i = f // (ny * nz)
-        j = (f // nz) % ny
-        k = f % nz
+        i, j, k = _cell_ijk(f, ny, nz)
+        if _inside(i, j, k, reach, nx, ny, nz):
+            for t in range(nq):
+                x = f + deltas[t]
+                if field[x] == offdist[t] and mark[x] != epoch:
+                    mark[x] = epoch
+                    dirty = _push(dirty, nd, x)
+                    nd += 1
+            continue
         for t in range(nq):
-            a = i + offsets[t, 0]
-            b = j + offsets[t, 1]
-            c = k + offsets[t, 2]
-            if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
-                continue
-            x = (a * ny + b) * nz + c
-            if field[x] == offdist[t] and mark[x] != epoch:
+            x = _offset_cell(i, j, k, offsets, t, nx, ny, nz)
+            if x >= 0 and field[x] == offdist[t] and mark[x] != epoch:
                 mark[x] = epoch
                 dirty = _push(dirty, nd, x)
                 nd += 1
     for q in range(nd):
         x = dirty[q]
-        i = x // (ny * nz)
-        j = (x // nz) % ny
-        k = x % nz
+        i, j, k = _cell_ijk(x, ny, nz)
         best = cap
-        for t in range(nq):
-            if offdist[t] >= best:
-                break
-            a = i + offsets[t, 0]
-            b = j + offsets[t, 1]
-            c = k + offsets[t, 2]
-            if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
-                continue
-            if blocked[(a * ny + b) * nz + c]:
+        fast = _inside(i, j, k, reach, nx, ny, nz)
+        for t in range(_first_at_least(offdist, field[x]), nq):
+            y = x + deltas[t] if fast else _offset_cell(i, j, k, offsets, t, nx, ny, nz)
+            if y >= 0 and blocked[y]:
                 best = offdist[t]  # sorted: the first blocked cell is the nearest
                 break
         field[x] = best
@@ -454,20 +452,41 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
         f = flips[q]
         if not blocked[f]:
             continue
-        i = f // (ny * nz)
-        j = (f // nz) % ny
-        k = f % nz
+        i, j, k = _cell_ijk(f, ny, nz)
+        if _inside(i, j, k, reach, nx, ny, nz):
+            for t in range(nq):
+                x = f + deltas[t]
+                if offdist[t] < field[x]:
+                    field[x] = offdist[t]
+                    n += 1
+            continue
         for t in range(nq):
-            a = i + offsets[t, 0]
-            b = j + offsets[t, 1]
-            c = k + offsets[t, 2]
-            if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
-                continue
-            x = (a * ny + b) * nz + c
-            if offdist[t] < field[x]:
+            x = _offset_cell(i, j, k, offsets, t, nx, ny, nz)
+            if x >= 0 and offdist[t] < field[x]:
                 field[x] = offdist[t]
                 n += 1
     return n, dirty
+
+
+@helper
+def _cell_ijk(f, ny, nz):
+    return f // (ny * nz), (f // nz) % ny, f % nz
+
+
+@helper
+def _inside(i, j, k, reach, nx, ny, nz):
+    return reach <= i < nx - reach and reach <= j < ny - reach and reach <= k < nz - reach
+
+
+@helper
+def _offset_cell(i, j, k, offsets, t, nx, ny, nz):
+    """The flat index of cell (i, j, k) + offset ``t``, or -1 outside the grid."""
+    a = i + offsets[t, 0]
+    b = j + offsets[t, 1]
+    c = k + offsets[t, 2]
+    if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
+        return -1
+    return (a * ny + b) * nz + c
 
 
 @nb.njit(cache=True)
@@ -568,6 +587,10 @@ class LiveMap:
         offsets, d = _offsets_within(field_cap / b.resolution)
         self._offsets = offsets
         self._offdist = (d * b.resolution).astype(np.float32)
+        ny, nz = b.shape[1], b.shape[2]
+        self._deltas = np.ascontiguousarray((offsets[:, 0] * ny + offsets[:, 1]) * nz
+                                            + offsets[:, 2])
+        self._reach = int(np.abs(offsets).max()) if len(offsets) else 0
         n = b.state.size
         self._blocked = np.zeros(n, np.bool_)
         self._veto = np.zeros(n, np.uint8)
@@ -616,7 +639,8 @@ class LiveMap:
             self._epoch += 1
             self.last_update, self._dirty = _field_update_nb(
                 self._field, self._blocked, b.state, self._veto, np.array(b.shape, np.int64),
-                flips, len(flips), self._offsets, self._offdist, np.float32(self.field_cap),
+                flips, len(flips), self._offsets, self._offdist, self._deltas, self._reach,
+                np.float32(self.field_cap),
                 self._mark, np.uint32(self._epoch), self._dirty)
 
     def veto(self, cells: np.ndarray) -> int:

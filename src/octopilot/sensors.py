@@ -234,14 +234,26 @@ class DepthCamera:
         self._norm_max = float(self._norm.max())
         self._dirs = ray / self._norm[:, None]
 
+    def cast_limit(self, mapper_range: float) -> float:
+        """How far a frame must be cast for a mapper that ignores returns beyond
+        ``mapper_range`` metres (of depth): that range plus four sigmas of depth noise there;
+        a surface further away comes back beyond ``mapper_range`` but at 3e-5 odds."""
+        return min(self.max_range, float(mapper_range) * (1.0 + 4.0 * self.noise))
+
     def frame(self, occupancy, position: object, rot: object = None, *,
-              seed: int | np.random.Generator | None = None) -> SensorFrame:
+              seed: int | np.random.Generator | None = None,
+              cast_range: float | None = None) -> SensorFrame:
         """The frame seen from ``position`` with body -> world rotation ``rot`` (default:
-        looking along +x)."""
+        looking along +x). ``cast_range`` (metres of depth, default the camera's range):
+        rays are cast only this far, and those with nothing nearer come back as misses (for
+        a mapper with a shorter range, :meth:`cast_limit`; most of a frame's cost is the
+        cast)."""
         p = as_point(position, "camera position")
         r = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
         dirs_w = self._dirs @ r.T
-        ranges = cast_rays(occupancy, p, dirs_w, self.max_range * self._norm_max)
+        limit = self.max_range if cast_range is None else min(self.max_range,
+                                                                float(cast_range))
+        ranges = cast_rays(occupancy, p, dirs_w, limit * self._norm_max)
         depth = ranges * self._inv_norm  # along the optical axis
         if self.noise > 0:
             rng = rng_from_seed(seed)
@@ -280,12 +292,20 @@ class Lidar:
         self._dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)],
                               axis=-1).reshape(-1, 3)
 
+    def cast_limit(self, mapper_range: float) -> float:
+        """As :meth:`DepthCamera.cast_limit` (the lidar's noise is metres, not a fraction)."""
+        return min(self.max_range, float(mapper_range) + 4.0 * self.noise)
+
     def frame(self, occupancy, position: object, rot: object = None, *,
-              seed: int | np.random.Generator | None = None) -> SensorFrame:
+              seed: int | np.random.Generator | None = None,
+              cast_range: float | None = None) -> SensorFrame:
+        """As :meth:`DepthCamera.frame` (``cast_range`` in metres along each beam)."""
         p = as_point(position, "lidar position")
         r = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
         dirs_w = self._dirs @ r.T
-        ranges = cast_rays(occupancy, p, dirs_w, self.max_range)
+        limit = self.max_range if cast_range is None else min(self.max_range,
+                                                                float(cast_range))
+        ranges = cast_rays(occupancy, p, dirs_w, limit)
         if self.noise > 0:
             rng = rng_from_seed(seed)
             ranges = ranges + rng.normal(0.0, self.noise, ranges.shape)

@@ -307,6 +307,9 @@ class Explorer:
         # nor below the ground the vehicle stands on (a world may have no floor cells)
         pb[4] = min(max(pb[4], float(ground) + self.r_plan),
                     min(self.start[2], self.goal[2]))
+        # the map ignores returns beyond its range: frames are cast no further (plus noise)
+        limit = getattr(sensor, "cast_limit", None)
+        self.cast_range = float(limit(rng)) if limit is not None else None
         self.live = LiveMap(np.stack([b[0], b[1]], axis=1).ravel(), res,
                             field_cap=LiveMap.cap_for(self.r_search, res) + 0.05,
                             max_range=rng, discretize=True, plan_bounds=pb)
@@ -378,7 +381,8 @@ class Explorer:
         if not self.truth.contains(p) or not self.live.map.contains(p):
             return 0.0, 0.0
         t0 = time.perf_counter()
-        fr = self.sensor.frame(self.truth, p, rot, seed=self.rng)
+        kw = {} if self.cast_range is None else {"cast_range": self.cast_range}
+        fr = self.sensor.frame(self.truth, p, rot, seed=self.rng, **kw)
         t1 = time.perf_counter()
         est = p if est_position is None else np.asarray(est_position, dtype=np.float64)
         shift = est - p
