@@ -215,6 +215,24 @@ def test_explorer_rule_holds_on_its_own():
     assert ex.v < 0.05
 
 
+def test_plans_keep_the_vehicles_ball_inside_the_grid():
+    """Cells beyond the grid are never observed: the explorer's plans keep the centre r +
+    margin + a cell inside each face (a plan along the edge waited there for ever: 9 of the
+    warehouse's stuck flights), except towards an end that lies nearer the edge."""
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 0, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 12, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (11.5, 2.0, 1.2), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.1, map_range=5.0)
+    b = ex.live.map.bounds
+    edge = 0.5 + 0.1
+    assert b[0, 0] == pytest.approx(-1 + edge) and b[0, 1] == pytest.approx(-3 + edge)
+    assert b[1, 0] == pytest.approx(11.5) and b[1, 1] == pytest.approx(3 - edge)  # the goal
+    assert b[1, 2] <= 3 - edge + 1e-9
+    ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
+    assert ex.replan(0.0)
+    assert np.all(ex.path[:, 1] <= 3 - edge + 1e-9) and np.all(ex.path[:, 0] >= -1 + edge)
+
+
 def test_explore_cli_against_the_sim(tmp_path):
     """The command as a user runs it: sealed corridor, exit 1, its summary, the built map and
     the 3D view written."""

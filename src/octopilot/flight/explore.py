@@ -62,6 +62,8 @@ TURN_FIRST = math.radians(25.0)
 BRAKE_TURN = math.radians(45.0)
 #: speed under which the vehicle counts as stopped (and a setpoint as not moving), m/s
 BRAKED = 0.15
+#: vetoes of everything unobserved that a held plan waits on, before "stuck"
+MAX_BLIND_VETOES = 6
 #: how far ahead along the plan the vehicle looks (its yaw target), m
 LOOK_AHEAD = 1.5
 
@@ -304,6 +306,14 @@ class Explorer:
         self.ceiling = top
         pb = np.stack([b[0], b[1]], axis=1).ravel()
         pb[5] = top
+        # the vehicle's ball stays inside the grid (cells beyond it are never observed: a
+        # plan along the map's edge waits there for ever), unless an end lies nearer the edge
+        edge = self.r_plan + res
+        for ax in range(3):
+            lo = min(float(b[0, ax]) + edge, self.start[ax], self.goal[ax])
+            hi = max(float(b[1, ax]) - edge, self.start[ax], self.goal[ax])
+            pb[2 * ax] = max(pb[2 * ax], lo)
+            pb[2 * ax + 1] = min(pb[2 * ax + 1], hi)
         # nor below the ground the vehicle stands on (a world may have no floor cells)
         pb[4] = min(max(pb[4], float(ground) + self.r_plan),
                     min(self.start[2], self.goal[2]))
@@ -341,6 +351,8 @@ class Explorer:
         self.look_yaw = 0.0
         self.looked = False
         self.vetoed = 0
+        #: vetoes of every unknown cell the plan waits on, after the look-around
+        self.blind_vetoes = 0
         #: setpoints sent (each observed free when sent): the way back when the map changes
         #: around the vehicle
         self.history: list[np.ndarray] = [self.start.copy()]
@@ -442,8 +454,10 @@ class Explorer:
             self.no_path += 1
             if self.no_path >= 2:
                 self.status = "unreachable"
+                vetoed = (f" ({self.vetoed} cells it could not observe vetoed)"
+                          if self.vetoed else "")
                 self.message = (f"goal unreachable: the map built so far has no path for radius "
-                                f"{self.r_plan:g} m; stopped at {here.round(2).tolist()}")
+                                f"{self.r_plan:g} m{vetoed}; stopped at {here.round(2).tolist()}")
             return False
         if not res:
             return False
@@ -550,6 +564,10 @@ class Explorer:
                 elif not self.looked:
                     self.looked = True
                     self.look_until, self.look_yaw = t + 6.0, self.heading
+                elif self.blind_vetoes < MAX_BLIND_VETOES and self._veto_unobservable(
+                        position, s_free, every=True):
+                    self.blind_vetoes += 1
+                    self.need_replan = True
                 else:
                     self.status = "stuck"
                     self.message = ("stuck: the way ahead stays unobserved (nothing to veto, "
@@ -626,14 +644,19 @@ class Explorer:
         self._brake_if_turning(self.t_plan)
         self.retreat_path = self.path
 
-    def _veto_unobservable(self, camera: np.ndarray, s_free: float) -> bool:
+    def _veto_unobservable(self, camera: np.ndarray, s_free: float, *,
+                           every: bool = False) -> bool:
         """Veto (for planning) the unknown cells that hold the plan up: those the plan needs
         in the next metre that lie steeper above or below ``camera`` than the sensor's
         vertical field of view (never observable from the plan), else those where the ball
         first meets unknown space (hidden behind something: a corner the plan hugs, whose far
         side the camera sees only once the vehicle is past it). The next plan then swings
         wide enough to see. Cells inside the vehicle's ball now are never vetoed.
-        True when it vetoed any."""
+        ``every`` (held still after a look around): every unknown cell the plan waits on in
+        the next metre, those of the ball's margin shell around the vehicle included (the
+        vehicle's own radius plus a cell excepted): a way the sensor cannot observe from here
+        is no way for this vehicle; the planner then finds another, or proves the goal
+        unreachable. True when it vetoed any."""
         lv = self.live
         b = lv.builder
         res = lv.resolution
@@ -642,8 +665,16 @@ class Explorer:
         a, c = _point_at(self.path, self.arc, s0), _point_at(self.path, self.arc, s1)
         cells = lv.cells_near_segment(a, c, self.r_plan + 0.25 * res)
         cells = cells[b.state[cells] == 2]  # UNKNOWN
-        here = lv.cells_near_segment(self.setpoint, self.setpoint, self.r_plan - 0.5 * res)
+        inner = self.radius + res if every else self.r_plan - 0.5 * res
+        here = lv.cells_near_segment(self.setpoint, self.setpoint, inner)
         cells = np.setdiff1d(cells, here)
+        if every:
+            shell = lv.cells_near_segment(self.setpoint, self.setpoint, self.r_plan + 0.25 * res)
+            shell = shell[b.state[shell] == 2]
+            cells = np.union1d(cells, np.setdiff1d(shell, here))
+            n = lv.veto(cells) if len(cells) else 0
+            self.vetoed += n
+            return n > 0
         if len(cells) == 0:
             return False
         ijk = np.stack(np.unravel_index(cells, b.shape), axis=1)
