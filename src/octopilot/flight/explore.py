@@ -570,8 +570,9 @@ class Explorer:
                     self.need_replan = True
                 else:
                     self.status = "stuck"
-                    self.message = ("stuck: the way ahead stays unobserved (nothing to veto, "
-                                    "a look around did not show it)")
+                    self.message = (f"stuck: the way ahead stays unobserved (a look around "
+                                    f"did not show it; {self.blind_vetoes} vetoes of what it "
+                                    f"could not observe found no other way)")
             elif t - self.t_plan > 0.5:
                 self.need_replan = True
         else:
