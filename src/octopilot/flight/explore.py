@@ -988,6 +988,7 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
         st = _wait(client, "touchdown and auto-disarm", 10.0 + float(ex.goal[2]) / 0.3,
                    lambda s: s.landed_state == _LANDED_ON_GROUND and not s.armed,
                    vehicle_clock=True)
+        fl.record(st)  # the log ends on the ground, disarmed (as mission._fly's)
     except FlightError as exc:
         _abort(fl, f"landing: {exc}", 0.0)  # type: ignore[arg-type]
     fl.t_touchdown = time.monotonic()

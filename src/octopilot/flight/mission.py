@@ -937,6 +937,9 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
         st = _wait(client, "touchdown and auto-disarm", 10.0 + tr.goal[2] / 0.3,
                    lambda s: s.landed_state == _LANDED_ON_GROUND and not s.armed,
                    vehicle_clock=True)
+        # the log ends on the ground, disarmed: the heartbeat that said so may come after
+        # the last position row
+        fl.record(st)
     except KeyboardInterrupt:
         raise FlightAbortedError("interrupted while landing: the vehicle is in AUTO.LAND, "
                                  "watch it", reason="interrupted") from None
