@@ -217,8 +217,8 @@ def test_explorer_rule_holds_on_its_own():
 
 def test_plans_keep_the_vehicles_ball_inside_the_grid():
     """Cells beyond the grid are never observed: the explorer's plans keep the centre r +
-    margin + a cell inside each face (a plan along the edge waited there for ever: 9 of the
-    warehouse's stuck flights), except towards an end that lies nearer the edge."""
+    margin + a cell inside each face (a plan along the edge waited there for ever: a stuck
+    warehouse flight), except towards an end that lies nearer the edge."""
     truth = OccupancyMap.from_boxes([(6, 6.3, -3, 0, 0, 3)], resolution=0.1,
                                     bounds=[-1, 12, -3, 3, 0, 3])
     ex = Explorer(truth, (0, 0, 1), (11.5, 2.0, 1.2), sensor=make_sensor("depth"), radius=0.4,

@@ -165,7 +165,7 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
     if coarse > 0:
         hfield, cres, hfloor = coarse_distances(checker, start, goal, coarse)
     else:
-        hfield, cres, hfloor = np.zeros((1, 1, 1), np.float32), 0.0, np.inf
+        hfield, cres, hfloor = _no_coarse()
     slink, scell, q1 = _links(geom, levels, start, False)
     glink, gcell, q2 = _links(geom, levels, goal, True)
     K.grid_search_init_nb(geom, levels, start, goal, slink, scell, ws.g, ws.parent, ws.flags,  # type: ignore[call-arg]
@@ -202,18 +202,28 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
     return code, path, int(st[K.ST_ITER]), int(st[K.ST_EXACT]) + q1 + q2, int(st[K.ST_LOS])
 
 
+def _no_coarse() -> tuple[np.ndarray, float, float]:
+    """The heuristic arguments of a search without the coarse heuristic (field, block size,
+    settled range): plain Euclidean."""
+    return np.zeros((1, 1, 1), np.float32), 0.0, np.inf
+
+
 def compile_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, *,
-                   theta: bool, weight: float) -> None:
-    """Compile (or load) :func:`~._grid_kernels.grid_search_nb` for the arguments
-    :func:`grid_search` gives it, by one call on an empty heap (it returns at once): a cold
-    compile's helper starts with this kernel, the largest (5 s of a 15 s compile)."""
+                   theta: bool, weight: float, init: bool = False) -> None:
+    """Compile (or load) :func:`~._grid_kernels.grid_search_nb` (``init``: its set-up,
+    ``grid_search_init_nb``) for the arguments :func:`grid_search` gives it, by one call with
+    no links on an empty heap (it returns at once): a cold compile's helper starts with the
+    search, the largest kernel (5 s of a 15 s compile), and this process compiles the set-up."""
     levels = cell_levels(checker)
     ws = _Workspace(levels.size)
     link = np.zeros((1, 1, 1), np.uint8)
     cell = np.zeros(3, np.int64)
-    hfield = np.zeros((1, 1, 1), np.float32)
+    if init:
+        K.grid_search_init_nb(checker.geom, levels, start, goal, link, cell, ws.g, ws.parent,  # type: ignore[call-arg]
+                              ws.flags, *ws.heap, ws.st, weight, *_no_coarse())
+        return
     K.grid_search_nb(checker.geom, levels, start, goal, link, cell, link, cell, theta,  # type: ignore[call-arg]
-                     weight, hfield, 0.0, np.inf, ws.g, ws.parent, ws.flags, *ws.heap, ws.st,
+                     weight, *_no_coarse(), ws.g, ws.parent, ws.flags, *ws.heap, ws.st,
                      _BUDGET, np.iinfo(np.int64).max)
 
 
@@ -300,11 +310,7 @@ class ThetaStar(Planner):
             K.subdivide_nb(chk.geom, p, 0.5)
             K.shortcut_greedy_nb(chk.geom, p)
         K.make_checked_nb(chk.geom, around, 8)
-        levels = cell_levels(chk)  # the search's set-up, on links of the right kinds
-        ws = _Workspace(levels.size)
-        K.grid_search_init_nb(chk.geom, levels, start, goal, np.zeros((1, 1, 1), np.uint8),  # type: ignore[call-arg]
-                              np.zeros(3, np.int64), ws.g, ws.parent, ws.flags, *ws.heap, ws.st,
-                              self.weight, np.zeros((1, 1, 1), np.float32), 0.0, np.inf)
+        compile_search(chk, start, goal, theta=True, weight=self.weight, init=True)
 
     def _solve(self, start, goal, *, rng, deadline, max_iterations) -> RawPlan:
         chk = self.checker
