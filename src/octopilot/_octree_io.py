@@ -25,7 +25,7 @@ import re
 import struct
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,7 +52,7 @@ def _spread_bits(v: np.ndarray) -> np.ndarray:
 
 
 def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.ndarray,
-             resolution: float) -> int:
+             resolution: float, comments: Sequence[str] = ()) -> int:
     """Write a pruned ``.bt`` from a dense grid of cell codes.
 
     Parameters
@@ -60,6 +60,7 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
     codes : (nx, ny, nz) uint8, 0 unknown (not written), 1 free, 2 occupied.
     origin_key : (3,) int, octree key of cell (0, 0, 0).
     resolution : float, metres per cell.
+    comments : extra header lines, each starting with ``#`` (OctoMap skips them).
 
     Returns
     -------
@@ -129,7 +130,9 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
     header = (
         BT_HEADER
         + b"\n# (feel free to add / change comments, but leave the first line as it is!)\n"
-        + b"#\nid OcTree\n"
+        + b"#\n"
+        + b"".join(_comment_line(c) for c in comments)
+        + b"id OcTree\n"
         + f"size {n_nodes}\nres {float(resolution)!r}\ndata\n".encode()
     )
     tmp = Path(f"{os.fspath(path)}.part")
@@ -142,6 +145,12 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
         tmp.unlink(missing_ok=True)
         raise MapFormatError(f"cannot write {os.fspath(path)}: {exc.strerror or exc}") from exc
     return n_nodes
+
+
+def _comment_line(text: str) -> bytes:
+    if not text.startswith("#") or "\n" in text or "\r" in text:
+        raise MapFormatError(f"a .bt header comment must be one line starting with '#': {text!r}")
+    return text.encode() + b"\n"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -182,6 +191,7 @@ class _Header:
     size: int  # number of nodes
     resolution: float
     data_at: int  # offset of the first byte of tree data
+    comments: tuple[str, ...] = ()  # header lines after the first that start with '#'
 
 
 def read_octree(path: str | os.PathLike[str]):
@@ -224,6 +234,7 @@ class TreeData:
     leaves: int
     key_min: np.ndarray  # (3,) int64, lowest key of a leaf
     key_max: np.ndarray  # (3,) int64, one past the highest key of a leaf
+    comments: tuple[str, ...] = ()  # the header's comment lines (after the first line)
 
     @property
     def metric_bounds(self) -> np.ndarray:
@@ -249,7 +260,7 @@ def read_tree(path: str | os.PathLike[str]) -> TreeData:
     if used != n or leaves == 0:
         raise MapFormatError(f"{p}: corrupt {h.kind}: its tree data does not decode to a tree "
                              f"({n} records, {max(used, 0)} read, {leaves} leaves)")
-    return TreeData(p, kind, h.resolution, codes, values, int(leaves), kmin, kmax)
+    return TreeData(p, kind, h.resolution, codes, values, int(leaves), kmin, kmax, h.comments)
 
 
 def paint_tree(tree: TreeData, state: np.ndarray, origin_key: np.ndarray) -> None:
@@ -300,7 +311,15 @@ def _parse_header(p: Path, data: bytes) -> _Header:
     if not (math.isfinite(res) and res > 0):
         raise MapFormatError(f"{p}: malformed {kind} header: res {_show(text)} is not a "
                              "resolution (expected a finite number of metres > 0)")
-    return _Header(kind, tree_id, int(fields[b"size"]), res, data_at)
+    return _Header(kind, tree_id, int(fields[b"size"]), res, data_at,
+                   _comments(data, len(data) if nl < 0 else nl + 1, data_at))
+
+
+def _comments(data: bytes, start: int, end: int) -> tuple[str, ...]:
+    """The header's lines between the first line and the tree data that start with '#'."""
+    lines = data[start:end].split(b"\n")
+    return tuple(ln.rstrip(b"\r").decode(errors="replace") for ln in lines
+                 if ln.lstrip().startswith(b"#"))
 
 
 def _header_fields(p: Path, data: bytes, pos: int, kind: str) -> tuple[dict[bytes, bytes], int]:

@@ -21,6 +21,7 @@ import numpy as np
 from ._octree_io import KEY_CENTER, TREE_DEPTH, paint_tree, read_octree, read_tree, write_bt
 from ._validate import as_bounds, as_point, as_points, as_positive
 from .errors import InputError, MapFormatError
+from .geo import GeoReference
 
 __all__ = ["OccupancyMap", "FREE", "OCCUPIED", "UNKNOWN"]
 
@@ -66,8 +67,8 @@ def _keys_for_bounds(bounds: np.ndarray, res: float) -> tuple[np.ndarray, np.nda
         ext = bounds[1] - bounds[0]
         raise InputError(
             f"a {ext[0]:g} x {ext[1]:g} x {ext[2]:g} m map at {res:g} m would have {cells:.3g} "
-            f"cells (limit {MAX_GRID_CELLS:.3g}, about 6 bytes each): use a coarser --resolution "
-            "or smaller --bounds")
+            f"cells, about {cells * 6 / 1e9:.3g} GB as a dense grid with its clearance field "
+            f"(limit {MAX_GRID_CELLS:.3g} cells): use a coarser --resolution or smaller --bounds")
     okey = lo + KEY_CENTER
     if np.any(okey < 0) or np.any(hi + KEY_CENTER > (1 << TREE_DEPTH)):
         raise InputError(
@@ -117,6 +118,8 @@ class OccupancyMap:
     state : (nx, ny, nz) uint8 array of FREE, OCCUPIED, UNKNOWN (read-only).
     bounds : (2, 3) float64, ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``: where the vehicle may go.
     unknown : ``"free"`` (the study's choice) or ``"occupied"`` (the safe choice).
+    georef : :class:`~octopilot.geo.GeoReference` or None: where the map lies on the Earth
+        (maps converted from elevation models and point clouds carry one).
 
     Examples
     --------
@@ -130,7 +133,8 @@ class OccupancyMap:
     """
 
     def __init__(self, state: np.ndarray, *, resolution: float, origin_key: Iterable[int],
-                 bounds: object = None, unknown: str = "free") -> None:
+                 bounds: object = None, unknown: str = "free",
+                 georef: GeoReference | None = None) -> None:
         state = np.ascontiguousarray(state, dtype=np.uint8)
         if state.ndim != 3 or min(state.shape) < 1:
             raise InputError(f"state must be a non-empty 3D array, got shape {state.shape}")
@@ -153,6 +157,9 @@ class OccupancyMap:
         state.setflags(write=False)
         self.state = state
         self.bounds.setflags(write=False)
+        if georef is not None and not isinstance(georef, GeoReference):
+            raise InputError(f"georef must be a GeoReference, got {type(georef).__name__}")
+        self.georef = georef
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
@@ -240,7 +247,8 @@ class OccupancyMap:
         okey, shape = _keys_for_bounds(b, res)
         state = np.full(tuple(int(s) for s in shape), UNKNOWN, dtype=np.uint8)
         paint_tree(tree, state, okey)
-        return cls(state, resolution=res, origin_key=okey, bounds=b, unknown=unknown)
+        return cls(state, resolution=res, origin_key=okey, bounds=b, unknown=unknown,
+                   georef=GeoReference.from_comment_lines(list(tree.comments)))
 
     @classmethod
     def from_octomap_library(cls, path: str | os.PathLike[str], *, bounds: object = None,
@@ -288,10 +296,15 @@ class OccupancyMap:
                 res = float(z["resolution"])
                 okey = z["origin_key"]
                 saved_bounds = z["bounds"]
+                georef = None
+                if "georef_origin" in z.files:
+                    crs = str(z["georef_crs"]) if "georef_crs" in z.files else ""
+                    georef = GeoReference(origin=tuple(z["georef_origin"].tolist()),
+                                          crs=crs or None)
             if np.asarray(okey).size != 3:
                 raise ValueError(f"origin_key has {np.asarray(okey).size} values, not 3")
             m = cls(state, resolution=res, origin_key=okey, bounds=saved_bounds,
-                    unknown=unknown)
+                    unknown=unknown, georef=georef)
         except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as exc:
             raise MapFormatError(f"{p}: not an octopilot .npz map ({exc})") from exc
         return m if bounds is None else m.cropped(bounds)
@@ -310,12 +323,12 @@ class OccupancyMap:
                   dst_lo[2]:dst_lo[2] + n[2]] = self.state[
                 src_lo[0]:src_lo[0] + n[0], src_lo[1]:src_lo[1] + n[1], src_lo[2]:src_lo[2] + n[2]]
         return OccupancyMap(state, resolution=self.resolution, origin_key=okey, bounds=b,
-                            unknown=self.unknown)
+                            unknown=self.unknown, georef=self.georef)
 
     def with_unknown(self, unknown: str) -> OccupancyMap:
         """The same cells with another policy for unknown space."""
         return OccupancyMap(self.state, resolution=self.resolution, origin_key=self.origin_key,
-                            bounds=self.bounds, unknown=unknown)
+                            bounds=self.bounds, unknown=unknown, georef=self.georef)
 
     # -- output ---------------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -325,8 +338,11 @@ class OccupancyMap:
         suffix = p.suffix.lower()
         if suffix == ".npz":
             tmp = p.with_name(p.name + ".part.npz")
+            extra = {} if self.georef is None else {
+                "georef_origin": np.asarray(self.georef.origin, dtype=np.float64),
+                "georef_crs": np.asarray(self.georef.crs or "")}
             np.savez_compressed(tmp, state=self.state, resolution=self.resolution,
-                                origin_key=self.origin_key, bounds=self.bounds)
+                                origin_key=self.origin_key, bounds=self.bounds, **extra)
             os.replace(tmp, p)
             return p
         if suffix != ".bt":
@@ -334,7 +350,8 @@ class OccupancyMap:
         codes = np.zeros(self.shape, dtype=np.uint8)  # 0 = unknown, 1 = free, 2 = occupied
         codes[self.state == FREE] = 1
         codes[self.state == OCCUPIED] = 2
-        write_bt(p, codes, self.origin_key, self.resolution)
+        write_bt(p, codes, self.origin_key, self.resolution,
+                 comments=() if self.georef is None else self.georef.comment_lines())
         return p
 
     # -- queries --------------------------------------------------------------------------

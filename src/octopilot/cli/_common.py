@@ -45,10 +45,13 @@ def add_planning_args(p: argparse.ArgumentParser, *, points_required: bool,
     points are optional and the defaults come from that file)."""
     allow_negative_values(p)
     add_map_args(p)
-    p.add_argument("--start", required=points_required, metavar="X,Y,Z",
-                   help="start point, metres (world frame)")
-    p.add_argument("--goal", required=points_required, metavar="X,Y,Z",
-                   help="goal point, metres")
+    p.set_defaults(points_required=points_required)
+    p.add_argument("--start", metavar="X,Y,Z", help="start point, metres (the map's frame)")
+    p.add_argument("--goal", metavar="X,Y,Z", help="goal point, metres")
+    p.add_argument("--start-lla", metavar="LAT,LON,ALT",
+                   help="start as a geodetic point instead (degrees, degrees, metres), on a map "
+                        "converted from georeferenced data (pip install 'octopilot[geo]')")
+    p.add_argument("--goal-lla", metavar="LAT,LON,ALT", help="goal as a geodetic point")
     p.add_argument("--planner", default=planner_default, metavar="NAME", help=planner_help)
     p.add_argument("--radius", default=radius_default, metavar="R", help=radius_help)
     p.add_argument("--seed", type=int, default=None, metavar="N",
@@ -56,6 +59,53 @@ def add_planning_args(p: argparse.ArgumentParser, *, points_required: bool,
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="stop the planner after S seconds")
     add_option_arg(p)
+
+
+def endpoint_args(args: argparse.Namespace) -> dict[str, np.ndarray | None]:
+    """The cheap checks of --start/--goal and --start-lla/--goal-lla: one of each pair (both
+    required where ``points_required``); returns the parsed values by name."""
+    from ..geo import parse_lla
+
+    out: dict[str, np.ndarray | None] = {}
+    for end in ("start", "goal"):
+        xyz = getattr(args, end)
+        lla = getattr(args, f"{end}_lla")
+        if xyz is not None and lla is not None:
+            raise InputError(f"give --{end} or --{end}-lla, not both")
+        if xyz is None and lla is None and getattr(args, "points_required", False):
+            raise InputError(f"--{end} X,Y,Z (or --{end}-lla LAT,LON,ALT) is required")
+        out[end] = None if xyz is None else point_arg(xyz, f"--{end}")
+        out[f"{end}_lla"] = None if lla is None else parse_lla(lla, f"--{end}-lla")
+    return out
+
+
+def resolve_endpoint(points: dict[str, np.ndarray | None], end: str, occupancy) -> np.ndarray:
+    """The local point of an end: given as X,Y,Z, or converted from LAT,LON,ALT through the
+    map's georeference."""
+    lla = points[f"{end}_lla"]
+    if lla is None:
+        value = points[end]
+        assert value is not None
+        return value
+    if occupancy.georef is None:
+        raise InputError(f"--{end}-lla: the map has no georeference (it was not converted from "
+                         f"georeferenced data); give --{end} X,Y,Z")
+    return occupancy.georef.to_local(lla)
+
+
+def geodetic_note(occupancy, points: dict[str, np.ndarray]) -> str | None:
+    """``start 47.3977 N, ...; goal ...`` for a georeferenced map (None without pyproj or a
+    CRS, so plain --start/--goal keep working there)."""
+    g = occupancy.georef
+    if g is None or g.crs is None:
+        return None
+    from ..geo import format_lla
+
+    try:
+        parts = [f"{name} {format_lla(g.to_lla(p))}" for name, p in points.items()]
+    except InputError:
+        return None
+    return "geodetic: " + "; ".join(parts)
 
 
 def load_map(args: argparse.Namespace):

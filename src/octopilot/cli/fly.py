@@ -17,8 +17,11 @@ from ._common import (
     add_planning_args,
     add_rerun_args,
     check_output_path,
+    endpoint_args,
+    geodetic_note,
     open_liveview,
     parse_options,
+    resolve_endpoint,
 )
 
 __all__ = ["register", "run", "read_path_json"]
@@ -161,9 +164,13 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     from ..flight.pose import check_pose_url
 
     # every cheap check before reading the map or touching the vehicle
-    if args.path is None and (args.start is None or args.goal is None):
+    points = endpoint_args(args)
+    if args.path is None and (
+            (points["start"] is None and points["start_lla"] is None)
+            or (points["goal"] is None and points["goal_lla"] is None)):
         raise InputError("fly needs --start and --goal (to plan) or --path PATH.json")
-    if args.path is not None and (args.start or args.goal or args.planner):
+    if args.path is not None and (args.start or args.goal or args.start_lla or args.goal_lla
+                                  or args.planner):
         raise InputError("--path flies a planned path: leave out --start, --goal and --planner")
     if not (args.speed > 0 and math.isfinite(args.speed)):
         raise InputError(f"--speed must be > 0 m/s, got {args.speed:g}")
@@ -225,8 +232,6 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
                            (json_radius if json_radius is not None else 0.4), "--radius")
     else:
         radius = as_radius(args.radius if args.radius is not None else 0.4, "--radius")
-        start = np.array(parse_floats(args.start, 3, "--start"))
-        goal = np.array(parse_floats(args.goal, 3, "--goal"))
         _check_planner_args(args)
 
     from ..collision import CollisionChecker
@@ -236,7 +241,12 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
     checker = CollisionChecker(occupancy, radius)
     if args.path is None:  # the points themselves, before anything is asked of the vehicle
+        start = resolve_endpoint(points, "start", occupancy)
+        goal = resolve_endpoint(points, "goal", occupancy)
         _check_endpoints(checker, start, goal)
+        note = geodetic_note(occupancy, {"start": start, "goal": goal})
+        if note is not None:
+            print(note)
 
     def progress(text: str) -> None:
         print(f"octopilot: {text}", file=sys.stderr, flush=True)

@@ -30,6 +30,8 @@ def run(args: argparse.Namespace) -> int:
     for k in ("occupied", "free", "unknown"):
         print(f"{k:<11} {c[k]:>12,} ({100.0 * c[k] / total:5.1f} %)")
     print(f"unknown is  {m.unknown}")
+    if m.georef is not None:
+        print(f"georef      {m.georef.describe()}")
     print(f"memory      {m.nbytes / 2**20:.1f} MiB (grid + clearance field)")
     print(f"loaded in   {t_load:.2f} s")
     return 0

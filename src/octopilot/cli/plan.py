@@ -21,9 +21,11 @@ from ._common import (
     add_rerun_args,
     check_output_path,
     compile_with_notice,
+    endpoint_args,
+    geodetic_note,
     open_liveview,
     parse_options,
-    point_arg,
+    resolve_endpoint,
 )
 
 __all__ = ["register", "result_to_json", "write_result_json", "run"]
@@ -149,15 +151,28 @@ def result_to_json(result: Any, radius: float) -> dict[str, Any]:
     }
 
 
-def write_result_json(path: str | os.PathLike[str], result: Any, radius: float) -> Path:
-    """Write :func:`result_to_json` to ``path`` (atomically: a reader never sees half a file)."""
+def write_result_json(path: str | os.PathLike[str], result: Any, radius: float,
+                      georef: Any = None) -> Path:
+    """Write :func:`result_to_json` to ``path`` (atomically: a reader never sees half a file).
+
+    With a ``georef`` (a :class:`~octopilot.geo.GeoReference` with a CRS) the record also holds
+    the ends and the path as latitude, longitude, altitude (``start_lla``, ``goal_lla``,
+    ``path_lla``: what a PX4 mission takes) and the georeference itself."""
     from ..errors import InputError
 
     out = Path(path)
     tmp = out.with_name(out.name + ".part")
+    record = result_to_json(result, radius)
+    if georef is not None and georef.crs is not None:
+        record["georef"] = {"crs": georef.crs, "origin": list(georef.origin)}
+        record["start_lla"] = [round(float(v), 9) for v in georef.to_lla(result.start)]
+        record["goal_lla"] = [round(float(v), 9) for v in georef.to_lla(result.goal)]
+        if len(result.path):
+            record["path_lla"] = [[round(float(v), 9) for v in p]
+                                  for p in georef.to_lla(result.path)]
     try:
         out.parent.mkdir(parents=True, exist_ok=True)  # the CLI refuses missing folders first
-        tmp.write_text(_dumps(result_to_json(result, radius)))
+        tmp.write_text(_dumps(record))
         os.replace(tmp, out)
     except OSError as exc:
         raise InputError(f"cannot write {out}: {exc.strerror or exc}") from None
@@ -168,7 +183,7 @@ def _dumps(record: dict[str, Any]) -> str:
     """One key per line, each value compact: a path of 500 waypoints stays 500 short lines."""
     lines = []
     for k, v in record.items():
-        if k == "path":
+        if k in ("path", "path_lla"):
             body = ",\n  ".join(json.dumps(p) for p in v)
             lines.append(f'{json.dumps(k)}: [\n  {body}\n ]' if v else f'{json.dumps(k)}: []')
         else:
@@ -221,8 +236,7 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     from ..planners import available_planners, make_planner
 
     # all the cheap checks first, so a typo fails before a big map is read
-    start = point_arg(args.start, "--start")
-    goal = point_arg(args.goal, "--goal")
+    points = endpoint_args(args)
     radius = as_radius(args.radius, "--radius")
     bounds = as_bounds(parse_floats(args.bounds, 6, "--bounds"), "--bounds") if args.bounds \
         else None
@@ -253,6 +267,8 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     _compile.prestart(get_planner(args.planner), radius, defaults=not options)
     occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
     clock.lap("reading the map")
+    start = resolve_endpoint(points, "start", occupancy)
+    goal = resolve_endpoint(points, "goal", occupancy)
     checker = CollisionChecker(occupancy, radius)  # computes the clearance field
     clock.lap("clearance field")
     planner = make_planner(args.planner, checker, **options)
@@ -292,11 +308,14 @@ def _finish(args, result, occupancy, radius, plots, map_path, start, goal) -> in
         finally:
             bag.close()
     elif args.output is not None:
-        write_result_json(args.output, result, radius)
+        write_result_json(args.output, result, radius, georef=occupancy.georef)
     if plots:
         _draw(plots, occupancy, result, map_path)
     if result.status is PlanStatus.SOLVED:
         print(_summary(result))
+        note = geodetic_note(occupancy, {"start": result.start, "goal": result.goal})
+        if note is not None:
+            print(note)
         return 0
     reason = "time limit reached" if result.status is PlanStatus.TIMEOUT else "no path"
     print(f"octopilot: {reason}: {args.planner} found no path from {np.round(start, 3).tolist()} "

@@ -643,9 +643,8 @@ def _mesh(occ, okey, res, mesh: Mesh, surface_only: bool) -> tuple[int, bool]:
 @nb.njit(cache=True, inline="always")
 def _hm_height(hts, u, t):
     """Surface at grid coordinates (u along columns, t along rows), ODE's triangle split."""
-    m = hts.shape[0] - 2
-    c = min(max(int(math.floor(u)), 0), m)
-    r = min(max(int(math.floor(t)), 0), m)
+    c = min(max(int(math.floor(u)), 0), hts.shape[1] - 2)
+    r = min(max(int(math.floor(t)), 0), hts.shape[0] - 2)
     dx = u - c
     dz = t - r
     if dx + dz <= 1.0:  # heightfield.cpp GetHeight: the triangle of the top-left vertex
@@ -849,3 +848,53 @@ def voxelize_shape(occ: np.ndarray, okey: np.ndarray, res: float, shape: Shape, 
         return int(_heightmap_nb(occ, okey, res, i0, i1, hts, hx, hy, float(shape.base), TOL,
                                  surface_only))
     raise TypeError(f"cannot voxelise {type(shape).__name__}")
+
+
+# -- elevation models ------------------------------------------------------------------------
+
+@nb.njit(cache=True)
+def terrain_nb(state, okey, res, x0, y0, dx, dy, hts, shrink, solid, outside):
+    """Fill each column of ``state`` from its bottom up to the terrain over its footprint.
+
+    The terrain is the elevation model's piecewise-linear surface through its posts: post
+    (r, c) at ``(x0 + c dx, y0 - r dy)`` (row 0 north), each square split along one diagonal as
+    :func:`_hm_height` does, held at the edge posts' heights out to the raster's pixel edges
+    (half a post spacing beyond the outer posts). A cell is ``solid`` where its box, shrunk by
+    ``shrink``, reaches below the highest point of the surface over its footprint: the
+    footprint's maximum is exact (:func:`_hm_extrema`). Columns wholly beyond the raster's
+    edges are set to ``outside`` (the data says nothing there), except cells already
+    non-zero. Returns the number of cells set ``solid``.
+    """
+    rows, cols = hts.shape
+    ucap = cols - 1.0
+    tcap = rows - 1.0
+    e = res / 2.0 - shrink
+    xlo = x0 - dx / 2.0
+    xhi = x0 + ucap * dx + dx / 2.0
+    ylo = y0 - tcap * dy - dy / 2.0
+    yhi = y0 + dy / 2.0
+    zb = (okey[2] - _KEY) * res
+    nz = state.shape[2]
+    count = 0
+    for i in range(state.shape[0]):
+        qx = (okey[0] + i - _KEY + 0.5) * res
+        ua = min(max((qx - e - x0) / dx, 0.0), ucap)
+        ub = min(max((qx + e - x0) / dx, 0.0), ucap)
+        x_out = qx + e <= xlo or qx - e >= xhi
+        for j in range(state.shape[1]):
+            qy = (okey[1] + j - _KEY + 0.5) * res
+            if x_out or qy + e <= ylo or qy - e >= yhi:
+                for k in range(nz):
+                    if state[i, j, k] == 0:
+                        state[i, j, k] = outside
+                continue
+            ta = min(max((y0 - qy - e) / dy, 0.0), tcap)
+            tb = min(max((y0 - qy + e) / dy, 0.0), tcap)
+            smax, _ = _hm_extrema(hts, ua, ub, ta, tb)
+            # cell k meets the solid when its shrunk bottom zb + (k + 0.5) res - e <= smax
+            top = int(math.floor((smax + e - zb) / res - 0.5)) + 1
+            for k in range(min(max(top, 0), nz)):
+                if state[i, j, k] != solid:
+                    state[i, j, k] = solid
+                    count += 1
+    return count

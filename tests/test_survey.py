@@ -1,0 +1,300 @@
+"""Field data to maps: GeoTIFF elevation models (rasterio), LAS/LAZ (laspy), PLY, PCD, their
+CRS and local origin, geodetic points in plan, and one clear line for bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+rasterio = pytest.importorskip("rasterio")
+laspy = pytest.importorskip("laspy")
+pyproj = pytest.importorskip("pyproj")
+
+from affine import Affine  # noqa: E402
+
+from octopilot import OccupancyMap  # noqa: E402
+from octopilot.cli import main  # noqa: E402
+from octopilot.geo import GeoReference  # noqa: E402
+from octopilot.occupancy import OCCUPIED, UNKNOWN  # noqa: E402
+from octopilot.world.survey import survey_to_map  # noqa: E402
+from octopilot.world.voxelize import TOL, terrain_nb  # noqa: E402
+
+E0, N0 = 500_000.0, 5_300_000.0  # UTM 32N, on the zone's central meridian
+
+
+def write_dem(path, heights, *, crs="EPSG:32632", west=E0, north=N0 + 30.0, step=1.0,
+              nodata=None):
+    h = np.asarray(heights, dtype=np.float32)
+    profile = dict(driver="GTiff", height=h.shape[0], width=h.shape[1], count=1,
+                   dtype="float32", transform=Affine(step, 0.0, west, 0.0, -step, north))
+    if crs is not None:
+        profile["crs"] = crs
+    if nodata is not None:
+        profile["nodata"] = nodata
+    with rasterio.open(path, "w", **profile) as dst:
+        dst.write(h, 1)
+    return path
+
+
+def write_las(path, points, *, crs="EPSG:32632"):
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    hdr = laspy.LasHeader(point_format=3, version="1.4")
+    hdr.offsets = pts.min(axis=0) if len(pts) else np.zeros(3)
+    hdr.scales = [0.001, 0.001, 0.001]
+    if crs is not None:
+        hdr.add_crs(pyproj.CRS.from_user_input(crs))
+    las = laspy.LasData(hdr)
+    if len(pts):
+        las.x, las.y, las.z = pts.T
+    las.write(path)
+    return path
+
+
+def stored(path):
+    """The points as the file holds them (quantised to its scale)."""
+    las = laspy.read(path)
+    return np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+
+
+def hill(rows=30, cols=40, seed=0):
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:rows, 0:cols]
+    return 400.0 + 3.0 * np.exp(-((xx - 20) ** 2 + (yy - 15) ** 2) / 50.0) + rng.uniform(
+        0, 0.3, (rows, cols))
+
+
+def surface(h, u, t):
+    """The DEM surface at raster coordinates (u east along columns, t south along rows), each
+    square split along the diagonal from its (r, c + 1) to its (r + 1, c) post; written here
+    apart from the kernel."""
+    rows, cols = h.shape
+    u = np.clip(u, 0, cols - 1)
+    t = np.clip(t, 0, rows - 1)
+    c = np.minimum(np.floor(u).astype(int), cols - 2)
+    r = np.minimum(np.floor(t).astype(int), rows - 2)
+    fu, ft = u - c, t - r
+    a, b, d, e = h[r, c], h[r, c + 1], h[r + 1, c], h[r + 1, c + 1]
+    lower = fu + ft <= 1
+    return np.where(lower, a + (b - a) * fu + (d - a) * ft,
+                    e + (b - e) * (1 - ft) + (d - e) * (1 - fu))
+
+
+def test_terrain_is_solid_below_the_surface_and_no_higher(tmp_path):
+    h = hill()
+    dem = write_dem(tmp_path / "dem.tif", h)
+    conv = survey_to_map([dem], resolution=0.25, origin=(E0, N0, 395.0))
+    m = conv.map
+    assert m.georef == GeoReference(origin=(E0, N0, 395.0), crs="EPSG:32632")
+    occ = m.state == OCCUPIED
+    # posts at pixel centres: x = 0.5 + c, y = 29.5 - r in local metres
+    res = m.resolution
+    lo = m.origin
+    slope = np.abs(np.diff(h, axis=0)).max() + np.abs(np.diff(h, axis=1)).max()
+    s = np.linspace(0, 1, 11)
+    for i in range(0, m.shape[0], 3):
+        for j in range(0, m.shape[1], 3):
+            x = lo[0] + (i + s) * res
+            y = lo[1] + (j + s) * res
+            gx, gy = np.meshgrid(x, y)
+            top = surface(h, gx - 0.5, 29.5 - gy).max() - 395.0  # sampled: <= the true maximum
+            bottoms = lo[2] + np.arange(m.shape[2]) * res
+            column = occ[i, j]
+            assert np.all(column[bottoms < top - 1e-9]), (i, j)  # no gap below the surface
+            # nothing above the true maximum, which is within slope * spacing of the sampled one
+            assert not np.any(column[bottoms > top + slope * res / 10 + 1e-9]), (i, j)
+            assert column.any()
+
+
+def test_terrain_kernel_equals_its_twin():
+    rng = np.random.default_rng(3)
+    h = rng.uniform(0, 2, (9, 13))
+    okey = np.array([32768 - 6, 32768 - 5, 32768 - 2])
+    a = np.zeros((20, 14, 12), np.uint8)
+    b = np.zeros_like(a)
+    na = terrain_nb(a, okey, 0.3, -1.2, 2.1, 0.7, 0.45, h, TOL, 1, 2)
+    nb_ = terrain_nb.py_func(b, okey, 0.3, -1.2, 2.1, 0.7, 0.45, h, TOL, 1, 2)
+    assert na == nb_ and np.array_equal(a, b)
+    assert (a == 2).any() and (a == 1).any()  # columns beyond the raster are unknown
+
+
+def test_points_mark_their_cells_and_clouds_in_other_crs_are_moved(tmp_path):
+    rng = np.random.default_rng(1)
+    dem = write_dem(tmp_path / "dem.tif", hill())
+    trees = np.array([E0 + 10, N0 + 10, 404.0]) + rng.uniform(-0.6, 0.6, (500, 3))
+    las = write_las(tmp_path / "trees.laz", trees)  # LAZ, through lazrs
+    # the same kind of points in Web Mercator: they must land where pyproj puts them
+    merc = pyproj.Transformer.from_crs("EPSG:32632", "EPSG:3857", always_xy=True)
+    other = np.array([E0 + 30, N0 + 20, 404.0]) + rng.uniform(-0.3, 0.3, (300, 3))
+    mx, my = merc.transform(other[:, 0], other[:, 1])
+    las2 = write_las(tmp_path / "more.las", np.stack([mx, my, other[:, 2]], axis=1),
+                     crs="EPSG:3857")
+    trees = stored(las)
+    back = stored(las2)
+    ox, oy = merc.transform(back[:, 0], back[:, 1], direction="INVERSE")
+    other = np.stack([ox, oy, back[:, 2]], axis=1)
+    conv = survey_to_map([dem, las, las2], resolution=0.2, origin=(E0, N0, 0.0))
+    m = conv.map
+    assert conv.points == 800 and conv.points_outside == 0
+    for pts in (trees, other):
+        local = pts - [E0, N0, 0.0]
+        idx = np.floor((local - m.origin) / m.resolution).astype(int)
+        assert np.all(m.state[idx[:, 0], idx[:, 1], idx[:, 2]] == OCCUPIED)
+    # the cloud-only map: exactly the points' cells are occupied, the rest free
+    only = survey_to_map([las], resolution=0.2, origin=(E0, N0, 0.0)).map
+    idx = np.floor((trees - [E0, N0, 0.0] - only.origin) / only.resolution).astype(int)
+    cells = {tuple(c) for c in idx}
+    assert only.counts()["occupied"] == len(cells)
+    assert only.georef.crs == "EPSG:32632"
+
+
+def test_bt_keeps_the_georeference_and_octomap_reads_it(tmp_path):
+    import octomap
+
+    dem = write_dem(tmp_path / "dem.tif", hill())
+    conv = survey_to_map([dem], resolution=0.2)
+    out = conv.map.save(tmp_path / "t.bt")
+    tree = octomap.OcTree(str(out).encode())
+    assert tree.size() > 0 and math.isclose(tree.getResolution(), 0.2)
+    back = OccupancyMap.load(out)
+    assert back.georef == conv.map.georef
+    assert np.array_equal(back.cropped(conv.map.bounds).state == OCCUPIED,
+                          conv.map.state == OCCUPIED)
+    # the library's own reading agrees cell for cell
+    lib = OccupancyMap.from_octomap_library(out, bounds=conv.map.bounds)
+    assert np.array_equal(lib.state, back.cropped(conv.map.bounds).state)
+    z = conv.map.save(tmp_path / "t.npz")
+    assert OccupancyMap.load(z).georef == conv.map.georef
+    assert back.with_unknown("occupied").georef == back.georef
+    # default origin: the centre rounded to 10 m, heights kept
+    assert conv.map.georef.origin == (E0 + 20.0, N0 + 20.0, 0.0)
+
+
+def test_ply_and_pcd_clouds(tmp_path):
+    import trimesh
+
+    pypcd4 = pytest.importorskip("pypcd4")
+    pts = np.array([[1.0, 2.0, 3.0], [1.5, 2.0, 3.0], [4.0, 4.0, 4.0]])
+    trimesh.PointCloud(pts).export(tmp_path / "c.ply")
+    pypcd4.PointCloud.from_xyz_points(pts.astype(np.float32)).save(tmp_path / "c.pcd")
+    for name in ("c.ply", "c.pcd"):
+        conv = survey_to_map([tmp_path / name], resolution=0.5, margin=1.0, origin=(0, 0, 0))
+        assert conv.points == 3 and conv.map.counts()["occupied"] == 3
+        assert conv.map.georef.crs is None
+        assert conv.map.state[tuple(np.floor((pts[0] - conv.map.origin) / 0.5).astype(int))] \
+            == OCCUPIED
+
+
+def test_geographic_dem_is_reprojected_about_its_centre(tmp_path):
+    import pymap3d
+
+    h = np.full((41, 41), 200.0)
+    h[8:13, 28:33] = 230.0  # a tower, 5 pixels wide: bilinear resampling keeps its middle
+    step = 0.00002  # degrees: about 2.2 m north, 1.5 m east at 47 N
+    dem = write_dem(tmp_path / "geo.tif", h, crs="EPSG:4326", west=8.5, north=47.4, step=step)
+    conv = survey_to_map([dem], resolution=0.5)
+    m = conv.map
+    lat, lon = 47.4 - 10.5 * step, 8.5 + 30.5 * step
+    p = m.georef.to_local([lat, lon, 229.0])
+    # the spike stands where the geodetic point is, and a tangent plane puts it there too
+    col = np.floor((p - m.origin) / m.resolution).astype(int)
+    assert m.state[col[0], col[1], col[2]] == OCCUPIED
+    c = m.georef.to_lla([0.0, 0.0, 0.0])
+    e, n, _ = pymap3d.geodetic2enu(lat, lon, 0, c[0], c[1], 0)
+    centre = np.array(m.georef.to_local([c[0], c[1], 0.0]))
+    assert np.hypot(p[0] - centre[0] - e, p[1] - centre[1] - n) < 0.05
+    assert any("reprojected" in s for s in conv.notices)
+
+
+def test_plan_with_geodetic_ends(tmp_path, capsys):
+    dem = write_dem(tmp_path / "dem.tif", hill())
+    out = tmp_path / "m.bt"
+    assert main(["convert", str(dem), "-o", str(out), "--resolution", "0.2", "--margin", "3",
+                 "-q"]) == 0
+    m = OccupancyMap.load(out)
+    start, goal = np.array([-15.0, -15.0, 404.5]), np.array([15.0, 5.0, 404.5])
+    lla_s, lla_g = m.georef.to_lla(start), m.georef.to_lla(goal)
+    capsys.readouterr()
+    code = main(["plan", str(out), "--start-lla", ",".join(f"{v:.10f}" for v in lla_s),
+                 "--goal-lla", ",".join(f"{v:.10f}" for v in lla_g), "--radius", "0.4",
+                 "-o", str(tmp_path / "p.json")])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "geodetic: start" in text and " N, " in text
+    rec = json.loads((tmp_path / "p.json").read_text())
+    assert np.allclose(rec["start"], start, atol=1e-4)
+    assert np.allclose(rec["start_lla"], lla_s, atol=1e-8)
+    assert len(rec["path_lla"]) == len(rec["path"]) and rec["georef"]["crs"] == "EPSG:32632"
+    code = main(["plan", str(out), "--start", "-15,-15,404.5", "--goal", "15,5,404.5",
+                 "--radius", "0.4", "-o", str(tmp_path / "q.json")])
+    assert code == 0
+    assert np.allclose(json.loads((tmp_path / "q.json").read_text())["path"], rec["path"],
+                       atol=1e-5)
+
+
+def _bad_cases(tmp_path):
+    h = hill()
+    cases = {
+        "no CRS": (["convert", write_dem(tmp_path / "nocrs.tif", h, crs=None)], "has no CRS"),
+        "all nodata": (["convert", write_dem(tmp_path / "void.tif", np.full((5, 5), -9999.0),
+                                              nodata=-9999.0)], "every pixel is nodata"),
+        "empty las": (["convert", write_las(tmp_path / "empty.las", np.zeros((0, 3)))],
+                      "no points"),
+        "garbage las": (["convert", tmp_path / "junk.las"], "cannot read it as a LAS"),
+        "garbage tif": (["convert", tmp_path / "junk.tif"], "cannot read it as an elevation"),
+        "feet": (["convert", write_dem(tmp_path / "ft.tif", h, crs="EPSG:2229",
+                                       west=6.4e6, north=1.8e6)], "metres"),
+        "too big": (["convert", write_dem(tmp_path / "big.tif", h), "--resolution", "0.001"],
+                     "GB as a dense grid"),
+        "two dems": (["convert", tmp_path / "nocrs.tif", tmp_path / "void.tif"],
+                     "one elevation model"),
+        "world flag": (["convert", tmp_path / "nocrs.tif", "--ground"], "--ground is for"),
+    }
+    (tmp_path / "junk.las").write_bytes(b"LASF" + b"\x00" * 50)
+    (tmp_path / "junk.tif").write_bytes(b"II*\x00garbage")
+    return cases
+
+
+def test_bad_field_data_is_one_line_exit_2(tmp_path, capsys):
+    cases = _bad_cases(tmp_path)
+    for name, (argv, expect) in cases.items():
+        code = main([str(a) for a in argv] + ["-o", str(tmp_path / f"{len(name)}.bt")])
+        out, err = capsys.readouterr()
+        assert code == 2, (name, out, err)
+        lines = [ln for ln in err.splitlines() if ln]
+        assert len(lines) == 1 and lines[0].startswith("octopilot: error:"), (name, err)
+        assert expect in lines[0], (name, lines[0])
+
+
+def test_geodetic_ends_on_a_map_without_georeference(tmp_path, capsys):
+    p = tmp_path / "w.bt"
+    OccupancyMap.from_boxes([(1, 2, -1, 1, 0, 2)], resolution=0.1,
+                            bounds=[-2, 4, -2, 2, 0, 2]).save(p)
+    for argv, expect in (
+            (["--start-lla", "47.1,8.5,400", "--goal", "3,0,1"], "has no georeference"),
+            (["--start-lla", "97,8.5,400", "--goal", "3,0,1"], "latitude 97"),
+            (["--start", "0,0,1", "--start-lla", "47,8,1", "--goal", "3,0,1"], "not both"),
+            (["--goal", "3,0,1"], "--start X,Y,Z (or --start-lla"),
+    ):
+        code = main(["plan", str(p), *argv])
+        err = capsys.readouterr().err
+        assert code == 2 and expect in err, (argv, err)
+
+
+def test_convert_in_a_real_process_shows_no_traceback(tmp_path):
+    dem = write_dem(tmp_path / "nocrs.tif", hill(), crs=None)
+    r = subprocess.run([sys.executable, "-m", "octopilot", "convert", str(dem), "-o",
+                        str(tmp_path / "x.bt")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "--crs" in r.stderr
+    ok = subprocess.run([sys.executable, "-m", "octopilot", "convert", str(dem), "-o",
+                         str(tmp_path / "x.bt"), "--crs", "EPSG:32632", "--resolution", "0.5"],
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert "EPSG:32632, local origin" in ok.stdout
+    assert OccupancyMap.load(tmp_path / "x.bt").georef.crs == "EPSG:32632"
+    assert (OccupancyMap.load(tmp_path / "x.bt").state == UNKNOWN).sum() == 0
