@@ -21,8 +21,8 @@ from octopilot import OccupancyMap  # noqa: E402
 from octopilot.cli import main  # noqa: E402
 from octopilot.geo import GeoReference  # noqa: E402
 from octopilot.occupancy import OCCUPIED, UNKNOWN  # noqa: E402
-from octopilot.world.survey import survey_to_map  # noqa: E402
-from octopilot.world.voxelize import TOL, terrain_nb  # noqa: E402
+from octopilot.world.survey import survey_to_bt, survey_to_map  # noqa: E402
+from octopilot.world.voxelize import TOL, fill_columns_nb, terrain_tops_nb  # noqa: E402
 
 E0, N0 = 500_000.0, 5_300_000.0  # UTM 32N, on the zone's central meridian
 
@@ -110,16 +110,18 @@ def test_terrain_is_solid_below_the_surface_and_no_higher(tmp_path):
             assert column.any()
 
 
-def test_terrain_kernel_equals_its_twin():
+def test_terrain_kernels_equal_their_twins():
     rng = np.random.default_rng(3)
     h = rng.uniform(0, 2, (9, 13))
     okey = np.array([32768 - 6, 32768 - 5, 32768 - 2])
+    args = (okey, 0.3, 20, 14, 12, -1.2, 2.1, 0.7, 0.45, h, TOL)
+    tops = terrain_tops_nb(*args)
+    assert np.array_equal(tops, terrain_tops_nb.py_func(*args))
+    assert (tops == -1).any() and (tops > 0).any()  # columns beyond the raster are unknown
     a = np.zeros((20, 14, 12), np.uint8)
     b = np.zeros_like(a)
-    na = terrain_nb(a, okey, 0.3, -1.2, 2.1, 0.7, 0.45, h, TOL, 1, 2)
-    nb_ = terrain_nb.py_func(b, okey, 0.3, -1.2, 2.1, 0.7, 0.45, h, TOL, 1, 2)
-    assert na == nb_ and np.array_equal(a, b)
-    assert (a == 2).any() and (a == 1).any()  # columns beyond the raster are unknown
+    assert fill_columns_nb(a, tops, 1, 2) == fill_columns_nb.py_func(b, tops, 1, 2)
+    assert np.array_equal(a, b) and (a == 2).any() and (a == 1).any()
 
 
 def test_points_mark_their_cells_and_clouds_in_other_crs_are_moved(tmp_path):
@@ -172,6 +174,57 @@ def test_bt_keeps_the_georeference_and_octomap_reads_it(tmp_path):
     assert back.with_unknown("occupied").georef == back.georef
     # default origin: the centre rounded to 10 m, heights kept
     assert conv.map.georef.origin == (E0 + 20.0, N0 + 20.0, 0.0)
+
+
+@pytest.mark.parametrize("bounds", [None, [-25, 25, -22, 12, 399, 407],
+                                    [-13, -6.9, -12.3, -7.1, 401, 405]])
+def test_bt_from_columns_is_the_dense_maps_tree(bounds, tmp_path):
+    """The column writer holds no dense grid and writes the same bytes as pruning the dense
+    map (bounds past the raster give unknown columns; small bounds cut nodes)."""
+    import octomap
+
+    rng = np.random.default_rng(0)
+    dem = write_dem(tmp_path / "dem.tif", hill())
+    pts = np.array([E0 + 10, N0 + 10, 404.0]) + rng.uniform(-2, 2, (20000, 3))
+    las = write_las(tmp_path / "t.las", pts)
+    dense = survey_to_map([dem, las], resolution=0.2, bounds=bounds)
+    dense.map.save(tmp_path / "dense.bt")
+    cols = survey_to_bt([dem, las], tmp_path / "cols.bt", resolution=0.2, bounds=bounds)
+    assert (tmp_path / "cols.bt").read_bytes() == (tmp_path / "dense.bt").read_bytes()
+    assert cols.occupied == dense.occupied and cols.georef == dense.georef
+    assert cols.points_outside == dense.points_outside
+    lib = OccupancyMap.from_octomap_library(tmp_path / "cols.bt", bounds=dense.map.bounds)
+    assert np.array_equal(lib.state, dense.map.state)
+    assert octomap.OcTree(str(tmp_path / "cols.bt").encode()).size() == cols.nodes
+
+
+def test_column_writer_matches_the_dense_writer_on_random_columns(tmp_path):
+    from octopilot._octree_io import write_bt, write_bt_columns
+    from octopilot._octree_write import morton_keys
+
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        nx, ny, nz = rng.integers(1, 40, 3)
+        okey = np.array([32768, 32768, 32768]) + rng.integers(-70, 70, 3)
+        tops = rng.integers(-1, nz + 1, (nx, ny)).astype(np.int32)
+        if trial % 2:  # smooth terrain, as a DEM gives
+            tops = np.clip(np.cumsum(rng.integers(-1, 2, (nx, ny)), axis=1), -1, nz)
+            tops = tops.astype(np.int32)
+        cells = rng.integers(0, [nx, ny, nz], (int(rng.integers(0, 300)), 3))
+        if trial % 5 == 0:  # a block filled with points: a node they occupy wholly
+            block = np.ones((min(nx, 4), min(ny, 4), min(nz, 4)), bool)
+            cells = np.concatenate([cells, np.argwhere(block)])
+        codes = np.where(np.arange(nz)[None, None, :] < tops[:, :, None], 2, 1).astype(np.uint8)
+        codes[tops < 0] = 0
+        codes[cells[:, 0], cells[:, 1], cells[:, 2]] = 2
+        if not codes.any():
+            continue
+        write_bt(tmp_path / "a.bt", codes, okey, 0.1)
+        above = cells[cells[:, 2] >= tops[cells[:, 0], cells[:, 1]]]
+        write_bt_columns(tmp_path / "b.bt", tops, nz, okey, 0.1, morton_keys(above + okey))
+        a = OccupancyMap.load(tmp_path / "a.bt")
+        b = OccupancyMap.load(tmp_path / "b.bt", bounds=a.bounds)
+        assert np.array_equal(a.state, b.state), trial
 
 
 def test_ply_and_pcd_clouds(tmp_path):
@@ -248,8 +301,11 @@ def _bad_cases(tmp_path):
         "garbage tif": (["convert", tmp_path / "junk.tif"], "cannot read it as an elevation"),
         "feet": (["convert", write_dem(tmp_path / "ft.tif", h, crs="EPSG:2229",
                                        west=6.4e6, north=1.8e6)], "metres"),
-        "too big": (["convert", write_dem(tmp_path / "big.tif", h), "--resolution", "0.001"],
-                     "GB as a dense grid"),
+        # 1.3 km at 0.025 m: 2.7 G columns, refused before anything is allocated
+        "too big": (["convert", write_dem(tmp_path / "big.tif", np.zeros((1300, 1300))),
+                     "--resolution", "0.025"], "needs about 64.9 GB"),
+        "too big dense": (["convert", tmp_path / "big.tif", "--resolution", "0.025", "-o",
+                           tmp_path / "big.npz"], "GB as a dense grid"),
         "two dems": (["convert", tmp_path / "nocrs.tif", tmp_path / "void.tif"],
                      "one elevation model"),
         "world flag": (["convert", tmp_path / "nocrs.tif", "--ground"], "--ground is for"),
@@ -262,7 +318,9 @@ def _bad_cases(tmp_path):
 def test_bad_field_data_is_one_line_exit_2(tmp_path, capsys):
     cases = _bad_cases(tmp_path)
     for name, (argv, expect) in cases.items():
-        code = main([str(a) for a in argv] + ["-o", str(tmp_path / f"{len(name)}.bt")])
+        if "-o" not in argv:
+            argv = [*argv, "-o", tmp_path / f"{len(name)}.bt"]
+        code = main([str(a) for a in argv])
         out, err = capsys.readouterr()
         assert code == 2, (name, out, err)
         lines = [ln for ln in err.splitlines() if ln]

@@ -127,6 +127,48 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
     # node count: root + every existing child (non-zero 2-bit code) of every inner node
     pairs = np.unpackbits(data.reshape(-1, 1), axis=1, bitorder="little").reshape(-1, 8, 2)
     n_nodes = 1 + int(pairs.any(axis=2).sum())
+    _write_file(path, body, n_nodes, resolution, comments)
+    return n_nodes
+
+
+def write_bt_columns(path: str | os.PathLike[str], tops: np.ndarray, nz: int,
+                     origin_key: np.ndarray, resolution: float, point_codes: np.ndarray,
+                     comments: Sequence[str] = ()) -> int:
+    """Write a ``.bt`` of a grid described by columns and points, with no dense grid
+    (:mod:`octopilot._octree_write`).
+
+    Parameters
+    ----------
+    tops : (nx, ny) int32: column (i, j) is occupied in cells ``k < tops[i, j]``, free above;
+        -1 marks a column unknown (but for its points).
+    nz : cells per column.
+    origin_key : (3,) int, octree key of cell (0, 0, 0).
+    point_codes : sorted unique uint64 Morton codes of the keys of further occupied cells
+        (:func:`~octopilot._octree_write.morton_keys`), all inside the grid.
+
+    Returns
+    -------
+    int, number of tree nodes written.
+    """
+    from ._octree_write import column_tree_nb, mip_maps
+
+    okey = np.asarray(origin_key, dtype=np.int64)
+    tops = np.ascontiguousarray(tops, dtype=np.int32)
+    nx, ny = tops.shape
+    if np.any(okey < 0) or np.any(okey + np.array([nx, ny, nz]) > (1 << TREE_DEPTH)):
+        raise MapFormatError("map extends beyond the octree's key range (65536 cells per axis)")
+    mins, maxs, offsets, dims, top_level = mip_maps(tops, okey[:2])
+    body, n_nodes = column_tree_nb(okey, nx, ny, int(nz), mins, maxs, offsets, dims, top_level,
+                                   np.ascontiguousarray(point_codes, np.uint64))
+    if n_nodes == 0:
+        raise MapFormatError("cannot write a map with no known cell (every cell unknown)")
+    _write_file(path, body.tobytes(), int(n_nodes), resolution, comments)
+    return int(n_nodes)
+
+
+def _write_file(path: str | os.PathLike[str], body: bytes, n_nodes: int, resolution: float,
+                comments: Sequence[str]) -> None:
+    """The header and the tree data, atomically (a reader never sees half a file)."""
     header = (
         BT_HEADER
         + b"\n# (feel free to add / change comments, but leave the first line as it is!)\n"
@@ -144,7 +186,6 @@ def write_bt(path: str | os.PathLike[str], codes: np.ndarray, origin_key: np.nda
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise MapFormatError(f"cannot write {os.fspath(path)}: {exc.strerror or exc}") from exc
-    return n_nodes
 
 
 def _comment_line(text: str) -> bytes:

@@ -49,7 +49,8 @@ def _check_resolution(resolution: object) -> float:
     return as_positive(resolution, "resolution")
 
 
-def _keys_for_bounds(bounds: np.ndarray, res: float) -> tuple[np.ndarray, np.ndarray]:
+def _keys_for_bounds(bounds: np.ndarray, res: float, max_cells: float = MAX_GRID_CELLS
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Key of the first cell and shape of the grid covering ``bounds`` (snapped outward)."""
     # a tiny tolerance keeps bounds that sit on cell faces from growing by one cell
     flo = np.floor(bounds[0] / res + 1e-9)
@@ -63,7 +64,7 @@ def _keys_for_bounds(bounds: np.ndarray, res: float) -> tuple[np.ndarray, np.nda
     hi = fhi.astype(np.int64)
     hi = np.maximum(hi, lo + 1)
     cells = float(np.prod((hi - lo).astype(np.float64)))
-    if cells > MAX_GRID_CELLS:
+    if cells > max_cells:
         ext = bounds[1] - bounds[0]
         raise InputError(
             f"a {ext[0]:g} x {ext[1]:g} x {ext[2]:g} m map at {res:g} m would have {cells:.3g} "
@@ -190,13 +191,17 @@ class OccupancyMap:
                    bounds=bounds, unknown=unknown)
 
     @staticmethod
-    def grid_for(bounds: object, resolution: float) -> tuple[np.ndarray, tuple[int, int, int]]:
+    def grid_for(bounds: object, resolution: float, *, max_cells: float = MAX_GRID_CELLS
+                 ) -> tuple[np.ndarray, tuple[int, int, int]]:
         """The octree key of cell (0, 0, 0) and the grid shape that cover ``bounds``.
 
         Bounds are snapped outward to whole cells of the key grid (a face lying on a cell face,
-        to 1e-9 of a cell, does not add a layer). Every constructor uses this rule.
+        to 1e-9 of a cell, does not add a layer). Every constructor uses this rule. A grid of
+        more than ``max_cells`` is refused with its size (``math.inf``: grids that are never
+        held densely).
         """
-        okey, shape = _keys_for_bounds(as_bounds(bounds), _check_resolution(resolution))
+        okey, shape = _keys_for_bounds(as_bounds(bounds), _check_resolution(resolution),
+                                       max_cells)
         return okey, (int(shape[0]), int(shape[1]), int(shape[2]))
 
     @classmethod

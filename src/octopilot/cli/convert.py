@@ -143,7 +143,7 @@ def _run_survey(args: argparse.Namespace, bounds: Any, t0: float) -> int:
 
     from .._validate import parse_floats
     from ..errors import InputError
-    from ..world.survey import survey_to_map
+    from ..world.survey import survey_to_bt, survey_to_map
     from ._common import check_output_path
 
     for flag, given in (("--cloud-topic", args.cloud_topic), ("--ground", args.ground),
@@ -166,14 +166,18 @@ def _run_survey(args: argparse.Namespace, bounds: Any, t0: float) -> int:
                 bar.update(len(c))
                 yield c
 
-    conv = survey_to_map(args.inputs, resolution=args.resolution, bounds=bounds,
-                         margin=args.margin, origin=origin, crs=args.crs, progress=progress)
+    options = dict(resolution=args.resolution, bounds=bounds, margin=args.margin,
+                   origin=origin, crs=args.crs, progress=progress)
+    if Path(args.output).suffix.lower() == ".bt":  # written from columns: no dense grid
+        conv = survey_to_bt(args.inputs, args.output, **options)
+    else:
+        conv = survey_to_map(args.inputs, **options)
+        try:
+            conv.map.save(args.output)
+        except OSError as exc:
+            raise InputError(f"cannot write {args.output}: {exc.strerror or exc}") from exc
     if not args.quiet:
         for note in conv.notices:
             print(f"octopilot: notice: {note}", file=sys.stderr)
-    try:
-        conv.map.save(args.output)
-    except OSError as exc:
-        raise InputError(f"cannot write {args.output}: {exc.strerror or exc}") from exc
     print(conv.summary(args.output, total_seconds=time.perf_counter() - t0))
     return 0

@@ -32,12 +32,12 @@ import numpy as np
 from .._validate import as_bounds
 from ..errors import InputError, WorldError
 from ..geo import GeoReference
-from ..occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from ..occupancy import FREE, MAX_GRID_CELLS, OCCUPIED, UNKNOWN, OccupancyMap
 from .pointcloud import CLOUD_SUFFIXES, Cloud, open_cloud
 from .terrain import DEM_SUFFIXES, Dem, read_dem
-from .voxelize import TOL, terrain_nb
+from .voxelize import TOL, fill_columns_nb, terrain_tops_nb
 
-__all__ = ["SurveyConversion", "is_survey_input", "survey_to_map"]
+__all__ = ["SurveyConversion", "is_survey_input", "survey_to_map", "survey_to_bt"]
 
 #: heights keep the origin at 0 while the map's z keys stay this far inside the key range
 _KEY_ROOM = 30_000
@@ -50,40 +50,46 @@ def is_survey_input(path: str | os.PathLike[str]) -> bool:
 
 @dataclass(frozen=True, eq=False)
 class SurveyConversion:
-    """The result of :func:`survey_to_map`.
+    """The result of :func:`survey_to_map` or :func:`survey_to_bt`.
 
     Attributes
     ----------
-    map : the occupancy map, with its :class:`~octopilot.geo.GeoReference`.
+    map : the occupancy map (:func:`survey_to_map`), or None (:func:`survey_to_bt` holds no
+        dense grid).
     inputs : the files read.
+    shape, resolution, georef : the grid's cells, its cell size, where it lies.
     terrain_cells : cells the terrain made solid.
     points : finite points read; ``points_outside`` of them fell outside the bounds.
     occupied : occupied cells in all.
-    seconds : wall time of reading and voxelising (not writing).
+    nodes : tree nodes written (:func:`survey_to_bt`), else 0.
+    seconds : wall time of reading and voxelising (and writing, for :func:`survey_to_bt`).
     notices : what was assumed or approximated, one line each.
     """
 
-    map: OccupancyMap
+    map: OccupancyMap | None
     inputs: tuple[Path, ...]
+    shape: tuple[int, int, int]
+    resolution: float
+    georef: GeoReference
     terrain_cells: int
     points: int
     points_outside: int
     occupied: int
+    nodes: int
     seconds: float
     notices: tuple[str, ...]
 
     def summary(self, output: str | os.PathLike[str] | None = None,
                 total_seconds: float | None = None) -> str:
-        m = self.map
-        shape = "x".join(str(s) for s in m.shape)
+        shape = "x".join(str(s) for s in self.shape)
         secs = self.seconds if total_seconds is None else total_seconds
         dest = f" -> {output}" if output is not None else ""
         names = ", ".join(p.name for p in self.inputs)
-        where = "" if m.georef is None else f"; {m.georef.describe()}"
+        nodes = f", {self.nodes:,} tree nodes" if self.nodes else ""
         return (f"{names}: {self.terrain_cells:,} terrain cells, {self.points:,} points "
                 f"({self.points_outside:,} outside the bounds), {self.occupied:,} occupied "
-                f"cells of {int(np.prod(m.shape)):,} ({shape} at {m.resolution:g} m){where}, "
-                f"{secs:.2f} s{dest}")
+                f"cells of {math.prod(self.shape):,} ({shape} at {self.resolution:g} m)"
+                f"{nodes}; {self.georef.describe()}, {secs:.2f} s{dest}")
 
 
 def _transformer(src: str, dst: str):
@@ -99,25 +105,48 @@ def _same_crs(a: str, b: str) -> bool:
     return bool(pyproj.CRS.from_user_input(a) == pyproj.CRS.from_user_input(b))
 
 
-def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float,
-                  bounds: object = None, margin: float = 0.5, origin: object = None,
-                  crs: str | None = None,
-                  progress: Callable[[Iterable, int], Iterable] | None = None
-                  ) -> SurveyConversion:
-    """Voxelise an elevation model and/or point clouds into a georeferenced map.
+@dataclass(frozen=True, eq=False)
+class _Survey:
+    """The inputs read and placed: what both back ends share."""
 
-    Parameters
-    ----------
-    inputs : at most one DEM (``.tif`` ...) and any number of clouds (``.las``, ``.laz``,
-        ``.ply``, ``.pcd``).
-    resolution : metres per cell.
-    bounds : local coordinates, 6 numbers or (2, 3); default: see the module docstring.
-    margin : metres of free space around the data (z, and x, y without a DEM).
-    origin : (3,) CRS coordinates of the local origin; default: see the module docstring.
-    crs : the CRS of inputs that name none (``EPSG:32632``, WKT, a PROJ string).
-    progress : ``progress(chunks, total_points)`` wraps the point chunks (a progress bar).
-    """
-    t0 = time.perf_counter()
+    paths: tuple[Path, ...]
+    dem: Dem | None
+    clouds: tuple[Cloud, ...]
+    shifts: tuple[object, ...]  # per cloud: None, or a transformer into the working CRS
+    origin: np.ndarray  # CRS point of local (0, 0, 0)
+    bounds: np.ndarray  # local
+    okey: np.ndarray
+    shape: tuple[int, int, int]
+    res: float
+    georef: GeoReference
+    notices: tuple[str, ...]
+
+    def tops(self) -> np.ndarray:
+        """Cells the terrain fills per column: (nx, ny) int32, 0 without a DEM, -1 beyond it."""
+        nx, ny, nz = self.shape
+        if self.dem is None:
+            return np.zeros((nx, ny), dtype=np.int32)
+        d, o = self.dem, self.origin
+        return terrain_tops_nb(self.okey, self.res, nx, ny, nz, d.x0 - o[0], d.y0 - o[1], d.dx,
+                               d.dy, d.heights - o[2], TOL)
+
+    @property
+    def total_points(self) -> int:
+        return sum(c.count for c in self.clouds)
+
+    def chunks(self) -> Iterable[np.ndarray]:
+        """The points in local coordinates, by chunk."""
+        for c, tr in zip(self.clouds, self.shifts, strict=True):
+            for pts in c.chunks():
+                if tr is not None:
+                    x, y, z = tr.transform(pts[:, 0], pts[:, 1], pts[:, 2])  # type: ignore
+                    pts = np.stack([x, y, z], axis=1)
+                yield pts - self.origin
+
+
+def _read_survey(inputs: Sequence[str | os.PathLike[str]], *, resolution: float,
+                 bounds: object, margin: float, origin: object, crs: str | None,
+                 max_cells: float) -> _Survey:
     res = float(resolution)
     if not (math.isfinite(res) and res > 0):
         raise InputError(f"resolution must be > 0, got {resolution!r}")
@@ -146,11 +175,11 @@ def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float
     dem: Dem | None = read_dem(dems[0], crs=crs) if dems else None
     if dem is not None:
         notices.extend(dem.notices)
-    clouds: list[Cloud] = [open_cloud(p) for p in clouds_in]
+    clouds = [open_cloud(p) for p in clouds_in]
     work = dem.crs if dem is not None else next((c.crs for c in clouds if c.crs), crs)
     if work is not None:
         _check_metric(work)
-    shifts: list[object] = []  # per cloud: None (same CRS) or a transformer into the working one
+    shifts: list[object] = []
     for c in clouds:
         given = c.crs or crs  # a file's own CRS, else the one the caller names
         if given is None or work is None or _same_crs(given, work):
@@ -175,55 +204,137 @@ def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float
         b = np.stack([lo, hi])
     else:
         b = as_bounds(bounds)
-    okey, shape = OccupancyMap.grid_for(b, res)  # refuses a grid too big, with the estimate
-    state = np.zeros(shape, dtype=np.uint8)
-    terrain = 0
-    if dem is not None:
-        terrain = int(terrain_nb(state, okey, res, dem.x0 - o[0], dem.y0 - o[1], dem.dx, dem.dy,
-                                 dem.heights - o[2], TOL, OCCUPIED, UNKNOWN))
-    total = sum(c.count for c in clouds)
-    read = 0
-    outside = 0
+    okey, shape = OccupancyMap.grid_for(b, res, max_cells=max_cells)  # refuses a grid too big
+    return _Survey(paths=tuple(paths), dem=dem, clouds=tuple(clouds), shifts=tuple(shifts),
+                   origin=o, bounds=b, okey=okey, shape=shape, res=res,
+                   georef=GeoReference(origin=tuple(o.tolist()), crs=work),
+                   notices=tuple(notices))
 
-    def chunks():
-        for c, tr in zip(clouds, shifts, strict=True):
-            for pts in c.chunks():
-                if tr is not None:
-                    x, y, z = tr.transform(pts[:, 0], pts[:, 1], pts[:, 2])
-                    pts = np.stack([x, y, z], axis=1)
-                yield pts
 
-    it: Iterable[np.ndarray] = chunks()
+def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float,
+                  bounds: object = None, margin: float = 0.5, origin: object = None,
+                  crs: str | None = None,
+                  progress: Callable[[Iterable, int], Iterable] | None = None
+                  ) -> SurveyConversion:
+    """Voxelise an elevation model and/or point clouds into a georeferenced dense map.
+
+    Parameters
+    ----------
+    inputs : at most one DEM (``.tif`` ...) and any number of clouds (``.las``, ``.laz``,
+        ``.ply``, ``.pcd``).
+    resolution : metres per cell.
+    bounds : local coordinates, 6 numbers or (2, 3); default: see the module docstring.
+    margin : metres of free space around the data (z, and x, y without a DEM).
+    origin : (3,) CRS coordinates of the local origin; default: see the module docstring.
+    crs : the CRS of inputs that name none (``EPSG:32632``, WKT, a PROJ string).
+    progress : ``progress(chunks, total_points)`` wraps the point chunks (a progress bar).
+    """
+    t0 = time.perf_counter()
+    sv = _read_survey(inputs, resolution=resolution, bounds=bounds, margin=margin,
+                      origin=origin, crs=crs, max_cells=MAX_GRID_CELLS)
+    state = np.zeros(sv.shape, dtype=np.uint8)
+    terrain = int(fill_columns_nb(state, sv.tops(), OCCUPIED, UNKNOWN))
+    read = outside = 0
+    it: Iterable[np.ndarray] = sv.chunks()
     if progress is not None:
-        it = progress(it, total)
-    base = (okey - 32768).astype(np.float64) * res
+        it = progress(it, sv.total_points)
+    base = (sv.okey - 32768).astype(np.float64) * sv.res
     for pts in it:
         read += len(pts)
-        outside += _mark_points(state, pts - o, base, res, b)
-    if total and read == outside:
-        raise WorldError(f"none of the {read:,} points lies inside the bounds "
-                         f"{np.round(b, 3).tolist()} (local coordinates)")
-    if outside:
-        notices.append(f"{outside:,} of {read:,} points lie outside the bounds and were dropped")
+        idx, out = _cells_of(pts, base, sv.res, sv.bounds, sv.shape)
+        outside += out
+        state.reshape(-1)[np.ravel_multi_index(idx.T, sv.shape)] = OCCUPIED
+    notices = list(sv.notices) + _point_notices(read, outside, sv.bounds)
     assert FREE == 0
-    georef = GeoReference(origin=tuple(o.tolist()), crs=work)
-    m = OccupancyMap(state, resolution=res, origin_key=okey, bounds=b, georef=georef)
-    occupied = int(np.count_nonzero(state == OCCUPIED))
-    return SurveyConversion(map=m, inputs=tuple(paths), terrain_cells=terrain, points=read,
-                            points_outside=outside, occupied=occupied,
-                            seconds=time.perf_counter() - t0, notices=tuple(notices))
+    m = OccupancyMap(state, resolution=sv.res, origin_key=sv.okey, bounds=sv.bounds,
+                     georef=sv.georef)
+    return SurveyConversion(
+        map=m, inputs=sv.paths, shape=sv.shape, resolution=sv.res, georef=sv.georef,
+        terrain_cells=terrain, points=read, points_outside=outside,
+        occupied=int(np.count_nonzero(state == OCCUPIED)), nodes=0,
+        seconds=time.perf_counter() - t0, notices=tuple(notices))
 
 
-def _mark_points(state: np.ndarray, pts: np.ndarray, base: np.ndarray, res: float,
-                 bounds: np.ndarray) -> int:
-    """Mark the cells the points (local coordinates) fall in; returns how many fell outside
-    the bounds."""
+def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLike[str], *,
+                 resolution: float, bounds: object = None, margin: float = 0.5,
+                 origin: object = None, crs: str | None = None,
+                 progress: Callable[[Iterable, int], Iterable] | None = None,
+                 memory_limit: float | None = None) -> SurveyConversion:
+    """:func:`survey_to_map` straight to a ``.bt``, holding no dense grid: per column the
+    terrain's top, and the sorted Morton codes of the cells points fall in above it
+    (:func:`~octopilot._octree_io.write_bt_columns`). The same cells as the dense map, for
+    maps of any size the octree's keys and this machine's memory allow: the memory it will
+    need is estimated before anything is allocated and refused, with the estimate, when it
+    exceeds ``memory_limit`` bytes (default: 80% of the machine's physical memory).
+    """
+    from .._octree_io import write_bt_columns
+    from .._octree_write import morton_keys
+
+    t0 = time.perf_counter()
+    sv = _read_survey(inputs, resolution=resolution, bounds=bounds, margin=margin,
+                      origin=origin, crs=crs, max_cells=math.inf)
+    nx, ny, nz = sv.shape
+    # tops, their float work and two mip-maps per column; codes, a sort's copy and a chunk's
+    # local copies per point
+    need = nx * ny * 24.0 + sv.total_points * 40.0
+    limit = _physical_memory() * 0.8 if memory_limit is None else float(memory_limit)
+    if need > limit:
+        with_pts = f" with {sv.total_points:,} points" if sv.total_points else ""
+        raise InputError(
+            f"converting a {nx} x {ny} x {nz}-cell map{with_pts} needs about "
+            f"{need / 1e9:.3g} GB, more than the {limit / 1e9:.3g} GB this machine allows: use "
+            "a coarser --resolution or smaller --bounds")
+    tops = sv.tops()
+    terrain = int(np.maximum(tops, 0).sum(dtype=np.int64))
+    read = outside = 0
+    codes: list[np.ndarray] = []
+    it: Iterable[np.ndarray] = sv.chunks()
+    if progress is not None:
+        it = progress(it, sv.total_points)
+    base = (sv.okey - 32768).astype(np.float64) * sv.res
+    for pts in it:
+        read += len(pts)
+        idx, out = _cells_of(pts, base, sv.res, sv.bounds, sv.shape)
+        outside += out
+        above = idx[:, 2] >= tops[idx[:, 0], idx[:, 1]]  # cells in the ground are filled
+        codes.append(morton_keys(idx[above] + sv.okey))
+    pts_codes = np.unique(np.concatenate(codes)) if codes else np.zeros(0, np.uint64)
+    del codes
+    notices = list(sv.notices) + _point_notices(read, outside, sv.bounds)
+    nodes = write_bt_columns(output, tops, nz, sv.okey, sv.res, pts_codes,
+                             comments=sv.georef.comment_lines())
+    return SurveyConversion(
+        map=None, inputs=sv.paths, shape=sv.shape, resolution=sv.res, georef=sv.georef,
+        terrain_cells=terrain, points=read, points_outside=outside,
+        occupied=terrain + len(pts_codes), nodes=nodes, seconds=time.perf_counter() - t0,
+        notices=tuple(notices))
+
+
+def _physical_memory() -> float:
+    try:
+        return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - not a POSIX system
+        return 8e9
+
+
+def _point_notices(read: int, outside: int, bounds: np.ndarray) -> list[str]:
+    if read and read == outside:
+        raise WorldError(f"none of the {read:,} points lies inside the bounds "
+                         f"{np.round(bounds, 3).tolist()} (local coordinates)")
+    if outside:
+        return [f"{outside:,} of {read:,} points lie outside the bounds and were dropped"]
+    return []
+
+
+def _cells_of(pts: np.ndarray, base: np.ndarray, res: float, bounds: np.ndarray,
+              shape: tuple[int, int, int]) -> tuple[np.ndarray, int]:
+    """Grid indices (m, 3) of the points (local coordinates) inside the bounds, and how many
+    fell outside."""
     inside = np.all((pts >= bounds[0]) & (pts <= bounds[1]), axis=1)
     q = pts[inside]
     idx = np.floor((q - base) / res).astype(np.int64)
-    np.clip(idx, 0, np.array(state.shape) - 1, out=idx)  # a point on the top face: last cell
-    state.reshape(-1)[np.ravel_multi_index(idx.T, state.shape)] = OCCUPIED
-    return int(len(pts) - len(q))
+    np.clip(idx, 0, np.array(shape) - 1, out=idx)  # a point on the top face: the last cell
+    return idx, int(len(pts) - len(q))
 
 
 def _transformed_extent(extent: np.ndarray, tr) -> np.ndarray:

@@ -853,17 +853,16 @@ def voxelize_shape(occ: np.ndarray, okey: np.ndarray, res: float, shape: Shape, 
 # -- elevation models ------------------------------------------------------------------------
 
 @nb.njit(cache=True)
-def terrain_nb(state, okey, res, x0, y0, dx, dy, hts, shrink, solid, outside):
-    """Fill each column of ``state`` from its bottom up to the terrain over its footprint.
+def terrain_tops_nb(okey, res, nx, ny, nz, x0, y0, dx, dy, hts, shrink):
+    """Per column of a grid ``(nx, ny, nz)`` (cell 0 at key ``okey``), how many cells from its
+    bottom the terrain fills: (nx, ny) int32, -1 for columns wholly beyond the raster.
 
     The terrain is the elevation model's piecewise-linear surface through its posts: post
     (r, c) at ``(x0 + c dx, y0 - r dy)`` (row 0 north), each square split along one diagonal as
     :func:`_hm_height` does, held at the edge posts' heights out to the raster's pixel edges
-    (half a post spacing beyond the outer posts). A cell is ``solid`` where its box, shrunk by
-    ``shrink``, reaches below the highest point of the surface over its footprint: the
-    footprint's maximum is exact (:func:`_hm_extrema`). Columns wholly beyond the raster's
-    edges are set to ``outside`` (the data says nothing there), except cells already
-    non-zero. Returns the number of cells set ``solid``.
+    (half a post spacing beyond the outer posts). Cell ``k`` is filled where its box, shrunk by
+    ``shrink``, reaches below the highest point of the surface over its footprint; the
+    footprint's maximum is exact (:func:`_hm_extrema`).
     """
     rows, cols = hts.shape
     ucap = cols - 1.0
@@ -874,26 +873,40 @@ def terrain_nb(state, okey, res, x0, y0, dx, dy, hts, shrink, solid, outside):
     ylo = y0 - tcap * dy - dy / 2.0
     yhi = y0 + dy / 2.0
     zb = (okey[2] - _KEY) * res
-    nz = state.shape[2]
-    count = 0
-    for i in range(state.shape[0]):
+    tops = np.empty((nx, ny), dtype=np.int32)
+    for i in range(nx):
         qx = (okey[0] + i - _KEY + 0.5) * res
         ua = min(max((qx - e - x0) / dx, 0.0), ucap)
         ub = min(max((qx + e - x0) / dx, 0.0), ucap)
         x_out = qx + e <= xlo or qx - e >= xhi
-        for j in range(state.shape[1]):
+        for j in range(ny):
             qy = (okey[1] + j - _KEY + 0.5) * res
             if x_out or qy + e <= ylo or qy - e >= yhi:
-                for k in range(nz):
-                    if state[i, j, k] == 0:
-                        state[i, j, k] = outside
+                tops[i, j] = -1
                 continue
             ta = min(max((y0 - qy - e) / dy, 0.0), tcap)
             tb = min(max((y0 - qy + e) / dy, 0.0), tcap)
             smax, _ = _hm_extrema(hts, ua, ub, ta, tb)
             # cell k meets the solid when its shrunk bottom zb + (k + 0.5) res - e <= smax
-            top = int(math.floor((smax + e - zb) / res - 0.5)) + 1
-            for k in range(min(max(top, 0), nz)):
+            top = math.floor((smax + e - zb) / res - 0.5) + 1.0
+            tops[i, j] = int(min(max(top, 0.0), float(nz)))
+    return tops
+
+
+@nb.njit(cache=True)
+def fill_columns_nb(state, tops, solid, outside):
+    """Set cells ``k < tops[i, j]`` to ``solid``; columns with top -1 to ``outside`` where
+    they hold 0. Returns the number of cells set ``solid``."""
+    count = 0
+    for i in range(state.shape[0]):
+        for j in range(state.shape[1]):
+            t = tops[i, j]
+            if t < 0:
+                for k in range(state.shape[2]):
+                    if state[i, j, k] == 0:
+                        state[i, j, k] = outside
+                continue
+            for k in range(t):
                 if state[i, j, k] != solid:
                     state[i, j, k] = solid
                     count += 1
