@@ -30,7 +30,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["column_tree_nb", "morton_keys", "mip_maps"]
+__all__ = ["column_tree_nb", "morton_keys", "mip_maps", "point_codes_nb", "sorted_unique"]
 
 TREE_DEPTH = 16
 _NONE, _FREE, _OCC, _INNER = 0, 1, 2, 3
@@ -52,7 +52,54 @@ def morton_keys(keys: np.ndarray) -> np.ndarray:
     """Sorted unique Morton codes (x at bit 0, y bit 1, z bit 2) of (n, 3) octree keys."""
     k = np.asarray(keys)
     m = _spread(k[:, 0]) | (_spread(k[:, 1]) << np.uint64(1)) | (_spread(k[:, 2]) << np.uint64(2))
-    return np.unique(m)
+    return sorted_unique(m)
+
+
+def sorted_unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an integer array by sorting: numpy 2's hash-based ``unique`` took 11 s
+    for 6 M Morton codes here, a sort takes 0.5 s. ``stable`` (timsort) merges the sorted runs
+    of a concatenation in close to linear time."""
+    if len(a) == 0:
+        return a
+    s = np.sort(a, kind="stable")
+    keep = np.empty(len(s), dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
+@nb.njit(cache=True)
+def point_codes_nb(pts, shift, res, blo, bhi, okey, tops, nz):
+    """Morton codes of the keys of the cells the points fall in, for points inside the bounds
+    ``[blo, bhi]`` (faces included) and above their column's terrain top (cells below it are
+    filled already); ``pts - shift`` are local coordinates, grid cell 0 has key ``okey``.
+
+    Returns ``(codes, outside)``: unsorted codes, and how many points lay outside the bounds.
+    """
+    n = pts.shape[0]
+    out = np.empty(n, dtype=np.uint64)
+    m = 0
+    outside = 0
+    nx, ny = tops.shape
+    base0 = (okey[0] - 32768) * res
+    base1 = (okey[1] - 32768) * res
+    base2 = (okey[2] - 32768) * res
+    for q in range(n):
+        x = pts[q, 0] - shift[0]
+        y = pts[q, 1] - shift[1]
+        z = pts[q, 2] - shift[2]
+        if not (blo[0] <= x <= bhi[0] and blo[1] <= y <= bhi[1] and blo[2] <= z <= bhi[2]):
+            outside += 1
+            continue
+        i = min(max(int(np.floor((x - base0) / res)), 0), nx - 1)  # a top face: the last cell
+        j = min(max(int(np.floor((y - base1) / res)), 0), ny - 1)
+        k = min(max(int(np.floor((z - base2) / res)), 0), nz - 1)
+        if k < tops[i, j]:
+            continue
+        out[m] = (_spread1(okey[0] + i) | (_spread1(okey[1] + j) << np.uint64(1))
+                  | (_spread1(okey[2] + k) << np.uint64(2)))
+        m += 1
+    return out[:m], outside
 
 
 def mip_maps(tops: np.ndarray, okey_xy: np.ndarray) -> tuple:

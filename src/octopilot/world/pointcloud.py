@@ -55,9 +55,12 @@ class Cloud:
         try:
             with laspy.open(self.path) as f:
                 for pts in f.chunk_iterator(size):
-                    xyz = np.stack([np.asarray(pts.x, np.float64), np.asarray(pts.y, np.float64),
-                                    np.asarray(pts.z, np.float64)], axis=1)
-                    yield xyz[np.all(np.isfinite(xyz), axis=1)]
+                    # scaled integers: always finite
+                    xyz = np.empty((len(pts), 3), dtype=np.float64)
+                    xyz[:, 0] = pts.x
+                    xyz[:, 1] = pts.y
+                    xyz[:, 2] = pts.z
+                    yield xyz
         except (laspy.errors.LaspyException, OSError, ValueError) as exc:
             raise WorldError(f"{self.path}: cannot read its points ({_first_line(exc)})") \
                 from None

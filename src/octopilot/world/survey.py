@@ -134,14 +134,14 @@ class _Survey:
     def total_points(self) -> int:
         return sum(c.count for c in self.clouds)
 
-    def chunks(self) -> Iterable[np.ndarray]:
-        """The points in local coordinates, by chunk."""
+    def chunks(self, local: bool = True) -> Iterable[np.ndarray]:
+        """The points by chunk, in the working CRS (``local``: minus the origin)."""
         for c, tr in zip(self.clouds, self.shifts, strict=True):
             for pts in c.chunks():
                 if tr is not None:
                     x, y, z = tr.transform(pts[:, 0], pts[:, 1], pts[:, 2])  # type: ignore
                     pts = np.stack([x, y, z], axis=1)
-                yield pts - self.origin
+                yield pts - self.origin if local else pts
 
 
 def _read_survey(inputs: Sequence[str | os.PathLike[str]], *, resolution: float,
@@ -268,7 +268,7 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
     exceeds ``memory_limit`` bytes (default: 80% of the machine's physical memory).
     """
     from .._octree_io import write_bt_columns
-    from .._octree_write import morton_keys
+    from .._octree_write import point_codes_nb, sorted_unique
 
     t0 = time.perf_counter()
     sv = _read_survey(inputs, resolution=resolution, bounds=bounds, margin=margin,
@@ -288,17 +288,16 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
     terrain = int(np.maximum(tops, 0).sum(dtype=np.int64))
     read = outside = 0
     codes: list[np.ndarray] = []
-    it: Iterable[np.ndarray] = sv.chunks()
+    it: Iterable[np.ndarray] = sv.chunks(local=False)
     if progress is not None:
         it = progress(it, sv.total_points)
-    base = (sv.okey - 32768).astype(np.float64) * sv.res
     for pts in it:
         read += len(pts)
-        idx, out = _cells_of(pts, base, sv.res, sv.bounds, sv.shape)
+        c, out = point_codes_nb(pts, sv.origin, sv.res, sv.bounds[0], sv.bounds[1], sv.okey,
+                                tops, nz)
         outside += out
-        above = idx[:, 2] >= tops[idx[:, 0], idx[:, 1]]  # cells in the ground are filled
-        codes.append(morton_keys(idx[above] + sv.okey))
-    pts_codes = np.unique(np.concatenate(codes)) if codes else np.zeros(0, np.uint64)
+        codes.append(sorted_unique(c))
+    pts_codes = sorted_unique(np.concatenate(codes)) if codes else np.zeros(0, np.uint64)
     del codes
     notices = list(sv.notices) + _point_notices(read, outside, sv.bounds)
     nodes = write_bt_columns(output, tops, nz, sv.okey, sv.res, pts_codes,

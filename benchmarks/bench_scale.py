@@ -1,0 +1,276 @@
+"""Outdoor scale (issue 11): a seeded square-kilometre world from the field's own formats.
+
+The world: terrain with 20-40 m of relief from a fractal height field (spectral synthesis,
+power spectrum 1/f^3, a fractional Brownian surface with Hurst exponent 0.5), about 50,000
+trees (a trunk cylinder and a crown sphere or cone, 5-25 m tall) and a dozen rectangular
+buildings. It is written as the field delivers such worlds: a GeoTIFF DEM of 1 m posts (UTM
+32N) and a LAZ point cloud of the trees and buildings, sampled on their surfaces at about one
+point per 0.2 m (stratified, as a dense survey lidar gives; no ground returns, the DEM is the
+ground). Both are written once per seed and size under ``--out`` and reused.
+
+Steps (``--steps``, comma-separated):
+
+- ``world``: write the DEM and the cloud (skipped when they exist).
+- ``convert``: ``octopilot convert DEM CLOUD -o world.bt --resolution 0.2`` in its own
+  process: wall time and peak resident memory (the process's ``ru_maxrss``), against
+  issue 11's 120 s and 8 GB.
+- ``read``: decode the ``.bt`` from its bytes with the compiled reader (no dense grid): leaves
+  per second, against the 20 M leaves/s target; and octomap-python's own reading of the same
+  file, the real library's check that the tree is well formed.
+
+Not measured yet (issue 11 is open): loading into a sparse map with its clearance, planning
+at scale (thetastar, rrtstar-opt), and the warehouse quality comparison.
+
+Run: ``python benchmarks/bench_scale.py [--size 1000] [--trees 50000] [--seed 0]
+[--out DIR] [--steps world,convert,read]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+E0, N0 = 500_000.0, 5_300_000.0  # the world's south-west corner, UTM zone 32N
+CRS = "EPSG:32632"
+BASE = 300.0  # metres: the lowest ground
+
+
+def fractal_terrain(n: int, relief: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, n) heights from BASE to BASE + relief: white noise shaped to a 1/f^3 power
+    spectrum (amplitude 1/f^1.5), row 0 north."""
+    fx = np.fft.fftfreq(n)[:, None]
+    fy = np.fft.fftfreq(n)[None, :]
+    f = np.hypot(fx, fy)
+    f[0, 0] = 1.0
+    spectrum = (rng.normal(size=(n, n)) + 1j * rng.normal(size=(n, n))) / f ** 1.5
+    spectrum[0, 0] = 0.0
+    h = np.real(np.fft.ifft2(spectrum))
+    h = (h - h.min()) / (h.max() - h.min())
+    return BASE + relief * h
+
+
+def ground_at(h: np.ndarray, x: np.ndarray, y: np.ndarray, size: float) -> np.ndarray:
+    """Bilinear height of the DEM (posts every metre from the south-west corner) at local
+    x, y."""
+    n = h.shape[0]
+    u = np.clip(x, 0, n - 1.000001)
+    t = np.clip((n - 1) - y, 0, n - 1.000001)  # row 0 is north
+    c = u.astype(int)
+    r = t.astype(int)
+    fu, ft = u - c, t - r
+    return ((1 - fu) * (1 - ft) * h[r, c] + fu * (1 - ft) * h[r, c + 1]
+            + (1 - fu) * ft * h[r + 1, c] + fu * ft * h[r + 1, c + 1])
+
+
+def sphere_points(c: np.ndarray, r: float, d: float, rng) -> np.ndarray:
+    n = max(int(math.ceil(4 * math.pi * r * r / (d * d))), 8)
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    phi = math.pi * (3 - math.sqrt(5)) * i + rng.uniform(0, 2 * math.pi)
+    s = np.sqrt(1 - z * z)
+    return c + r * np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=1)
+
+
+def cylinder_points(c: np.ndarray, r: float, z0: float, z1: float, d: float) -> np.ndarray:
+    nt = max(int(math.ceil(2 * math.pi * r / d)), 6)
+    nz = max(int(math.ceil((z1 - z0) / d)) + 1, 2)
+    th = np.linspace(0, 2 * math.pi, nt, endpoint=False)
+    zs = np.linspace(z0, z1, nz)
+    tt, zz = np.meshgrid(th, zs)
+    return np.stack([c[0] + r * np.cos(tt.ravel()), c[1] + r * np.sin(tt.ravel()),
+                     zz.ravel()], axis=1)
+
+
+def cone_points(c: np.ndarray, radius: float, z0: float, z1: float, d: float) -> np.ndarray:
+    """Lateral surface from a base circle of ``radius`` at z0 to the apex at z1, and the base
+    disc."""
+    height = z1 - z0
+    slant = math.hypot(radius, height)
+    out = []
+    for t in np.linspace(0, 1, max(int(math.ceil(slant / d)) + 1, 2)):
+        rr = radius * (1 - t)
+        nt = max(int(math.ceil(2 * math.pi * rr / d)), 1)
+        th = np.linspace(0, 2 * math.pi, nt, endpoint=False)
+        out.append(np.stack([c[0] + rr * np.cos(th), c[1] + rr * np.sin(th),
+                             np.full(nt, z0 + t * height)], axis=1))
+    for rr in np.arange(d, radius, d):  # the underside
+        nt = max(int(math.ceil(2 * math.pi * rr / d)), 1)
+        th = np.linspace(0, 2 * math.pi, nt, endpoint=False)
+        out.append(np.stack([c[0] + rr * np.cos(th), c[1] + rr * np.sin(th),
+                             np.full(nt, z0)], axis=1))
+    return np.concatenate(out)
+
+
+def box_points(lo: np.ndarray, hi: np.ndarray, d: float) -> np.ndarray:
+    """The roof and four walls of an axis-aligned box."""
+    xs = np.linspace(lo[0], hi[0], max(int(math.ceil((hi[0] - lo[0]) / d)) + 1, 2))
+    ys = np.linspace(lo[1], hi[1], max(int(math.ceil((hi[1] - lo[1]) / d)) + 1, 2))
+    zs = np.linspace(lo[2], hi[2], max(int(math.ceil((hi[2] - lo[2]) / d)) + 1, 2))
+    out = []
+    gx, gy = np.meshgrid(xs, ys)
+    out.append(np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, hi[2])], axis=1))
+    for x in (lo[0], hi[0]):
+        gy, gz = np.meshgrid(ys, zs)
+        out.append(np.stack([np.full(gy.size, x), gy.ravel(), gz.ravel()], axis=1))
+    for y in (lo[1], hi[1]):
+        gx, gz = np.meshgrid(xs, zs)
+        out.append(np.stack([gx.ravel(), np.full(gx.size, y), gz.ravel()], axis=1))
+    return np.concatenate(out)
+
+
+def write_world(out: Path, size: float, trees: int, seed: int, spacing: float) -> dict:
+    import laspy
+    import pyproj
+    import rasterio
+    from affine import Affine
+
+    rng = np.random.default_rng(seed)
+    n = int(round(size)) + 1
+    relief = float(rng.uniform(20, 40))
+    h = fractal_terrain(n, relief, rng)
+    dem = out / "dem.tif"
+    with rasterio.open(dem, "w", driver="GTiff", height=n, width=n, count=1, dtype="float32",
+                       crs=CRS, transform=Affine(1.0, 0.0, E0 - 0.5, 0.0, -1.0, N0 + n - 0.5),
+                       compress="deflate") as dst:
+        dst.write(h.astype(np.float32), 1)
+    # buildings first, trees kept clear of them
+    boxes = []
+    for _ in range(12):
+        w, dpt = rng.uniform(10, 40, 2)
+        x, y = rng.uniform(30, size - 70, 2)
+        lo_xy = np.array([x, y])
+        hi_xy = lo_xy + [w, dpt]
+        gx, gy = np.meshgrid(np.linspace(x, x + w, 9), np.linspace(y, y + dpt, 9))
+        g = ground_at(h, gx.ravel(), gy.ravel(), size)
+        boxes.append((np.array([*lo_xy, g.min() - 0.5]),
+                      np.array([*hi_xy, g.max() + rng.uniform(5, 20)])))
+    xy = rng.uniform(8, size - 8, (int(trees * 1.3), 2))  # crowns (up to 7.5 m) inside
+    keep = np.ones(len(xy), bool)
+    for lo, hi in boxes:
+        keep &= ~np.all((xy > lo[:2] - 3) & (xy < hi[:2] + 3), axis=1)
+    xy = xy[keep][:trees]
+    heights = rng.uniform(5, 25, len(xy))
+    sphere = rng.random(len(xy)) < 0.5
+    ground = ground_at(h, xy[:, 0], xy[:, 1], size)
+    hdr = laspy.LasHeader(point_format=0, version="1.4")
+    hdr.offsets = [E0, N0, 0.0]
+    hdr.scales = [0.001, 0.001, 0.001]
+    hdr.add_crs(pyproj.CRS.from_user_input(CRS))
+    cloud = out / "trees.laz"
+    total = 0
+    with laspy.open(cloud, mode="w", header=hdr) as writer:
+        batch: list[np.ndarray] = [box_points(lo, hi, spacing) for lo, hi in boxes]
+        for i in tqdm(range(len(xy)), desc="trees", unit="tree", file=sys.stderr):
+            c = np.array([xy[i, 0], xy[i, 1], ground[i]])
+            ht = heights[i]
+            trunk_r = 0.05 + 0.015 * ht
+            if sphere[i]:
+                cr = ht * rng.uniform(0.18, 0.25)
+                centre = c + [0, 0, ht - cr]
+                batch.append(sphere_points(centre, cr, spacing, rng))
+                batch.append(cylinder_points(c, trunk_r, ground[i] - 0.3, centre[2] - cr + 0.2,
+                                             spacing))
+            else:
+                cr = ht * rng.uniform(0.2, 0.3)
+                z0 = ground[i] + 0.35 * ht
+                batch.append(cone_points(c, cr, z0, ground[i] + ht, spacing))
+                batch.append(cylinder_points(c, trunk_r, ground[i] - 0.3, z0 + 0.2, spacing))
+            if len(batch) >= 4000 or i == len(xy) - 1:
+                pts = np.concatenate(batch)
+                pts[:, 0] += E0
+                pts[:, 1] += N0
+                rec = laspy.ScaleAwarePointRecord.zeros(len(pts), header=hdr)
+                rec.x, rec.y, rec.z = pts[:, 0], pts[:, 1], pts[:, 2]
+                writer.write_points(rec)
+                total += len(pts)
+                batch = []
+    return {"relief": relief, "trees": len(xy), "buildings": len(boxes), "points": total,
+            "top": float(max(ground.max() + heights.max(), max(b[1][2] for b in boxes)))}
+
+
+def convert(out: Path, res: float, margin: float) -> tuple[float, float, str]:
+    bt = out / f"world_{res:g}.bt"
+    argv = [sys.executable, "-m", "octopilot", "convert", str(out / "dem.tif"),
+            str(out / "trees.laz"), "-o", str(bt), "--resolution", str(res), "--margin",
+            str(margin)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    r = subprocess.run(argv, capture_output=True, text=True)
+    took = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # KiB, largest child so far
+    if r.returncode != 0:
+        sys.exit(f"convert failed: {r.stderr.strip()}")
+    if peak <= before:  # pragma: no cover - an earlier child was larger
+        print("note: peak memory is that of an earlier, larger child process")
+    return took, peak * 1024.0, r.stdout.strip()
+
+
+def read(bt: Path) -> None:
+    from octopilot._octree_io import read_tree
+
+    read_tree(bt)  # the kernels' first load
+    t0 = time.perf_counter()
+    tree = read_tree(bt)
+    took = time.perf_counter() - t0
+    print(f"read      {bt.name}: {tree.leaves:,} leaves in {took:.2f} s = "
+          f"{tree.leaves / took / 1e6:.1f} M leaves/s (target 20), compiled reader, no grid")
+    code = ("import octomap, sys, time; t = time.perf_counter(); "
+            "tr = octomap.OcTree(sys.argv[1].encode()); "
+            "print(tr.size(), tr.getResolution(), round(time.perf_counter() - t, 2))")
+    r = subprocess.run([sys.executable, "-c", code, str(bt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"octomap-python could not read {bt}: {r.stderr.strip()}")
+    nodes, res, secs = r.stdout.split()
+    print(f"octomap   octomap-python read it: {int(nodes):,} nodes at {float(res):g} m "
+          f"in {float(secs):.1f} s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=float, default=1000.0, help="side of the world, metres")
+    ap.add_argument("--trees", type=int, default=50_000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--spacing", type=float, default=0.2, help="cloud point spacing, metres")
+    ap.add_argument("--resolution", type=float, default=0.2)
+    ap.add_argument("--margin", type=float, default=5.0,
+                    help="free space above the highest point, metres")
+    ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "octopilot-scale")
+    ap.add_argument("--steps", default="world,convert,read")
+    a = ap.parse_args()
+    steps = set(a.steps.split(","))
+    out = a.out / f"s{a.size:g}_t{a.trees}_seed{a.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"machine   {os.cpu_count()} cores; world {a.size:g} m square, {a.trees:,} trees, "
+          f"seed {a.seed}, in {out}")
+    if "world" in steps:
+        if (out / "dem.tif").exists() and (out / "trees.laz").exists():
+            print("world     (written before; reused)")
+        else:
+            t0 = time.perf_counter()
+            info = write_world(out, a.size, a.trees, a.seed, a.spacing)
+            print(f"world     relief {info['relief']:.1f} m, {info['trees']:,} trees, "
+                  f"{info['buildings']} buildings, {info['points']:,} cloud points, highest "
+                  f"point {info['top']:.1f} m; written in {time.perf_counter() - t0:.0f} s")
+        sizes = {p.name: p.stat().st_size / 1e6 for p in (out / "dem.tif", out / "trees.laz")}
+        print("files     " + ", ".join(f"{k} {v:.1f} MB" for k, v in sizes.items()))
+    if "convert" in steps:
+        took, peak, line = convert(out, a.resolution, a.margin)
+        print(f"convert   {line}")
+        print(f"convert   {took:.1f} s wall (target 120 s), peak {peak / 1e9:.2f} GB resident "
+              "(target 8 GB)")
+    if "read" in steps:
+        read(out / f"world_{a.resolution:g}.bt")
+
+
+if __name__ == "__main__":
+    main()
