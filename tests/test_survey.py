@@ -341,6 +341,11 @@ def test_geodetic_ends_on_a_map_without_georeference(tmp_path, capsys):
         code = main(["plan", str(p), *argv])
         err = capsys.readouterr().err
         assert code == 2 and expect in err, (argv, err)
+    # fly converts its ends before it asks anything of a vehicle (none listens here)
+    code = main(["fly", str(p), "--start-lla", "47.1,8.5,400", "--goal", "3,0,1",
+                 "--connect", "udp:127.0.0.1:14999", "--heartbeat-timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert code == 2 and "has no georeference" in err, err
 
 
 def test_convert_in_a_real_process_shows_no_traceback(tmp_path):
