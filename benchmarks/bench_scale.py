@@ -16,7 +16,8 @@ Steps (``--steps``, comma-separated):
   issue 11's 120 s and 8 GB.
 - ``read``: decode the ``.bt`` from its bytes with the compiled reader (no dense grid): leaves
   per second, against the 20 M leaves/s target; and octomap-python's own reading of the same
-  file, the real library's check that the tree is well formed.
+  world converted over a 200 m square (the whole tree would need about 20 GB inside OctoMap),
+  the real library's check that the writer's trees are well formed.
 
 Not measured yet (issue 11 is open): loading into a sparse map with its clearance, planning
 at scale (thetastar, rrtstar-opt), and the warehouse quality comparison.
@@ -224,15 +225,25 @@ def read(bt: Path) -> None:
     took = time.perf_counter() - t0
     print(f"read      {bt.name}: {tree.leaves:,} leaves in {took:.2f} s = "
           f"{tree.leaves / took / 1e6:.1f} M leaves/s (target 20), compiled reader, no grid")
+    # OctoMap holds about 16 B a node and 64 B more per inner node: a tree this size would not
+    # fit this machine, so the real library reads the same world's tree over a 200 m square
+    crop = bt.with_name("crop_200m.bt")
+    r = subprocess.run([sys.executable, "-m", "octopilot", "convert", str(bt.parent / "dem.tif"),
+                        str(bt.parent / "trees.laz"), "-o", str(crop), "--resolution",
+                        f"{tree.resolution:g}", "--bounds", "-100,100,-100,100,290,370", "-q"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"convert of the crop failed: {r.stderr.strip()}")
     code = ("import octomap, sys, time; t = time.perf_counter(); "
             "tr = octomap.OcTree(sys.argv[1].encode()); "
             "print(tr.size(), tr.getResolution(), round(time.perf_counter() - t, 2))")
-    r = subprocess.run([sys.executable, "-c", code, str(bt)], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-c", code, str(crop)], capture_output=True, text=True)
     if r.returncode != 0:
-        sys.exit(f"octomap-python could not read {bt}: {r.stderr.strip()}")
+        sys.exit(f"octomap-python could not read {crop}: {r.stderr.strip() or r.returncode}")
     nodes, res, secs = r.stdout.split()
-    print(f"octomap   octomap-python read it: {int(nodes):,} nodes at {float(res):g} m "
-          f"in {float(secs):.1f} s")
+    ours = read_tree(crop)
+    print(f"octomap   octomap-python read the 200 m crop: {int(nodes):,} nodes at {float(res):g} m "
+          f"in {float(secs):.1f} s ({ours.leaves:,} leaves by our reader)")
 
 
 def main() -> None:

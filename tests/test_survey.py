@@ -227,6 +227,22 @@ def test_column_writer_matches_the_dense_writer_on_random_columns(tmp_path):
         assert np.array_equal(a.state, b.state), trial
 
 
+def test_radix_unique_equals_numpy_unique():
+    from octopilot._octree_write import radix_unique_nb
+
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 2, 7, 1000, 50_000):
+        a = rng.integers(0, 1 << 48, n, dtype=np.uint64)
+        a = np.concatenate([a, a[: n // 3], a[:1]])
+        if n == 1000:  # codes that share digits: passes skipped
+            a &= np.uint64(0xFFF000FFF)
+        ref = np.unique(a)
+        for fn in (radix_unique_nb, radix_unique_nb.py_func):
+            b = a.copy()
+            m = fn(b, np.empty_like(b))
+            assert np.array_equal(b[:m], ref), (n, fn)
+
+
 def test_ply_and_pcd_clouds(tmp_path):
     import trimesh
 

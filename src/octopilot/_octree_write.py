@@ -30,7 +30,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["column_tree_nb", "morton_keys", "mip_maps", "point_codes_nb", "sorted_unique"]
+__all__ = ["column_tree_nb", "morton_keys", "mip_maps", "point_codes_nb", "sorted_unique",
+           "radix_unique_nb"]
 
 TREE_DEPTH = 16
 _NONE, _FREE, _OCC, _INNER = 0, 1, 2, 3
@@ -69,16 +70,54 @@ def sorted_unique(a: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def point_codes_nb(pts, shift, res, blo, bhi, okey, tops, nz):
+def radix_unique_nb(a, buf):
+    """Sort the 48-bit codes ``a`` in place (LSD radix, 12-bit digits, a digit every code shares
+    skipped) and move the distinct ones to its front; returns how many. ``buf`` is scratch of
+    the same length. Written here for memory more than time: numpy's ``unique`` sorts a copy
+    and builds a mask and a result (four arrays of the codes' size; 238 M codes are 1.9 GB
+    each), this holds two; 3.9 s for 60 M random codes against 4.9 s for numpy's stable sort
+    of 64 M alone, on this machine."""
+    n = a.shape[0]
+    src = a
+    dst = buf
+    counts = np.empty(4096, dtype=np.int64)
+    for shift in range(0, 48, 12):
+        counts[:] = 0
+        for q in range(n):
+            counts[(src[q] >> np.uint64(shift)) & np.uint64(0xFFF)] += 1
+        if n == 0 or counts.max() == n:  # every code has this digit: already in order by it
+            continue
+        total = 0
+        for d in range(4096):
+            c = counts[d]
+            counts[d] = total
+            total += c
+        for q in range(n):
+            d = (src[q] >> np.uint64(shift)) & np.uint64(0xFFF)
+            dst[counts[d]] = src[q]
+            counts[d] += 1
+        src, dst = dst, src
+    if src is not a:
+        a[:] = src
+    m = 0
+    for q in range(n):
+        if m == 0 or a[q] != a[m - 1]:
+            a[m] = a[q]
+            m += 1
+    return m
+
+
+@nb.njit(cache=True)
+def point_codes_nb(pts, shift, res, blo, bhi, okey, tops, nz, out, at):
     """Morton codes of the keys of the cells the points fall in, for points inside the bounds
     ``[blo, bhi]`` (faces included) and above their column's terrain top (cells below it are
     filled already); ``pts - shift`` are local coordinates, grid cell 0 has key ``okey``.
 
-    Returns ``(codes, outside)``: unsorted codes, and how many points lay outside the bounds.
+    The codes go to ``out[at:]`` (room for every point needed). Returns ``(end, outside)``:
+    the index after the last code written, and how many points lay outside the bounds.
     """
     n = pts.shape[0]
-    out = np.empty(n, dtype=np.uint64)
-    m = 0
+    m = at
     outside = 0
     nx, ny = tops.shape
     base0 = (okey[0] - 32768) * res
@@ -99,7 +138,7 @@ def point_codes_nb(pts, shift, res, blo, bhi, okey, tops, nz):
         out[m] = (_spread1(okey[0] + i) | (_spread1(okey[1] + j) << np.uint64(1))
                   | (_spread1(okey[2] + k) << np.uint64(2)))
         m += 1
-    return out[:m], outside
+    return m, outside
 
 
 def mip_maps(tops: np.ndarray, okey_xy: np.ndarray) -> tuple:

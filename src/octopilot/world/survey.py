@@ -268,7 +268,7 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
     exceeds ``memory_limit`` bytes (default: 80% of the machine's physical memory).
     """
     from .._octree_io import write_bt_columns
-    from .._octree_write import point_codes_nb, sorted_unique
+    from .._octree_write import point_codes_nb, radix_unique_nb
 
     t0 = time.perf_counter()
     sv = _read_survey(inputs, resolution=resolution, bounds=bounds, margin=margin,
@@ -286,19 +286,18 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
             "a coarser --resolution or smaller --bounds")
     tops = sv.tops()
     terrain = int(np.maximum(tops, 0).sum(dtype=np.int64))
-    read = outside = 0
-    codes: list[np.ndarray] = []
+    read = outside = end = 0
+    codes = np.empty(sv.total_points, dtype=np.uint64)  # a code per point at most
     it: Iterable[np.ndarray] = sv.chunks(local=False)
     if progress is not None:
         it = progress(it, sv.total_points)
     for pts in it:
         read += len(pts)
-        c, out = point_codes_nb(pts, sv.origin, sv.res, sv.bounds[0], sv.bounds[1], sv.okey,
-                                tops, nz)
+        end, out = point_codes_nb(pts, sv.origin, sv.res, sv.bounds[0], sv.bounds[1], sv.okey,
+                                  tops, nz, codes, end)
         outside += out
-        codes.append(sorted_unique(c))
-    pts_codes = sorted_unique(np.concatenate(codes)) if codes else np.zeros(0, np.uint64)
-    del codes
+    codes = codes[:end]
+    pts_codes = codes[:radix_unique_nb(codes, np.empty_like(codes))]
     notices = list(sv.notices) + _point_notices(read, outside, sv.bounds)
     nodes = write_bt_columns(output, tops, nz, sv.okey, sv.res, pts_codes,
                              comments=sv.georef.comment_lines())
