@@ -4,10 +4,11 @@ On the shared warehouse world (PX4's, ``OCTOPILOT_SHARED_WORLDS``, default ``../
 converted at ``--resolution`` (0.1 m), 20 seeded random pairs anywhere in its free space (ends
 between and above the shelves, each 0.6 m clear, at least 3 m apart), a 0.4 m vehicle. Every
 planner plans on the same map with the same exact checker: thetastar and astar (default
-options), rrtstar-opt (seed 0), OMPL's Informed RRT* given ``--ompl-time`` seconds (10), and the
-slow reference (:func:`octopilot.planners.reference.reference_path`: optimal grid seeds,
-exhaustive shortcutting, heavy polishing). Printed per pair: each planner's length, and
-thetastar's excess over the best of them; the target is at most 1% on every pair.
+options; ``thetastar-alt`` is thetastar with ``alternate=True``), rrtstar-opt (seed 0), OMPL's
+Informed RRT* given ``--ompl-time`` seconds (10), and the slow reference
+(:func:`octopilot.planners.reference.reference_path`: optimal grid seeds, exhaustive
+shortcutting, heavy polishing). Printed per pair: each planner's length, and thetastar's excess
+over the best of them; the target is at most 1% on every pair.
 
 Results go to ``--out`` (JSONL, one record per pair and planner) as they come; a rerun with
 the same ``--out`` skips what is there.
@@ -37,7 +38,10 @@ from octopilot.planners.reference import reference_path
 from octopilot.world.convert import world_to_map
 
 RADIUS = 0.4
-PLANNERS = ("thetastar", "astar", "rrtstar-opt", "ompl:InformedRRTstar", "reference")
+PLANNERS = ("thetastar", "thetastar-alt", "astar", "rrtstar-opt", "ompl:InformedRRTstar",
+            "reference")
+#: planners run with options: name -> (registry name, options)
+VARIANTS = {"thetastar-alt": ("thetastar", {"alternate": True})}
 
 
 def shared_worlds() -> Path:
@@ -67,8 +71,10 @@ def solve(name: str, chk: CollisionChecker, a, b, ompl_time: float) -> dict:
         if name == "reference":
             ref = reference_path(chk, a, b)
             return {"length": ref.length, "time_s": ref.time_s, "waypoints": len(ref.path)}
-        opts = {"time_limit": ompl_time} if name.startswith("ompl:") else {}
-        res = make_planner(name, chk, **opts).solve(a, b, seed=0)
+        reg, opts = VARIANTS.get(name, (name, {}))
+        if name.startswith("ompl:"):
+            opts = {"time_limit": ompl_time}
+        res = make_planner(reg, chk, **opts).solve(a, b, seed=0)
     except OctopilotError as exc:
         return {"length": None, "time_s": time.perf_counter() - t0, "error": str(exc)}
     return {"length": res.length if res else None, "time_s": res.time_s,
@@ -113,22 +119,26 @@ def main() -> None:
     print(f"warehouse at {a.resolution:g} m ({m.shape[0]}x{m.shape[1]}x{m.shape[2]}), radius "
           f"{RADIUS:g} m, {len(pairs)} pairs (seed {a.seed}); OMPL given {a.ompl_time:g} s")
     print("pair " + " ".join(f"{n.replace('ompl:', ''):>16}" for n in names) + "   theta/best")
-    excess = []
+    excess: dict[str, list[float]] = {n: [] for n in names if n.startswith("thetastar")}
     for i in range(len(pairs)):
         lens = [done[(i, n)].get("length") for n in names]
         ok = [v for v in lens if v is not None]
         best = min(ok) if ok else None
-        th = done[(i, "thetastar")].get("length") if "thetastar" in names else None
-        ex = (th / best - 1.0) * 100.0 if th is not None and best else float("nan")
-        excess.append(ex)
+        for n in excess:
+            th = done[(i, n)].get("length")
+            excess[n].append((th / best - 1.0) * 100.0 if th is not None and best
+                             else float("nan"))
         who = names[lens.index(best)] if best is not None else "-"
+        first = next(iter(excess), None)
+        ex = f"   {excess[first][-1]:+6.2f}% (best: {who})" if first else ""
         print(f"{i:>4} " + " ".join(f"{v:16.3f}" if v is not None else f"{'-':>16}"
-                                    for v in lens) + f"   {ex:+6.2f}% (best: {who})")
-    valid = [e for e in excess if e == e]
-    if valid:
-        print(f"thetastar excess over the best: median {statistics.median(valid):+.2f}%, max "
-              f"{max(valid):+.2f}%, pairs above 1%: {sum(e > 1.0 for e in valid)} of "
-              f"{len(valid)} (target: none)")
+                                    for v in lens) + ex)
+    for n, vals in excess.items():
+        valid = [e for e in vals if e == e]
+        if valid:
+            print(f"{n} excess over the best: median {statistics.median(valid):+.2f}%, max "
+                  f"{max(valid):+.2f}%, pairs above 1%: {sum(e > 1.0 for e in valid)} of "
+                  f"{len(valid)} (target: none)")
     for n in names:
         ts = [done[(i, n)]["time_s"] for i in range(len(pairs))]
         print(f"time {n:>22}: median {statistics.median(ts):.3f} s, max {max(ts):.3f} s")

@@ -82,7 +82,7 @@ def test_iteration_limit_is_a_timeout():
 
 
 @pytest.mark.parametrize("opts", [{"weight": -1}, {"weight": "a"}, {"coarse": 1.5},
-                                  {"coarse": -2}])
+                                  {"coarse": -2}, {"alternate": "yes"}])
 def test_bad_options_are_one_clear_error(opts):
     with pytest.raises(InputError, match="thetastar"):
         make_planner("thetastar", CollisionChecker(door_map(), R), **opts)
@@ -346,3 +346,24 @@ def test_a_time_limit_shorter_than_the_search_is_a_timeout_not_a_late_path():
     chk = CollisionChecker(door_map(), R)
     res = make_planner("thetastar", chk).solve([1, 0.5, 0.5], [3, 0.5, 0.5], time_limit=1e-9)
     assert res.status is PlanStatus.TIMEOUT and "time limit" in res.message
+
+
+def test_alternate_search_leaves_a_weighted_detour_in_the_warehouse(shared_worlds):
+    """On PX4's warehouse (0.1 m, radius 0.4), the weighted search of this pair goes the long
+    way round a shelf (1.35% over the best path any planner found, 12.487 m by the reference);
+    ``alternate`` also searches with weight 1 and keeps the shorter."""
+    from octopilot.world.convert import world_to_map
+
+    m = world_to_map(shared_worlds / "warehouse" / "warehouse.world", resolution=0.1,
+                     model_paths=[shared_worlds / "models"], env={}).map
+    chk = CollisionChecker(m, 0.4)
+    a, b = np.array([-4.2773, -1.8576, 0.9871]), np.array([1.4124, 8.3916, 3.1366])
+    plain = make_planner("thetastar", chk).solve(a, b)
+    alt = make_planner("thetastar", chk, alternate=True).solve(a, b)
+    assert plain and alt and chk.segments_free(alt.path[:-1], alt.path[1:]).all()
+    assert plain.length > 12.6 and alt.length < 12.52
+    assert alt.stats["alternate_chosen"] and "alternate_length" in alt.stats
+    assert alt.map_queries > plain.map_queries  # the second search is counted
+    # weight 1 already: no second search
+    one = make_planner("thetastar", chk, weight=1.0, alternate=True).solve(a, b)
+    assert "alternate_length" not in one.stats

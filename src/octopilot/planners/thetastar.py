@@ -149,10 +149,12 @@ def _links(geom, levels, p, to_p):
 
 def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, *,
                 theta: bool, weight: float, coarse: int = 0, deadline: float = float("inf"),
-                max_iterations: int | None = None, workspace: _Workspace | None = None):
+                max_iterations: int | None = None, workspace: _Workspace | None = None,
+                heuristic: tuple | None = None):
     """Run :func:`~._grid_kernels.grid_search_nb` to the end (``coarse`` > 0: with the
-    heuristic of :func:`coarse_distances` on blocks of that many cells). Every segment of the
-    returned path passes :func:`~octopilot.collision.segment_free_nb`.
+    heuristic of :func:`coarse_distances` on blocks of that many cells, or the one given as
+    ``heuristic``, that function's result for the same ends). Every segment of the returned
+    path passes :func:`~octopilot.collision.segment_free_nb`.
 
     Returns ``(code, path or None, expansions, exact checks, sight checks)``.
     """
@@ -162,7 +164,9 @@ def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, 
     if workspace is None:
         workspace = _Workspace(n_cells)
     ws = workspace
-    if coarse > 0:
+    if heuristic is not None:
+        hfield, cres, hfloor = heuristic
+    elif coarse > 0:
         hfield, cres, hfloor = coarse_distances(checker, start, goal, coarse)
     else:
         hfield, cres, hfloor = _no_coarse()
@@ -241,6 +245,13 @@ class ThetaStar(Planner):
     coarse : int, block size in cells of the coarse-grid heuristic (default 4; 0 for the plain
         Euclidean heuristic, admissible but blind to walls).
     refine : bool, shortcut and polish the searched path (default True).
+    alternate : bool, also search with weight 1 (when ``weight`` is not 1; reusing the coarse
+        heuristic), and refine the shorter of the two searched paths after greedy
+        shortcutting (default False). A weighted search can commit to a longer way around an
+        obstacle that polishing cannot leave: on 20 random warehouse pairs (0.1 m, radius
+        0.4 m, ``benchmarks/bench_quality.py``) the default came within 1.35% of the best path
+        any planner found, with ``alternate`` within 0.61%, for about 1.6 times the search
+        cost.
 
     ``iterations`` are cell expansions; ``map_queries`` count exact checks (endpoint links,
     sight lines crossing cells that are not wholly free, grid edges, refinement) plus the sight
@@ -269,7 +280,7 @@ class ThetaStar(Planner):
     compile_estimate: ClassVar[float] = 10.0
 
     def __init__(self, checker: CollisionChecker, *, weight: float = 1.1, coarse: int = 4,
-                 refine: bool = True) -> None:
+                 refine: bool = True, alternate: bool = False) -> None:
         try:
             weight = float(weight)
         except (TypeError, ValueError) as exc:
@@ -278,10 +289,14 @@ class ThetaStar(Planner):
             raise InputError(f"thetastar: weight must be >= 0, got {weight:g}")
         if not isinstance(coarse, int | np.integer) or coarse < 0:
             raise InputError(f"thetastar: coarse must be an integer >= 0, got {coarse!r}")
-        super().__init__(checker, weight=weight, coarse=int(coarse), refine=bool(refine))
+        if not isinstance(alternate, bool | np.bool_):
+            raise InputError(f"thetastar: alternate must be true or false, got {alternate!r}")
+        super().__init__(checker, weight=weight, coarse=int(coarse), refine=bool(refine),
+                         alternate=bool(alternate))
         self.weight = weight
         self.coarse = int(coarse)
         self.refine = bool(refine)
+        self.alternate = bool(alternate) and weight != 1.0
         self._ws: _Workspace | None = None
 
     def _helper_job(self):
@@ -323,12 +338,30 @@ class ThetaStar(Planner):
         levels = cell_levels(chk)
         if self._ws is None:
             self._ws = _Workspace(levels.size)
+        heuristic = (coarse_distances(chk, start, goal, self.coarse) if self.coarse > 0
+                     else _no_coarse())
         code, path, iters, exact, los = grid_search(
-            chk, start, goal, theta=True, weight=self.weight, coarse=self.coarse,
-            deadline=deadline,
-            max_iterations=max_iterations, workspace=self._ws)
+            chk, start, goal, theta=True, weight=self.weight, deadline=deadline,
+            max_iterations=max_iterations, workspace=self._ws, heuristic=heuristic)
         exact += 1
         stats = {"exact_checks": exact, "sight_checks": los}
+        if code == K.FOUND and self.alternate and time.perf_counter() < deadline:
+            left = None if max_iterations is None else max(max_iterations - iters, 1)
+            code2, path2, iters2, exact2, los2 = grid_search(
+                chk, start, goal, theta=True, weight=1.0, deadline=deadline,
+                max_iterations=left, workspace=self._ws, heuristic=heuristic)
+            iters += iters2
+            exact += exact2
+            los += los2
+            if code2 == K.FOUND:
+                a, qa = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, np.float64))
+                b, qb = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path2, np.float64))
+                exact += qa + qb
+                stats["alternate_length"] = path_length(path2)
+                if path_length(b) < path_length(a):
+                    path = path2
+                    stats["alternate_chosen"] = True
+            stats.update(exact_checks=exact, sight_checks=los)
         if code == K.EXHAUSTED:
             return RawPlan(PlanStatus.NO_PATH, None, iters, exact + los,
                            f"thetastar: no collision-free path ({iters} cells expanded)", stats)
