@@ -62,6 +62,10 @@ class UdpRelay:
         for port in outs:
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             s.bind(("127.0.0.1", 0))
+            while s.getsockname()[1] in outs:  # the kernel may hand out a port a test chose
+                s.close()
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind(("127.0.0.1", 0))
             s.settimeout(0.0)
             self.downs.append((s, port))
         self.cuttable = set(cuttable or ())

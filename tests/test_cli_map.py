@@ -242,3 +242,24 @@ def test_plan_refuses_unwritable_outputs_before_planning(out, expect, map_bt, ca
     code, stdout, err = run(["plan", map_bt, "--start", "0,-1.8,1", "--goal", "3,-1.8,1",
                              "--planner", "astar", "-o", out], capsys)
     assert code == 2 and stdout == "" and expect in err.strip(), err
+
+
+def test_info_and_plan_on_a_tree_too_big_to_hold_densely(tmp_path, capsys):
+    """A 400 x 400 x 40 m tree at 0.1 m (6.4 G cells): info reports the tree without a grid;
+    plan refuses it with the estimate and plans on a part of it given --bounds."""
+    from octopilot._octree_io import write_bt_columns
+
+    tops = np.full((4000, 4000), 10, dtype=np.int32)  # 1 m of ground, free above
+    tops[1000:1010, :3950] = 400  # a wall 40 m tall, with a 5 m gap at its end
+    okey = np.array([32768 - 2000, 32768 - 2000, 32768])
+    p = tmp_path / "big.bt"
+    write_bt_columns(p, tops, 400, okey, 0.1, np.zeros(0, np.uint64))
+    code, out, err = run(["info", p], capsys)
+    assert code == 0, err
+    assert "too big to hold" in out and "6,400,000,000 cells" in out and "leaves" in out
+    code, out, err = run(["plan", p, "--start", "-110,150,5", "--goal", "-90,150,5"], capsys)
+    assert code == 2 and "give smaller --bounds" in err and "GB as a dense grid" in err
+    code, out, err = run(["plan", p, "--bounds", "-120,-80,140,200,0,8", "--start",
+                          "-110,150,5", "--goal", "-90,150,5", "--radius", "0.5"], capsys)
+    assert code == 0, err
+    assert "solved" in out

@@ -208,7 +208,7 @@ def test_interior_fast_path_agrees_with_brute_force(seed):
     s = np.where(rng.random((40, 40, 40)) < 0.02, OCCUPIED, FREE).astype(np.uint8)
     m = OccupancyMap.from_array(s, resolution=0.05)
     chk = CollisionChecker(m, 0.15, clearance_range=0.3)
-    reach = chk.geom[14]
+    reach = chk.geom.reach
     assert reach < 15
     pts = (reach + 1 + rng.random((400, 3)) * (40 - 2 * reach - 2)) * 0.05
     d = clearance_naive(m, pts)

@@ -38,6 +38,7 @@ import math
 import numba as nb
 import numpy as np
 
+from ._geom import Geom
 from ._jit import helper
 from ._validate import as_point, as_points, as_radius
 from .occupancy import BOUNDS_SLACK, OccupancyMap
@@ -60,10 +61,7 @@ MAX_TABLE_CELLS = 64.0
 #: segment over-caution as a fraction of the resolution (one place for the tolerance)
 SEGMENT_TOL_CELLS = 0.25
 
-# geom tuple layout (kept as a plain tuple so numba kernels of other modules can take it)
-# 0 field f4[:,:,:]   1 blocked b1[:,:,:]   2 origin f8[3]   3 res   4 bmin f8[3]   5 bmax f8[3]
-# 6 radius  7 tol  8 outside_blocked (bool)  9 offsets i8[:,3]  10 offdist f8[:]  11 cap_max
-# 12 deltas i8[:] (offsets as flat-index steps)  13 blocked flat b1[:]  14 reach (max |offset|)
+# the kernels' view of a map and a radius: octopilot._geom.Geom (fields read by name)
 
 
 @helper
@@ -98,8 +96,9 @@ def _first_at_least(a, v):
 def clearance_nb(geom, x, y, z, cap):
     """Exact distance from (x, y, z) to the nearest blocked cube if it is below ``cap``;
     otherwise some value ``>= min(cap, geom cap_max)`` (a valid lower bound). 0 outside the grid."""
-    field, blocked, origin, res = geom[0], geom[1], geom[2], geom[3]
-    outside_blocked, offsets, offdist, cap_max = geom[8], geom[9], geom[10], geom[11]
+    field, blocked, origin, res = geom.field, geom.blocked, geom.origin, geom.res
+    outside_blocked, offsets = geom.outside_blocked, geom.offsets
+    offdist, cap_max = geom.offdist, geom.cap_max
     if cap > cap_max:
         cap = cap_max
     nx, ny, nz = field.shape
@@ -134,7 +133,7 @@ def clearance_nb(geom, x, y, z, cap):
     best = cap
     ox, oy, oz = origin[0], origin[1], origin[2]
     n = offdist.shape[0]
-    deltas, flat, reach = geom[12], geom[13], geom[14]
+    deltas, flat, reach = geom.deltas, geom.flat, geom.reach
     if reach <= i < nx - reach and reach <= j < ny - reach and reach <= k < nz - reach:
         # the whole table lies inside the grid: flat indexing, no bounds checks
         base = (i * ny + j) * nz + k
@@ -171,7 +170,7 @@ def clearance_nb(geom, x, y, z, cap):
 def _in_bounds(geom, x, y, z):
     # a nanometre of slack: 0 + 3 * 0.1 is 0.30000000000000004, and a lattice node on the face
     # of bounds [0, 0.3] must not count as outside
-    bmin, bmax = geom[4], geom[5]
+    bmin, bmax = geom.bmin, geom.bmax
     t = BOUNDS_SLACK
     return ((bmin[0] - t <= x <= bmax[0] + t) and (bmin[1] - t <= y <= bmax[1] + t)
             and (bmin[2] - t <= z <= bmax[2] + t))
@@ -182,7 +181,7 @@ def _field_bounds(geom, x, y, z):
     """Lower and upper bounds on the distance from (x, y, z) to the nearest blocked cube, from
     the field at the point's cell (``-1, -1`` inside a blocked cell). The point must be inside
     the bounds; indices are clamped because the bounds' top faces may be the grid's end."""
-    field, origin, res = geom[0], geom[2], geom[3]
+    field, origin, res = geom.field, geom.origin, geom.res
     nx, ny, nz = field.shape
     fi = (x - origin[0]) / res
     fj = (y - origin[1]) / res
@@ -205,7 +204,7 @@ def point_free_nb(geom, x, y, z):
     """Whether (x, y, z) is inside the bounds and at least ``r + tol`` from every blocked cube."""
     if not _in_bounds(geom, x, y, z):
         return False
-    need = geom[6] + geom[7]  # r + tol: every free point can start a free segment
+    need = geom.radius + geom.tol  # r + tol: every free point can start a free segment
     lower, upper = _field_bounds(geom, x, y, z)
     if lower >= need:
         return True
@@ -219,7 +218,7 @@ def segment_free_nb(geom, ax, ay, az, bx, by, bz):
     """Whether every point of segment a-b is free (at most ``tol`` over-cautious)."""
     if not (_in_bounds(geom, ax, ay, az) and _in_bounds(geom, bx, by, bz)):
         return False  # bounds are a box: both ends inside means the whole segment is
-    r, tol = geom[6], geom[7]
+    r, tol = geom.radius, geom.tol
     dx = bx - ax
     dy = by - ay
     dz = bz - az
@@ -364,7 +363,7 @@ class CollisionChecker:
         offdist = offdist_cells * res
         cap_max = float(offdist[-1] - SQRT3 * res)
         self.clearance_range = cap_max
-        self.geom = (
+        self.geom = Geom(
             occupancy.clearance_field,
             occupancy.blocked,
             np.ascontiguousarray(occupancy.origin, dtype=np.float64),

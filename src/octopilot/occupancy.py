@@ -18,7 +18,15 @@ from typing import Literal
 import numba as nb
 import numpy as np
 
-from ._octree_io import KEY_CENTER, TREE_DEPTH, paint_tree, read_octree, read_tree, write_bt
+from ._octree_io import (
+    KEY_CENTER,
+    TREE_DEPTH,
+    TreeData,
+    paint_tree,
+    read_octree,
+    read_tree,
+    write_bt,
+)
 from ._validate import as_bounds, as_point, as_points, as_positive
 from .errors import InputError, MapFormatError
 from .geo import GeoReference
@@ -69,7 +77,8 @@ def _keys_for_bounds(bounds: np.ndarray, res: float, max_cells: float = MAX_GRID
         raise InputError(
             f"a {ext[0]:g} x {ext[1]:g} x {ext[2]:g} m map at {res:g} m would have {cells:.3g} "
             f"cells, about {cells * 6 / 1e9:.3g} GB as a dense grid with its clearance field "
-            f"(limit {MAX_GRID_CELLS:.3g} cells): use a coarser --resolution or smaller --bounds")
+            f"(limit {max_cells:.3g} cells): give smaller --bounds, or convert at a coarser "
+            "--resolution")
     okey = lo + KEY_CENTER
     if np.any(okey < 0) or np.any(hi + KEY_CENTER > (1 << TREE_DEPTH)):
         raise InputError(
@@ -245,8 +254,13 @@ class OccupancyMap:
         at every depth fill their whole cube. ``bounds`` default to the tree's metric bounding
         box and may be larger than the tree: cells the tree does not cover are UNKNOWN.
         """
+        return cls.from_tree(read_tree(path), bounds=bounds, unknown=unknown)
+
+    @classmethod
+    def from_tree(cls, tree: TreeData, *, bounds: object = None,
+                  unknown: str = "free") -> OccupancyMap:
+        """:meth:`from_octomap` of a tree already read (:func:`~._octree_io.read_tree`)."""
         _check_unknown(unknown)
-        tree = read_tree(path)  # decoded from the file's bytes by a compiled walk
         res = float(tree.resolution)
         b = tree.metric_bounds if bounds is None else as_bounds(bounds)
         okey, shape = _keys_for_bounds(b, res)

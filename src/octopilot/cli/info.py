@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
+
 from ._common import add_map_args, load_map
 
 
@@ -15,8 +17,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     t0 = time.perf_counter()
-    m = load_map(args)
+    if Path(args.map).suffix.lower() in (".bt", ".ot"):
+        from .._octree_io import read_tree
+        from ..geo import GeoReference
+        from ..occupancy import MAX_GRID_CELLS, OccupancyMap
+        from ._common import bounds_arg
+
+        tree = read_tree(args.map)
+        bounds = bounds_arg(args.bounds)
+        b = tree.metric_bounds if bounds is None else bounds
+        cells = float(np.prod(np.ceil((b[1] - b[0]) / tree.resolution - 1e-9)))
+        if cells > MAX_GRID_CELLS:  # too big to hold densely: what the tree itself says
+            return _tree_info(args.map, tree, b, cells, GeoReference.from_comment_lines(
+                list(tree.comments)), time.perf_counter() - t0)
+        m = OccupancyMap.from_tree(tree, bounds=bounds, unknown=args.unknown)
+    else:
+        m = load_map(args)
     t_load = time.perf_counter() - t0
     c = m.counts()
     total = sum(c.values())
@@ -33,5 +52,22 @@ def run(args: argparse.Namespace) -> int:
     if m.georef is not None:
         print(f"georef      {m.georef.describe()}")
     print(f"memory      {m.nbytes / 2**20:.1f} MiB (grid + clearance field)")
+    print(f"loaded in   {t_load:.2f} s")
+    return 0
+
+
+def _tree_info(path, tree, b, cells: float, georef, t_load: float) -> int:
+    """``info`` of a tree whose dense grid would not fit: its own figures."""
+    print(f"map         {path}")
+    print(f"resolution  {tree.resolution:g} m")
+    print(f"bounds      x {b[0, 0]:g}..{b[1, 0]:g}  y {b[0, 1]:g}..{b[1, 1]:g}  "
+          f"z {b[0, 2]:g}..{b[1, 2]:g} m")
+    what = "inner nodes" if tree.kind == 0 else "nodes"  # .bt records inner nodes only
+    print(f"tree        {tree.leaves:,} leaves, {len(tree.codes):,} {what}")
+    print(f"grid        {cells:,.0f} cells: about {cells * 6 / 1e9:.3g} GB as a dense grid with "
+          "its clearance field, too big to hold; plan, check and fly read a part of it with "
+          "--bounds")
+    if georef is not None:
+        print(f"georef      {georef.describe()}")
     print(f"loaded in   {t_load:.2f} s")
     return 0

@@ -252,12 +252,12 @@ def contact_nb(geom, x, y, z, ground, cap):
     """``(support height, clearance)`` of the point (x, y, z) on a checker's ``geom``, in one
     call (what a physics step needs). The clearance is exact below ``cap``; off the grid it is
     0 when the map blocks the outside, else ``inf`` (so pad the grid by the radius)."""
-    blocked, origin, res = geom[1], geom[2], geom[3]
+    blocked, origin, res = geom.blocked, geom.origin, geom.res
     s = support_height_nb(blocked, origin, res, x, y, z, ground)
     nx, ny, nz = blocked.shape
     if not (origin[0] <= x <= origin[0] + nx * res and origin[1] <= y <= origin[1] + ny * res
             and origin[2] <= z <= origin[2] + nz * res):
-        return s, (0.0 if geom[8] else math.inf)
+        return s, (0.0 if geom.outside_blocked else math.inf)
     return s, clearance_nb(geom, x, y, z, cap)
 
 

@@ -1013,13 +1013,26 @@ def _descend(fl: _Flight, tolerance: float) -> None:
         client.wait_position_after(last_ms, timeout=0.05)
 
 
+#: seconds to keep watching the positions after the vision source fell silent (above)
+_SILENT_AUTOPILOT_WAIT = 0.3
+#: the slowest position stream period a live PX4 gives, seconds (LOCAL_POSITION_NED at 20 Hz+)
+_POSITION_PERIOD = 0.05
+
+
 def _raise_if_autopilot_silent(fl: _Flight) -> None:
     """The vision source fell silent: if the autopilot did too (PX4 SIH's truth comes from
     PX4 itself), nobody can be commanded: stop streaming and raise at once."""
     st = fl.client.state()
     limit = fl.session.vision_timeout
     # positions come at 20-30 Hz and EKF2 coasts for seconds without vision: positions gone
-    # as long as the vision source means the link or the autopilot is gone
+    # as long as the vision source means the link or the autopilot is gone. When both stop
+    # at once (PX4 killed, with SIH's truth as the vision source), the last position may be a
+    # few ms younger than the last pose: watch the positions a little longer before deciding
+    end = time.monotonic() + _SILENT_AUTOPILOT_WAIT
+    while st.position_age <= limit and st.position_age > 2.0 * _POSITION_PERIOD \
+            and time.monotonic() < end:
+        time.sleep(0.01)
+        st = fl.client.state()
     if st.position_age > limit:
         fl.client.stop_stream()
         fl.phase = "lost"

@@ -446,11 +446,12 @@ def _classify(geom, i, j, k):
     The clearance field settles most cells (``D - h*sqrt(3) <= d <= D - h`` at a centre);
     the band in between, and every cell near the grid's faces when outside counts as
     blocked, gets the exact distance."""
-    field, origin, res, bmin, bmax, r = geom[0], geom[2], geom[3], geom[4], geom[5], geom[6]
+    field, origin, res = geom.field, geom.origin, geom.res
+    bmin, bmax, r = geom.bmin, geom.bmax, geom.radius
     nx, ny, nz = field.shape
     h = 0.5 * res
     h3 = h * SQRT3
-    r2 = r + geom[7] + h3  # + tol: the checker's sphere tracing then accepts every point
+    r2 = r + geom.tol + h3  # + tol: the checker's sphere tracing then accepts every point
     x = origin[0] + (i + 0.5) * res
     y = origin[1] + (j + 0.5) * res
     z = origin[2] + (k + 0.5) * res
@@ -458,7 +459,7 @@ def _classify(geom, i, j, k):
         return 0
     d = field[i, j, k]
     edge = int(math.ceil((r2 + h3) / res)) + 1  # cells this close to a face: ask exactly
-    near_face = geom[8] and (i < edge or j < edge or k < edge
+    near_face = geom.outside_blocked and (i < edge or j < edge or k < edge
                              or i >= nx - edge or j >= ny - edge or k >= nz - edge)
     if not near_face:
         if d - h3 >= r2:
@@ -521,7 +522,7 @@ def los_nb(geom, levels, ax, ay, az, bx, by, bz, a_cell, b_cell, strict):
     Walks every cell the segment touches (Amanatides & Woo 1987, one axis per step, so
     cells met only at an edge or corner are visited too).
     """
-    origin, res = geom[2], geom[3]
+    origin, res = geom.origin, geom.res
     nx, ny, nz = levels.shape
     ux = (ax - origin[0]) / res
     uy = (ay - origin[1]) / res
@@ -593,7 +594,7 @@ def _end_pieces_free(geom, ax, ay, az, bx, by, bz, a_cell, b_cell):
     (every other cell is known wholly free): a cell's part of the segment lies within one
     cell diagonal of the end. Returns 2 (free) or 3 (blocked)."""
     length = _dist(ax, ay, az, bx, by, bz)
-    u = 1.0 if length == 0.0 else min(1.0, geom[3] * SQRT3 / length)
+    u = 1.0 if length == 0.0 else min(1.0, geom.res * SQRT3 / length)
     if not a_cell:
         if not segment_free_nb(geom, ax, ay, az, ax + u * (bx - ax), ay + u * (by - ay),
                                az + u * (bz - az)):
@@ -610,7 +611,7 @@ def los_py(geom, levels, a, b, a_cell, b_cell, strict, grow=0.0):
     when negative), the segment meets, by a slab test over every cell of its bounding box,
     then the same classification. The kernel's walk meets every cell the segment passes
     through (``grow < 0``) and no cell it does not touch (``grow > 0``)."""
-    origin, res = geom[2], geom[3]
+    origin, res = geom.origin, geom.res
     a = np.asarray(a, float)
     b = np.asarray(b, float)
     shape = np.array(levels.shape)
@@ -661,7 +662,7 @@ def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
     axis) have a free centre joined to p by a free segment, checked in the direction the path
     runs (``to_p``: centre to p, for the goal): the checker's sphere tracing is not symmetric
     near an end whose clearance is within its caution. Returns (cell i, j, k, checks)."""
-    origin, res = geom[2], geom[3]
+    origin, res = geom.origin, geom.res
     nx, ny, nz = levels.shape
     ci = min(max(int(math.floor((px - origin[0]) / res)), 0), nx - 1)
     cj = min(max(int(math.floor((py - origin[1]) / res)), 0), ny - 1)
@@ -701,7 +702,8 @@ def coarse_free_nb(geom, f, out):
     (in the bounds, clearance field ``D - h >= r``, an upper bound of the exact clearance).
 
     Optimistic on purpose: every free path of cells maps to a path of such coarse cells."""
-    field, origin, res, bmin, bmax, r = geom[0], geom[2], geom[3], geom[4], geom[5], geom[6]
+    field, origin, res = geom.field, geom.origin, geom.res
+    bmin, bmax, r = geom.bmin, geom.bmax, geom.radius
     nx, ny, nz = field.shape
     h = 0.5 * res
     out[:] = 0
@@ -875,14 +877,14 @@ def grid_search_init_nb(geom, levels, start, goal, slink, scell, g, parent, flag
                 j = scell[1] + b - link
                 k = scell[2] + c - link
                 node = i * nyz + j * nz + k
-                x = geom[2][0] + (i + 0.5) * geom[3]
-                y = geom[2][1] + (j + 0.5) * geom[3]
-                z = geom[2][2] + (k + 0.5) * geom[3]
+                x = geom.origin[0] + (i + 0.5) * geom.res
+                y = geom.origin[1] + (j + 0.5) * geom.res
+                z = geom.origin[2] + (k + 0.5) * geom.res
                 g[node] = _dist(start[0], start[1], start[2], x, y, z)
                 parent[node] = root
                 flags[node] = 1
                 gv = np.float64(g[node])
-                f = gv + weight * _heuristic(hfield, cres, hfloor, geom[2], x, y, z,
+                f = gv + weight * _heuristic(hfield, cres, hfloor, geom.origin, x, y, z,
                                              goal[0], goal[1], goal[2], start[0], start[1],
                                              start[2])
                 size = heap_push(hf, ht, hn, hp, hg, size, f, tie, node, root, gv)
@@ -922,7 +924,7 @@ def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta,
     before it relaxes it, so its path is the optimal 26-connected path over the level >= 1
     cells.
     """
-    origin, res = geom[2], geom[3]
+    origin, res = geom.origin, geom.res
     nx, ny, nz = levels.shape
     nyz = ny * nz
     n_cells = nx * nyz
@@ -1112,7 +1114,7 @@ def grid_search_py(geom, levels, start, goal, theta, weight, max_iter=None, hfie
     """Plain twin of :func:`endpoint_links_nb` + :func:`grid_search_nb` (``heapq``, dicts, one
     call to the end). Returns ``(status, path or None, expansions, exact checks, sight checks)``.
     """
-    origin, res = geom[2], geom[3]
+    origin, res = geom.origin, geom.res
     shape = levels.shape
     start = tuple(float(v) for v in start)
     goal = tuple(float(v) for v in goal)

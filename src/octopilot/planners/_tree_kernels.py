@@ -101,7 +101,7 @@ def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compi
     nothing. Rejecting a segment through a wall this way takes a few look-ups, where sphere
     tracing slows to its minimum step as it nears the wall.
     """
-    field, origin, res, r = geom[0], geom[2], geom[3], geom[6]
+    field, origin, res, r = geom.field, geom.origin, geom.res, geom.radius
     nx, ny, nz = field.shape
     dx = bx - ax
     dy = by - ay

@@ -128,7 +128,7 @@ def coarse_distances(checker: CollisionChecker, start: np.ndarray, goal: np.ndar
     cfree, dist, done = entry[:3]
     cres = checker.map.resolution * factor
     while True:
-        hfloor = K.coarse_dijkstra_nb(cfree, cres, checker.geom[2], goal, start, slack, dist,
+        hfloor = K.coarse_dijkstra_nb(cfree, cres, checker.geom.origin, goal, start, slack, dist,
                                       done, *entry[3])
         if hfloor >= 0:
             return dist, cres, float(hfloor)
