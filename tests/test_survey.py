@@ -198,6 +198,29 @@ def test_bt_from_columns_is_the_dense_maps_tree(bounds, tmp_path):
     assert octomap.OcTree(str(tmp_path / "cols.bt").encode()).size() == cols.nodes
 
 
+def test_column_writer_prunes_nodes_points_fill_like_the_dense_writer(tmp_path):
+    """Blocks of 4 x 4 x 4 cells aligned to octree nodes, every cell a point, over unknown
+    columns and over free ones: the same bytes as the dense writer. (A block the terrain
+    crosses, its other cells points, is the one node left unpruned; see the module.)"""
+    from octopilot._octree_io import write_bt, write_bt_columns
+    from octopilot._octree_write import morton_keys
+
+    nx = ny = nz = 16
+    okey = np.array([32768, 32768, 32768])  # aligned: cell 0 starts a node of every size
+    tops = np.full((nx, ny), 2, dtype=np.int32)
+    tops[:8] = -1  # unknown columns
+    block = np.argwhere(np.ones((4, 4, 4), bool))
+    cells = np.concatenate([block + [0, 0, 4], block + [8, 8, 8], block + [12, 0, 4]])
+    codes = np.where(np.arange(nz)[None, None, :] < tops[:, :, None], 2, 1).astype(np.uint8)
+    codes[tops < 0] = 0
+    codes[cells[:, 0], cells[:, 1], cells[:, 2]] = 2
+    n_dense = write_bt(tmp_path / "a.bt", codes, okey, 0.1)
+    above = cells[cells[:, 2] >= tops[cells[:, 0], cells[:, 1]]]
+    n_cols = write_bt_columns(tmp_path / "b.bt", tops, nz, okey, 0.1, morton_keys(above + okey))
+    assert n_cols == n_dense
+    assert (tmp_path / "a.bt").read_bytes() == (tmp_path / "b.bt").read_bytes()
+
+
 def test_column_writer_matches_the_dense_writer_on_random_columns(tmp_path):
     from octopilot._octree_io import write_bt, write_bt_columns
     from octopilot._octree_write import morton_keys
@@ -225,6 +248,8 @@ def test_column_writer_matches_the_dense_writer_on_random_columns(tmp_path):
         a = OccupancyMap.load(tmp_path / "a.bt")
         b = OccupancyMap.load(tmp_path / "b.bt", bounds=a.bounds)
         assert np.array_equal(a.state, b.state), trial
+        # the one node it may leave unpruned: terrain crossed, the rest filled by points
+        assert (tmp_path / "b.bt").stat().st_size >= (tmp_path / "a.bt").stat().st_size
 
 
 def test_radix_unique_equals_numpy_unique():
@@ -327,11 +352,22 @@ def _bad_cases(tmp_path):
         "world flag": (["convert", tmp_path / "nocrs.tif", "--ground"], "--ground is for"),
     }
     (tmp_path / "junk.las").write_bytes(b"LASF" + b"\x00" * 50)
+    # a LAZ cut in half: its header reads, its points do not (lazrs's own error)
+    rng = np.random.default_rng(2)
+    whole = write_las(tmp_path / "whole.laz", np.array([E0 + 10, N0 + 10, 404.0])
+                      + rng.uniform(-2, 2, (200_000, 3)))
+    data = whole.read_bytes()
+    (tmp_path / "cut.laz").write_bytes(data[: len(data) // 2])
+    cases["truncated laz"] = (["convert", write_dem(tmp_path / "ok.tif", h),
+                               tmp_path / "cut.laz"], "cannot read its points")
     (tmp_path / "junk.tif").write_bytes(b"II*\x00garbage")
     return cases
 
 
-def test_bad_field_data_is_one_line_exit_2(tmp_path, capsys):
+def test_bad_field_data_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
+    import octopilot.world.survey as survey
+
+    monkeypatch.setattr(survey, "_physical_memory", lambda: 16e9)  # any machine: too big
     cases = _bad_cases(tmp_path)
     for name, (argv, expect) in cases.items():
         if "-o" not in argv:

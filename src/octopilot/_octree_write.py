@@ -12,17 +12,18 @@ top-down from that description, classifying each octree node in constant time:
 - the points inside it are a contiguous run of the sorted Morton codes of their keys (a node's
   keys are one Morton range), narrowed from its parent's run by bisection.
 
-A node is occupied when it lies wholly below the lowest top, or wholly above the highest top
-with a point in every cell; free when it lies wholly above the highest top and holds no point;
-unknown when it lies outside the grid or over unknown columns only with no point; and an inner
-node otherwise. The nodes are written depth-first in
-pre-order (an explicit stack), two bytes each, the layout of ``OccupancyOcTreeBase::
-writeBinaryNode`` (see :mod:`octopilot._octree_read`). The tree is pruned wherever these tests
-can tell a node is uniform, which is everywhere except where the terrain crosses a node whose
-other cells points fill; OctoMap reads such an unpruned node like any other.
+A node is occupied when it lies wholly below the lowest top, or holds a point in every cell;
+free when it lies wholly above the highest top and holds no point; unknown when it lies
+outside the grid or over unknown columns only with no point; and an inner node otherwise.
+The nodes are written depth-first in pre-order (an explicit stack), two bytes each, the
+layout of ``OccupancyOcTreeBase::writeBinaryNode`` (see :mod:`octopilot._octree_read`). The
+tree is pruned wherever these tests can tell a node is uniform, which is everywhere except
+where the terrain crosses a node whose other cells points fill; OctoMap reads such an
+unpruned node like any other.
 
-Memory: the tops (4 bytes a column), their two mip-maps (about 2.7 bytes a column) and the
-points' codes (8 bytes each); time: a few hundred nanoseconds per node written.
+Memory: the tops (4 bytes a column), their two mip-maps (level 0 copied into each: about
+10.7 bytes a column) and the points' codes (8 bytes each); time: a few hundred nanoseconds per
+node written.
 """
 
 from __future__ import annotations
@@ -169,7 +170,6 @@ def mip_maps(tops: np.ndarray, okey_xy: np.ndarray) -> tuple:
         h = ((oy + ny - 1) >> level) - fy + 1
         pre_x = int(dims[34 + level - 1]) - 2 * fx  # 0 or 1 texel of padding in front
         pre_y = int(dims[51 + level - 1]) - 2 * fy
-        pw = ((0, pre_x), (0, 0))
         post_x = 2 * w - pre_x - lo.shape[0]
         post_y = 2 * h - pre_y - lo.shape[1]
         pw = ((pre_x, post_x), (pre_y, post_y))
@@ -225,14 +225,13 @@ def _classify(kx, ky, kz, level, okey, nx, ny, nz, mins, maxs, offsets, dims, to
         return _NONE
     inside = (gx0 >= 0 and gy0 >= 0 and gz0 >= 0 and gx0 + s <= nx and gy0 + s <= ny
               and gz0 + s <= nz)
+    if inside and npts == s * s * s:  # a point in every cell (codes are above the tops only)
+        return _OCC
     if inside and tmn >= 0:
         if gz0 + s <= tmn:
             return _OCC
-        if gz0 >= tmx:  # wholly above the terrain: the points decide
-            if npts == 0:
-                return _FREE
-            if npts == s * s * s:
-                return _OCC
+        if gz0 >= tmx and npts == 0:  # wholly above the terrain, no point
+            return _FREE
     if level == 0:
         return _OCC if npts > 0 else _FREE if tmn >= 0 else _NONE
     return _INNER

@@ -37,7 +37,8 @@ def _pyproj():
     try:
         import pyproj
     except ImportError:
-        raise InputError("geodetic points need pyproj: pip install 'octopilot[geo]'") from None
+        raise InputError("coordinate reference systems need pyproj: pip install "
+                         "'octopilot[geo]'") from None
     return pyproj
 
 
@@ -52,8 +53,12 @@ def _transformers(crs: str):
     geod = c.geodetic_crs
     if geod is None:
         raise InputError(f"the map's CRS {c.name!r} has no geodetic datum: no geodetic points")
-    fwd = pyproj.Transformer.from_crs(geod, c, always_xy=True)
-    inv = pyproj.Transformer.from_crs(c, geod, always_xy=True)
+    try:
+        fwd = pyproj.Transformer.from_crs(geod, c, always_xy=True)
+        inv = pyproj.Transformer.from_crs(c, geod, always_xy=True)
+    except pyproj.exceptions.ProjError as exc:
+        raise InputError(f"PROJ cannot convert between {c.name!r} and its datum ({exc})") \
+            from None
     return fwd, inv
 
 
@@ -61,7 +66,10 @@ def crs_string(crs: object) -> str:
     """A CRS as the shortest text PROJ reads back: its authority code (``EPSG:32632``) when it
     has one, else its WKT (one line)."""
     pyproj = _pyproj()
-    c = pyproj.CRS.from_user_input(crs)
+    try:
+        c = pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError as exc:
+        raise InputError(f"{str(crs)[:60]!r} is not a CRS PROJ knows ({exc})") from None
     auth = c.to_authority(min_confidence=100)
     if auth is not None:
         return f"{auth[0]}:{auth[1]}"
@@ -75,7 +83,7 @@ def parse_lla(text: str, name: str) -> np.ndarray:
     lat, lon, alt = parse_floats(text, 3, name)
     if not -90.0 <= lat <= 90.0:
         raise InputError(f"{name}: latitude {lat:g} is outside -90..90 degrees (give LAT,LON,ALT)")
-    if not -180.0 <= lon <= 360.0:
+    if not -180.0 <= lon <= 180.0:
         raise InputError(f"{name}: longitude {lon:g} is outside -180..180 degrees")
     return np.array([lat, lon, alt])
 
@@ -109,7 +117,7 @@ class GeoReference:
             raise InputError(f"a georeference origin needs 3 finite numbers, got {self.origin!r}")
         object.__setattr__(self, "origin", o)
         if self.crs is not None and (not isinstance(self.crs, str) or "\n" in self.crs
-                                     or not self.crs.strip()):
+                                     or "\r" in self.crs or not self.crs.strip()):
             raise InputError("a georeference CRS must be one line of text")
 
     # -- conversions ------------------------------------------------------------------------

@@ -40,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "before GAZEBO_MODEL_PATH and SDF_PATH)")
     p.add_argument("--bounds", metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
                    help="region to map (default: the scene's extent plus --margin)")
-    p.add_argument("--margin", type=float, default=0.5, metavar="M",
-                   help="free space around the scene when --bounds is not given (default 0.5)")
+    p.add_argument("--margin", type=float, default=None, metavar="M",
+                   help="free space around the scene when --bounds is not given (default 0.5; "
+                        "for field data 5: room to fly over the highest point)")
     p.add_argument("--ground", action="store_true",
                    help="turn ground planes into a floor slab one cell thick")
     p.add_argument("--surface-only", action="store_true",
@@ -95,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
         return _run_bag(args, bounds, t0)
     conv = convert_world(
         args.world, args.output, resolution=args.resolution, bounds=bounds,
-        margin=args.margin, ground=args.ground, surface_only=args.surface_only,
+        margin=0.5 if args.margin is None else args.margin, ground=args.ground,
+        surface_only=args.surface_only,
         model_paths=args.model_path, progress=not args.quiet and sys.stderr.isatty(),
     )
     if not args.quiet:
@@ -143,7 +145,7 @@ def _run_survey(args: argparse.Namespace, bounds: Any, t0: float) -> int:
 
     from .._validate import parse_floats
     from ..errors import InputError
-    from ..world.survey import survey_to_bt, survey_to_map
+    from ..world.survey import FIELD_MARGIN, survey_to_bt, survey_to_map
     from ._common import check_output_path
 
     for flag, given in (("--cloud-topic", args.cloud_topic), ("--ground", args.ground),
@@ -166,7 +168,8 @@ def _run_survey(args: argparse.Namespace, bounds: Any, t0: float) -> int:
                 bar.update(len(c))
                 yield c
 
-    options = dict(resolution=args.resolution, bounds=bounds, margin=args.margin,
+    margin = FIELD_MARGIN if args.margin is None else args.margin
+    options = dict(resolution=args.resolution, bounds=bounds, margin=margin,
                    origin=origin, crs=args.crs, progress=progress)
     if Path(args.output).suffix.lower() == ".bt":  # written from columns: no dense grid
         conv = survey_to_bt(args.inputs, args.output, **options)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -29,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
         tree = read_tree(args.map)
         bounds = bounds_arg(args.bounds)
         b = tree.metric_bounds if bounds is None else bounds
-        cells = float(np.prod(np.ceil((b[1] - b[0]) / tree.resolution - 1e-9)))
+        _, shape = OccupancyMap.grid_for(b, tree.resolution, max_cells=math.inf)
+        cells = float(np.prod(np.array(shape, dtype=np.float64)))
         if cells > MAX_GRID_CELLS:  # too big to hold densely: what the tree itself says
             return _tree_info(args.map, tree, b, cells, GeoReference.from_comment_lines(
                 list(tree.comments)), time.perf_counter() - t0)

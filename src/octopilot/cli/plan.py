@@ -158,6 +158,8 @@ def write_result_json(path: str | os.PathLike[str], result: Any, radius: float,
     With a ``georef`` (a :class:`~octopilot.geo.GeoReference` with a CRS) the record also holds
     the ends and the path as latitude, longitude, altitude (``start_lla``, ``goal_lla``,
     ``path_lla``: what a PX4 mission takes) and the georeference itself."""
+    import numpy as np
+
     from ..errors import InputError
 
     out = Path(path)
@@ -165,11 +167,16 @@ def write_result_json(path: str | os.PathLike[str], result: Any, radius: float,
     record = result_to_json(result, radius)
     if georef is not None and georef.crs is not None:
         record["georef"] = {"crs": georef.crs, "origin": list(georef.origin)}
-        record["start_lla"] = [round(float(v), 9) for v in georef.to_lla(result.start)]
-        record["goal_lla"] = [round(float(v), 9) for v in georef.to_lla(result.goal)]
-        if len(result.path):
-            record["path_lla"] = [[round(float(v), 9) for v in p]
-                                  for p in georef.to_lla(result.path)]
+        try:  # without pyproj, or outside the CRS's area: the local record still stands
+            ends = georef.to_lla(np.stack([result.start, result.goal]))
+            path = georef.to_lla(result.path) if len(result.path) else np.zeros((0, 3))
+        except InputError:
+            ends = path = None
+        if ends is not None and np.all(np.isfinite(ends)) and np.all(np.isfinite(path)):
+            record["start_lla"] = [round(float(v), 9) for v in ends[0]]
+            record["goal_lla"] = [round(float(v), 9) for v in ends[1]]
+            if len(path):
+                record["path_lla"] = [[round(float(v), 9) for v in p] for p in path]
     try:
         out.parent.mkdir(parents=True, exist_ok=True)  # the CLI refuses missing folders first
         tmp.write_text(_dumps(record))

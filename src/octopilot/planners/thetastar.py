@@ -345,10 +345,12 @@ class ThetaStar(Planner):
             max_iterations=max_iterations, workspace=self._ws, heuristic=heuristic)
         exact += 1
         stats = {"exact_checks": exact, "sight_checks": los}
-        if code == K.FOUND and self.alternate and time.perf_counter() < deadline:
+        now = time.perf_counter()
+        if code == K.FOUND and self.alternate and now < deadline:
             left = None if max_iterations is None else max(max_iterations - iters, 1)
+            # half the time left at most: the refinement keeps the other half
             code2, path2, iters2, exact2, los2 = grid_search(
-                chk, start, goal, theta=True, weight=1.0, deadline=deadline,
+                chk, start, goal, theta=True, weight=1.0, deadline=now + (deadline - now) / 2,
                 max_iterations=left, workspace=self._ws, heuristic=heuristic)
             iters += iters2
             exact += exact2

@@ -61,7 +61,8 @@ class Cloud:
                     xyz[:, 1] = pts.y
                     xyz[:, 2] = pts.z
                     yield xyz
-        except (laspy.errors.LaspyException, OSError, ValueError) as exc:
+        except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError) as exc:
+            # lazrs raises its LazrsError (a RuntimeError) on a truncated or corrupt LAZ
             raise WorldError(f"{self.path}: cannot read its points ({_first_line(exc)})") \
                 from None
 
@@ -108,9 +109,12 @@ def _open_las(p: Path) -> Cloud:
             maxs = np.asarray(h.maxs, np.float64)
             try:
                 crs = h.parse_crs()
+            except ImportError:
+                raise WorldError(f"{p}: reading a LAS file's CRS needs pyproj: pip install "
+                                 "'octopilot[geo]'") from None
             except Exception:  # noqa: BLE001 - a damaged CRS record: the file has no usable CRS
                 crs = None
-    except (laspy.errors.LaspyException, OSError, ValueError) as exc:
+    except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError) as exc:
         raise WorldError(f"{p}: cannot read it as a LAS/LAZ point cloud ({_first_line(exc)})") \
             from None
     if count == 0:

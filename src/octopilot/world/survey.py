@@ -13,7 +13,7 @@ Rules, in order:
   point rounded down to a metre.
 - **Bounds** (local coordinates) default to the DEM's raster extent in x and y (the clouds'
   extent plus ``margin`` without a DEM) and, in z, from ``margin`` below the lowest data point
-  to ``margin`` above the highest.
+  to ``margin`` above the highest (``margin`` 5 m by default: room to fly over the top).
 - **Cells**: below the terrain solid, every cell a point falls in occupied, every other cell
   free; columns beyond the DEM's edges (with larger bounds) are unknown but for their points.
 """
@@ -37,7 +37,11 @@ from .pointcloud import CLOUD_SUFFIXES, Cloud, open_cloud
 from .terrain import DEM_SUFFIXES, Dem, read_dem
 from .voxelize import TOL, fill_columns_nb, terrain_tops_nb
 
-__all__ = ["SurveyConversion", "is_survey_input", "survey_to_map", "survey_to_bt"]
+__all__ = ["FIELD_MARGIN", "SurveyConversion", "is_survey_input", "survey_to_map",
+           "survey_to_bt"]
+
+#: metres of free space around the data by default: room to fly over the highest point
+FIELD_MARGIN = 5.0
 
 #: heights keep the origin at 0 while the map's z keys stay this far inside the key range
 _KEY_ROOM = 30_000
@@ -95,14 +99,21 @@ class SurveyConversion:
 def _transformer(src: str, dst: str):
     import pyproj
 
-    return pyproj.Transformer.from_crs(pyproj.CRS.from_user_input(src),
-                                       pyproj.CRS.from_user_input(dst), always_xy=True)
+    try:
+        return pyproj.Transformer.from_crs(pyproj.CRS.from_user_input(src),
+                                           pyproj.CRS.from_user_input(dst), always_xy=True)
+    except (pyproj.exceptions.CRSError, pyproj.exceptions.ProjError) as exc:
+        raise WorldError(f"PROJ cannot transform {_short(src)} to {_short(dst)} ({exc})") \
+            from None
 
 
 def _same_crs(a: str, b: str) -> bool:
     import pyproj
 
-    return bool(pyproj.CRS.from_user_input(a) == pyproj.CRS.from_user_input(b))
+    try:
+        return bool(pyproj.CRS.from_user_input(a) == pyproj.CRS.from_user_input(b))
+    except pyproj.exceptions.CRSError as exc:
+        raise WorldError(f"a CRS PROJ does not know: {exc}") from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,7 +223,7 @@ def _read_survey(inputs: Sequence[str | os.PathLike[str]], *, resolution: float,
 
 
 def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float,
-                  bounds: object = None, margin: float = 0.5, origin: object = None,
+                  bounds: object = None, margin: float = FIELD_MARGIN, origin: object = None,
                   crs: str | None = None,
                   progress: Callable[[Iterable, int], Iterable] | None = None
                   ) -> SurveyConversion:
@@ -256,7 +267,7 @@ def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float
 
 
 def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLike[str], *,
-                 resolution: float, bounds: object = None, margin: float = 0.5,
+                 resolution: float, bounds: object = None, margin: float = FIELD_MARGIN,
                  origin: object = None, crs: str | None = None,
                  progress: Callable[[Iterable, int], Iterable] | None = None,
                  memory_limit: float | None = None) -> SurveyConversion:
@@ -277,6 +288,8 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
     # tops, their float work and two mip-maps per column; codes, a sort's copy and a chunk's
     # local copies per point
     need = nx * ny * 24.0 + sv.total_points * 40.0
+    if sv.dem is not None:  # the heights shifted to the local origin, as the kernel reads them
+        need += sv.dem.heights.size * 16.0
     limit = _physical_memory() * 0.8 if memory_limit is None else float(memory_limit)
     if need > limit:
         with_pts = f" with {sv.total_points:,} points" if sv.total_points else ""

@@ -99,7 +99,10 @@ def read_dem(path: str | os.PathLike[str], *, crs: str | None = None) -> Dem:
         if crs is None:
             raise WorldError(f"{p}: the raster has no CRS (coordinate reference system), so it "
                              "cannot be placed; give --crs (e.g. --crs EPSG:32632) if you know it")
-        src_crs = rasterio.crs.CRS.from_user_input(crs)
+        try:
+            src_crs = rasterio.crs.CRS.from_user_input(crs)
+        except rasterio.errors.CRSError as exc:
+            raise WorldError(f"--crs {crs[:60]!r}: not a CRS GDAL knows ({exc})") from None
     if transform.b != 0 or transform.d != 0:
         six = tuple(transform)[:6]
         raise WorldError(f"{p}: the raster is rotated or sheared (geotransform {six}); warp it "
@@ -112,7 +115,8 @@ def read_dem(path: str | os.PathLike[str], *, crs: str | None = None) -> Dem:
     if src_crs.is_geographic:
         heights, transform, src_crs = _to_local_projection(rasterio, heights, transform, src_crs)
         notices.append(f"{p.name}: reprojected from geographic coordinates to an azimuthal "
-                       "equidistant projection about its centre (bilinear)")
+                       "equidistant projection about its centre (bilinear); the corners of the "
+                       "new raster beyond the old footprint count as nodata below")
         valid = np.isfinite(heights)
     units = _linear_units(src_crs)
     if units not in ("metre", "meter", "m"):
