@@ -407,9 +407,10 @@ def test_convert_in_a_real_process_shows_no_traceback(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().count("\n") == 0 and "--crs" in r.stderr
     ok = subprocess.run([sys.executable, "-m", "octopilot", "convert", str(dem), "-o",
-                         str(tmp_path / "x.bt"), "--crs", "EPSG:32632", "--resolution", "0.5"],
-                        capture_output=True, text=True, timeout=120)
+                         str(tmp_path / "x.bt"), "--crs", "EPSG:32632", "--resolution", "0.5",
+                         "--verbose"], capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0, ok.stderr
     assert "EPSG:32632, local origin" in ok.stdout
+    assert "terrain tops" in ok.stderr and "writing the tree" in ok.stderr
     assert OccupancyMap.load(tmp_path / "x.bt").georef.crs == "EPSG:32632"
     assert (OccupancyMap.load(tmp_path / "x.bt").state == UNKNOWN).sum() == 0

@@ -48,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--surface-only", action="store_true",
                    help="hollow shells instead of filled solids (what binvox produces)")
     p.add_argument("-q", "--quiet", action="store_true", help="no notices, no progress bar")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="field data: print where the time went, step by step")
     f = p.add_argument_group("from an elevation model and point clouds "
                              "(pip install 'octopilot[geo]')")
     f.add_argument("--crs", metavar="CRS",
@@ -182,5 +184,8 @@ def _run_survey(args: argparse.Namespace, bounds: Any, t0: float) -> int:
     if not args.quiet:
         for note in conv.notices:
             print(f"octopilot: notice: {note}", file=sys.stderr)
+    if args.verbose:
+        for name, secs in conv.phases:
+            print(f"octopilot: {secs:8.2f} s  {name}", file=sys.stderr)
     print(conv.summary(args.output, total_seconds=time.perf_counter() - t0))
     return 0

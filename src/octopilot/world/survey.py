@@ -68,6 +68,7 @@ class SurveyConversion:
     nodes : tree nodes written (:func:`survey_to_bt`), else 0.
     seconds : wall time of reading and voxelising (and writing, for :func:`survey_to_bt`).
     notices : what was assumed or approximated, one line each.
+    phases : (name, seconds) of each step, in order (``convert --verbose`` prints them).
     """
 
     map: OccupancyMap | None
@@ -82,6 +83,7 @@ class SurveyConversion:
     nodes: int
     seconds: float
     notices: tuple[str, ...]
+    phases: tuple[tuple[str, float], ...] = ()
 
     def summary(self, output: str | os.PathLike[str] | None = None,
                 total_seconds: float | None = None) -> str:
@@ -241,10 +243,13 @@ def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float
     progress : ``progress(chunks, total_points)`` wraps the point chunks (a progress bar).
     """
     t0 = time.perf_counter()
+    clock = _Phases()
     sv = _read_survey(inputs, resolution=resolution, bounds=bounds, margin=margin,
                       origin=origin, crs=crs, max_cells=MAX_GRID_CELLS)
+    clock.lap("reading the inputs' headers and the DEM")
     state = np.zeros(sv.shape, dtype=np.uint8)
     terrain = int(fill_columns_nb(state, sv.tops(), OCCUPIED, UNKNOWN))
+    clock.lap("terrain")
     read = outside = 0
     it: Iterable[np.ndarray] = sv.chunks()
     if progress is not None:
@@ -255,6 +260,7 @@ def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float
         idx, out = _cells_of(pts, base, sv.res, sv.bounds, sv.shape)
         outside += out
         state.reshape(-1)[np.ravel_multi_index(idx.T, sv.shape)] = OCCUPIED
+    clock.lap(f"points ({read:,})")
     notices = list(sv.notices) + _point_notices(read, outside, sv.bounds)
     assert FREE == 0
     m = OccupancyMap(state, resolution=sv.res, origin_key=sv.okey, bounds=sv.bounds,
@@ -263,7 +269,7 @@ def survey_to_map(inputs: Sequence[str | os.PathLike[str]], *, resolution: float
         map=m, inputs=sv.paths, shape=sv.shape, resolution=sv.res, georef=sv.georef,
         terrain_cells=terrain, points=read, points_outside=outside,
         occupied=int(np.count_nonzero(state == OCCUPIED)), nodes=0,
-        seconds=time.perf_counter() - t0, notices=tuple(notices))
+        seconds=time.perf_counter() - t0, notices=tuple(notices), phases=tuple(clock.done))
 
 
 def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.PathLike[str], *,
@@ -282,8 +288,10 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
     from .._octree_write import point_codes_nb, radix_unique_nb
 
     t0 = time.perf_counter()
+    clock = _Phases()
     sv = _read_survey(inputs, resolution=resolution, bounds=bounds, margin=margin,
                       origin=origin, crs=crs, max_cells=math.inf)
+    clock.lap("reading the inputs' headers and the DEM")
     nx, ny, nz = sv.shape
     # tops, their float work and two mip-maps per column; codes, a sort's copy and a chunk's
     # local copies per point
@@ -299,6 +307,7 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
             "a coarser --resolution or smaller --bounds")
     tops = sv.tops()
     terrain = int(np.maximum(tops, 0).sum(dtype=np.int64))
+    clock.lap("terrain tops")
     read = outside = end = 0
     codes = np.empty(sv.total_points, dtype=np.uint64)  # a code per point at most
     it: Iterable[np.ndarray] = sv.chunks(local=False)
@@ -309,16 +318,32 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
         end, out = point_codes_nb(pts, sv.origin, sv.res, sv.bounds[0], sv.bounds[1], sv.okey,
                                   tops, nz, codes, end)
         outside += out
+    clock.lap(f"points to cell codes ({read:,})")
     codes = codes[:end]
     pts_codes = codes[:radix_unique_nb(codes, np.empty_like(codes))]
+    clock.lap(f"sorting the codes ({len(pts_codes):,} cells)")
     notices = list(sv.notices) + _point_notices(read, outside, sv.bounds)
     nodes = write_bt_columns(output, tops, nz, sv.okey, sv.res, pts_codes,
                              comments=sv.georef.comment_lines())
+    clock.lap(f"writing the tree ({nodes:,} nodes)")
     return SurveyConversion(
         map=None, inputs=sv.paths, shape=sv.shape, resolution=sv.res, georef=sv.georef,
         terrain_cells=terrain, points=read, points_outside=outside,
         occupied=terrain + len(pts_codes), nodes=nodes, seconds=time.perf_counter() - t0,
-        notices=tuple(notices))
+        notices=tuple(notices), phases=tuple(clock.done))
+
+
+class _Phases:
+    """Wall time per step."""
+
+    def __init__(self) -> None:
+        self.t = time.perf_counter()
+        self.done: list[tuple[str, float]] = []
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.done.append((name, now - self.t))
+        self.t = now
 
 
 def _physical_memory() -> float:
