@@ -16,7 +16,8 @@ Steps (``--steps``, comma-separated):
   issue 11's 120 s and 8 GB.
 - ``read``: decode the ``.bt`` from its bytes with the compiled reader (no dense grid): leaves
   per second, against the 20 M leaves/s target; and octomap-python's own reading of the same
-  world converted over a 200 m square (the whole tree would need about 20 GB inside OctoMap),
+  world converted over a 200 m square (the whole tree would need some 20 GB inside OctoMap, by
+  an estimate from its node layout),
   the real library's check that the writer's trees are well formed.
 
 Not measured yet (issue 11 is open): loading into a sparse map with its clearance, planning
@@ -225,8 +226,9 @@ def read(bt: Path) -> None:
     took = time.perf_counter() - t0
     print(f"read      {bt.name}: {tree.leaves:,} leaves in {took:.2f} s = "
           f"{tree.leaves / took / 1e6:.1f} M leaves/s (target 20), compiled reader, no grid")
-    # OctoMap holds about 16 B a node and 64 B more per inner node: a tree this size would not
-    # fit this machine, so the real library reads the same world's tree over a 200 m square
+    # OctoMap's nodes take about 16 B each and 64 B more per inner node (an estimate from its
+    # layout, not measured): some 20 GB for this tree, so the real library reads the same
+    # world's tree over a 200 m square
     crop = bt.with_name("crop_200m.bt")
     r = subprocess.run([sys.executable, "-m", "octopilot", "convert", str(bt.parent / "dem.tif"),
                         str(bt.parent / "trees.laz"), "-o", str(crop), "--resolution",

@@ -22,8 +22,8 @@ where the terrain crosses a node whose other cells points fill; OctoMap reads su
 unpruned node like any other.
 
 Memory: the tops (4 bytes a column), their two mip-maps (level 0 copied into each: about
-10.7 bytes a column) and the points' codes (8 bytes each); time: a few hundred nanoseconds per
-node written.
+10.7 bytes a column) and the points' codes (8 bytes each); time: 17.8 s for the 787 M nodes
+of ``benchmarks/bench_scale.py``'s square kilometre, 23 ns a node.
 """
 
 from __future__ import annotations
@@ -31,8 +31,10 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["column_tree_nb", "morton_keys", "mip_maps", "point_codes_nb", "sorted_unique",
-           "radix_unique_nb"]
+from ._octree_io import _spread_bits
+from .collision import _first_at_least
+
+__all__ = ["column_tree_nb", "morton_keys", "mip_maps", "point_codes_nb", "radix_unique_nb"]
 
 TREE_DEPTH = 16
 _NONE, _FREE, _OCC, _INNER = 0, 1, 2, 3
@@ -41,33 +43,12 @@ _PAD_MIN = np.int32(2**31 - 1)
 _PAD_MAX = np.int32(-2)
 
 
-def _spread(v: np.ndarray) -> np.ndarray:
-    v = v.astype(np.uint64) & np.uint64(0xFFFF)
-    v = (v | (v << np.uint64(16))) & np.uint64(0x0000FF0000FF)
-    v = (v | (v << np.uint64(8))) & np.uint64(0x00F00F00F00F)
-    v = (v | (v << np.uint64(4))) & np.uint64(0x0C30C30C30C3)
-    v = (v | (v << np.uint64(2))) & np.uint64(0x249249249249)
-    return v
-
-
 def morton_keys(keys: np.ndarray) -> np.ndarray:
     """Sorted unique Morton codes (x at bit 0, y bit 1, z bit 2) of (n, 3) octree keys."""
     k = np.asarray(keys)
-    m = _spread(k[:, 0]) | (_spread(k[:, 1]) << np.uint64(1)) | (_spread(k[:, 2]) << np.uint64(2))
-    return sorted_unique(m)
-
-
-def sorted_unique(a: np.ndarray) -> np.ndarray:
-    """``np.unique`` of an integer array by sorting: numpy 2's hash-based ``unique`` took 11 s
-    for 6 M Morton codes here, a sort takes 0.5 s. ``stable`` (timsort) merges the sorted runs
-    of a concatenation in close to linear time."""
-    if len(a) == 0:
-        return a
-    s = np.sort(a, kind="stable")
-    keep = np.empty(len(s), dtype=bool)
-    keep[0] = True
-    np.not_equal(s[1:], s[:-1], out=keep[1:])
-    return s[keep]
+    m = (_spread_bits(k[:, 0]) | (_spread_bits(k[:, 1]) << np.uint64(1))
+         | (_spread_bits(k[:, 2]) << np.uint64(2)))
+    return m[:radix_unique_nb(m, np.empty_like(m))]
 
 
 @nb.njit(cache=True)
@@ -77,7 +58,7 @@ def radix_unique_nb(a, buf):
     the same length. Written here for memory more than time: numpy's ``unique`` sorts a copy
     and builds a mask and a result (four arrays of the codes' size; 238 M codes are 1.9 GB
     each), this holds two; 3.9 s for 60 M random codes against 4.9 s for numpy's stable sort
-    of 64 M alone, on this machine."""
+    of 64 M alone, on this machine (numpy 2's hash-based ``unique`` took 11 s for 6 M)."""
     n = a.shape[0]
     src = a
     dst = buf
@@ -191,18 +172,6 @@ def _spread1(v):
     v = (v | (v << np.uint64(4))) & np.uint64(0x0C30C30C30C3)
     v = (v | (v << np.uint64(2))) & np.uint64(0x249249249249)
     return v
-
-
-@nb.njit(cache=True, inline="always")
-def _first_at_least(a, lo, hi, v):
-    """First index in ``[lo, hi)`` of the sorted ``a`` with ``a[q] >= v`` (bisection)."""
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if a[mid] < v:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
 
 
 @nb.njit(cache=True)

@@ -77,12 +77,11 @@ def _cube_dist(px, py, pz, ox, oy, oz, res, i, j, k):
 
 
 @helper
-def _first_at_least(a, v):
-    """The first index ``q`` of the sorted ``a`` with ``a[q] >= v`` (``np.searchsorted``'s
-    left side). Written out: numba's generic ``searchsorted`` took 0.45 s of the first
-    compile of every kernel that checks clearance (numba's compile, instrumented)."""
-    lo = 0
-    hi = a.shape[0]
+def _first_at_least(a, lo, hi, v):
+    """The first index ``q`` in ``[lo, hi)`` of the sorted ``a`` with ``a[q] >= v``
+    (``np.searchsorted``'s left side; ``hi`` when there is none). Written out: numba's generic
+    ``searchsorted`` took 0.45 s of the first compile of every kernel that checks clearance
+    (numba's compile, instrumented)."""
     while lo < hi:
         mid = (lo + hi) >> 1
         if a[mid] < v:
@@ -129,7 +128,7 @@ def clearance_nb(geom, x, y, z, cap):
     if dcen - slack >= cap:
         return dcen - slack
     # first offset whose centre distance can hold a blocked cell: centre distances < D are free
-    lo_i = _first_at_least(offdist, dcen - 1e-9 * res)
+    lo_i = _first_at_least(offdist, 0, offdist.shape[0], dcen - 1e-9 * res)
     best = cap
     ox, oy, oz = origin[0], origin[1], origin[2]
     n = offdist.shape[0]

@@ -28,6 +28,13 @@ __all__ = [
 ]
 
 
+def first_line(exc: BaseException, limit: int = 200) -> str:
+    """The first line of an exception's text (its type's name if it has none), for the one
+    line a third-party library's failure becomes in our own error."""
+    text = str(exc).strip().splitlines()
+    return text[0][:limit] if text else type(exc).__name__
+
+
 class OctopilotError(Exception):
     """Root of every error octopilot raises on purpose."""
 

@@ -76,6 +76,20 @@ def crs_string(crs: object) -> str:
     return c.to_wkt()
 
 
+def require_metric(crs: str, what: str) -> None:
+    """Refuse a CRS whose coordinates are not metres: geographic (degrees) or in feet."""
+    pyproj = _pyproj()
+    c = pyproj.CRS.from_user_input(crs)
+    name = crs if len(crs) <= 40 else crs[:37] + "..."
+    if c.is_geographic:
+        raise InputError(f"{what}: the CRS {name} is geographic (degrees): reproject it to a "
+                         "projected CRS in metres (its UTM zone, say)")
+    units = {a.unit_name.lower() for a in c.axis_info[:2]}
+    if not units <= {"metre", "meter"}:
+        raise InputError(f"{what}: the CRS {name} is in {', '.join(sorted(units))}; octopilot "
+                         "maps are in metres (reproject to a metric CRS, its UTM zone, say)")
+
+
 def parse_lla(text: str, name: str) -> np.ndarray:
     """``"LAT,LON,ALT"`` (degrees, degrees, metres) checked: (3,) float64."""
     from ._validate import parse_floats

@@ -435,7 +435,7 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
         i, j, k = _cell_ijk(x, ny, nz)
         best = cap
         fast = _inside(i, j, k, reach, nx, ny, nz)
-        for t in range(_first_at_least(offdist, field[x]), nq):
+        for t in range(_first_at_least(offdist, 0, nq, field[x]), nq):
             y = x + deltas[t] if fast else _offset_cell(i, j, k, offsets, t, nx, ny, nz)
             if y >= 0 and blocked[y]:
                 best = offdist[t]  # sorted: the first blocked cell is the nearest

@@ -250,8 +250,9 @@ class ThetaStar(Planner):
         shortcutting (default False). A weighted search can commit to a longer way around an
         obstacle that polishing cannot leave: on 20 random warehouse pairs (0.1 m, radius
         0.4 m, ``benchmarks/bench_quality.py``) the default came within 1.35% of the best path
-        any planner found, with ``alternate`` within 0.61%, for about 1.6 times the search
-        cost.
+        any planner found, with ``alternate`` within 0.61% (median time 0.015 against 0.014 s,
+        largest 0.059 against 0.039 s); on the test zone it gains nothing and scenario E takes
+        382 against 95 ms.
 
     ``iterations`` are cell expansions; ``map_queries`` count exact checks (endpoint links,
     sight lines crossing cells that are not wholly free, grid edges, refinement) plus the sight

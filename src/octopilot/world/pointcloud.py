@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import WorldError
+from ..errors import WorldError, first_line
 
 __all__ = ["CLOUD_SUFFIXES", "CHUNK", "Cloud", "open_cloud"]
 
@@ -63,7 +63,7 @@ class Cloud:
                     yield xyz
         except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError) as exc:
             # lazrs raises its LazrsError (a RuntimeError) on a truncated or corrupt LAZ
-            raise WorldError(f"{self.path}: cannot read its points ({_first_line(exc)})") \
+            raise WorldError(f"{self.path}: cannot read its points ({first_line(exc)})") \
                 from None
 
 
@@ -115,7 +115,7 @@ def _open_las(p: Path) -> Cloud:
             except Exception:  # noqa: BLE001 - a damaged CRS record: the file has no usable CRS
                 crs = None
     except (laspy.errors.LaspyException, OSError, ValueError, RuntimeError) as exc:
-        raise WorldError(f"{p}: cannot read it as a LAS/LAZ point cloud ({_first_line(exc)})") \
+        raise WorldError(f"{p}: cannot read it as a LAS/LAZ point cloud ({first_line(exc)})") \
             from None
     if count == 0:
         raise WorldError(f"{p}: the point cloud has no points")
@@ -134,7 +134,7 @@ def _read_ply(p: Path) -> np.ndarray:
         obj = trimesh.load(p, file_type="ply", process=False)
         pts = np.asarray(getattr(obj, "vertices", np.zeros((0, 3))), dtype=np.float64)
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types on a malformed file
-        raise WorldError(f"{p}: cannot read it as a PLY point cloud ({_first_line(exc)})") \
+        raise WorldError(f"{p}: cannot read it as a PLY point cloud ({first_line(exc)})") \
             from None
     return pts.reshape(-1, 3)
 
@@ -148,11 +148,7 @@ def _read_pcd(p: Path) -> np.ndarray:
         pc = PointCloud.from_path(p)
         pts = np.asarray(pc.numpy(("x", "y", "z")), dtype=np.float64)
     except Exception as exc:  # noqa: BLE001 - pypcd4 raises many types on a malformed file
-        raise WorldError(f"{p}: cannot read it as a PCD point cloud ({_first_line(exc)})") \
+        raise WorldError(f"{p}: cannot read it as a PCD point cloud ({first_line(exc)})") \
             from None
     return pts.reshape(-1, 3)
 
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0][:200] if text else type(exc).__name__

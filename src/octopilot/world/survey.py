@@ -31,7 +31,7 @@ import numpy as np
 
 from .._validate import as_bounds
 from ..errors import InputError, WorldError
-from ..geo import GeoReference
+from ..geo import GeoReference, require_metric
 from ..occupancy import FREE, MAX_GRID_CELLS, OCCUPIED, UNKNOWN, OccupancyMap
 from .pointcloud import CLOUD_SUFFIXES, Cloud, open_cloud
 from .terrain import DEM_SUFFIXES, Dem, read_dem
@@ -190,8 +190,8 @@ def _read_survey(inputs: Sequence[str | os.PathLike[str]], *, resolution: float,
         notices.extend(dem.notices)
     clouds = [open_cloud(p) for p in clouds_in]
     work = dem.crs if dem is not None else next((c.crs for c in clouds if c.crs), crs)
-    if work is not None:
-        _check_metric(work)
+    if work is not None and dem is None:  # read_dem checked the DEM's
+        require_metric(work, "the point clouds")
     shifts: list[object] = []
     for c in clouds:
         given = c.crs or crs  # a file's own CRS, else the one the caller names
@@ -399,19 +399,6 @@ def _origin(ext: np.ndarray, res: float, origin: object) -> np.ndarray:
     if max(abs(ext[0, 2]), abs(ext[1, 2])) / res > _KEY_ROOM:
         z0 = float(math.floor(ext[0, 2]))
     return np.array([centre[0], centre[1], z0])
-
-
-def _check_metric(crs: str) -> None:
-    import pyproj
-
-    c = pyproj.CRS.from_user_input(crs)
-    if c.is_geographic:
-        raise WorldError(f"the data's CRS {_short(crs)} is geographic (degrees): reproject the "
-                         "point clouds to a projected CRS in metres, or give a DEM")
-    units = {a.unit_name.lower() for a in c.axis_info[:2]}
-    if not units <= {"metre", "meter"}:
-        raise WorldError(f"the data's CRS {_short(crs)} is in {', '.join(sorted(units))}; "
-                         "octopilot maps are in metres (reproject to a metric CRS)")
 
 
 def _short(crs: str) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import WorldError
+from ..errors import WorldError, first_line
 
 __all__ = ["DEM_SUFFIXES", "Dem", "read_dem"]
 
@@ -81,7 +81,7 @@ def read_dem(path: str | os.PathLike[str], *, crs: str | None = None) -> Dem:
     ----------
     crs : the CRS to assume when the file names none (else such a file is refused).
     """
-    from ..geo import crs_string
+    from ..geo import crs_string, require_metric
 
     rasterio = _rasterio()
     p = Path(path)
@@ -93,7 +93,7 @@ def read_dem(path: str | os.PathLike[str], *, crs: str | None = None) -> Dem:
             transform = src.transform
             src_crs = src.crs
     except rasterio.errors.RasterioError as exc:
-        raise WorldError(f"{p}: cannot read it as an elevation model ({_first_line(exc)})") \
+        raise WorldError(f"{p}: cannot read it as an elevation model ({first_line(exc)})") \
             from None
     if src_crs is None:
         if crs is None:
@@ -118,10 +118,8 @@ def read_dem(path: str | os.PathLike[str], *, crs: str | None = None) -> Dem:
                        "equidistant projection about its centre (bilinear); the corners of the "
                        "new raster beyond the old footprint count as nodata below")
         valid = np.isfinite(heights)
-    units = _linear_units(src_crs)
-    if units not in ("metre", "meter", "m"):
-        raise WorldError(f"{p}: the CRS's units are {units!r}; octopilot maps are in metres "
-                         "(reproject the raster to a metric CRS, e.g. its UTM zone)")
+    crs_text = crs_string(src_crs.to_wkt())
+    require_metric(crs_text, str(p))
     filled = int(heights.size - np.count_nonzero(valid))
     if filled:
         from scipy.ndimage import distance_transform_edt
@@ -145,12 +143,7 @@ def read_dem(path: str | os.PathLike[str], *, crs: str | None = None) -> Dem:
         y0 += (heights.shape[0] - 1) * e
         e = -e
     return Dem(path=p, heights=np.ascontiguousarray(heights), x0=x0, y0=y0, dx=a, dy=-e,
-               crs=crs_string(src_crs.to_wkt()), filled=filled, notices=tuple(notices))
-
-
-def _linear_units(crs) -> str:
-    units = crs.linear_units
-    return (units or "").lower()
+               crs=crs_text, filled=filled, notices=tuple(notices))
 
 
 def _to_local_projection(rasterio, heights, transform, src_crs):
@@ -182,7 +175,3 @@ def _to_local_projection(rasterio, heights, transform, src_crs):
               dst_nodata=np.nan, resampling=Resampling.bilinear)
     return out, dst_transform, dst_crs
 
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0][:200] if text else type(exc).__name__
