@@ -49,14 +49,22 @@ def rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndar
 
 
 @nb.njit(cache=True, nogil=True)
-def _cast_nb(occ, clear, origin, res, o, dirs, max_range, out):  # pragma: no cover - compiled
-    """Range of each ray (``inf``: nothing within ``max_range`` or the grid)."""
+def _cast_nb(occ, clear, origin, res, o, rot, dirs, scale, max_range,
+             out):  # pragma: no cover - compiled
+    """Range of each unit ray ``rot @ dirs[r]`` times ``scale[r]`` (``inf``: nothing within
+    ``max_range`` or the grid). The rays are turned here, one by one: a (n, 3) product in
+    numpy cost a fifth as much again as the cast of a depth frame (measured). The traversal
+    is written out in this one loop: the same code as a helper returning each range ran 25%
+    slower (measured)."""
     nx, ny, nz = occ.shape
     # from a point of cell (i, j, k) to the nearest occupied cell's boundary: at least its
     # clearance (centre to centre) less half a diagonal at each end
     leap_tol = SQRT3 * res
     for r in range(dirs.shape[0]):
-        d0, d1, d2 = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        b0, b1, b2 = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        d0 = rot[0, 0] * b0 + rot[0, 1] * b1 + rot[0, 2] * b2
+        d1 = rot[1, 0] * b0 + rot[1, 1] * b1 + rot[1, 2] * b2
+        d2 = rot[2, 0] * b0 + rot[2, 1] * b1 + rot[2, 2] * b2
         out[r] = np.inf
         t = 0.0
         while t < max_range:
@@ -110,8 +118,45 @@ def _cast_nb(occ, clear, origin, res, o, dirs, max_range, out):  # pragma: no co
                 break
         if out[r] > max_range:
             out[r] = np.inf
-        else:
-            out[r] += 1e-4 * res  # inside the cell hit, not on its face
+        else:  # inside the cell hit, not on its face
+            out[r] = (out[r] + 1e-4 * res) * scale[r]
+
+
+
+@nb.njit(cache=True)
+def _decimate_nb(depth, k, out):  # pragma: no cover - compiled
+    """RealSense's decimation filter: each ``k`` x ``k`` block of ``depth`` (NaN: no
+    return) becomes the lower median of its valid pixels (NaN if it has none). The lower
+    median is a depth some pixel measured: at an edge it is one surface's or the other's,
+    never a point floating between them (the mean, or the mean of the two middle values,
+    would be)."""
+    h, w = out.shape
+    buf = np.empty(k * k)
+    for bi in range(h):
+        for bj in range(w):
+            n = 0
+            for a in range(bi * k, bi * k + k):
+                for b in range(bj * k, bj * k + k):
+                    v = depth[a, b]
+                    if v == v:  # not NaN
+                        # insertion sort: blocks are at most 64 pixels
+                        m = n
+                        while m > 0 and buf[m - 1] > v:
+                            buf[m] = buf[m - 1]
+                            m -= 1
+                        buf[m] = v
+                        n += 1
+            out[bi, bj] = buf[(n - 1) // 2] if n > 0 else np.nan
+
+
+def decimate_py(depth: np.ndarray, k: int) -> np.ndarray:
+    """Plain twin of the decimation filter (numpy's ``nanmedian`` of sorted blocks)."""
+    h, w = depth.shape[0] // k, depth.shape[1] // k
+    blocks = depth[:h * k, :w * k].reshape(h, k, w, k).transpose(0, 2, 1, 3).reshape(h, w, -1)
+    srt = np.sort(blocks, axis=2)  # NaN sorts last
+    n = np.count_nonzero(~np.isnan(blocks), axis=2)
+    low = np.take_along_axis(srt, np.maximum(n - 1, 0)[..., None] // 2, axis=2)[..., 0]
+    return np.where(n > 0, low, np.nan)
 
 
 def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
@@ -151,19 +196,27 @@ def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float, *,
     # the clearance field is to blocked cells; here only occupied cells stop a ray, and
     # unknown ones counted as blocked only make leaps shorter (still exact)
     clear = occupancy.clearance_field
+    _split_rays(_cast_nb, (occ, clear, occupancy.origin, float(occupancy.resolution), o,
+                           np.eye(3)), (d, np.ones(len(d))), (float(max_range),), out, threads)
+    return out
+
+
+def _split_rays(kernel, head: tuple, per_ray: tuple, tail: tuple, out: np.ndarray,
+                threads: int | None) -> None:
+    """Run ``kernel(*head, *per_ray, *tail, out)`` with the per-ray arrays and ``out`` cut
+    into one run of rays per thread (``threads``, default the machine's cores, at most 4;
+    one thread for fewer than :data:`_THREAD_MIN_RAYS` rays a thread)."""
     from ._threads import pool, workers
 
-    n = min(workers(threads), max(1, len(d) // _THREAD_MIN_RAYS))
-    args = (occ, clear, occupancy.origin, float(occupancy.resolution), o)
+    n = min(workers(threads), max(1, len(out) // _THREAD_MIN_RAYS))
     if n == 1:
-        _cast_nb(*args, d, float(max_range), out)
-        return out
-    cuts = np.linspace(0, len(d), n + 1).astype(int)
-    jobs = [pool(n).submit(_cast_nb, *args, d[a:b], float(max_range), out[a:b])
-            for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        kernel(*head, *per_ray, *tail, out)
+        return
+    cuts = np.linspace(0, len(out), n + 1).astype(int)
+    jobs = [pool(n).submit(kernel, *head, *(a[lo:hi] for a in per_ray), *tail, out[lo:hi])
+            for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
     for j in jobs:
         j.result()
-    return out
 
 
 @dataclass(frozen=True)
@@ -206,9 +259,13 @@ class DepthCamera:
 
     def __init__(self, *, width: int = 424, height: int = 240, hfov_deg: float = 87.0,
                  vfov_deg: float = 58.0, min_range: float = 0.2, max_range: float = 8.0,
-                 rate_hz: float = 15.0, noise: float = 0.02) -> None:
+                 rate_hz: float = 15.0, noise: float = 0.02, decimation: int = 1) -> None:
         if width < 1 or height < 1:
             raise InputError(f"camera size must be >= 1 x 1 px, got {width} x {height}")
+        if not (isinstance(decimation, int | np.integer) and 1 <= decimation <= 8
+                and decimation <= min(width, height)):
+            raise InputError(f"decimation must be a whole 1 to 8 pixels (and no more than the "
+                             f"image), got {decimation!r}")
         if not (0 < hfov_deg < 180 and 0 < vfov_deg < 180):
             raise InputError("camera fields of view must be in (0, 180) degrees")
         if not (0 <= min_range < max_range) or not math.isfinite(max_range):
@@ -224,15 +281,26 @@ class DepthCamera:
         self.noise = float(noise)
         #: half the vertical field of view, rad (how steeply up and down it sees)
         self.half_vfov = math.radians(vfov_deg) / 2
-        u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-        # optical ray of each pixel in FLU: forward 1, left -(u - cx)/fx, up -(v - cy)/fy
+        self.decimation = int(decimation)
+        self._ray_z, self._dirs = self._rays(np.arange(width) + 0.5, np.arange(height) + 0.5)
+        norm = np.linalg.norm(self._ray_z, axis=1)
+        self._inv_norm = 1.0 / norm
+        self._norm_max = float(norm.max())
+        k = self.decimation
+        # the filtered image: one pixel per whole k x k block, its ray through the block's
+        # centre (the pixels of a last partial row or column of blocks are dropped)
+        self.out_width, self.out_height = width // k, height // k
+        self._out_ray_z, self._out_dirs = self._rays(
+            np.arange(self.out_width) * k + 0.5 * k, np.arange(self.out_height) * k + 0.5 * k)
+
+    def _rays(self, us: np.ndarray, vs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Optical rays (forward component 1: depth = t along them) and unit directions of
+        the pixel positions ``us`` x ``vs``, in FLU: forward 1, left -(u - cx)/fx, up
+        -(v - cy)/fy."""
+        u, v = np.meshgrid(us, vs)
         ray = np.stack([np.ones_like(u), -(u - self.cx) / self.fx, -(v - self.cy) / self.fy],
                        axis=-1).reshape(-1, 3)
-        self._ray_z = ray  # forward component 1: depth = t along this un-normalised ray
-        self._norm = np.linalg.norm(ray, axis=1)
-        self._inv_norm = 1.0 / self._norm
-        self._norm_max = float(self._norm.max())
-        self._dirs = ray / self._norm[:, None]
+        return ray, ray / np.linalg.norm(ray, axis=1)[:, None]
 
     def cast_limit(self, mapper_range: float) -> float:
         """How far a frame must be cast for a mapper that ignores returns beyond
@@ -242,32 +310,43 @@ class DepthCamera:
 
     def frame(self, occupancy, position: object, rot: object = None, *,
               seed: int | np.random.Generator | None = None,
-              cast_range: float | None = None) -> SensorFrame:
+              cast_range: float | None = None, threads: int | None = None) -> SensorFrame:
         """The frame seen from ``position`` with body -> world rotation ``rot`` (default:
         looking along +x). ``cast_range`` (metres of depth, default the camera's range):
         rays are cast only this far, and those with nothing nearer come back as misses (for
         a mapper with a shorter range, :meth:`cast_limit`; most of a frame's cost is the
-        cast)."""
+        cast). With ``decimation`` k > 1 the points, misses and depth image are those of the
+        filtered (h / k, w / k) image."""
         p = as_point(position, "camera position")
+        if not occupancy.contains(p):
+            raise InputError(f"sensor origin {p.round(3).tolist()} is outside the map")
         r = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
-        dirs_w = self._dirs @ r.T
         limit = self.max_range if cast_range is None else min(self.max_range,
                                                                 float(cast_range))
-        ranges = cast_rays(occupancy, p, dirs_w, limit * self._norm_max)
-        depth = ranges * self._inv_norm  # along the optical axis
+        depth = np.empty(len(self._dirs))
+        _split_rays(_cast_nb, (occupancy.occupied, occupancy.clearance_field,
+                                occupancy.origin, float(occupancy.resolution), p,
+                                np.ascontiguousarray(r)),
+                    (self._dirs, self._inv_norm), (limit * self._norm_max,), depth, threads)
         if self.noise > 0:
             rng = rng_from_seed(seed)
             hit = np.flatnonzero(np.isfinite(depth))
             d = depth[hit]
             depth[hit] = d + rng.standard_normal(len(hit)) * (self.noise * d)
-        ok = (depth >= self.min_range) & (depth <= self.max_range)  # NaN and inf fail
+        depth[~((depth >= self.min_range) & (depth <= self.max_range))] = np.nan  # NaN, inf
+        ray_z, dirs = self._ray_z, self._dirs
+        if self.decimation > 1:
+            out = np.empty((self.out_height, self.out_width))
+            _decimate_nb(depth.reshape(self.height, self.width), self.decimation, out)
+            depth = out.ravel()
+            ray_z, dirs = self._out_ray_z, self._out_dirs
+        ok = np.isfinite(depth)
         dk = depth[ok]
-        pts_b = self._ray_z[ok] * dk[:, None]
+        pts_b = ray_z[ok] * dk[:, None]
         pts_w = p[None, :] + pts_b @ r.T
-        misses = dirs_w[~ok]
-        depth[~ok] = np.nan
+        misses = dirs[~ok] @ r.T
         return SensorFrame(p, r, pts_w, pts_b, misses, self.max_range,
-                           depth.reshape(self.height, self.width).astype(np.float32))
+                           depth.reshape(self.out_height, self.out_width).astype(np.float32))
 
 
 class Lidar:

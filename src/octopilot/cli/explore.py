@@ -47,9 +47,13 @@ def register(subparsers: Any) -> None:
                    help="the sensor's maximum range, metres")
     p.add_argument("--fov", type=float, default=None, metavar="DEG",
                    help="the sensor's field of view: horizontal (depth) or vertical (lidar)")
-    p.add_argument("--map-range", type=float, default=5.0, metavar="M",
-                   help="returns beyond M metres clear space but mark nothing (default 5: the "
-                        "depth noise there is 0.1 m, a cell)")
+    p.add_argument("--map-range", type=float, default=None, metavar="M",
+                   help="returns beyond M metres clear space but mark nothing (default 5 for "
+                        "the depth camera: its raw noise there is 0.1 m, a cell; the lidar's "
+                        "range)")
+    p.add_argument("--decimation", type=int, default=4, metavar="K",
+                   help="the depth camera's decimation filter: each K x K block of pixels "
+                        "to the median of its depths before mapping (default 4; 1: raw)")
     p.add_argument("--radius", type=float, default=0.4, metavar="R",
                    help="vehicle radius, metres (default 0.4)")
     p.add_argument("--speed", type=float, default=1.0, metavar="V",
@@ -134,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
                 from None
         if not (math.isfinite(margin) and margin >= 0):
             raise InputError(f"--margin must be 'auto' or metres >= 0, got {args.margin!r}")
-    sensor = make_sensor(args.sensor, max_range=args.range, fov_deg=args.fov)
+    sensor = make_sensor(args.sensor, max_range=args.range, fov_deg=args.fov,
+                         decimation=args.decimation)
     parse_connection(args.connect, "--connect")
     truth_url = check_pose_url(args.truth, "--truth").text
     vision_url = check_pose_url(args.vision, "--vision").text if args.vision else None

@@ -66,6 +66,12 @@ BRAKED = 0.15
 MAX_BLIND_VETOES = 6
 #: how far ahead along the plan the vehicle looks (its yaw target), m
 LOOK_AHEAD = 1.5
+#: metres beyond which returns clear space but mark nothing: the raw depth noise there is
+#: 0.1 m, a cell (2% of 5 m), the filtered noise under a third of it
+MAP_RANGE = 5.0
+#: the depth camera's decimation filter (RealSense's, k x k blocks to their median) before
+#: mapping: 4, so a 424 x 240 frame maps 106 x 60 rays
+DECIMATION = 4
 
 
 def start_room(radius: float, resolution: float, half_vfov: float) -> float:
@@ -83,8 +89,10 @@ CEILING = 1.5
 
 
 def make_sensor(kind: str, *, max_range: float | None = None, fov_deg: float | None = None,
-                noise: float | None = None, seed: int | None = None) -> Any:
-    """The sensor named ``kind`` (``depth`` or ``lidar``) with the issue's defaults."""
+                noise: float | None = None, seed: int | None = None,
+                decimation: int = DECIMATION) -> Any:
+    """The sensor named ``kind`` (``depth`` or ``lidar``) with the issue's defaults; a depth
+    camera's frames pass its decimation filter (``decimation``, 1 for the raw image)."""
     from ..sensors import DepthCamera, Lidar
 
     if kind not in SENSORS:
@@ -104,7 +112,7 @@ def make_sensor(kind: str, *, max_range: float | None = None, fov_deg: float | N
             kw["vfov_deg"] = fov_deg * 58.0 / 87.0
         if noise is not None:
             kw["noise"] = noise
-        return DepthCamera(**kw)
+        return DepthCamera(decimation=decimation, **kw)
     kw = {}
     if max_range is not None:
         kw["max_range"] = max_range
@@ -254,7 +262,7 @@ class Explorer:
     replan_period : float, vehicle seconds between periodic replans.
     ground : float, world z the vehicle stands on at the start.
     map_range : float, metres: returns beyond are cut (they clear, mark nothing); default
-        the sensor's range.
+        :data:`MAP_RANGE` for a depth camera (or its range if shorter), a lidar's range.
     ceiling : float, world z plans stay below (default :data:`CEILING` above the higher of
         start and goal, at most the map's top).
     """
@@ -296,7 +304,10 @@ class Explorer:
         #: with a few centimetres to spare must stay open to it)
         self.r_search = self.r_plan
         b = truth.bounds
-        rng = float(sensor.max_range if map_range is None else map_range)
+        if map_range is None:  # a depth camera's noise grows with depth, a lidar's does not
+            map_range = min(MAP_RANGE, sensor.max_range) if hasattr(sensor, "fx") \
+                else sensor.max_range
+        rng = float(map_range)
         if not (rng > 0 and math.isfinite(rng)):
             raise InputError(f"the mapping range must be positive, got {map_range!r}")
         top = max(self.start[2], self.goal[2]) + CEILING if ceiling is None else float(ceiling)
