@@ -5,9 +5,10 @@ Worlds (truth maps at 0.1 m): the test zone (scenarios A-F, F on its 5 m-tall bo
 shared maze and warehouse worlds (``OCTOPILOT_SHARED_WORLDS``, default ``../shared/worlds``),
 each with 10 seeded random start/goal pairs (both ends at least 5 m apart and 0.6 m clear,
 1-2.5 m above the floor). A 0.4 m vehicle at 1 m/s, depth camera (424 x 240, 87 x 58 deg,
-2% noise), margin ``auto`` (explore's default: the tracking budget the vehicle's reported
-accuracy implies at that speed, 0.31 m on the sim with vision at 1 m/s; ``--margin M`` for
-another), from an empty map, sim at real time (``--speedup``).
+2% noise, explore's 4 x 4 decimation filter and 5 m map range), margin ``auto`` (explore's
+default: the tracking budget the vehicle's reported accuracy implies at that speed, 0.31 m on
+the sim with vision at 1 m/s; ``--margin M`` for another), from an empty map, sim at real
+time (``--speedup``).
 
 Per flight, in its own sim process:
 - **full map**: thetastar on the truth for radius + the explore flight's margin, flown with
@@ -154,7 +155,7 @@ def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
                     speedup=speedup, nav="vision") as sim:
         r = explore(m, start, goal, connect=sim.url, truth_link=sim.truth_url,
                     vision=sim.truth_url, radius=RADIUS, speed=SPEED, margin=margin,
-                    map_out=out_bt, origin=o)
+                    map_out=out_bt, origin=o, log_path=out_bt.with_suffix(".csv"))
     built = r.built_map
     occ = np.argwhere(built.state == OCCUPIED)
     c = built.origin + (occ + 0.5) * built.resolution
@@ -174,15 +175,17 @@ def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
             "within_two": int(np.count_nonzero(d <= 2 * np.sqrt(3) + 1e-6))}
 
 
-def octomap_frame_time(m: OccupancyMap) -> float | None:
-    """Seconds octomap-python's insertPointCloud takes for one full depth frame at 0.1 m."""
+def octomap_frame_time(m: OccupancyMap, decimation: int = 1) -> float | None:
+    """Seconds octomap-python's insertPointCloud takes for one depth frame at 0.1 m, its
+    returns cut at explore's 5 m map range: the raw 424 x 240 frame, or the frame through
+    explore's decimation filter (``decimation``: what explore itself maps)."""
     try:
         import octomap
     except ImportError:
         return None
     from octopilot.sensors import DepthCamera, rotation
 
-    f = DepthCamera().frame(m, [0.0, 0.0, 1.0], rotation(0.6), seed=0)
+    f = DepthCamera(decimation=decimation).frame(m, [0.0, 0.0, 1.0], rotation(0.6), seed=0)
     tree = octomap.OcTree(RES)
     t0 = time.perf_counter()
     tree.insertPointCloud(f.points.astype(np.float64), np.array([0.0, 0.0, 1.0]),
@@ -317,10 +320,14 @@ def report(recs: list[dict], maps: dict) -> None:
         print(f"replanning: median {np.median(replans):.1f} ms (target < 50), 95th "
               f"percentile {np.percentile(replans, 95):.1f} ms, over {len(replans)} plans")
     tz = maps.get("testzone", next(iter(maps.values())))[0]
-    t_oct = octomap_frame_time(tz)
-    if t_oct is not None and frames:
-        print(f"octomap-python insertPointCloud, one 424x240 frame at {RES} m: "
-              f"{1e3 * t_oct:.0f} ms ({1e3 * t_oct / np.median(frames):.0f}x our whole frame)")
+    from octopilot.flight.explore import DECIMATION
+
+    t_raw, t_dec = octomap_frame_time(tz), octomap_frame_time(tz, DECIMATION)
+    if t_raw is not None and t_dec is not None and frames:
+        print(f"octomap-python insertPointCloud at {RES} m, returns cut at 5 m: the raw "
+              f"424x240 frame {1e3 * t_raw:.0f} ms, the {DECIMATION}x{DECIMATION}-decimated "
+              f"frame explore maps {1e3 * t_dec:.1f} ms (our whole frame, casting included: "
+              f"{np.median(frames):.1f} ms median)")
     if occ:
         print(f"built maps: {occ} occupied cells, {100 * one / occ:.1f}% within one cell of an "
               f"occupied truth cell, {100 * two / occ:.1f}% within two")

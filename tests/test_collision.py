@@ -233,3 +233,35 @@ def test_points_on_the_top_faces_of_the_bounds():
     np.testing.assert_array_equal(chk.points_free(p), d >= 0.3 + chk.tol)
     assert chk.point_free([2.0, 0.86, 1.0])  # 0.36 m from the box
     assert chk.segment_free([2.0, 0.9, 1.0], [2.0, 1.9, 1.0])  # along the face
+
+
+def test_connectable_proves_a_door_too_narrow_and_passes_one_that_fits():
+    """The flood fill's proof: a 1.0 m door (cells y 1.0..2.0, the jamb at 2.03 snapped out)
+    lets a 0.4 m ball through and not a 0.6 m one, whose planner must exhaust the space to
+    say so."""
+    from octopilot.planners import make_planner
+
+    m = wall_with_door()
+    a, b = np.array([0.8, 2.0, 1.0]), np.array([3.2, 2.0, 1.0])
+    assert CollisionChecker(m, 0.4).connectable(a, b)
+    wide = CollisionChecker(m, 0.6)
+    assert wide.point_free(a) and wide.point_free(b)
+    assert not wide.connectable(a, b)
+    assert make_planner("thetastar", wide).solve(a, b, time_limit=30).status.name == "NO_PATH"
+    # the door's half width, 0.5 m, is the largest radius it proves nothing for
+    assert CollisionChecker(m, 0.5).connectable(a, b)
+    assert not CollisionChecker(m, 0.51).connectable(a, b)
+    assert not wide.connectable(a, [9.0, 2.0, 1.0])  # out of the bounds: no path either
+
+
+@SETTINGS
+@given(random_maps())
+def test_connectable_never_denies_a_free_segment(args):
+    """Soundness: ends joined by a free straight segment are always found connectable."""
+    m, radius, rng = args
+    chk = CollisionChecker(m, radius)
+    hi = np.array(m.shape) * m.resolution
+    a, b = rng.random((60, 3)) * hi, rng.random((60, 3)) * hi
+    ok = chk.segments_free(a, b)
+    for p, q in zip(a[ok], b[ok], strict=True):
+        assert chk.connectable(p, q)

@@ -10,9 +10,10 @@ import edt
 import numpy as np
 import pytest
 
+from octopilot.collision import _offset_table
 from octopilot.flight.explore import Explorer, explore, make_sensor
 from octopilot.flight.sim import SimProcess
-from octopilot.mapping import LiveMap, MapBuilder, _offsets_within, known_free_reach_nb
+from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb
 from octopilot.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from octopilot.sensors import DepthCamera, rotation
 from octopilot.testzone import test_zone_map
@@ -101,7 +102,7 @@ def test_known_free_reach_matches_brute_force():
     state[rng.random(state.shape) < 0.004] = UNKNOWN
     state[:, :, :2] = UNKNOWN
     origin = np.zeros(3)
-    offsets = _offsets_within(0.3 / res + 2.0)[0]
+    offsets = _offset_table(0.3 / res + 2.0, strict=True)[0]
     for _ in range(25):
         a = rng.uniform([0.5, 0.5, 0.5], [2.5, 2.5, 1.5])
         b = rng.uniform([0.5, 0.5, 0.5], [2.5, 2.5, 1.5])
@@ -248,3 +249,69 @@ def test_explore_cli_against_the_sim(tmp_path):
     assert "true smallest clearance" in out and "WARNING" not in out
     assert (tmp_path / "built.bt").stat().st_size > 1000
     assert "plotly" in (tmp_path / "x.html").read_text()[:200000].lower()
+
+
+def _fly_offline(ex, seconds=60.0, dt=0.02):
+    """The explorer driven without a vehicle: the vehicle is where its setpoint is, its
+    heading turns towards the yaw target at 1.5 rad/s, a frame every 1/15 s."""
+    from octopilot.flight.explore import _wrap
+
+    pos, heading, t, last = ex.start.copy(), ex.yaw_target, 0.0, -1.0
+    while t < seconds and ex.status == "exploring":
+        if t - last >= 1 / 15:
+            last = t
+            ex.sense(pos, rotation(heading))
+        pos, yaw, _ = ex.advance(t, dt, pos)
+        heading += max(-1.5 * dt, min(1.5 * dt, _wrap(yaw - heading)))
+        t += dt
+        if ex.at_goal() and np.linalg.norm(pos - ex.goal) < 0.1:
+            return "reached", pos
+    return ex.status, pos
+
+
+def test_a_goal_nearer_an_obstacle_than_the_planning_radius_ends_unreachable():
+    """The goal is clear for the vehicle (0.4 m) but not for its planning radius (0.71 m):
+    once the map has seen the wall, no plan can end there; the flight ends "unreachable"
+    naming the obstacle, stopped in observed-free space (it had waited short of the goal
+    for ever: test zone B and C)."""
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 8, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (5.4, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31)
+    status, pos = _fly_offline(ex)
+    assert status == "unreachable", ex.message
+    assert "from the goal" in ex.message  # 0.6 m from the wall's face, or a cell or two less
+    d = float(ex.message.split("an obstacle ")[1].split(" m")[0])
+    assert 0.39 <= d <= 0.6 + 1e-9
+    assert ex._ball_free(pos)
+
+
+def test_a_goal_the_search_cannot_rule_out_in_time_is_proved_cut_off():
+    """A wall across the whole map with a door too narrow for the planning ball: the search
+    runs out of its time limit without exhausting the optimistic map, and the flood fill
+    (CollisionChecker.connectable) proves the goal cut off: "unreachable", not held for
+    ever (test zone D)."""
+    truth = OccupancyMap.from_boxes([(5, 5.3, -6, -0.5, 0, 3), (5, 5.3, 0.5, 6, 0, 3)],
+                                    resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31, time_limit=0.02)
+    status, _ = _fly_offline(ex, seconds=90.0)
+    assert status == "unreachable", ex.message
+    chk = ex.checker
+    assert not chk.connectable(ex.setpoint, ex.goal)
+
+
+def test_the_trusted_room_is_the_layer_of_the_start_not_the_space_above_it():
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 8, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (5, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31)
+    st = ex.live.builder.state.reshape(ex.live.builder.shape)
+
+    def ijk(p):
+        return tuple(np.floor((np.asarray(p) - ex.live.map.origin) / 0.1).astype(int))
+
+    assert st[ijk((1.2, 0.0, 1.0))] == FREE  # ahead in the start's layer: on trust
+    assert st[ijk((1.2, 0.0, 1.0 + 0.71 + 0.05))] == FREE  # the ball's top as it moves
+    assert st[ijk((0.8, 0.0, 2.0))] == UNKNOWN  # above the layer: to be seen, not trusted
+    assert st[ijk((0.0, 0.0, 2.5))] == UNKNOWN

@@ -73,3 +73,65 @@ def test_a_shorter_cast_range_keeps_the_near_returns_and_turns_the_far_ones_into
     np.testing.assert_allclose(np.sort(near.points, axis=0), np.sort(keep, axis=0), atol=1e-9)
     assert len(near.misses) == len(full.misses) + len(full.points) - len(keep)
     assert sensor.cast_limit(3.0) >= 3.0
+
+
+def test_the_decimation_filter_equals_its_twin_and_keeps_measured_depths():
+    """The compiled filter against numpy's sorted blocks; every output is the lower median of
+    a block's valid pixels: a depth some pixel measured (at an edge, one surface's or the
+    other's), NaN where no pixel returned, dropped (-1) where the pixels about the block's
+    centre see something distinctly nearer than that median."""
+    from octopilot.sensors import _decimate_nb, decimate_py
+
+    rng = np.random.default_rng(5)
+    depth = rng.uniform(0.5, 6.0, (48, 64))
+    depth[rng.random(depth.shape) < 0.3] = np.nan
+    depth[:8, :8] = np.nan  # blocks with no return at all
+    depth[8:16, 8:16] = np.where(np.arange(8)[None, :] < 3, 1.0, 4.0)  # an edge
+    for k in (2, 3, 4, 8):
+        out = np.empty((48 // k, 64 // k))
+        _decimate_nb(depth, k, 0.08, out)
+        np.testing.assert_array_equal(out, decimate_py(depth, k, 0.08))
+        assert (out == -1).any()
+        out[out == -1] = np.inf  # dropped: the checks below are on the others
+        blocks = depth[:out.shape[0] * k, :out.shape[1] * k].reshape(
+            out.shape[0], k, out.shape[1], k).transpose(0, 2, 1, 3).reshape(*out.shape, -1)
+        fin = np.isfinite(out)
+        assert np.all(np.any(blocks == out[..., None], axis=2)[fin])
+        assert np.array_equal(np.isnan(out), np.isnan(blocks).all(axis=2))
+    edge = np.full((8, 8), 4.0)
+    edge[:, :3] = 1.0  # 3 of 8 columns see a pole at 1 m, the others a wall at 4 m
+    out = np.empty((1, 1))
+    _decimate_nb(edge, 8, 0.08, out)
+    assert out[0, 0] == 4.0  # a measured 4, not 2.5 (nor a mean's 2.875)
+    edge[:, :5] = 1.0  # the pole covers the centre too: the centre ray would cross it
+    _decimate_nb(edge, 8, 0.08, out)
+    assert out[0, 0] == 1.0  # most pixels see it: its depth
+    edge[:, 3:5], edge[:, :3] = 1.0, 4.0  # a thin pole across the centre only
+    _decimate_nb(edge, 8, 0.08, out)
+    assert out[0, 0] == -1.0  # read at 4 m the centre ray would clear the pole: dropped
+
+
+def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres():
+    m = OccupancyMap.from_boxes([(3, 3.5, -4, 4, 0, 3)], resolution=0.1,
+                                bounds=[0, 12, -4, 4, 0, 3])
+    raw = DepthCamera(width=128, height=96)
+    dec = DepthCamera(width=128, height=96, decimation=4)
+    fr, fd = raw.frame(m, [1, 0, 1.5], seed=2), dec.frame(m, [1, 0, 1.5], seed=2)
+    assert fd.depth.shape == (24, 32) and len(fd.points) == 24 * 32
+    # the median of 16 Gaussian depths: about 1.25 / 4 of one's sigma
+    ratio = np.std(fd.points[:, 0] - 3.0) / np.std(fr.points[:, 0] - 3.0)
+    assert 0.2 < ratio < 0.45
+    exact = DepthCamera(width=128, height=96, decimation=4, noise=0.0).frame(m, [1, 0, 1.5])
+    np.testing.assert_allclose(exact.points[:, 0], 3.0, atol=1e-3)
+    # the rays of the filtered image pass through the blocks' centres
+    u = (np.arange(32) * 4 + 2.0 - 64.0) / dec.fx
+    np.testing.assert_allclose(exact.points_body[:32, 1], -u * exact.points_body[:32, 0],
+                               atol=1e-9)
+    back = dec.frame(m, [4, 0, 1.5])
+    assert len(back.points) == 0 and len(back.misses) == 24 * 32
+
+
+@pytest.mark.parametrize("k", [0, 9, 2.5, "4"])
+def test_a_decimation_that_is_not_a_whole_1_to_8_is_refused(k):
+    with pytest.raises(InputError, match="decimation"):
+        DepthCamera(decimation=k)

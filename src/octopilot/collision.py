@@ -298,13 +298,63 @@ def _clearance_batch(geom, pts, cap):
     return out
 
 
-def _offset_table(radius_cells: float) -> tuple[np.ndarray, np.ndarray]:
-    """All integer offsets within ``radius_cells`` sorted by length (in cells)."""
+@nb.njit(cache=True)
+def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compiled
+    """Whether cell ``b`` (3,) int64 is reached from cell ``a`` through 26-connected cells
+    of the bounds' cells whose field is at least ``need``: a flood fill over a superset of
+    the cells any free path crosses (see :meth:`CollisionChecker.connectable`). ``mark``
+    (nx, ny, nz) uint8 zeros, ``queue`` flat int64 scratch of the grid's size."""
+    field, origin, res = geom.field, geom.origin, geom.res
+    nx, ny, nz = field.shape
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    n = (nx, ny, nz)
+    for d in range(3):
+        lo[d] = max(0, int(math.floor((geom.bmin[d] - origin[d]) / res)))
+        hi[d] = min(n[d] - 1, int(math.floor((geom.bmax[d] - origin[d]) / res)))
+    for d in range(3):
+        if not (lo[d] <= a[d] <= hi[d] and lo[d] <= b[d] <= hi[d]):
+            return False
+    if field[a[0], a[1], a[2]] < need or field[b[0], b[1], b[2]] < need:
+        return False
+    head, tail = 0, 0
+    mark[a[0], a[1], a[2]] = 1
+    queue[tail] = (a[0] * ny + a[1]) * nz + a[2]
+    tail += 1
+    target = (b[0] * ny + b[1]) * nz + b[2]
+    while head < tail:
+        x = queue[head]
+        head += 1
+        if x == target:
+            return True
+        i, j, k = x // (ny * nz), (x // nz) % ny, x % nz
+        for di in range(-1, 2):
+            u = i + di
+            if u < lo[0] or u > hi[0]:
+                continue
+            for dj in range(-1, 2):
+                v = j + dj
+                if v < lo[1] or v > hi[1]:
+                    continue
+                for dk in range(-1, 2):
+                    w = k + dk
+                    if w < lo[2] or w > hi[2] or mark[u, v, w] or field[u, v, w] < need:
+                        continue
+                    mark[u, v, w] = 1
+                    queue[tail] = (u * ny + v) * nz + w
+                    tail += 1
+    return False
+
+
+def _offset_table(radius_cells: float, *,
+                  strict: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """All integer offsets within ``radius_cells`` (``strict``: strictly within) sorted by
+    length, and their lengths (in cells)."""
     n = int(math.ceil(radius_cells))
     ax = np.arange(-n, n + 1)
     g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
     d = np.sqrt((g.astype(np.float64) ** 2).sum(axis=1))
-    keep = d <= radius_cells
+    keep = d < radius_cells if strict else d <= radius_cells
     g, d = g[keep], d[keep]
     order = np.argsort(d, kind="stable")
     return np.ascontiguousarray(g[order], dtype=np.int64), np.ascontiguousarray(d[order])
@@ -429,6 +479,29 @@ class CollisionChecker:
         if len(pa) < PARALLEL_MIN_BATCH:
             return _segments_free_serial(self.geom, pa, pb)
         return _segments_free_batch(self.geom, pa, pb)
+
+    def connectable(self, a: object, b: object) -> bool:
+        """False when no collision-free path within the bounds can join ``a`` and ``b``: a
+        proof that a planner may take long to reach by search (it must exhaust the free
+        space). True: a path may exist.
+
+        The proof: a point ``p`` of cell ``c`` is no farther from the cube of ``c``'s
+        nearest blocked cell ``b`` than the two centres are apart (per axis, ``|p - b|``
+        less the half cell is at most ``|c - b|``), so a point at least ``radius`` from
+        every blocked cube lies only in cells whose field (centre to nearest blocked centre)
+        is at least ``radius``; moving on, a path goes from a cell to one sharing a face,
+        edge or corner with it. A flood fill over those cells (26 neighbours) that does not
+        reach ``b``'s cell from ``a``'s leaves no free path. 25 ms on a 2.4 M-cell grid of
+        which it floods most, where thetastar took 8 s to exhaust the same space (measured
+        on an explore map of the test zone)."""
+        pa, pb = as_point(a, "a"), as_point(b, "b")
+        m = self.map
+        ia = np.floor((pa - m.origin) / m.resolution).astype(np.int64)
+        ib = np.floor((pb - m.origin) / m.resolution).astype(np.int64)
+        need = self.radius - 1e-6  # the field is float32: a hair less
+        mark = np.zeros(m.shape, np.uint8)
+        queue = np.empty(int(np.prod(m.shape)), np.int64)
+        return bool(connectable_nb(self.geom, ia, ib, need, mark, queue))
 
     def clearance(self, points: object) -> np.ndarray:
         """``(n,)`` exact distance in metres from each point to the nearest blocked cube.

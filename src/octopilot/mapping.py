@@ -30,7 +30,7 @@ import numpy as np
 from ._jit import helper
 from ._octree_io import KEY_CENTER
 from ._validate import as_bounds, as_point
-from .collision import _cube_dist, _first_at_least
+from .collision import _cube_dist, _first_at_least, _offset_table
 from .errors import InputError
 from .occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 
@@ -533,17 +533,6 @@ def known_free_reach_nb(state, origin, res, pts, arc, s0, s1, radius,
         s = min(s + step, s1)
 
 
-def _offsets_within(cells: float) -> tuple[np.ndarray, np.ndarray]:
-    """Integer offsets strictly within ``cells`` of the origin, sorted by length (cells)."""
-    n = int(math.ceil(cells))
-    ax = np.arange(-n, n + 1)
-    g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
-    d = np.sqrt((g.astype(np.float64) ** 2).sum(axis=1))
-    keep = d < cells
-    order = np.argsort(d[keep], kind="stable")
-    return np.ascontiguousarray(g[keep][order], dtype=np.int64), d[keep][order]
-
-
 class LiveMap:
     """A vehicle's own map while it is built: :class:`MapBuilder`'s cells, the
     :class:`~octopilot.occupancy.OccupancyMap` planners read (unknown counted free: the
@@ -572,7 +561,7 @@ class LiveMap:
         if not (field_cap > resolution and math.isfinite(field_cap)):
             raise InputError(f"field cap must exceed the resolution, got {field_cap!r}")
         self.field_cap = float(np.float32(field_cap))
-        offsets, d = _offsets_within(field_cap / b.resolution)
+        offsets, d = _offset_table(field_cap / b.resolution, strict=True)
         self._offsets = offsets
         self._offdist = (d * b.resolution).astype(np.float32)
         ny, nz = b.shape[1], b.shape[2]
@@ -679,7 +668,7 @@ class LiveMap:
         """:func:`known_free_reach_nb` on this map: how far along ``path`` from ``s0`` (up to
         ``s1``) a ball of ``radius`` stays in cells observed free."""
         if radius != self._reach_radius:
-            self._reach_offsets = _offsets_within(radius / self.resolution + 2.0)[0]
+            self._reach_offsets = _offset_table(radius / self.resolution + 2.0, strict=True)[0]
             self._reach_radius = radius
         bl = self.builder
         org = (bl.origin_key - KEY_CENTER) * bl.resolution

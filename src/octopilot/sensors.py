@@ -124,14 +124,20 @@ def _cast_nb(occ, clear, origin, res, o, rot, dirs, scale, max_range,
 
 
 @nb.njit(cache=True)
-def _decimate_nb(depth, k, out):  # pragma: no cover - compiled
+def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
     """RealSense's decimation filter: each ``k`` x ``k`` block of ``depth`` (NaN: no
-    return) becomes the lower median of its valid pixels (NaN if it has none). The lower
-    median is a depth some pixel measured: at an edge it is one surface's or the other's,
-    never a point floating between them (the mean, or the mean of the two middle values,
-    would be)."""
+    return) becomes the lower median of its valid pixels (NaN if it has none), to be read
+    along the ray through the block's centre. The lower median is a depth some pixel
+    measured: at an edge it is one surface's or the other's, never a point floating between
+    them (the mean, or the mean of the two middle values, would be).
+
+    A block whose central pixels (those around its centre ray) see a surface nearer than
+    ``(1 - edge)`` times the median is an edge the centre ray may cross in front of the
+    surface most pixels see: read at the median, that ray would clear the nearer surface's
+    cells. Such a block is dropped (-1): neither a return nor a miss."""
     h, w = out.shape
     buf = np.empty(k * k)
+    c0, c1 = (k - 1) // 2, k // 2
     for bi in range(h):
         for bj in range(w):
             n = 0
@@ -146,17 +152,31 @@ def _decimate_nb(depth, k, out):  # pragma: no cover - compiled
                             m -= 1
                         buf[m] = v
                         n += 1
-            out[bi, bj] = buf[(n - 1) // 2] if n > 0 else np.nan
+            if n == 0:
+                out[bi, bj] = np.nan
+                continue
+            med = buf[(n - 1) // 2]
+            near = np.inf
+            for a in (bi * k + c0, bi * k + c1):
+                for b in (bj * k + c0, bj * k + c1):
+                    v = depth[a, b]
+                    if v < near:  # False for NaN
+                        near = v
+            out[bi, bj] = -1.0 if near < med * (1.0 - edge) else med
 
 
-def decimate_py(depth: np.ndarray, k: int) -> np.ndarray:
-    """Plain twin of the decimation filter (numpy's ``nanmedian`` of sorted blocks)."""
+def decimate_py(depth: np.ndarray, k: int, edge: float) -> np.ndarray:
+    """Plain twin of the decimation filter (numpy's sort of the blocks)."""
     h, w = depth.shape[0] // k, depth.shape[1] // k
-    blocks = depth[:h * k, :w * k].reshape(h, k, w, k).transpose(0, 2, 1, 3).reshape(h, w, -1)
-    srt = np.sort(blocks, axis=2)  # NaN sorts last
-    n = np.count_nonzero(~np.isnan(blocks), axis=2)
-    low = np.take_along_axis(srt, np.maximum(n - 1, 0)[..., None] // 2, axis=2)[..., 0]
-    return np.where(n > 0, low, np.nan)
+    blocks = depth[:h * k, :w * k].reshape(h, k, w, k).transpose(0, 2, 1, 3)
+    srt = np.sort(blocks.reshape(h, w, -1), axis=2)  # NaN sorts last
+    n = np.count_nonzero(~np.isnan(srt), axis=2)
+    med = np.take_along_axis(srt, np.maximum(n - 1, 0)[..., None] // 2, axis=2)[..., 0]
+    c = sorted({(k - 1) // 2, k // 2})
+    with np.errstate(invalid="ignore"):
+        near = np.fmin.reduce(blocks[:, :, c][:, :, :, c].reshape(h, w, -1), axis=2)
+        out = np.where(near < med * (1.0 - edge), -1.0, med)
+    return np.where(n > 0, out, np.nan)
 
 
 def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
@@ -176,6 +196,12 @@ def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
             out[r] = ts[int(np.argmax(hit))]
     return out
 
+
+#: how much nearer than a block's median its central pixels may see before the block counts
+#: as an edge and is dropped (decimation): three sigmas of depth noise plus 2% of the depth
+#: (a surface seen at 20 deg changes its depth by that much between the centre and the
+#: central pixels of a 4 x 4 block)
+EDGE_SIGMAS, EDGE_FLOOR = 3.0, 0.02
 
 #: rays per thread below which one thread casts them all
 _THREAD_MIN_RAYS = 8192
@@ -335,16 +361,20 @@ class DepthCamera:
             depth[hit] = d + rng.standard_normal(len(hit)) * (self.noise * d)
         depth[~((depth >= self.min_range) & (depth <= self.max_range))] = np.nan  # NaN, inf
         ray_z, dirs = self._ray_z, self._dirs
+        miss = np.isnan(depth)
         if self.decimation > 1:
             out = np.empty((self.out_height, self.out_width))
-            _decimate_nb(depth.reshape(self.height, self.width), self.decimation, out)
+            _decimate_nb(depth.reshape(self.height, self.width), self.decimation,
+                         EDGE_SIGMAS * self.noise + EDGE_FLOOR, out)
             depth = out.ravel()
             ray_z, dirs = self._out_ray_z, self._out_dirs
+            miss = np.isnan(depth)
+            depth[depth < 0] = np.nan  # dropped edge blocks: neither a return nor a miss
         ok = np.isfinite(depth)
         dk = depth[ok]
         pts_b = ray_z[ok] * dk[:, None]
         pts_w = p[None, :] + pts_b @ r.T
-        misses = dirs[~ok] @ r.T
+        misses = dirs[miss] @ r.T
         return SensorFrame(p, r, pts_w, pts_b, misses, self.max_range,
                            depth.reshape(self.out_height, self.out_width).astype(np.float32))
 

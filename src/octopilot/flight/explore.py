@@ -19,11 +19,12 @@ Safety rule (stated, and checked by :meth:`Explorer.setpoint_gate` on every setp
   each side); where nothing ahead can be observed it stops, turns a full circle to look, and
   then plans through observed-free space only;
 - the take-off column above the start, and a ball around the start (:func:`start_room`:
-  1.4 m for the depth camera and a 0.45 m ball at 0.1 m), are the one space taken on trust:
-  the operator puts the vehicle where it can take off and start moving (a forward camera
-  cannot see straight up, nor the top, bottom and sides of the vehicle's own ball until it
-  has moved most of a metre). They are marked
-  observed free before the flight, where the first frames have not seen otherwise.
+  1.4 m for the depth camera and a 0.45 m ball at 0.1 m) cut to the layer the vehicle's ball
+  sweeps at the start's height, are the one space taken on trust: the operator puts the
+  vehicle where it can take off and start moving (a forward camera cannot see straight up,
+  nor the top, bottom and sides of the vehicle's own ball until it has moved most of a
+  metre). They are marked observed free before the flight; what a frame then sees occupied
+  there is occupied. A climb beside the start is not taken on trust.
 
 Replanning: when a frame makes the rest of the plan collide on the vehicle's map, every
 ``replan_period`` seconds of vehicle time (the map grew), and when the setpoint is held.
@@ -66,6 +67,8 @@ BRAKED = 0.15
 MAX_BLIND_VETOES = 6
 #: how far ahead along the plan the vehicle looks (its yaw target), m
 LOOK_AHEAD = 1.5
+#: how many times a held vehicle's replan may double its time limit after running out of it
+HELD_DOUBLINGS = 4
 #: metres beyond which returns clear space but mark nothing: the raw depth noise there is
 #: 0.1 m, a cell (2% of 5 m), the filtered noise under a third of it
 MAP_RANGE = 5.0
@@ -342,8 +345,13 @@ class Explorer:
         self.live.mark_free(self.live.cells_near_segment(
             self.takeoff, self.start, self.r_plan + 0.5 * res))
         self.trusted_room = start_room(self.r_plan, res, float(sensor.half_vfov))
-        self.live.mark_free(self.live.cells_near_segment(self.start, self.start,
-                                                         self.trusted_room))
+        room = self.live.cells_near_segment(self.start, self.start, self.trusted_room)
+        # ... but only in the layer the vehicle's ball sweeps at the start's height: trusting
+        # the room above let a plan climb beside the start into a pillar never seen (the
+        # camera sees 29 deg up; a flight of test zone D touched it, clearance 0.399 m)
+        zc = self.live.map.origin[2] + (np.unravel_index(room, self.live.builder.shape)[2]
+                                        + 0.5) * res
+        self.live.mark_free(room[np.abs(zc - self.start[2]) < self.r_plan + res])
         self.checker = CollisionChecker(self.live.map, self.r_search)
         self.path: np.ndarray = np.stack([self.start, self.start])
         self.arc = _arc(self.path)
@@ -354,6 +362,7 @@ class Explorer:
         self.frame_ms: list[tuple[float, float, float]] = []
         self.t_plan = -math.inf
         self.no_path = 0
+        self.timeouts = 0  # replans in a row that ran out of time
         self.status = "exploring"
         self.message = ""
         self.need_replan = True
@@ -446,6 +455,12 @@ class Explorer:
         t0 = time.perf_counter()
         chk = CollisionChecker(self.live.map, self.r_search)
         lead: list[np.ndarray] = []
+        if not chk.point_free(self.goal, count=False):
+            # the map has seen an obstacle within the planning radius of the goal: no plan
+            # can end there, as none can through a wall (the old plan would hold the vehicle
+            # short of it for ever)
+            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
+            return self._no_path(here, float(chk.clearance(self.goal.reshape(1, 3))[0]))
         if not chk.point_free(here, count=False):
             out = self._escape_point(chk, here)
             if out is None:
@@ -453,23 +468,27 @@ class Explorer:
                 self._retreat()
                 return False
             lead, here = [self.setpoint], out
+        # held still, a search that ran out of time gets twice as long the next time, up to
+        # 16x (4.8 s): hovering costs nothing, and the plan it waits for may need the search
+        # to cover most of the map (warehouse flights held for ever at 0.3 s a try)
+        limit = self.time_limit * 2.0 ** (min(self.timeouts, HELD_DOUBLINGS)
+                                          if self.v < BRAKED else 0)
         try:
             pl = make_planner(self.planner_name, chk, **self.planner_options)
             res = pl.solve(here, self.goal, seed=int(self.rng.integers(1 << 31)),
-                           time_limit=self.time_limit)
+                           time_limit=limit)
         except PlanningError:
             self.replan_ms.append(1e3 * (time.perf_counter() - t0))
             return False
+        self.timeouts = self.timeouts + 1 if res.status.name == "TIMEOUT" else 0
+        if res.status.name == "TIMEOUT" and not chk.connectable(here, self.goal):
+            # out of time, but the goal is cut off: what the search would prove given
+            # seconds (a flood fill proves it in tens of milliseconds)
+            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
+            return self._no_path(here)
         self.replan_ms.append(1e3 * (time.perf_counter() - t0))
         if res.status.name == "NO_PATH":
-            self.no_path += 1
-            if self.no_path >= 2:
-                self.status = "unreachable"
-                vetoed = (f" ({self.vetoed} cells it could not observe vetoed)"
-                          if self.vetoed else "")
-                self.message = (f"goal unreachable: the map built so far has no path for radius "
-                                f"{self.r_plan:g} m{vetoed}; stopped at {here.round(2).tolist()}")
-            return False
+            return self._no_path(here)
         if not res:
             return False
         self.no_path = 0
@@ -480,6 +499,21 @@ class Explorer:
         self.plans.append(self.path.copy())
         self._brake_if_turning(t)
         return True
+
+    def _no_path(self, here: np.ndarray, goal_clearance: float | None = None) -> bool:
+        """A plan that could not be: the second in a row ends the flight "unreachable"
+        (``goal_clearance``: the goal itself is too near an observed obstacle). False."""
+        self.no_path += 1
+        if self.no_path >= 2:
+            self.status = "unreachable"
+            vetoed = f" ({self.vetoed} cells it could not observe vetoed)" if self.vetoed else ""
+            why = (f"the map built so far has no path for radius {self.r_plan:g} m"
+                   if goal_clearance is None else
+                   f"the map built so far has an obstacle {goal_clearance:.3f} m from the goal,"
+                   f" nearer than the {self.checker.radius + self.checker.tol:.3f} m a plan's "
+                   f"end keeps (radius {self.r_plan:g} m)")
+            self.message = f"goal unreachable: {why}{vetoed}; stopped at {here.round(2).tolist()}"
+        return False
 
     # -- the setpoint -------------------------------------------------------------------------
     def reach(self, s_to: float) -> float:
