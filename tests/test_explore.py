@@ -315,3 +315,28 @@ def test_the_trusted_room_is_the_layer_of_the_start_not_the_space_above_it():
     assert st[ijk((1.2, 0.0, 1.0 + 0.71 + 0.05))] == FREE  # the ball's top as it moves
     assert st[ijk((0.8, 0.0, 2.0))] == UNKNOWN  # above the layer: to be seen, not trusted
     assert st[ijk((0.0, 0.0, 2.5))] == UNKNOWN
+
+
+def test_the_setpoint_neither_leaps_after_a_stall_nor_feeds_forward_faster_than_it_moves():
+    """The feed-forward sent is the speed the setpoint really moves at (held at the edge of
+    what is observed free it moves slower than its speed v), and a long gap between calls
+    (the caller busy) advances it by at most MAX_STEP seconds' worth."""
+    from octopilot.flight.explore import MAX_STEP
+
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 12, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (10, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.05)
+    ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
+    assert ex.replan(0.0)
+    prev, t, dt = ex.setpoint.copy(), 0.0, 1 / 30
+    for i in range(400):
+        t += dt
+        gap = 2.0 if i == 60 else dt  # one stall of 2 s
+        point, _, vel = ex.advance(t, gap, prev)
+        step = float(np.linalg.norm(point - prev))
+        assert float(np.linalg.norm(vel)) <= step / min(gap, MAX_STEP) + 1e-9
+        if i == 60:
+            assert step <= MAX_STEP * ex.speed + 1e-9
+        prev = point
+    assert float(np.linalg.norm(vel)) < 1e-9  # stopped at the edge of the observed 5 m

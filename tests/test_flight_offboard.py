@@ -227,6 +227,29 @@ def test_setpoints_on_the_wire_carry_the_velocity_feedforward(autopilot):
         assert xs >= set(range(10, 20))
 
 
+def test_a_setpoint_nobody_renews_is_streamed_without_its_feedforward(autopilot):
+    """The caller busy (a long replan): after FEED_FORWARD_STALE the stream holds the last
+    position instead of flying on through it at the feed-forward's speed; a new setpoint
+    brings the feed-forward back."""
+    from octopilot.flight.offboard import FEED_FORWARD_STALE
+
+    with OffboardClient(f"udpin:127.0.0.1:{autopilot.client_port}", setpoint_rate=20.0,
+                        heartbeat_timeout=3.0) as client:
+        client.set_setpoint([1.0, 2.0, -3.0], 0.5, velocity=[1.0, 0.0, 0.0])
+        client.start_stream()
+        t0 = time.monotonic()
+        n = len(autopilot.wait_setpoints(1))
+        time.sleep(FEED_FORWARD_STALE + 0.25)
+        msgs = autopilot.wait_setpoints(n + 1)
+        late = msgs[-1]
+        assert time.monotonic() - t0 > FEED_FORWARD_STALE
+        assert late.type_mask == 2552 and [late.vx, late.vy, late.vz] == [0.0, 0.0, 0.0]
+        assert [late.x, late.y, late.z] == pytest.approx([1.0, 2.0, -3.0])
+        client.set_setpoint([1.1, 2.0, -3.0], 0.5, velocity=[1.0, 0.0, 0.0])
+        m = autopilot.wait_setpoints(len(msgs) + 1)[-1]
+        assert m.type_mask == 2496 and m.vx == pytest.approx(1.0)
+
+
 def test_vehicle_killed_mid_flight(door_world, door_path, sim_factory):
     chk, _ = door_world
     sim = sim_factory()

@@ -79,7 +79,7 @@ def test_the_decimation_filter_equals_its_twin_and_keeps_measured_depths():
     """The compiled filter against numpy's sorted blocks; every output is the lower median of
     a block's valid pixels: a depth some pixel measured (at an edge, one surface's or the
     other's), NaN where no pixel returned, dropped (-1) where the pixels about the block's
-    centre see something distinctly nearer than that median."""
+    centre do not all see that median's surface."""
     from octopilot.sensors import _decimate_nb, decimate_py
 
     rng = np.random.default_rng(5)
@@ -109,6 +109,9 @@ def test_the_decimation_filter_equals_its_twin_and_keeps_measured_depths():
     edge[:, 3:5], edge[:, :3] = 1.0, 4.0  # a thin pole across the centre only
     _decimate_nb(edge, 8, 0.08, out)
     assert out[0, 0] == -1.0  # read at 4 m the centre ray would clear the pole: dropped
+    edge[:, :4], edge[:, 4:] = 4.0, 1.0  # half and half, the pole's edge through the centre
+    _decimate_nb(edge, 8, 0.08, out)
+    assert out[0, 0] == -1.0  # the median is the pole's 1 m, the centre ray may pass beside it
 
 
 def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres():

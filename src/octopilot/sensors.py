@@ -131,10 +131,13 @@ def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
     measured: at an edge it is one surface's or the other's, never a point floating between
     them (the mean, or the mean of the two middle values, would be).
 
-    A block whose central pixels (those around its centre ray) see a surface nearer than
-    ``(1 - edge)`` times the median is an edge the centre ray may cross in front of the
-    surface most pixels see: read at the median, that ray would clear the nearer surface's
-    cells. Such a block is dropped (-1): neither a return nor a miss."""
+    A block whose four central pixels (those around its centre ray) do not all see the
+    median's surface, within ``edge`` times the median, is an edge: a central pixel nearer
+    means the centre ray may cross a nearer surface (read at the median it would clear that
+    surface's cells), one farther or with no return that it may pass beside the surface the
+    median belongs to (the point would mark a cell beside the object: a column of such cells
+    beside a shelf's edge closed a warehouse aisle). Such a block is dropped (-1): neither a
+    return nor a miss."""
     h, w = out.shape
     buf = np.empty(k * k)
     c0, c1 = (k - 1) // 2, k // 2
@@ -156,13 +159,12 @@ def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
                 out[bi, bj] = np.nan
                 continue
             med = buf[(n - 1) // 2]
-            near = np.inf
+            agree = True
             for a in (bi * k + c0, bi * k + c1):
                 for b in (bj * k + c0, bj * k + c1):
-                    v = depth[a, b]
-                    if v < near:  # False for NaN
-                        near = v
-            out[bi, bj] = -1.0 if near < med * (1.0 - edge) else med
+                    if not abs(depth[a, b] - med) <= edge * med:  # NaN disagrees
+                        agree = False
+            out[bi, bj] = med if agree else -1.0
 
 
 def decimate_py(depth: np.ndarray, k: int, edge: float) -> np.ndarray:
@@ -173,10 +175,10 @@ def decimate_py(depth: np.ndarray, k: int, edge: float) -> np.ndarray:
     n = np.count_nonzero(~np.isnan(srt), axis=2)
     med = np.take_along_axis(srt, np.maximum(n - 1, 0)[..., None] // 2, axis=2)[..., 0]
     c = sorted({(k - 1) // 2, k // 2})
+    centre = blocks[:, :, c][:, :, :, c].reshape(h, w, -1)
     with np.errstate(invalid="ignore"):
-        near = np.fmin.reduce(blocks[:, :, c][:, :, :, c].reshape(h, w, -1), axis=2)
-        out = np.where(near < med * (1.0 - edge), -1.0, med)
-    return np.where(n > 0, out, np.nan)
+        agree = (np.abs(centre - med[..., None]) <= edge * med[..., None]).all(axis=2)
+    return np.where(n > 0, np.where(agree, med, -1.0), np.nan)
 
 
 def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
@@ -197,10 +199,10 @@ def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
     return out
 
 
-#: how much nearer than a block's median its central pixels may see before the block counts
-#: as an edge and is dropped (decimation): three sigmas of depth noise plus 2% of the depth
-#: (a surface seen at 20 deg changes its depth by that much between the centre and the
-#: central pixels of a 4 x 4 block)
+#: how far from a block's median its central pixels may see before the block counts as an
+#: edge and is dropped (decimation): three sigmas of depth noise plus 2% of the depth (a
+#: surface seen at 20 deg changes its depth by that much between the centre and the central
+#: pixels of a 4 x 4 block)
 EDGE_SIGMAS, EDGE_FLOOR = 3.0, 0.02
 
 #: rays per thread below which one thread casts them all

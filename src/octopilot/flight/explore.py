@@ -67,6 +67,8 @@ BRAKED = 0.15
 MAX_BLIND_VETOES = 6
 #: how far ahead along the plan the vehicle looks (its yaw target), m
 LOOK_AHEAD = 1.5
+#: the longest step the setpoint takes in one call of :meth:`Explorer.advance`, s
+MAX_STEP = 0.1
 #: how many times a held vehicle's replan may double its time limit after running out of it
 HELD_DOUBLINGS = 4
 #: metres beyond which returns clear space but mark nothing: the raw depth noise there is
@@ -547,7 +549,12 @@ class Explorer:
     def advance(self, t: float, dt: float, position: np.ndarray,
                 velocity: np.ndarray | None = None) -> tuple[np.ndarray, float, np.ndarray]:
         """The next setpoint ``(point, yaw, velocity)`` (world ENU) after ``dt`` vehicle
-        seconds, the vehicle (estimated) at ``position`` moving at ``velocity``."""
+        seconds, the vehicle (estimated) at ``position`` moving at ``velocity``. A ``dt``
+        above :data:`MAX_STEP` (the caller was busy: a long replan, a slow frame) counts as
+        that much: the setpoint never jumps ahead of a vehicle that could not follow it (a
+        maze flight's setpoint leapt 0.5 m after a stall; the vehicle, 0.8 m behind at 1.5
+        m/s, overshot it when it stopped and touched a wall)."""
+        dt = min(dt, MAX_STEP)
         if self.status != "exploring":
             self.v = 0.0
             return self.setpoint, self.yaw_target, np.zeros(3)
@@ -597,7 +604,12 @@ class Explorer:
         # straight piece of the plan, the very segment the gate checks
         k = int(np.searchsorted(self.arc, self.s, side="right"))
         nxt = float(self.arc[k]) if k < len(self.arc) else length
+        s_before = self.s
         self.s = min(self.s + self.v * dt, max(s_free, self.s), length, nxt)
+        # the feed-forward is the speed the setpoint really moves at: held at the edge of
+        # what is observed free, or at a vertex, it moves slower than v (a feed-forward of v
+        # there carried a maze flight's vehicle 0.66 m ahead of its setpoint)
+        moved = (self.s - s_before) / dt if dt > 0 else 0.0
         if self.v < 0.02 and not (self.s >= length - 1e-6 and float(
                 np.linalg.norm(self.path[-1] - self.goal)) < 1e-6):
             if self.hold_since is None:
@@ -632,7 +644,7 @@ class Explorer:
             del self.history[:-400]
         tangent = _point_at(self.path, self.arc, self.s + 0.05) - point
         n = float(np.linalg.norm(tangent))
-        vel = tangent / n * self.v if n > 1e-9 else np.zeros(3)
+        vel = tangent / n * min(self.v, moved) if n > 1e-9 else np.zeros(3)
         return point, self.yaw_target, vel
 
     def _brake_if_turning(self, t: float) -> None:

@@ -41,6 +41,10 @@ __all__ = ["OffboardClient", "VehicleState", "MAV_RESULT_NAMES", "decode_param_v
 
 DEFAULT_CONNECT = "udpin:0.0.0.0:14540"
 
+#: seconds after which the stream sends a setpoint not renewed by ``set_setpoint`` without
+#: its velocity feed-forward (five periods of the 20 Hz stream)
+FEED_FORWARD_STALE = 0.25
+
 #: ``SET_POSITION_TARGET_LOCAL_NED.type_mask`` using position, velocity and yaw: the
 #: acceleration (64, 128, 256) and yaw-rate (2048) ignore bits set, nothing else (no FORCE,
 #: 512). PX4 (v1.14 ``MavlinkReceiver::handle_message_set_position_target_local_ned``) turns
@@ -204,6 +208,7 @@ class OffboardClient:
         self._threads: list[threading.Thread] = []
         self._setpoint: tuple[np.ndarray, float, np.ndarray | None] | None = None
         self._t_setpoint_sent = -math.inf
+        self._t_setpoint_set = -math.inf  # when set_setpoint last gave a setpoint
         self._streaming = False
         self._stream_started = math.inf
         self._custom_mode = 0
@@ -365,8 +370,13 @@ class OffboardClient:
                         # a setpoint that set_setpoint sent lately counts for this period
                         due = now - self._t_setpoint_sent >= 0.5 * period
                         sp = self._setpoint if self._streaming and due else None
+                        stale = now - self._t_setpoint_set > FEED_FORWARD_STALE
                     if sp is not None:
-                        self._send_setpoint(*sp)
+                        # a setpoint nobody has renewed lately is held, not flown through:
+                        # its velocity feed-forward would carry the vehicle past it (the
+                        # controller settles where the position term cancels it, ~1 m
+                        # beyond at 1 m/s) while the caller is busy (a long replan)
+                        self._send_setpoint(sp[0], sp[1], None if stale else sp[2])
                 next_sp = max(next_sp + period, time.monotonic())
             self._stop.wait(max(min(next_sp, next_hb) - time.monotonic(), 0.0))
 
@@ -462,6 +472,7 @@ class OffboardClient:
                              f"velocity {None if v is None else v.tolist()}")
         with self._lock:
             self._setpoint = (p, float(yaw), v)
+            self._t_setpoint_set = time.monotonic()
             streaming = self._streaming
         if streaming and self._stream_gate.acquire(timeout=0.05):
             try:
