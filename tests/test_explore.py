@@ -340,3 +340,16 @@ def test_the_setpoint_neither_leaps_after_a_stall_nor_feeds_forward_faster_than_
             assert step <= MAX_STEP * ex.speed + 1e-9
         prev = point
     assert float(np.linalg.norm(vel)) < 1e-9  # stopped at the edge of the observed 5 m
+
+
+def test_a_start_in_a_corridor_narrower_than_the_planning_ball_ends_unreachable():
+    """1.2 m between two walls: room for the 0.4 m vehicle, not for its 0.71 m planning
+    ball. No plan can start, nothing observed free leads out: "unreachable", not "stuck"
+    (test zone C's start lies so)."""
+    truth = OccupancyMap.from_boxes([(-1, 8, -3, -0.6, 0, 3), (-1, 8, 0.6, 3, 0, 3)],
+                                    resolution=0.1, bounds=[-1, 8, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (6, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31)
+    status, _ = _fly_offline(ex)
+    assert status == "unreachable", ex.message
+    assert "no plan can start" in ex.message

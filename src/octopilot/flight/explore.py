@@ -625,6 +625,19 @@ class Explorer:
                         position, s_free, every=True):
                     self.blind_vetoes += 1
                     self.need_replan = True
+                elif not self.checker.point_free(self.setpoint, count=False):
+                    # no plan can start here, and no observed-free way leads to where one
+                    # can (escape and retreat found none): for this planning radius the goal
+                    # is out of reach from here (a start in a corridor narrower than the
+                    # planning ball: test zone C)
+                    c = float(self.checker.clearance(self.setpoint.reshape(1, 3))[0])
+                    self.status = "unreachable"
+                    self.message = (
+                        f"goal unreachable: no plan can start where the vehicle is (an obstacle "
+                        f"{c:.3f} m away, nearer than the "
+                        f"{self.checker.radius + self.checker.tol:.3f} m a plan keeps, radius "
+                        f"{self.r_plan:g} m) and no observed-free way leads out; stopped at "
+                        f"{self.setpoint.round(2).tolist()}")
                 else:
                     self.status = "stuck"
                     self.message = (f"stuck: the way ahead stays unobserved (a look around "
