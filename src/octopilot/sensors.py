@@ -52,10 +52,11 @@ def rotation(yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndar
 def _cast_nb(occ, clear, origin, res, o, rot, dirs, scale, max_range,
              out):  # pragma: no cover - compiled
     """Range of each unit ray ``rot @ dirs[r]`` times ``scale[r]`` (``inf``: nothing within
-    ``max_range`` or the grid). The rays are turned here, one by one: a (n, 3) product in
-    numpy cost a fifth as much again as the cast of a depth frame (measured). The traversal
-    is written out in this one loop: the same code as a helper returning each range ran 25%
-    slower (measured)."""
+    ``max_range`` or the grid). The rays are turned here, one by one, rather than by a
+    (n, 3) product in numpy (on a warehouse depth frame the numpy around the cast, that
+    product among it, took 6 of the frame's 18.6 ms, measured). The traversal is written out
+    in this one loop: the same code as a helper returning each range ran 25% slower
+    (median 20 against 16 ms a frame on one thread, measured)."""
     nx, ny, nz = occ.shape
     # from a point of cell (i, j, k) to the nearest occupied cell's boundary: at least its
     # clearance (centre to centre) less half a diagonal at each end
@@ -120,7 +121,6 @@ def _cast_nb(occ, clear, origin, res, o, rot, dirs, scale, max_range,
             out[r] = np.inf
         else:  # inside the cell hit, not on its face
             out[r] = (out[r] + 1e-4 * res) * scale[r]
-
 
 
 @nb.njit(cache=True)
@@ -210,41 +210,38 @@ _THREAD_MIN_RAYS = 8192
 
 
 def cast_rays(occupancy, origin: object, dirs: np.ndarray, max_range: float, *,
-              threads: int | None = None) -> np.ndarray:
+              threads: int | None = None, rot: np.ndarray | None = None,
+              scale: np.ndarray | None = None) -> np.ndarray:
     """Ranges (metres, ``inf`` for no return) of unit rays ``dirs`` (n, 3) from ``origin``
     against the occupied cells of ``occupancy``; ``threads`` (default: the machine's cores, at
     most 4) share the rays of a large frame: 1.5-1.65x on this 2-core machine's depth frames
-    (17.8 -> 10.8 ms and 15.9 -> 10.6 ms a frame, measured)."""
+    (17.8 -> 10.8 ms and 15.9 -> 10.6 ms a frame, measured). ``rot`` (3, 3): the rays are
+    ``rot @ dirs[r]`` (turned in the kernel); ``scale`` (n,): each range comes back times it
+    (a camera's depth along its axis)."""
     o = as_point(origin, "sensor origin")
     if not occupancy.contains(o):
         raise InputError(f"sensor origin {o.round(3).tolist()} is outside the map")
     d = np.ascontiguousarray(dirs, dtype=np.float64).reshape(-1, 3)
+    r = np.eye(3) if rot is None else np.ascontiguousarray(rot, dtype=np.float64)
+    f = np.ones(len(d)) if scale is None else np.ascontiguousarray(scale, dtype=np.float64)
     out = np.empty(len(d))
-    occ = occupancy.occupied  # computed once per map, not per frame
-    # the clearance field is to blocked cells; here only occupied cells stop a ray, and
-    # unknown ones counted as blocked only make leaps shorter (still exact)
-    clear = occupancy.clearance_field
-    _split_rays(_cast_nb, (occ, clear, occupancy.origin, float(occupancy.resolution), o,
-                           np.eye(3)), (d, np.ones(len(d))), (float(max_range),), out, threads)
-    return out
-
-
-def _split_rays(kernel, head: tuple, per_ray: tuple, tail: tuple, out: np.ndarray,
-                threads: int | None) -> None:
-    """Run ``kernel(*head, *per_ray, *tail, out)`` with the per-ray arrays and ``out`` cut
-    into one run of rays per thread (``threads``, default the machine's cores, at most 4;
-    one thread for fewer than :data:`_THREAD_MIN_RAYS` rays a thread)."""
+    # occupied: computed once per map, not per frame; the clearance field is to blocked
+    # cells, here only occupied cells stop a ray, and unknown ones counted as blocked only
+    # make leaps shorter (still exact)
+    args = (occupancy.occupied, occupancy.clearance_field, occupancy.origin,
+            float(occupancy.resolution), o, r)
     from ._threads import pool, workers
 
-    n = min(workers(threads), max(1, len(out) // _THREAD_MIN_RAYS))
+    n = min(workers(threads), max(1, len(d) // _THREAD_MIN_RAYS))
     if n == 1:
-        kernel(*head, *per_ray, *tail, out)
-        return
-    cuts = np.linspace(0, len(out), n + 1).astype(int)
-    jobs = [pool(n).submit(kernel, *head, *(a[lo:hi] for a in per_ray), *tail, out[lo:hi])
+        _cast_nb(*args, d, f, float(max_range), out)
+        return out
+    cuts = np.linspace(0, len(d), n + 1).astype(int)
+    jobs = [pool(n).submit(_cast_nb, *args, d[lo:hi], f[lo:hi], float(max_range), out[lo:hi])
             for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
     for j in jobs:
         j.result()
+    return out
 
 
 @dataclass(frozen=True)
@@ -346,16 +343,11 @@ class DepthCamera:
         cast). With ``decimation`` k > 1 the points, misses and depth image are those of the
         filtered (h / k, w / k) image."""
         p = as_point(position, "camera position")
-        if not occupancy.contains(p):
-            raise InputError(f"sensor origin {p.round(3).tolist()} is outside the map")
         r = np.eye(3) if rot is None else np.asarray(rot, dtype=np.float64).reshape(3, 3)
         limit = self.max_range if cast_range is None else min(self.max_range,
                                                                 float(cast_range))
-        depth = np.empty(len(self._dirs))
-        _split_rays(_cast_nb, (occupancy.occupied, occupancy.clearance_field,
-                                occupancy.origin, float(occupancy.resolution), p,
-                                np.ascontiguousarray(r)),
-                    (self._dirs, self._inv_norm), (limit * self._norm_max,), depth, threads)
+        depth = cast_rays(occupancy, p, self._dirs, limit * self._norm_max, threads=threads,
+                          rot=r, scale=self._inv_norm)  # depth along the optical axis
         if self.noise > 0:
             rng = rng_from_seed(seed)
             hit = np.flatnonzero(np.isfinite(depth))
@@ -363,15 +355,14 @@ class DepthCamera:
             depth[hit] = d + rng.standard_normal(len(hit)) * (self.noise * d)
         depth[~((depth >= self.min_range) & (depth <= self.max_range))] = np.nan  # NaN, inf
         ray_z, dirs = self._ray_z, self._dirs
-        miss = np.isnan(depth)
         if self.decimation > 1:
             out = np.empty((self.out_height, self.out_width))
             _decimate_nb(depth.reshape(self.height, self.width), self.decimation,
                          EDGE_SIGMAS * self.noise + EDGE_FLOOR, out)
             depth = out.ravel()
             ray_z, dirs = self._out_ray_z, self._out_dirs
-            miss = np.isnan(depth)
-            depth[depth < 0] = np.nan  # dropped edge blocks: neither a return nor a miss
+        miss = np.isnan(depth)
+        depth[depth < 0] = np.nan  # dropped edge blocks: neither a return nor a miss
         ok = np.isfinite(depth)
         dk = depth[ok]
         pts_b = ray_z[ok] * dk[:, None]

@@ -79,6 +79,11 @@ MAP_RANGE = 5.0
 DECIMATION = 4
 
 
+def _kind(sensor: Any) -> str:
+    """``lidar`` or ``depth``: what kind of sensor ``sensor`` is."""
+    return "lidar" if type(sensor).__name__ == "Lidar" else "depth"
+
+
 def start_room(radius: float, resolution: float, half_vfov: float) -> float:
     """Radius of the ball around the start taken on trust: the cells the vehicle's ball
     touches reach ``radius + sqrt(3) res`` above and below it, and a sensor that sees at most
@@ -310,8 +315,8 @@ class Explorer:
         self.r_search = self.r_plan
         b = truth.bounds
         if map_range is None:  # a depth camera's noise grows with depth, a lidar's does not
-            map_range = min(MAP_RANGE, sensor.max_range) if hasattr(sensor, "fx") \
-                else sensor.max_range
+            map_range = sensor.max_range if _kind(sensor) == "lidar" \
+                else min(MAP_RANGE, sensor.max_range)
         rng = float(map_range)
         if not (rng > 0 and math.isfinite(rng)):
             raise InputError(f"the mapping range must be positive, got {map_range!r}")
@@ -447,26 +452,31 @@ class Explorer:
 
     def replan(self, t: float) -> bool:
         """Plan from the setpoint to the goal on the vehicle's map; adopt it when found.
-        Returns whether a new plan was adopted."""
+        Returns whether a new plan was adopted. Each call's wall time goes to
+        :attr:`replan_ms`."""
+        self.t_plan = t
+        self.need_replan = False
+        t0 = time.perf_counter()
+        try:
+            return self._replan(t)
+        finally:
+            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def _replan(self, t: float) -> bool:
         from ..collision import CollisionChecker
         from ..planners import make_planner
 
         here = self.setpoint
-        self.t_plan = t
-        self.need_replan = False
-        t0 = time.perf_counter()
         chk = CollisionChecker(self.live.map, self.r_search)
         lead: list[np.ndarray] = []
         if not chk.point_free(self.goal, count=False):
             # the map has seen an obstacle within the planning radius of the goal: no plan
             # can end there, as none can through a wall (the old plan would hold the vehicle
             # short of it for ever)
-            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
             return self._no_path(here, float(chk.clearance(self.goal.reshape(1, 3))[0]))
         if not chk.point_free(here, count=False):
             out = self._escape_point(chk, here)
             if out is None:
-                self.replan_ms.append(1e3 * (time.perf_counter() - t0))
                 self._retreat()
                 return False
             lead, here = [self.setpoint], out
@@ -480,15 +490,12 @@ class Explorer:
             res = pl.solve(here, self.goal, seed=int(self.rng.integers(1 << 31)),
                            time_limit=limit)
         except PlanningError:
-            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
             return False
         self.timeouts = self.timeouts + 1 if res.status.name == "TIMEOUT" else 0
         if res.status.name == "TIMEOUT" and not chk.connectable(here, self.goal):
             # out of time, but the goal is cut off: what the search would prove given
             # seconds (a flood fill proves it in tens of milliseconds)
-            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
             return self._no_path(here)
-        self.replan_ms.append(1e3 * (time.perf_counter() - t0))
         if res.status.name == "NO_PATH":
             return self._no_path(here)
         if not res:
@@ -762,7 +769,7 @@ class Explorer:
 
     @property
     def sensor_kind(self) -> str:
-        return "lidar" if type(self.sensor).__name__ == "Lidar" else "depth"
+        return _kind(self.sensor)
 
     def _corner_limit(self) -> float:
         """Slower into a bend of the plan: the speed whose braking reaches the bend's speed
