@@ -132,10 +132,48 @@ def _fly(path, truth, start, goal, **kw):
                        vision=sim.truth_url, margin=0.05, **kw)
 
 
-def test_explore_through_a_gap_it_has_never_seen(tmp_path):
+def _kernel_overloads():
+    """Every compiled kernel of octopilot's loaded modules and the signatures it holds."""
+    from numba.core.registry import CPUDispatcher
+
+    return {f"{name}.{k}": set(v.overloads) for name, mod in list(sys.modules.items())
+            if name.startswith("octopilot") for k, v in vars(mod).items()
+            if isinstance(v, CPUDispatcher)}
+
+
+def _watch_kernels(monkeypatch):
+    """Snapshots of the kernels after the warm-up and when the flight's result is made."""
+    import octopilot.flight.explore as fe
+
+    seen = {}
+    warm, result = fe.Explorer.warm_up, fe._result
+
+    def warm_up(self):
+        out = warm(self)
+        seen["before"] = _kernel_overloads()
+        return out
+
+    def make_result(*a, **kw):
+        seen["after"] = _kernel_overloads()
+        return result(*a, **kw)
+
+    monkeypatch.setattr(fe.Explorer, "warm_up", warm_up)
+    monkeypatch.setattr(fe, "_result", make_result)
+    return seen
+
+
+def test_explore_through_a_gap_it_has_never_seen(tmp_path, monkeypatch):
     truth, path = _corridor(tmp_path, sealed=False)
+    seen = _watch_kernels(monkeypatch)
     res = _fly(path, truth, np.array([0.0, -1.0, 1.0]), np.array([8.0, -1.0, 1.0]),
                map_out=tmp_path / "built.bt")
+    # no kernel met for the first time in flight: numba compiles under the GIL, and a CI run
+    # on a fresh cache had PX4's vision fail safe while the decimation filter compiled
+    new = {k: v - seen["before"].get(k, set()) for k, v in seen["after"].items()}
+    assert not {k: v for k, v in new.items() if v}
+    # the setpoint stream and the vision forwarder never fell silent for long (the sim runs
+    # at twice real time: PX4's one-second vision timeout is half a second here)
+    assert res.stats["setpoint_gap_max_s"] < 0.25 and res.stats["vision_gap_max_s"] < 0.25
     assert res.status == "reached", res.message
     assert res.replans >= 1  # the wall came into view: the straight plan was replaced
     assert res.truth is not None and res.true_min_clearance >= 0.4

@@ -8,6 +8,12 @@ A helper (a heap operation, a distance, a row copy) is compiled into each kernel
 of the test zone (numba's compile, instrumented): 31 s with those helpers as ``njit``
 functions, 23.5 s as helpers with their row copies written out as loops.
 Called from Python, a helper runs as plain Python, which is what its slow twin needs anyway.
+
+The kernels a flight calls (sensing, mapping, collision checks, planning, smoothing) are
+compiled ``nogil=True``: they touch no Python object, and while one runs the threads that keep
+PX4 fed (the 20 Hz setpoint stream, the 50 Hz vision forwarder) go on. PX4 falls back to Hold
+after ``COM_OF_LOSS_T`` without setpoints and to Land after a second without vision; a replan
+given 0.3-4.8 s must not silence them.
 """
 
 from __future__ import annotations

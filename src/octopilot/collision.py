@@ -91,7 +91,7 @@ def _first_at_least(a, lo, hi, v):
     return lo
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def clearance_nb(geom, x, y, z, cap):
     """Exact distance from (x, y, z) to the nearest blocked cube if it is below ``cap``;
     otherwise some value ``>= min(cap, geom cap_max)`` (a valid lower bound). 0 outside the grid."""
@@ -198,7 +198,7 @@ def _field_bounds(geom, x, y, z):
     return dcen * FIELD_LO - e - 0.5 * res * SQRT3, dcen * FIELD_HI + e - 0.5 * res
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def point_free_nb(geom, x, y, z):
     """Whether (x, y, z) is inside the bounds and at least ``r + tol`` from every blocked cube."""
     if not _in_bounds(geom, x, y, z):
@@ -212,7 +212,7 @@ def point_free_nb(geom, x, y, z):
     return clearance_nb(geom, x, y, z, need) >= need
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def segment_free_nb(geom, ax, ay, az, bx, by, bz):
     """Whether every point of segment a-b is free (at most ``tol`` over-cautious)."""
     if not (_in_bounds(geom, ax, ay, az) and _in_bounds(geom, bx, by, bz)):
@@ -252,7 +252,7 @@ def segment_free_nb(geom, ax, ay, az, bx, by, bz):
 PARALLEL_MIN_BATCH = 4096
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _points_free_serial(geom, pts):
     out = np.empty(pts.shape[0], dtype=np.bool_)
     for n in range(pts.shape[0]):
@@ -260,7 +260,7 @@ def _points_free_serial(geom, pts):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _segments_free_serial(geom, a, b):
     out = np.empty(a.shape[0], dtype=np.bool_)
     for n in range(a.shape[0]):
@@ -274,7 +274,7 @@ def _kernel_input(arr: np.ndarray) -> np.ndarray:
     return arr if arr.flags.writeable else arr.copy()
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, nogil=True, parallel=True)
 def _points_free_batch(geom, pts):
     out = np.empty(pts.shape[0], dtype=np.bool_)
     for n in nb.prange(pts.shape[0]):
@@ -282,7 +282,7 @@ def _points_free_batch(geom, pts):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, nogil=True, parallel=True)
 def _segments_free_batch(geom, a, b):
     out = np.empty(a.shape[0], dtype=np.bool_)
     for n in nb.prange(a.shape[0]):
@@ -290,7 +290,7 @@ def _segments_free_batch(geom, a, b):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, nogil=True, parallel=True)
 def _clearance_batch(geom, pts, cap):
     out = np.empty(pts.shape[0], dtype=np.float64)
     for n in nb.prange(pts.shape[0]):
@@ -298,7 +298,7 @@ def _clearance_batch(geom, pts, cap):
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compiled
     """Whether cell ``b`` (3,) int64 is reached from cell ``a`` through 26-connected cells
     of the bounds' cells whose field is at least ``need``: a flood fill over a superset of

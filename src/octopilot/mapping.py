@@ -85,7 +85,7 @@ def _push(buf, n, value):
     return buf
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _discrete_nb(pts, stamp_end, scan, okey, res):  # pragma: no cover - compiled
     """OctoMap's ``computeDiscreteUpdate``: each point moved to the centre of its cell, a
     cell's second point dropped (``stamp_end``): 1 ms a depth frame where ``np.unique`` on
@@ -205,7 +205,7 @@ def _update_cell(L, state, idx, dv, lo, hi, flips, nflip):
     return flips, nflip
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _apply_nb(L, state, stamp_occ, stamp_free, scan, free0, nf0, occ0, no0, free1, nf1, occ1,
               no1, hit, miss, lo, hi, flips):  # pragma: no cover - compiled
     """The log-odds updates of one traversed scan, from one traversal (``*0``) or two that
@@ -395,7 +395,7 @@ class MapBuilder:
                             origin_key=self.origin_key, bounds=self.bounds, unknown=unknown)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, offdist, deltas,
                      reach, cap, mark, epoch, dirty):  # pragma: no cover - compiled
     """Bring the capped distance field up to date after ``flips`` (cells that turned occupied
@@ -477,7 +477,7 @@ def _offset_cell(i, j, k, offsets, t, nx, ny, nz):
     return (a * ny + b) * nz + c
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def known_free_reach_nb(state, origin, res, pts, arc, s0, s1, radius,
                         offsets):  # pragma: no cover - compiled
     """How far along the polyline ``pts`` (cumulative length ``arc``) from arc length ``s0``

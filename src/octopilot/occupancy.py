@@ -88,7 +88,7 @@ def _keys_for_bounds(bounds: np.ndarray, res: float, max_cells: float = MAX_GRID
     return okey, hi - lo
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _paint_cubes(state, lo, size, value):  # pragma: no cover - compiled
     nx, ny, nz = state.shape
     for m in range(lo.shape[0]):

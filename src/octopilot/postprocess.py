@@ -47,7 +47,7 @@ def _sight(geom, p, i, j):  # pragma: no cover - compiled
     return segment_free_nb(geom, p[i, 0], p[i, 1], p[i, 2], p[j, 0], p[j, 1], p[j, 2])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _shortcut_nb(geom, p, reverse):  # pragma: no cover - compiled; agreement is tested
     """Kept waypoint indices (ascending), line-of-sight checks made, and the waypoint from
     which nothing was in sight (-1 if none)."""

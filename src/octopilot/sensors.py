@@ -123,7 +123,7 @@ def _cast_nb(occ, clear, origin, res, o, rot, dirs, scale, max_range,
             out[r] = (out[r] + 1e-4 * res) * scale[r]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
     """RealSense's decimation filter: each ``k`` x ``k`` block of ``depth`` (NaN: no
     return) becomes the lower median of its valid pixels (NaN if it has none), to be read

@@ -204,6 +204,9 @@ class ExploreResult:
     map_path : Path or None, where the built map was written (``.bt``).
     log_path : Path or None.
     radius, speed : float.
+    stats : dict; among others ``setpoint_gap_max_s`` and ``vision_gap_max_s``, the longest
+        silences of the setpoint stream and the vision forwarder in flight
+        (:func:`~.mission.stream_gaps`).
     """
 
     status: str
@@ -392,20 +395,46 @@ class Explorer:
         self.heading = self.yaw_target
 
     def warm_up(self) -> float:
-        """Compile (or load) every kernel a flight runs, on small problems, before the clock
-        starts; returns the seconds it took."""
+        """Compile (or load) every kernel a flight runs, before the clock starts; returns the
+        seconds it took.
+
+        numba compiles under the GIL: a kernel first met in flight would silence the setpoint
+        stream and the vision forwarder for a second or more, and PX4 fails safe (a CI run
+        landed this way, compiling the decimation filter and a read-only-path variant of
+        :func:`~octopilot.mapping.known_free_reach_nb` just after take-off). So this runs the
+        flight's own calls: the sensor on the truth from the start (a pure read), the map
+        update on a small map built like the vehicle's, and the queries with the argument
+        kinds a flight passes (plans are read-only arrays, fresh segments writable)."""
         from ..collision import CollisionChecker
         from ..mapping import LiveMap
         from ..planners import make_planner
 
         t0 = time.perf_counter()
-        make_planner(self.planner_name, CollisionChecker(self.live.map, self.r_plan),
+        res = self.live.resolution
+        kw = {} if self.cast_range is None else {"cast_range": self.cast_range}
+        fr = self.sensor.frame(self.truth, self.start, np.eye(3),
+                               seed=np.random.default_rng(0), **kw)
+        live = self.live
+        small = LiveMap([0, 2, 0, 2, 0, 2], res, field_cap=live.field_cap,
+                        max_range=live.builder.max_range, discretize=True,
+                        plan_bounds=[0.2, 1.8, 0.2, 1.8, 0.2, 1.8])
+        centre = np.array([1.0, 1.0, 1.0])
+        shift = centre - self.start
+        small.insert(centre, fr.points + shift, misses=fr.misses)
+        small.insert(centre, np.array([[1.55, 1.0, 1.0], [1.55, 1.2, 1.0]]))
+        small.insert(centre, np.array([[1.95, 1.0, 1.0]]))  # a cell freed again
+        line = np.array([[0.5, 1.0, 1.0], [1.0, 1.0, 1.0]])
+        frozen = line.copy()
+        frozen.setflags(write=False)
+        chk = CollisionChecker(small.map, self.r_search)
+        for p in (line, frozen):
+            small.known_free_reach(p, _arc(p), 0.0, 0.5, self.r_plan)
+            chk.segments_free(p[:-1], p[1:], count=False)
+            chk.clearance(p)
+        chk.connectable(line[0], line[1])
+        make_planner(self.planner_name, chk, **self.planner_options).prepare()
+        make_planner(self.planner_name, CollisionChecker(live.map, self.r_plan),
                      **self.planner_options).prepare()
-        small = LiveMap([0, 2, 0, 2, 0, 2], 0.1, field_cap=0.5, max_range=1.5)
-        small.insert([0.5, 1.0, 1.0], np.array([[1.55, 1.0, 1.0], [1.55, 1.2, 1.0]]))
-        small.insert([0.5, 1.0, 1.0], np.array([[1.95, 1.0, 1.0]]))
-        small.known_free_reach(np.array([[0.5, 1.0, 1.0], [1.0, 1.0, 1.0]]),
-                               np.array([0.0, 0.5]), 0.0, 0.5, 0.3)
         return time.perf_counter() - t0
 
     # -- sensing --------------------------------------------------------------------------
@@ -1079,6 +1108,7 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
     from ..collision import CollisionChecker
     from ._model import GROUND_Z, airborne, support_heights
     from .frames import ned_to_enu
+    from .mission import stream_gaps
 
     a = fl.log.arrays()
     sel = (a["time_boot_ms"] >= t_arm_ms) & (a["time_boot_ms"] <= t_end_ms)
@@ -1124,4 +1154,4 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
         stats={"margin": ex.margin, "resolution": ex.live.resolution,
                "vetoed_cells": ex.vetoed, "retreats": ex.retreats,
                "landing_min_clearance": landing_clear,
-               "trusted_room": ex.trusted_room})
+               "trusted_room": ex.trusted_room, **stream_gaps(fl)})

@@ -300,6 +300,8 @@ class FlightResult:
     budget : TrackingBudget or None, the tracking error expected before take-off.
     margin : float, metres beyond the radius the path keeps (:func:`path_margin`).
     goal_tolerance : float, metres.
+    stats : dict; ``setpoint_gap_max_s`` and ``vision_gap_max_s`` the longest silences of the
+        setpoint stream and the vision forwarder in flight (:func:`stream_gaps`).
     """
 
     flight_time_s: float
@@ -1141,6 +1143,27 @@ def _until_touchdown(truth: np.ndarray, fl: _Flight) -> np.ndarray:
     return truth
 
 
+def largest_gap(times: list[float], t0: float, t1: float) -> float:
+    """The longest wall-clock silence in ``times`` (sorted) over [t0, t1], the window's ends
+    counting as sends (nan for an empty window)."""
+    if not (t1 > t0):
+        return math.nan
+    t = np.asarray(times, dtype=np.float64)
+    t = np.concatenate([[t0], t[(t > t0) & (t < t1)], [t1]])
+    return float(np.diff(t).max())
+
+
+def stream_gaps(fl: Any) -> dict[str, float]:
+    """The largest silence of the setpoint stream and of the vision forwarder (nan without
+    one) from arming to touchdown, wall seconds. PX4 holds after COM_OF_LOSS_T (1 s) without
+    setpoints and loses its position a second after the last vision pose."""
+    t0, t1 = fl.t_arm, fl.t_touchdown
+    fw = fl.session.forwarder
+    return {"setpoint_gap_max_s": largest_gap(fl.client.setpoint_times, t0, t1),
+            "vision_gap_max_s": largest_gap(fw.send_times, t0, t1) if fw is not None
+            else math.nan}
+
+
 def _result(fl: _Flight, t_arm_ms: int, t_end_ms: int, speed: float,
             log_path: Path | None, *, budget: TrackingBudget | None, kept: float,
             tolerance: float) -> FlightResult:
@@ -1184,4 +1207,4 @@ def _result(fl: _Flight, t_arm_ms: int, t_end_ms: int, speed: float,
         setpoints_sent=fl.client.setpoints_sent, truth=truth, true_min_clearance=true_clear,
         true_max_deviation=true_dev,
         landing_error=float(np.hypot(*(end[:2] - fl.tr.goal[:2]))),
-        budget=budget, margin=kept, goal_tolerance=tolerance)
+        budget=budget, margin=kept, goal_tolerance=tolerance, stats=stream_gaps(fl))

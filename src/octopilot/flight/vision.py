@@ -151,6 +151,8 @@ class VisionForwarder:
         self._t_last = -math.inf
         self._t0 = time.monotonic()
         self.sent = 0
+        #: monotonic time of every ODOMETRY sent (the flight reports the largest gap)
+        self.send_times: list[float] = []
         source.subscribe(self._on_pose)
 
     def start(self) -> None:
@@ -189,3 +191,4 @@ class VisionForwarder:
             _MAV_ESTIMATOR_TYPE_VISION, 100))
         with self._lock:
             self.sent += 1
+            self.send_times.append(time.monotonic())

@@ -176,7 +176,7 @@ def _off_index(da, db, dc):
     return p - 1 if p > 13 else p
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def lattice_astar_nb(geom, start, goal, step, imin, dims, g, parent, closed, node_ok, failed,
                      hf, ht, hn, hp, hg, st, budget, max_iter, reverse, octile):
     """Lazy A* on the lattice ``start + step * (imin + idx)``, ``0 <= idx < dims``.
@@ -480,7 +480,7 @@ def _level(geom, levels, i, j, k):
     return v
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def cell_levels_nb(geom, levels):
     """Fill ``levels`` (the map's shape, uint8) with every cell's level at once."""
     nx, ny, nz = levels.shape
@@ -510,7 +510,7 @@ def cell_levels_py(occupancy, radius: float, tol: float) -> np.ndarray:
 
 # -- line of sight on the levels ------------------------------------------------------------
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def los_nb(geom, levels, ax, ay, az, bx, by, bz, a_cell, b_cell, strict):
     """Line of sight a -> b: 0 blocked, 1 free by the levels alone, 2 free asked exactly,
     3 blocked asked exactly. ``a_cell``/``b_cell`` say whether an end is a cell centre (whose
@@ -656,7 +656,7 @@ def los_py(geom, levels, a, b, a_cell, b_cell, strict, grow=0.0):
 
 # -- links from the start and goal points to nearby cells -----------------------------------
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
     """``out[w, w, w]`` (uint8, ``w = 2 L + 1``): which cells within L of the cell holding p (per
     axis) have a free centre joined to p by a free segment, checked in the direction the path
@@ -696,7 +696,7 @@ def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
 
 # -- an obstacle-aware heuristic: distances to the goal on a coarse grid --------------------
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def coarse_free_nb(geom, f, out):
     """``out`` (coarse shape, uint8): 1 where any of the ``f**3`` cells may have a free centre
     (in the bounds, clearance field ``D - h >= r``, an upper bound of the exact clearance).
@@ -721,7 +721,7 @@ def coarse_free_nb(geom, f, out):
                     out[i // f, j // f, k // f] = 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def coarse_dijkstra_nb(cfree, cres, origin, goal, start, slack, dist, done,
                        hf, ht, hn, hp, hg):
     """A* from the goal toward the start over the free coarse cells (26-connected, centre to
@@ -852,7 +852,7 @@ def _dist(ax, ay, az, bx, by, bz):
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def grid_search_init_nb(geom, levels, start, goal, slink, scell, g, parent, flags,
                         hf, ht, hn, hp, hg, st, weight, hfield, cres, hfloor):
     """Reset the search arrays and push the cells the start point links to."""
@@ -906,7 +906,7 @@ def _edge_ok(geom, levels, nyz, nz, a, b, ax, ay, az, bx, by, bz, st):
     return segment_free_nb(geom, ax, ay, az, bx, by, bz)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def grid_search_nb(geom, levels, start, goal, slink, scell, glink, gcell, theta, weight,
                    hfield, cres, hfloor, g, parent, flags, hf, ht, hn, hp, hg, st, budget,
                    max_iter):
@@ -1293,7 +1293,7 @@ def _head(out, m):
     return res
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def shortcut_greedy_nb(geom, path):
     """From each kept vertex jump to the furthest later vertex in sight (consecutive vertices
     are taken as joined). Returns (path, segment checks)."""
@@ -1321,7 +1321,7 @@ def shortcut_greedy_nb(geom, path):
     return out, q
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def shortcut_optimal_nb(geom, path):
     """The shortest sub-path of ``path`` (a subsequence of its vertices, first and last kept,
     consecutive vertices taken as joined): dynamic programming over every pair in sight.
@@ -1371,7 +1371,7 @@ def _piece_free(geom, path, s, u0, u1):
     return segment_free_nb(geom, ax, ay, az, bx, by, bz)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def subdivide_nb(geom, path, spacing):
     """Split every segment into pieces no longer than ``spacing`` (about), keeping only cuts
     whose pieces check free: the checker is a quarter cell cautious, so a piece of a free
@@ -1415,7 +1415,7 @@ def subdivide_nb(geom, path, spacing):
     return _head(out, m + 1), q
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def make_checked_nb(geom, path, max_depth):
     """The same path with every segment passing :func:`segment_free_nb`: a segment known free
     by other means (the cell levels) that the cautious checker rejects is split in halves,
@@ -1459,7 +1459,7 @@ def make_checked_nb(geom, path, max_depth):
     return _head(out, m + 1), q, True
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def polish_nb(geom, path, sweeps, min_move, gain_tol):
     """Vertex polishing, in place: move each inner vertex toward a point of the segment joining
     its neighbours (its projection on it, or its midpoint), as far as the two new segments stay

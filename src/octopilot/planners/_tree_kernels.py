@@ -135,7 +135,7 @@ def _edge_free(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
     return segment_free_nb(geom, ax, ay, az, bx, by, bz)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def nearest_nb(pos, n, cell_head, cell_next, glo, cell, gdims, bbox, x, y,
                z):  # pragma: no cover - compiled
     """Index and squared distance of the node nearest (x, y, z); ties go to the smaller index.
@@ -224,7 +224,7 @@ def nearest_nb(pos, n, cell_head, cell_next, glo, cell, gdims, bbox, x, y,
     return bi, best
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def near_nb(pos, cell_head, cell_next, glo, cell, gdims, x, y, z, r, out_idx,
             out_d2):  # pragma: no cover
     """Write the nodes within ``r`` of (x, y, z) and their squared distances into
@@ -272,7 +272,7 @@ def near_nb(pos, cell_head, cell_next, glo, cell, gdims, x, y, z, r, out_idx,
     return m
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def grow_nb(geom, samples, goal, fpar, ipar, counters, pos, parent, cost, first_child,
             next_sib, prev_sib, cell_head, cell_next, glo, cell, gdims, bbox, near_idx,
             near_d2, near_cc, stack):  # pragma: no cover - compiled; twin agreement is tested
