@@ -10,7 +10,7 @@ import edt
 import numpy as np
 import pytest
 
-from octopilot.collision import _offset_table
+from octopilot.collision import CollisionChecker, _offset_table
 from octopilot.flight.explore import Explorer, explore, make_sensor
 from octopilot.flight.sim import SimProcess
 from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb
@@ -391,3 +391,22 @@ def test_a_start_in_a_corridor_narrower_than_the_planning_ball_ends_unreachable(
     status, _ = _fly_offline(ex)
     assert status == "unreachable", ex.message
     assert "no plan can start" in ex.message
+
+
+def test_the_setpoint_leaves_the_start_only_after_a_look_from_there():
+    """A pillar inside the trusted room, between the start and the goal: before any frame
+    from the start's height the setpoint stays at the start (on PX4 the plan had begun before
+    the first frame and flown into the room towards a pillar, clearance 0.30 m); once the
+    vehicle has looked, it never comes within its radius of the pillar."""
+    truth = OccupancyMap.from_boxes([(0.55, 0.85, 0.25, 0.55, 0, 3)], resolution=0.1,
+                                    bounds=[-2, 8, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (6, 1.0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31)
+    assert ex.trusted_room > 0.8  # the pillar's near face lies inside the trusted room
+    for i in range(100):  # two seconds of vehicle time without a frame
+        point, _, vel = ex.advance(0.02 * i, 0.02, ex.start)
+        assert np.allclose(point, ex.start) and not vel.any()
+    _fly_offline(ex, seconds=40.0)
+    track = np.array(ex.history)
+    chk = CollisionChecker(truth, 0.4)
+    assert chk.clearance(track).min() >= 0.4

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from octopilot.collision import CollisionChecker, segment_free_nb
+from octopilot.collision import CollisionChecker, segment_free_nb, surely_blocked_nb
 from octopilot.errors import InputError, PlanningTimeoutError
 from octopilot.occupancy import OccupancyMap
 from octopilot.planners import PlanStatus, available_planners, make_planner
@@ -18,7 +18,6 @@ from octopilot.planners._tree_kernels import (
     Tree,
     near_nb,
     nearest_nb,
-    surely_blocked_nb,
 )
 from octopilot.planners.rrt_star import RRTStar, RRTStarOpt, default_gamma
 

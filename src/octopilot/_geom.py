@@ -5,15 +5,25 @@ access to the same code as indexing a plain tuple). :class:`~octopilot.collision
 CollisionChecker` builds it from an :class:`~octopilot.occupancy.OccupancyMap` and a radius;
 a map of another layout builds its own with the same fields. It sits one floor below
 ``collision.py`` so that kernels of every module can name its fields.
+
+Kernels outside this module read the map only through the accessors below (compiled into each
+kernel that calls them, so they cost nothing): :func:`grid_shape`, :func:`field_at`,
+:func:`blocked_at`, :func:`cell_of` and :func:`blocked_step` (the flat-index form the exact
+clearance's neighbour scan uses). A map of another layout (blocks with pages, say) then
+changes what these do, not the kernels that call them.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Geom"]
+from ._jit import helper
+
+__all__ = ["Geom", "grid_shape", "field_at", "blocked_at", "cell_of", "flat_index",
+           "blocked_step"]
 
 
 class Geom(NamedTuple):
@@ -53,3 +63,51 @@ class Geom(NamedTuple):
     deltas: np.ndarray
     flat: np.ndarray
     reach: int
+
+
+@helper
+def grid_shape(geom):
+    """``(nx, ny, nz)``: the grid's cells per axis."""
+    return geom.field.shape
+
+
+@helper
+def field_at(geom, i, j, k):
+    """The clearance field at cell (i, j, k), metres (float32; 0 in a blocked cell); the cell
+    must lie in the grid."""
+    return geom.field[i, j, k]
+
+
+@helper
+def blocked_at(geom, i, j, k):
+    """Whether cell (i, j, k) of the grid is blocked."""
+    return geom.blocked[i, j, k]
+
+
+@helper
+def cell_of(geom, x, y, z):
+    """``(i, j, k, fi, fj, fk)``: the cell holding (x, y, z), clamped into the grid (a point
+    on a top face belongs to the last cell), and the point in cell units."""
+    nx, ny, nz = geom.field.shape
+    origin, res = geom.origin, geom.res
+    fi = (x - origin[0]) / res
+    fj = (y - origin[1]) / res
+    fk = (z - origin[2]) / res
+    i = min(max(int(math.floor(fi)), 0), nx - 1)
+    j = min(max(int(math.floor(fj)), 0), ny - 1)
+    k = min(max(int(math.floor(fk)), 0), nz - 1)
+    return i, j, k, fi, fj, fk
+
+
+@helper
+def flat_index(geom, i, j, k):
+    """Cell (i, j, k) as the flat index :func:`blocked_step` steps from."""
+    _, ny, nz = geom.field.shape
+    return (i * ny + j) * nz + k
+
+
+@helper
+def blocked_step(geom, base, q):
+    """Whether the cell at neighbour offset ``q`` (of ``geom.offsets``) from the cell at flat
+    index ``base`` is blocked; both must lie ``geom.reach`` cells inside the grid."""
+    return geom.flat[base + geom.deltas[q]]

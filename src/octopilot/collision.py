@@ -38,7 +38,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ._geom import Geom
+from ._geom import Geom, blocked_at, blocked_step, cell_of, field_at, flat_index, grid_shape
 from ._jit import helper
 from ._validate import as_point, as_points, as_radius
 from .occupancy import BOUNDS_SLACK, OccupancyMap
@@ -48,6 +48,7 @@ __all__ = [
     "point_free_nb",
     "segment_free_nb",
     "clearance_nb",
+    "surely_blocked_nb",
     "clearance_naive",
     "segment_min_distance_naive",
 ]
@@ -95,12 +96,12 @@ def _first_at_least(a, lo, hi, v):
 def clearance_nb(geom, x, y, z, cap):
     """Exact distance from (x, y, z) to the nearest blocked cube if it is below ``cap``;
     otherwise some value ``>= min(cap, geom cap_max)`` (a valid lower bound). 0 outside the grid."""
-    field, blocked, origin, res = geom.field, geom.blocked, geom.origin, geom.res
+    origin, res = geom.origin, geom.res
     outside_blocked, offsets = geom.outside_blocked, geom.offsets
     offdist, cap_max = geom.offdist, geom.cap_max
     if cap > cap_max:
         cap = cap_max
-    nx, ny, nz = field.shape
+    nx, ny, nz = grid_shape(geom)
     fi = (x - origin[0]) / res
     fj = (y - origin[1]) / res
     fk = (z - origin[2]) / res
@@ -116,7 +117,7 @@ def clearance_nb(geom, x, y, z, cap):
         k = nz - 1
     if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
         return 0.0
-    dcen = float(field[i, j, k]) * FIELD_LO
+    dcen = float(field_at(geom, i, j, k)) * FIELD_LO
     if dcen == 0.0:
         return 0.0
     h = 0.5 * res
@@ -132,14 +133,14 @@ def clearance_nb(geom, x, y, z, cap):
     best = cap
     ox, oy, oz = origin[0], origin[1], origin[2]
     n = offdist.shape[0]
-    deltas, flat, reach = geom.deltas, geom.flat, geom.reach
+    reach = geom.reach
     if reach <= i < nx - reach and reach <= j < ny - reach and reach <= k < nz - reach:
         # the whole table lies inside the grid: flat indexing, no bounds checks
-        base = (i * ny + j) * nz + k
+        base = flat_index(geom, i, j, k)
         for q in range(lo_i, n):
             if offdist[q] - slack >= best:
                 return best
-            if flat[base + deltas[q]]:
+            if blocked_step(geom, base, q):
                 d = _cube_dist(x, y, z, ox, oy, oz, res, i + offsets[q, 0], j + offsets[q, 1],
                                k + offsets[q, 2])
                 if d < best:
@@ -155,7 +156,7 @@ def clearance_nb(geom, x, y, z, cap):
         if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
             if not outside_blocked:
                 continue
-        elif not blocked[a, b, c]:
+        elif not blocked_at(geom, a, b, c):
             continue
         d = _cube_dist(x, y, z, ox, oy, oz, res, a, b, c)
         if d < best:
@@ -180,15 +181,9 @@ def _field_bounds(geom, x, y, z):
     """Lower and upper bounds on the distance from (x, y, z) to the nearest blocked cube, from
     the field at the point's cell (``-1, -1`` inside a blocked cell). The point must be inside
     the bounds; indices are clamped because the bounds' top faces may be the grid's end."""
-    field, origin, res = geom.field, geom.origin, geom.res
-    nx, ny, nz = field.shape
-    fi = (x - origin[0]) / res
-    fj = (y - origin[1]) / res
-    fk = (z - origin[2]) / res
-    i = min(max(int(math.floor(fi)), 0), nx - 1)
-    j = min(max(int(math.floor(fj)), 0), ny - 1)
-    k = min(max(int(math.floor(fk)), 0), nz - 1)
-    dcen = float(field[i, j, k])
+    res = geom.res
+    i, j, k, fi, fj, fk = cell_of(geom, x, y, z)
+    dcen = float(field_at(geom, i, j, k))
     if dcen == 0.0:
         return -1.0, -1.0
     cx = fi - i - 0.5
@@ -197,6 +192,38 @@ def _field_bounds(geom, x, y, z):
     e = math.sqrt(cx * cx + cy * cy + cz * cz) * res
     return dcen * FIELD_LO - e - 0.5 * res * SQRT3, dcen * FIELD_HI + e - 0.5 * res
 
+
+
+@helper
+def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
+    """Whether some point of segment a-b is certainly in collision, by field look-ups alone.
+
+    Points spaced at most half the radius apart are tested with the clearance field's upper
+    bound ``D + e - h`` on the true distance (see :mod:`octopilot.collision`): below the radius
+    the vehicle surely touches a blocked cube there. ``True`` is always right (then
+    :func:`segment_free_nb` would say not free too); ``False`` decides
+    nothing. Rejecting a segment through a wall this way takes a few look-ups, where sphere
+    tracing slows to its minimum step as it nears the wall.
+    """
+    res, r = geom.res, geom.radius
+    dx = bx - ax
+    dy = by - ay
+    dz = bz - az
+    length = math.sqrt(dx * dx + dy * dy + dz * dz)
+    pieces = int(length / max(0.5 * r, res)) + 1
+    h = 0.5 * res
+    for s in range(1, pieces):
+        t = s / pieces
+        i, j, k, fi, fj, fk = cell_of(geom, ax + dx * t, ay + dy * t, az + dz * t)
+        dcen = field_at(geom, i, j, k)
+        if dcen == 0.0:
+            return True
+        cx = fi - i - 0.5
+        cy = fj - j - 0.5
+        cz = fk - k - 0.5
+        if dcen + math.sqrt(cx * cx + cy * cy + cz * cz) * res - h < r:
+            return True
+    return False
 
 @nb.njit(cache=True, nogil=True)
 def point_free_nb(geom, x, y, z):
@@ -304,8 +331,8 @@ def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compile
     of the bounds' cells whose field is at least ``need``: a flood fill over a superset of
     the cells any free path crosses (see :meth:`CollisionChecker.connectable`). ``mark``
     (nx, ny, nz) uint8 zeros, ``queue`` flat int64 scratch of the grid's size."""
-    field, origin, res = geom.field, geom.origin, geom.res
-    nx, ny, nz = field.shape
+    origin, res = geom.origin, geom.res
+    nx, ny, nz = grid_shape(geom)
     lo = np.empty(3, np.int64)
     hi = np.empty(3, np.int64)
     n = (nx, ny, nz)
@@ -315,7 +342,7 @@ def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compile
     for d in range(3):
         if not (lo[d] <= a[d] <= hi[d] and lo[d] <= b[d] <= hi[d]):
             return False
-    if field[a[0], a[1], a[2]] < need or field[b[0], b[1], b[2]] < need:
+    if field_at(geom, a[0], a[1], a[2]) < need or field_at(geom, b[0], b[1], b[2]) < need:
         return False
     head, tail = 0, 0
     mark[a[0], a[1], a[2]] = 1
@@ -338,7 +365,8 @@ def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compile
                     continue
                 for dk in range(-1, 2):
                     w = k + dk
-                    if w < lo[2] or w > hi[2] or mark[u, v, w] or field[u, v, w] < need:
+                    if w < lo[2] or w > hi[2] or mark[u, v, w] or \
+                            field_at(geom, u, v, w) < need:
                         continue
                     mark[u, v, w] = 1
                     queue[tail] = (u * ny + v) * nz + w

@@ -23,9 +23,8 @@ import numpy as np
 
 from ._jit import helper
 from ._validate import as_points, rng_from_seed
-from .collision import CollisionChecker, segment_free_nb
+from .collision import CollisionChecker, segment_free_nb, surely_blocked_nb
 from .errors import InputError, UnsafePathError
-from .planners._tree_kernels import surely_blocked_nb
 
 __all__ = ["oversample", "shortcut", "smooth", "add_clearance"]
 

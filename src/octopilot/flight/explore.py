@@ -24,7 +24,8 @@ Safety rule (stated, and checked by :meth:`Explorer.setpoint_gate` on every setp
   vehicle where it can take off and start moving (a forward camera cannot see straight up,
   nor the top, bottom and sides of the vehicle's own ball until it has moved most of a
   metre). They are marked observed free before the flight; what a frame then sees occupied
-  there is occupied. A climb beside the start is not taken on trust.
+  there is occupied, and the setpoint leaves the start only after :data:`FIRST_LOOK` frames
+  from the start's height have looked. A climb beside the start is not taken on trust.
 
 Replanning: when a frame makes the rest of the plan collide on the vehicle's map, every
 ``replan_period`` seconds of vehicle time (the map grew), and when the setpoint is held.
@@ -69,6 +70,12 @@ MAX_BLIND_VETOES = 6
 LOOK_AHEAD = 1.5
 #: the longest step the setpoint takes in one call of :meth:`Explorer.advance`, s
 MAX_STEP = 0.1
+#: frames taken at the start's height (within :data:`FIRST_LOOK_DZ`) before the setpoint
+#: leaves the start: the room around it is trusted only until a look from there says what it
+#: holds (on PX4, a test zone D flight began its plan before any frame, moved into the
+#: trusted room towards a pillar 0.71 m from the start, and came within 0.30 m of it)
+FIRST_LOOK = 2
+FIRST_LOOK_DZ = 0.3
 #: how many times a held vehicle's replan may double its time limit after running out of it
 HELD_DOUBLINGS = 4
 #: metres beyond which returns clear space but mark nothing: the raw depth noise there is
@@ -371,6 +378,7 @@ class Explorer:
         self.replan_ms: list[float] = []
         self.frame_ms: list[tuple[float, float, float]] = []
         self.t_plan = -math.inf
+        self.first_looks = 0  # frames taken at the start's height (FIRST_LOOK)
         self.no_path = 0
         self.timeouts = 0  # replans in a row that ran out of time
         self.status = "exploring"
@@ -448,6 +456,8 @@ class Explorer:
         self.heading = _yaw_of(rot)
         if not self.truth.contains(p) or not self.live.map.contains(p):
             return 0.0, 0.0
+        if abs(p[2] - self.start[2]) <= FIRST_LOOK_DZ:
+            self.first_looks += 1
         t0 = time.perf_counter()
         kw = {} if self.cast_range is None else {"cast_range": self.cast_range}
         fr = self.sensor.frame(self.truth, p, rot, seed=self.rng, **kw)
@@ -591,7 +601,7 @@ class Explorer:
         maze flight's setpoint leapt 0.5 m after a stall; the vehicle, 0.8 m behind at 1.5
         m/s, overshot it when it stopped and touched a wall)."""
         dt = min(dt, MAX_STEP)
-        if self.status != "exploring":
+        if self.status != "exploring" or self.first_looks < FIRST_LOOK:
             self.v = 0.0
             return self.setpoint, self.yaw_target, np.zeros(3)
         if self.braking:

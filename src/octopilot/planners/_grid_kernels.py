@@ -29,6 +29,7 @@ import math
 import numba as nb
 import numpy as np
 
+from .._geom import field_at, grid_shape
 from .._jit import helper
 from ..collision import clearance_nb, point_free_nb, segment_free_nb
 
@@ -446,9 +447,9 @@ def _classify(geom, i, j, k):
     The clearance field settles most cells (``D - h*sqrt(3) <= d <= D - h`` at a centre);
     the band in between, and every cell near the grid's faces when outside counts as
     blocked, gets the exact distance."""
-    field, origin, res = geom.field, geom.origin, geom.res
+    origin, res = geom.origin, geom.res
     bmin, bmax, r = geom.bmin, geom.bmax, geom.radius
-    nx, ny, nz = field.shape
+    nx, ny, nz = grid_shape(geom)
     h = 0.5 * res
     h3 = h * SQRT3
     r2 = r + geom.tol + h3  # + tol: the checker's sphere tracing then accepts every point
@@ -457,7 +458,7 @@ def _classify(geom, i, j, k):
     z = origin[2] + (k + 0.5) * res
     if not (bmin[0] <= x <= bmax[0] and bmin[1] <= y <= bmax[1] and bmin[2] <= z <= bmax[2]):
         return 0
-    d = field[i, j, k]
+    d = field_at(geom, i, j, k)
     edge = int(math.ceil((r2 + h3) / res)) + 1  # cells this close to a face: ask exactly
     near_face = geom.outside_blocked and (i < edge or j < edge or k < edge
                              or i >= nx - edge or j >= ny - edge or k >= nz - edge)
@@ -702,9 +703,9 @@ def coarse_free_nb(geom, f, out):
     (in the bounds, clearance field ``D - h >= r``, an upper bound of the exact clearance).
 
     Optimistic on purpose: every free path of cells maps to a path of such coarse cells."""
-    field, origin, res = geom.field, geom.origin, geom.res
+    origin, res = geom.origin, geom.res
     bmin, bmax, r = geom.bmin, geom.bmax, geom.radius
-    nx, ny, nz = field.shape
+    nx, ny, nz = grid_shape(geom)
     h = 0.5 * res
     out[:] = 0
     for i in range(nx):
@@ -717,7 +718,7 @@ def coarse_free_nb(geom, f, out):
                 continue
             for k in range(nz):
                 z = origin[2] + (k + 0.5) * res
-                if bmin[2] <= z <= bmax[2] and field[i, j, k] - h >= r:
+                if bmin[2] <= z <= bmax[2] and field_at(geom, i, j, k) - h >= r:
                     out[i // f, j // f, k // f] = 1
 
 

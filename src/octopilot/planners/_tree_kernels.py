@@ -9,13 +9,12 @@ bucket) that answers nearest-neighbour and radius queries without a linear scan.
 algorithms for optimal motion planning", Alg. 6) and calls the collision checker's numba
 kernels :func:`~octopilot.collision.point_free_nb` (the extension's end first: most failed
 extensions end inside an obstacle) and :func:`~octopilot.collision.segment_free_nb` directly,
-after :func:`surely_blocked_nb`, a few field look-ups that reject most edges through a wall
-before any sphere tracing. Each test of a point or an edge counts as one map query.
-:func:`grow_py` is the same
-algorithm written plainly (brute-force neighbour search, children found from the parent array);
-both break ties the same way (nearest: smallest node index; near sets in bucket order, newest
-node first within a bucket), so from the same samples they build the same tree, which the
-tests check.
+after :func:`~octopilot.collision.surely_blocked_nb`, a few field look-ups that reject most
+edges through a wall before any sphere tracing. Each test of a point or an edge counts as one
+map query. :func:`grow_py` is the same algorithm written plainly (brute-force neighbour
+search, children found from the parent array); both break ties the same way (nearest:
+smallest node index; near sets in bucket order, newest node first within a bucket), so from
+the same samples they build the same tree, which the tests check.
 
 Every tree edge is collision-checked from parent to child, the direction a path from the root
 runs, so re-verifying a path with the same checker repeats exactly the checks made here.
@@ -29,9 +28,9 @@ import numba as nb
 import numpy as np
 
 from .._jit import helper
-from ..collision import point_free_nb, segment_free_nb
+from ..collision import point_free_nb, segment_free_nb, surely_blocked_nb
 
-__all__ = ["Tree", "grow_nb", "grow_py", "nearest_nb", "near_nb", "surely_blocked_nb"]
+__all__ = ["Tree", "grow_nb", "grow_py", "nearest_nb", "near_nb"]
 
 #: below this many nodes a brute-force scan beats walking empty buckets
 _BRUTE_NODES = 64
@@ -88,44 +87,6 @@ def _scan_bucket(pos, cell_head, cell_next, flat, x, y, z, best, bi):  # pragma:
             bi = q
         q = cell_next[q]
     return best, bi
-
-
-@helper
-def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
-    """Whether some point of segment a-b is certainly in collision, by field look-ups alone.
-
-    Points spaced at most half the radius apart are tested with the clearance field's upper
-    bound ``D + e - h`` on the true distance (see :mod:`octopilot.collision`): below the radius
-    the vehicle surely touches a blocked cube there. ``True`` is always right (then
-    :func:`~octopilot.collision.segment_free_nb` would say not free too); ``False`` decides
-    nothing. Rejecting a segment through a wall this way takes a few look-ups, where sphere
-    tracing slows to its minimum step as it nears the wall.
-    """
-    field, origin, res, r = geom.field, geom.origin, geom.res, geom.radius
-    nx, ny, nz = field.shape
-    dx = bx - ax
-    dy = by - ay
-    dz = bz - az
-    length = math.sqrt(dx * dx + dy * dy + dz * dz)
-    pieces = int(length / max(0.5 * r, res)) + 1
-    h = 0.5 * res
-    for s in range(1, pieces):
-        t = s / pieces
-        fi = (ax + dx * t - origin[0]) / res
-        fj = (ay + dy * t - origin[1]) / res
-        fk = (az + dz * t - origin[2]) / res
-        i = min(max(int(math.floor(fi)), 0), nx - 1)
-        j = min(max(int(math.floor(fj)), 0), ny - 1)
-        k = min(max(int(math.floor(fk)), 0), nz - 1)
-        dcen = field[i, j, k]
-        if dcen == 0.0:
-            return True
-        cx = fi - i - 0.5
-        cy = fj - j - 0.5
-        cz = fk - k - 0.5
-        if dcen + math.sqrt(cx * cx + cy * cy + cz * cz) * res - h < r:
-            return True
-    return False
 
 
 @helper
