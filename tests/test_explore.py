@@ -234,13 +234,14 @@ def test_explore_bad_input_is_one_line(tmp_path, extra, words):
 
 def test_explorer_rule_holds_on_its_own():
     """Without a vehicle: from a pose, the explorer plans, and its setpoint never advances
-    past what its map has observed free (the first frame sees 8 m ahead: it may go about
-    that far, not beyond)."""
+    past what its map has observed free (the first look, two frames from the start, maps 5 m
+    ahead: it may go about that far, not beyond)."""
     truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
                                     bounds=[-1, 12, -3, 3, 0, 3])
     ex = Explorer(truth, (0, 0, 1), (10, 0, 1), sensor=make_sensor("depth"), radius=0.4,
                   margin=0.05, map_range=5.0)
-    ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
+    for _ in range(2):  # FIRST_LOOK
+        ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
     assert ex.replan(0.0)
     prev = ex.setpoint.copy()
     t = 0.0
@@ -249,7 +250,7 @@ def test_explorer_rule_holds_on_its_own():
         point, _, _ = ex.advance(t, 1 / 30, prev)
         assert ex.setpoint_gate(point, prev)
         prev = point
-    # no frame since the first: the setpoint stopped inside the observed 5 m
+    # no frame since the first look: the setpoint stopped inside the observed 5 m
     assert 3.0 < prev[0] < 5.0
     assert ex.v < 0.05
 
@@ -365,7 +366,8 @@ def test_the_setpoint_neither_leaps_after_a_stall_nor_feeds_forward_faster_than_
                                     bounds=[-1, 12, -3, 3, 0, 3])
     ex = Explorer(truth, (0, 0, 1), (10, 0, 1), sensor=make_sensor("depth"), radius=0.4,
                   margin=0.05)
-    ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
+    for _ in range(2):  # FIRST_LOOK
+        ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
     assert ex.replan(0.0)
     prev, t, dt = ex.setpoint.copy(), 0.0, 1 / 30
     for i in range(400):
@@ -377,6 +379,7 @@ def test_the_setpoint_neither_leaps_after_a_stall_nor_feeds_forward_faster_than_
         if i == 60:
             assert step <= MAX_STEP * ex.speed + 1e-9
         prev = point
+    assert prev[0] > 3.0  # it did fly (not held at the start)
     assert float(np.linalg.norm(vel)) < 1e-9  # stopped at the edge of the observed 5 m
 
 
