@@ -274,13 +274,20 @@ def test_plans_keep_the_vehicles_ball_inside_the_grid():
 
 
 def test_explore_cli_against_the_sim(tmp_path):
-    """The command as a user runs it: sealed corridor, exit 1, its summary, the built map and
-    the 3D view written."""
+    """The command as a user runs it: sealed corridor, exit 1, its summary, the built map,
+    the 3D view and the rerun recording written."""
+    from octopilot.liveview import entity_paths
+
     _, path = _corridor(tmp_path, sealed=True)
+    rrd = tmp_path / "explore.rrd"
     with SimProcess("--map", str(path), "--start", "0,-1,0", speedup=2.0, nav="vision") as sim:
         r = _cli(str(path), "--start", "0,-1,1", "--goal", "8,-1,1", "--connect", sim.url,
                  "--truth", sim.truth_url, "--vision", sim.truth_url, "--margin", "0.05",
-                 "--map-out", str(tmp_path / "built.bt"), "--plot", str(tmp_path / "x.html"))
+                 "--map-out", str(tmp_path / "built.bt"), "--plot", str(tmp_path / "x.html"),
+                 "--rerun-save", str(rrd))
+    # the truth, the map as it was built, the plans, the vehicle and both tracks
+    assert {"/world/map", "/world/built", "/world/plan", "/world/vehicle", "/world/track",
+            "/world/truth"} <= entity_paths(rrd)
     assert r.returncode == 1, r.stdout + r.stderr
     out = r.stdout
     assert "unreachable: goal unreachable" in out

@@ -69,3 +69,31 @@ def test_a_failing_listener_is_dropped_and_the_log_goes_on(tmp_path):
     assert [r["x"] for r in seen] == [0.0, 1.0, 2.0] and tuple(seen[0]) == COLUMNS
     assert log.listener_errors == ["RuntimeError: viewer gone"]
     assert len(read_flight_log(tmp_path / "f.csv")["t"]) == 3
+
+
+def test_the_built_map_and_each_plan_stay_on_the_timeline(tmp_path):
+    """What explore sends: the map as it grows (meshed on the view's own thread) and every
+    plan, each at its time; the truth translucent and static."""
+    from rerun.chunk import RrdReader
+
+    from octopilot.liveview import LiveView
+    from octopilot.occupancy import OccupancyMap
+
+    rrd = tmp_path / "explore.rrd"
+    lv = LiveView(save=rrd)
+    truth = OccupancyMap.from_boxes([(2, 3, -1, 1, 0, 2), (5, 6, -1, 1, 0, 2)],
+                                    resolution=0.1, bounds=[0, 8, -2, 2, 0, 2])
+    lv.map(truth, translucent=True)
+    seen = OccupancyMap.from_boxes([(2, 3, -1, 1, 0, 2)], resolution=0.1,
+                                   bounds=[0, 8, -2, 2, 0, 2])
+    for t in (1.0, 3.0):
+        lv.built(seen if t < 2 else truth, t)
+        lv.plan([[0, 0, 1], [4, 1.5, 1], [8, 0, 1]], radius=0.4, t=t)
+    lv.close()
+    rows: dict[str, list] = {}
+    for ch in RrdReader(str(rrd)).store().stream():
+        rows.setdefault(str(ch.entity_path), []).append(ch)
+    assert sum(c.num_rows for c in rows["/world/built"]) == 2
+    assert sum(c.num_rows for c in rows["/world/plan"]) == 2
+    assert all(not c.is_static for c in rows["/world/built"] + rows["/world/plan"])
+    assert all(c.is_static for c in rows["/world/map"])

@@ -10,6 +10,11 @@ Entities (world ENU metres, z up; one timeline ``flight``, seconds since the log
 - ``world/track``: the estimated track so far, ``world/truth``: the true one (``fly --truth``);
 - ``world/setpoint``: the setpoint being streamed.
 
+``explore`` adds, on the ``flight`` timeline: ``world/built``, the vehicle's map as it grows
+(every :data:`BUILT_EVERY` seconds, meshed on a worker thread from a snapshot, so the flight
+loop only copies the grid), and every plan adopted as ``world/plan``; its truth is
+``world/map``, translucent.
+
 rerun's SDK batches and sends from its own threads; a flight row costs a few tens of
 microseconds here (``benchmarks/bench_liveview.py`` measures what it does to the setpoint
 stream's timing).
@@ -18,6 +23,8 @@ stream's timing).
 from __future__ import annotations
 
 import socket
+import threading
+from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -33,6 +40,8 @@ DEFAULT_ADDRESS = "127.0.0.1:9876"
 #: the track is sent again after this many new points (a line strip of the whole track)
 TRACK_EVERY = 10
 MAX_MAP_FACES = 200_000
+#: seconds between two meshes of the map explore builds
+BUILT_EVERY = 2.0
 
 
 class LiveViewError(InputError):
@@ -98,26 +107,64 @@ class LiveView:
         self._truth: list[np.ndarray] = []
         self._radius = 0.0
         self._closed = False
+        self._built_lock = threading.Condition()
+        self._built_queue: deque[tuple[Any, float]] = deque()
+        self._built_worker: threading.Thread | None = None
 
     # -- static content ----------------------------------------------------------------------
-    def map(self, occupancy: Any) -> None:
-        """The occupied cells (their exposed faces) as one static mesh."""
+    def map(self, occupancy: Any, *, translucent: bool = False) -> None:
+        """The occupied cells (their exposed faces) as one static mesh (``translucent``:
+        the truth behind a map being built)."""
         from .viz import surface_mesh
 
         verts, tris, k = surface_mesh(occupancy, max_faces=MAX_MAP_FACES)
         if len(tris):
             self.rec.log("world/map", self.rr.Mesh3D(
                 vertex_positions=verts, triangle_indices=tris,
-                albedo_factor=[0.55, 0.55, 0.6, 1.0]), static=True)
+                albedo_factor=[0.55, 0.55, 0.6, 0.25 if translucent else 1.0]), static=True)
 
-    def plan(self, path: np.ndarray, *, radius: float | None = None) -> None:
-        """The planned path (static: a replan replaces it)."""
+    def plan(self, path: np.ndarray, *, radius: float | None = None,
+             t: float | None = None) -> None:
+        """The planned path: static (a replan replaces it), or at ``t`` seconds of the
+        ``flight`` timeline (explore: every plan stays in the recording)."""
         p = np.asarray(path, dtype=np.float64).reshape(-1, 3)
         if radius is not None:
             self._radius = float(radius)
         if len(p):
+            if t is not None:
+                self.rec.set_time("flight", duration=float(t))
             self.rec.log("world/plan", self.rr.LineStrips3D([p], colors=[[40, 120, 230]],
-                                                            radii=0.03), static=True)
+                                                            radii=0.03), static=t is None)
+
+    def built(self, occupancy: Any, t: float) -> None:
+        """The map built so far, at ``t`` seconds of the ``flight`` timeline: meshed and sent
+        by a worker thread, in order (a mesh takes tens of milliseconds, a snapshot comes every
+        :data:`BUILT_EVERY` seconds). ``occupancy`` must be a snapshot the caller no longer
+        changes."""
+        with self._built_lock:
+            self._built_queue.append((occupancy, float(t)))
+            if self._built_worker is None:
+                self._built_worker = threading.Thread(target=self._mesh_built, daemon=True,
+                                                      name="liveview-built")
+                self._built_worker.start()
+            self._built_lock.notify()
+
+    def _mesh_built(self) -> None:
+        from .viz import surface_mesh
+
+        while True:
+            with self._built_lock:
+                while not self._built_queue and not self._closed:
+                    self._built_lock.wait()
+                if not self._built_queue:
+                    return
+                job = self._built_queue.popleft()
+            verts, tris, _ = surface_mesh(job[0], max_faces=MAX_MAP_FACES)
+            self.rec.set_time("flight", duration=job[1])
+            if len(tris):
+                self.rec.log("world/built", self.rr.Mesh3D(
+                    vertex_positions=verts, triangle_indices=tris,
+                    albedo_factor=[0.85, 0.55, 0.25, 1.0]))
 
     # -- in flight ---------------------------------------------------------------------------
     def flight_row(self, row: Mapping[str, Any]) -> None:
@@ -148,7 +195,11 @@ class LiveView:
         """Send the whole tracks once more and flush everything to the sinks (once)."""
         if self._closed:
             return
-        self._closed = True
+        with self._built_lock:  # the worker meshes what is queued, then ends
+            self._closed = True
+            self._built_lock.notify()
+        if self._built_worker is not None:
+            self._built_worker.join()
         rr = self.rr
         if self._track:
             self.rec.log("world/track", rr.LineStrips3D([np.array(self._track)],

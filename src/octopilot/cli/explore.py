@@ -14,7 +14,13 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ._common import allow_negative_values, check_output_path, point_arg
+from ._common import (
+    add_rerun_args,
+    allow_negative_values,
+    check_output_path,
+    open_liveview,
+    point_arg,
+)
 
 __all__ = ["register", "run"]
 
@@ -93,6 +99,7 @@ def register(subparsers: Any) -> None:
                    help="3D view of the truth, the built map, every plan and the flown track")
     p.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
                    help="seconds to wait for the autopilot's HEARTBEAT (default 10)")
+    add_rerun_args(p, "the truth, the map as it is built, every plan and the flight")
     p.set_defaults(func=run)
 
 
@@ -154,14 +161,20 @@ def run(args: argparse.Namespace) -> int:
 
         require_plotting("html")
     truth = load_truth(args.map, args.resolution)
-    res = explore(truth, start, goal, connect=args.connect, truth_link=truth_url,
-                  vision=vision_url, sensor=sensor, radius=args.radius, speed=args.speed,
-                  origin=origin, resolution=args.resolution, planner=args.planner,
-                  time_limit=args.time_limit, replan_period=args.replan_period,
-                  map_range=args.map_range, margin=margin, map_out=args.map_out,
-                  log_path=args.log, timeout=args.timeout, seed=args.seed,
-                  progress=lambda line: print(line, flush=True),
-                  heartbeat_timeout=args.heartbeat_timeout, ceiling=args.ceiling)
+    live = open_liveview(args)  # a viewer that does not answer is refused before flying
+    try:
+        res = explore(truth, start, goal, connect=args.connect, truth_link=truth_url,
+                      vision=vision_url, sensor=sensor, radius=args.radius, speed=args.speed,
+                      origin=origin, resolution=args.resolution, planner=args.planner,
+                      time_limit=args.time_limit, replan_period=args.replan_period,
+                      map_range=args.map_range, margin=margin, map_out=args.map_out,
+                      log_path=args.log, timeout=args.timeout, seed=args.seed,
+                      progress=lambda line: print(line, flush=True),
+                      heartbeat_timeout=args.heartbeat_timeout, ceiling=args.ceiling,
+                      live=live, listeners=[live.flight_row] if live is not None else ())
+    finally:
+        if live is not None:
+            live.close()
     fm = res.frame_ms
     print(f"{res.status}: {res.message}")
     print(f"flight {res.flight_time_s:.1f} s, {res.path_length:.2f} m flown, "

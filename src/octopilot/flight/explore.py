@@ -846,7 +846,8 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
             timeout: float | None = None, seed: int | None = 0,
             progress: Callable[[str], None] | None = None,
             listeners: Sequence[Callable[[dict[str, Any]], None]] = (),
-            heartbeat_timeout: float = 10.0, ceiling: float | None = None) -> ExploreResult:
+            heartbeat_timeout: float = 10.0, ceiling: float | None = None,
+            live: Any = None) -> ExploreResult:
     """Fly from ``start`` to ``goal`` (world ENU) through ``truth``, seen only by the sensor.
 
     The vehicle (PX4 or ``octopilot sim --map TRUTH``) stands on the ground below ``start``
@@ -855,6 +856,8 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
     HIL_STATE_QUATERNION). ``vision`` flies PX4 on an external position source as ``fly
     --vision`` does. ``margin`` ``"auto"``: the tracking budget PX4's accuracy implies at
     ``speed``. Returns an :class:`ExploreResult`; ``progress`` is told a line now and then.
+    ``live``: a :class:`~octopilot.liveview.LiveView` shown the truth, every plan and the
+    map as it is built (give it the flight rows too: ``listeners=[live.flight_row]``).
     """
     from .log import FlightLog
     from .mission import FlightSession
@@ -889,9 +892,11 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
                             time_limit=time_limit, replan_period=replan_period,
                             ground=o[2], map_range=map_range, seed=seed, ceiling=ceiling)
         log = FlightLog(log_path, listeners=listeners)
+        if live is not None:
+            live.map(truth, translucent=True)
         try:
             return _drive(explorer, session, o, log, timeout=timeout, progress=progress,
-                          map_out=out)
+                          map_out=out, live=live)
         finally:
             session.client.on_position = None
             log.close()
@@ -964,7 +969,7 @@ def _true_pose(session: Any, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
            timeout: float | None, progress: Callable[[str], None] | None,
-           map_out: Path | None) -> ExploreResult:
+           map_out: Path | None, live: Any = None) -> ExploreResult:
     from .frames import OFFBOARD_MODE, ned_to_enu
     from .mission import (
         _PRESTREAM_S,
@@ -1027,6 +1032,7 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
     last_print = time.monotonic()
     tol = max(0.15, ex.margin + 0.05)
     z = ex.ground
+    feed = None if live is None else _LiveFeed(live)
     fl.phase = "takeoff"
     try:
         while True:
@@ -1081,6 +1087,8 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
                 ex.message = (f"the goal was not reached within {budget_s:.0f} s (setpoint "
                               f"{float(np.linalg.norm(ex.setpoint - ex.goal)):.2f} m from it)")
                 break
+            if feed is not None:
+                feed.send(ex, log)
             if progress is not None and time.monotonic() - last_print >= 2.0:
                 last_print = time.monotonic()
                 progress(f"t {t:5.1f} s  at {np.round(pos, 1).tolist()}  "
@@ -1110,7 +1118,32 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
     fl.t_touchdown = time.monotonic()
     client.stop_stream()
     fl.phase = "done"
+    if feed is not None:
+        feed.send(ex, log, final=True)
     return _result(ex, fl, t_arm_ms, st.time_boot_ms, map_out)
+
+
+class _LiveFeed:
+    """What the live view is sent in flight: each plan once it is adopted, and a snapshot of
+    the built map every :data:`~octopilot.liveview.BUILT_EVERY` seconds (the view meshes it
+    on its own thread)."""
+
+    def __init__(self, live: Any) -> None:
+        from ..liveview import BUILT_EVERY
+
+        self.live = live
+        self.every = BUILT_EVERY
+        self.plans = 0
+        self.t_built = -math.inf
+
+    def send(self, ex: Explorer, log: Any, *, final: bool = False) -> None:
+        for p in ex.plans[self.plans:]:
+            self.live.plan(p, radius=ex.radius, t=log.elapsed())
+        self.plans = len(ex.plans)
+        now = time.monotonic()
+        if final or now - self.t_built >= self.every:
+            self.t_built = now
+            self.live.built(ex.built_map(), log.elapsed())
 
 
 def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,

@@ -58,6 +58,11 @@ class FlightLog:
             self._writer.writerow(COLUMNS)
             self._file.flush()
 
+    def elapsed(self, t: float | None = None) -> float:
+        """The log's ``t`` (seconds since it began) of the ``time.monotonic()`` ``t``
+        (default: now)."""
+        return (time.monotonic() if t is None else float(t)) - self._t0
+
     def record(self, *, time_boot_ms: int, phase: str, custom_mode: int, armed: bool,
                landed_state: int, world: np.ndarray, world_vel: np.ndarray, ned: np.ndarray,
                setpoint: np.ndarray | None, truth: np.ndarray | None = None,
