@@ -29,8 +29,11 @@ Results go to ``--out`` (JSON lines, one per flight) as they come; a second run 
 --vision``), margin ``auto`` (PX4's tracking budget), and prints the same figures; SIH knows
 no obstacles, so the clearance is the truth track's against the truth map.
 
+``--sensor lidar`` flies the same cases with the spinning lidar (16 beams, +-15 deg, 30 m,
+10 Hz) instead of the depth camera.
+
 Run: ``python benchmarks/bench_explore.py [--worlds testzone,maze,warehouse] [--pairs 10]
-[--out DIR] [--speedup 1] [--px4 A]``
+[--out DIR] [--speedup 1] [--px4 A] [--sensor depth|lidar]``
 """
 
 from __future__ import annotations
@@ -149,13 +152,14 @@ def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float, margin: f
 
 
 def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
-                out_bt: Path, margin: float | str) -> dict:
+                out_bt: Path, margin: float | str, sensor: str = "depth") -> dict:
     o = np.array([start[0], start[1], support(m, start)])
     with SimProcess("--map", str(path), "--start", f"{o[0]},{o[1]},{o[2]}",
                     speedup=speedup, nav="vision") as sim:
         r = explore(m, start, goal, connect=sim.url, truth_link=sim.truth_url,
                     vision=sim.truth_url, radius=RADIUS, speed=SPEED, margin=margin,
-                    map_out=out_bt, origin=o, log_path=out_bt.with_suffix(".csv"))
+                    map_out=out_bt, origin=o, log_path=out_bt.with_suffix(".csv"),
+                    sensor=sensor)
     built = r.built_map
     occ = np.argwhere(built.state == OCCUPIED)
     c = built.origin + (occ + 0.5) * built.resolution
@@ -172,7 +176,9 @@ def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
             "cast_ms": r.frame_ms[:, 0].round(2).tolist(),
             "replan_ms": r.replan_ms.round(2).tolist(), "occupied": int(len(occ)),
             "within_one": int(np.count_nonzero(d <= np.sqrt(3) + 1e-6)),
-            "within_two": int(np.count_nonzero(d <= 2 * np.sqrt(3) + 1e-6))}
+            "within_two": int(np.count_nonzero(d <= 2 * np.sqrt(3) + 1e-6)),
+            "setpoint_gap": r.stats.get("setpoint_gap_max_s"),
+            "vision_gap": r.stats.get("vision_gap_max_s")}
 
 
 def octomap_frame_time(m: OccupancyMap, decimation: int = 1) -> float | None:
@@ -235,6 +241,8 @@ def main() -> None:
     ap.add_argument("--speedup", type=float, default=1.0)
     ap.add_argument("--px4", metavar="SCENARIO", default=None)
     ap.add_argument("--margin", default="auto", help="explore's margin: auto or metres")
+    ap.add_argument("--sensor", default="depth", choices=("depth", "lidar"),
+                    help="explore's sensor (the issue's defaults for each)")
     args = ap.parse_args()
     margin = args.margin if args.margin == "auto" else float(args.margin)
     out = Path(args.out)
@@ -261,7 +269,7 @@ def main() -> None:
             rec = {"world": world, "case": case, "start": s.tolist(), "goal": g.tolist()}
             try:
                 rec.update(fly_explore(m, p, s, g, args.speedup, out / f"{world}-{case}.bt",
-                                       margin))
+                                       margin, args.sensor))
             except OctopilotError as exc:
                 rec.update({"explore": "failed", "message": str(exc)})
             # the full-map flight plans with the margin the explore flight used
@@ -273,10 +281,10 @@ def main() -> None:
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             done[(world, case)] = rec
-    report(list(done.values()), maps)
+    report(list(done.values()), maps, args.sensor)
 
 
-def report(recs: list[dict], maps: dict) -> None:
+def report(recs: list[dict], maps: dict, sensor: str = "depth") -> None:
     print(f"\n{'world':11s} {'case':6s} {'full map':>9s} {'explore':>12s} {'ratio':>6s} "
           f"{'replans':>7s} {'clear':>6s} {'Hz':>5s}  message")
     ratios, ok, n_ok_target = [], 0, 0
@@ -319,8 +327,17 @@ def report(recs: list[dict], maps: dict) -> None:
     if replans:
         print(f"replanning: median {np.median(replans):.1f} ms (target < 50), 95th "
               f"percentile {np.percentile(replans, 95):.1f} ms, over {len(replans)} plans")
+    gaps = [(r["setpoint_gap"], r["vision_gap"]) for r in recs
+            if r.get("setpoint_gap") is not None]
+    if gaps:
+        g = np.array(gaps, dtype=np.float64)
+        print(f"longest silences in flight (PX4 fails safe after 1 s): setpoint stream "
+              f"{np.nanmax(g[:, 0]):.3f} s, vision forwarder {np.nanmax(g[:, 1]):.3f} s")
     tz = maps.get("testzone", next(iter(maps.values())))[0]
     from octopilot.flight.explore import DECIMATION
+
+    if sensor != "depth":
+        frames = []  # OctoMap's time is for a depth frame
 
     t_raw, t_dec = octomap_frame_time(tz), octomap_frame_time(tz, DECIMATION)
     if t_raw is not None and t_dec is not None and frames:
