@@ -29,7 +29,7 @@ import math
 import numba as nb
 import numpy as np
 
-from .._geom import field_at, grid_shape
+from .._geom import cell_of, field_at, grid_shape
 from .._jit import helper
 from ..collision import clearance_nb, point_free_nb, segment_free_nb
 
@@ -523,20 +523,8 @@ def los_nb(geom, levels, ax, ay, az, bx, by, bz, a_cell, b_cell, strict):
     Walks every cell the segment touches (Amanatides & Woo 1987, one axis per step, so
     cells met only at an edge or corner are visited too).
     """
-    origin, res = geom.origin, geom.res
-    nx, ny, nz = levels.shape
-    ux = (ax - origin[0]) / res
-    uy = (ay - origin[1]) / res
-    uz = (az - origin[2]) / res
-    vx = (bx - origin[0]) / res
-    vy = (by - origin[1]) / res
-    vz = (bz - origin[2]) / res
-    i = min(max(int(math.floor(ux)), 0), nx - 1)
-    j = min(max(int(math.floor(uy)), 0), ny - 1)
-    k = min(max(int(math.floor(uz)), 0), nz - 1)
-    i1 = min(max(int(math.floor(vx)), 0), nx - 1)
-    j1 = min(max(int(math.floor(vy)), 0), ny - 1)
-    k1 = min(max(int(math.floor(vz)), 0), nz - 1)
+    i, j, k, ux, uy, uz = cell_of(geom, ax, ay, az)
+    i1, j1, k1, vx, vy, vz = cell_of(geom, bx, by, bz)
     dx, dy, dz = vx - ux, vy - uy, vz - uz
     inf = np.inf
     si = 1 if i1 > i else -1
