@@ -8,9 +8,9 @@ a map of another layout builds its own with the same fields. It sits one floor b
 
 Kernels outside this module read the map only through the accessors below (compiled into each
 kernel that calls them, so they cost nothing): :func:`grid_shape`, :func:`field_at`,
-:func:`blocked_at`, :func:`cell_of` and :func:`blocked_step` (the flat-index form the exact
-clearance's neighbour scan uses). A map of another layout (blocks with pages, say) then
-changes what these do, not the kernels that call them.
+:func:`blocked_at`, :func:`cell_of`, and :func:`flat_index` with :func:`blocked_step` (the
+flat-index form the exact clearance's neighbour scan uses). A map of another layout (blocks
+with pages, say) then changes what these do, not the kernels that call them.
 """
 
 from __future__ import annotations

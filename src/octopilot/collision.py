@@ -193,7 +193,6 @@ def _field_bounds(geom, x, y, z):
     return dcen * FIELD_LO - e - 0.5 * res * SQRT3, dcen * FIELD_HI + e - 0.5 * res
 
 
-
 @helper
 def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compiled
     """Whether some point of segment a-b is certainly in collision, by field look-ups alone.
@@ -201,9 +200,9 @@ def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compi
     Points spaced at most half the radius apart are tested with the clearance field's upper
     bound ``D + e - h`` on the true distance (see :mod:`octopilot.collision`): below the radius
     the vehicle surely touches a blocked cube there. ``True`` is always right (then
-    :func:`segment_free_nb` would say not free too); ``False`` decides
-    nothing. Rejecting a segment through a wall this way takes a few look-ups, where sphere
-    tracing slows to its minimum step as it nears the wall.
+    :func:`segment_free_nb` would say not free too); ``False`` decides nothing. Rejecting a
+    segment through a wall this way takes a few look-ups, where sphere tracing slows to its
+    minimum step as it nears the wall.
     """
     res, r = geom.res, geom.radius
     dx = bx - ax
@@ -224,6 +223,7 @@ def surely_blocked_nb(geom, ax, ay, az, bx, by, bz):  # pragma: no cover - compi
         if dcen + math.sqrt(cx * cx + cy * cy + cz * cz) * res - h < r:
             return True
     return False
+
 
 @nb.njit(cache=True, nogil=True)
 def point_free_nb(geom, x, y, z):

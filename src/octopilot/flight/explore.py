@@ -440,9 +440,8 @@ class Explorer:
             chk.segments_free(p[:-1], p[1:], count=False)
             chk.clearance(p)
         chk.connectable(line[0], line[1])
-        make_planner(self.planner_name, chk, **self.planner_options).prepare()
-        make_planner(self.planner_name, CollisionChecker(live.map, self.r_plan),
-                     **self.planner_options).prepare()
+        # once per planner, options and array kinds (the small map's are the live map's)
+        make_planner(self.planner_name, self.checker, **self.planner_options).prepare()
         return time.perf_counter() - t0
 
     # -- sensing --------------------------------------------------------------------------

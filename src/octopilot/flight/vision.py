@@ -150,7 +150,6 @@ class VisionForwarder:
         self._active = False
         self._t_last = -math.inf
         self._t0 = time.monotonic()
-        self.sent = 0
         #: monotonic time of every ODOMETRY sent (the flight reports the largest gap)
         self.send_times: list[float] = []
         source.subscribe(self._on_pose)
@@ -162,6 +161,12 @@ class VisionForwarder:
     def stop(self) -> None:
         with self._lock:
             self._active = False
+
+    @property
+    def sent(self) -> int:
+        """ODOMETRY messages sent so far."""
+        with self._lock:
+            return len(self.send_times)
 
     @property
     def age(self) -> float:
@@ -190,5 +195,4 @@ class VisionForwarder:
             float(rates[0]), float(rates[1]), float(rates[2]), cov, list(cov), 0,
             _MAV_ESTIMATOR_TYPE_VISION, 100))
         with self._lock:
-            self.sent += 1
             self.send_times.append(time.monotonic())
