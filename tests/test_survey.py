@@ -367,7 +367,7 @@ def _bad_cases(tmp_path):
 def test_bad_field_data_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
     import octopilot.world.survey as survey
 
-    monkeypatch.setattr(survey, "_physical_memory", lambda: 16e9)  # any machine: too big
+    monkeypatch.setattr(survey, "physical_memory", lambda: 16e9)  # any machine: too big
     cases = _bad_cases(tmp_path)
     for name, (argv, expect) in cases.items():
         if "-o" not in argv:

@@ -38,10 +38,20 @@ import math
 import numba as nb
 import numpy as np
 
-from ._geom import Geom, blocked_at, blocked_step, cell_of, field_at, flat_index, grid_shape
+from ._geom import (
+    Geom,
+    SparseGeom,
+    blocked_at,
+    blocked_step,
+    cell_of,
+    field_at,
+    flat_index,
+    grid_shape,
+)
 from ._jit import helper
 from ._validate import as_point, as_points, as_radius
 from .occupancy import BOUNDS_SLACK, OccupancyMap
+from .sparse import SparseMap, cap_cells_for
 
 __all__ = [
     "CollisionChecker",
@@ -417,10 +427,11 @@ class CollisionChecker:
 
     def __init__(self, occupancy: OccupancyMap, radius: float, *,
                  clearance_range: float | None = None) -> None:
-        if not isinstance(occupancy, OccupancyMap):
+        if not isinstance(occupancy, OccupancyMap | SparseMap):
             from .errors import InputError
 
-            raise InputError(f"expected an OccupancyMap, got {type(occupancy).__name__}")
+            raise InputError(f"expected an OccupancyMap or a SparseMap, got "
+                             f"{type(occupancy).__name__}")
         self.map = occupancy
         self.radius = as_radius(radius)
         res = occupancy.resolution
@@ -440,24 +451,25 @@ class CollisionChecker:
         offdist = offdist_cells * res
         cap_max = float(offdist[-1] - SQRT3 * res)
         self.clearance_range = cap_max
-        self.geom = Geom(
-            occupancy.clearance_field,
-            occupancy.blocked,
-            np.ascontiguousarray(occupancy.origin, dtype=np.float64),
-            float(res),
-            np.ascontiguousarray(occupancy.bounds[0], dtype=np.float64),
-            np.ascontiguousarray(occupancy.bounds[1], dtype=np.float64),
-            float(self.radius),
-            float(self.tol),
-            bool(occupancy.outside_blocked),
-            offsets,
-            offdist,
-            cap_max,
-            (offsets[:, 0] * occupancy.shape[1] + offsets[:, 1]) * occupancy.shape[2]
-            + offsets[:, 2],
-            occupancy.blocked.reshape(-1),
-            int(np.abs(offsets).max()),
-        )
+        origin = np.ascontiguousarray(occupancy.origin, dtype=np.float64)
+        bmin = np.ascontiguousarray(occupancy.bounds[0], dtype=np.float64)
+        bmax = np.ascontiguousarray(occupancy.bounds[1], dtype=np.float64)
+        vehicle = (float(res), bmin, bmax, float(self.radius), float(self.tol),
+                   bool(occupancy.outside_blocked), offsets, offdist, cap_max)
+        reach_cells = int(np.abs(offsets).max())
+        if isinstance(occupancy, SparseMap):
+            self.geom = _sparse_geom(occupancy, origin, vehicle, reach_cells)
+        else:
+            self.geom = Geom(
+                occupancy.clearance_field,
+                occupancy.blocked,
+                origin,
+                *vehicle,
+                (offsets[:, 0] * occupancy.shape[1] + offsets[:, 1]) * occupancy.shape[2]
+                + offsets[:, 2],
+                occupancy.blocked.reshape(-1),
+                reach_cells,
+            )
         self.point_queries = 0
         self.segment_queries = 0
 
@@ -542,6 +554,22 @@ class CollisionChecker:
 
     def __repr__(self) -> str:
         return f"CollisionChecker(radius={self.radius:g}, {self.map!r})"
+
+
+def _sparse_geom(m: SparseMap, origin: np.ndarray, vehicle: tuple, reach: int) -> SparseGeom:
+    """A :class:`SparseGeom` of sparse map ``m``; refuses a radius its page cap cannot serve
+    (the field's cap, less the half cell of the bounds, must reach ``r + tol``)."""
+    res, radius, tol = vehicle[0], vehicle[3], vehicle[4]
+    cap2 = m.cap * m.cap
+    lut = (np.sqrt(np.arange(256, dtype=np.float64)) * res).astype(np.float32)
+    if float(lut[cap2 + 1]) * FIELD_LO - 0.5 * res < radius + tol:
+        from .errors import InputError
+
+        raise InputError(
+            f"radius {radius:g} m is too large for this sparse map's page cap of {m.cap} "
+            f"cells: build it with cap={cap_cells_for(radius, res)} (or radius={radius:g})")
+    return SparseGeom(m.table, m.pages, lut, cap2, *m.shape, m.nblk[1], m.nblk[2], origin,
+                      *vehicle, reach)
 
 
 # -- slow twins (brute force over every blocked cube; for tests and references) ---------------

@@ -438,6 +438,12 @@ class OccupancyMap:
         field.setflags(write=False)
         return field
 
+    def clear_fraction(self, radius: float) -> float:
+        """The fraction of the grid's cells whose centre is at least ``radius`` from every
+        blocked cell's centre."""
+        field = self.clearance_field
+        return float(np.count_nonzero(field >= radius)) / field.size
+
     @property
     def nbytes(self) -> int:
         """Memory held by the grid and whatever derived arrays are computed so far."""

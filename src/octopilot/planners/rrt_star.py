@@ -57,8 +57,7 @@ def default_gamma(checker: CollisionChecker) -> float:
     whose centre is at least the vehicle radius from every blocked cell centre.
     """
     m = checker.map
-    field = m.clearance_field
-    free_fraction = float(np.count_nonzero(field >= checker.radius)) / field.size
+    free_fraction = m.clear_fraction(checker.radius)
     b = m.bounds
     volume = float(np.prod(b[1] - b[0])) * free_fraction
     d = 3.0

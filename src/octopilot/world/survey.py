@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._threads import physical_memory
 from .._validate import as_bounds
 from ..errors import InputError, WorldError
 from ..geo import GeoReference, require_metric
@@ -298,7 +299,7 @@ def survey_to_bt(inputs: Sequence[str | os.PathLike[str]], output: str | os.Path
     need = nx * ny * 24.0 + sv.total_points * 40.0
     if sv.dem is not None:  # the heights shifted to the local origin, as the kernel reads them
         need += sv.dem.heights.size * 16.0
-    limit = _physical_memory() * 0.8 if memory_limit is None else float(memory_limit)
+    limit = physical_memory() * 0.8 if memory_limit is None else float(memory_limit)
     if need > limit:
         with_pts = f" with {sv.total_points:,} points" if sv.total_points else ""
         raise InputError(
@@ -344,13 +345,6 @@ class _Phases:
         now = time.perf_counter()
         self.done.append((name, now - self.t))
         self.t = now
-
-
-def _physical_memory() -> float:
-    try:
-        return float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):  # pragma: no cover - not a POSIX system
-        return 8e9
 
 
 def _point_notices(read: int, outside: int, bounds: np.ndarray) -> list[str]:

@@ -1,0 +1,557 @@
+"""Sparse maps: memory that follows what lies near obstacles, not the volume (issue 11).
+
+A :class:`SparseMap` cuts the grid into blocks of 8**3 cells, aligned to OctoMap's key grid
+(a block is one node of the tree at depth 13). Per block the table holds an int32:
+
+- :data:`~octopilot._geom.SOLID`: every cell blocked (the ground below the terrain);
+- :data:`~octopilot._geom.FAR`: no blocked cell within the cap of any of its cells (open air);
+- otherwise a page number: the page holds, per cell, the squared distance from its centre to
+  the nearest blocked cell's centre in cells (a byte; 0 = blocked), exact up to ``cap**2``
+  and ``cap**2 + 1`` beyond.
+
+Squared centre distances are integers, so a page is as exact as the dense float32 field
+where it matters, at one byte a paged cell and nothing for the others (the dense map holds
+six bytes a cell). What the cap must be: the checker's bounds and the planners' cell levels
+ask the field for ``r + tol + h*sqrt(3)`` at most, and a field capped lower still gives right
+answers (it is a lower bound, and the exact point-to-cube scan reads ``blocked_at``, exact
+everywhere) only slower. :func:`cap_cells_for` picks it from the largest radius to serve.
+
+Building (compiled, parallel over blocks): the blocked cells per block as 512-bit masks for
+the blocks that are neither all blocked nor all clear (read from a ``.bt``/``.ot`` by a walk
+of the tree's bytes that paints whole blocks from coarse leaves, or taken from a dense map),
+then a page for every block with a non-clear block within the cap: an exact Euclidean
+distance transform on the window of its neighbouring blocks, separable (per column the 1D
+distance, then per row and per line the lower envelope by brute force over the cap's
+``2 cap + 1`` cells, which at caps of 5-15 cells beats the linear-time parabola envelope's
+bookkeeping), output for the block's own cells only.
+
+The collision checker and every kernel read a sparse map through the accessors of
+:mod:`octopilot._geom` (:class:`~octopilot._geom.SparseGeom`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numba as nb
+import numpy as np
+
+from ._geom import BLOCK, FAR, SOLID
+from ._octree_io import KEY_CENTER, TREE_DEPTH, TreeData, read_tree
+from ._threads import physical_memory
+from ._validate import as_bounds, as_point, as_points, as_positive
+from .errors import InputError
+from .geo import GeoReference
+from .occupancy import BOUNDS_SLACK, OccupancyMap, _check_unknown
+
+__all__ = ["SparseMap", "cap_cells_for", "MAX_CAP_CELLS"]
+
+#: a page byte holds squared distances up to cap**2 + 1 <= 255
+MAX_CAP_CELLS = 15
+#: block states while building: no blocked cell, every cell blocked, a mask says
+EMPTY, FULL, MIXED = 0, 1, 2
+#: blocks per parallel work item of the page kernel (one scratch window each)
+PAGE_CHUNK = 512
+SQRT3 = math.sqrt(3.0)
+
+
+def cap_cells_for(radius: float, resolution: float) -> int:
+    """The page cap (cells) that serves a vehicle of ``radius`` at full speed: the field must
+    reach ``r + tol + res*sqrt(3)`` (the thetastar cell levels' test) plus a cell."""
+    need = (radius + 0.25 * resolution + SQRT3 * resolution) / resolution
+    return int(math.ceil(need)) + 1
+
+
+def _block_grid(okey: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The key of the first cell and the cells per axis of the block-aligned grid that covers
+    the grid starting at key ``okey`` with ``shape`` cells."""
+    lo = okey - okey % BLOCK
+    hi = okey + shape
+    hi = hi + (-hi) % BLOCK
+    if np.any(hi > (1 << TREE_DEPTH)):
+        raise InputError("bounds exceed the OctoMap key range")
+    return lo.astype(np.int64), (hi - lo).astype(np.int64)
+
+
+# -- blocks from a dense grid (the slow twin of the tree walk's painting) ---------------------
+
+@nb.njit(cache=True, nogil=True)
+def _blocks_from_grid_nb(blocked, off, nblk, pad_blocked):  # pragma: no cover - compiled
+    """Block states and masks of the dense ``blocked`` grid placed at cell ``off`` of the
+    block grid (``nblk`` blocks per axis); cells it does not cover are ``pad_blocked``."""
+    nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
+    nx, ny, nz = blocked.shape
+    nb_all = nbx * nby * nbz
+    state = np.empty(nb_all, np.int8)
+    slot = np.full(nb_all, -1, np.int32)
+    masks = np.zeros((16, 8), np.uint64)
+    used = 0
+    for bi in range(nbx):
+        for bj in range(nby):
+            for bk in range(nbz):
+                m = np.zeros(8, np.uint64)
+                ones = 0
+                for a in range(BLOCK):
+                    for b in range(BLOCK):
+                        for c in range(BLOCK):
+                            i = bi * BLOCK + a - off[0]
+                            j = bj * BLOCK + b - off[1]
+                            k = bk * BLOCK + c - off[2]
+                            if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
+                                v = blocked[i, j, k]
+                            else:
+                                v = pad_blocked
+                            if v:
+                                m[a] |= np.uint64(1) << np.uint64(b * 8 + c)
+                                ones += 1
+                n = (bi * nby + bj) * nbz + bk
+                if ones == 0:
+                    state[n] = EMPTY
+                elif ones == BLOCK ** 3:
+                    state[n] = FULL
+                else:
+                    state[n] = MIXED
+                    if used == masks.shape[0]:
+                        grown = np.zeros((2 * used, 8), np.uint64)
+                        grown[:used] = masks
+                        masks = grown
+                    masks[used] = m
+                    slot[n] = used
+                    used += 1
+    return state, slot, masks[:used].copy()
+
+
+# -- blocks from a tree's bytes ---------------------------------------------------------------
+
+@nb.njit(cache=True, nogil=True)
+def _paint_tree_blocks_nb(kind, codes, values, okey, nblk, init_blocked
+                          ):  # pragma: no cover - compiled
+    """Walk an OctoMap tree's records (as :func:`~octopilot._octree_read.walk_nb`) and paint
+    its leaves into blocks: a leaf of a block or more sets whole blocks, a smaller one bits of
+    its block's mask. Blocks start ``init_blocked`` (the unknown policy); only leaves that
+    change that are painted (free leaves on an unknown-is-occupied map, else occupied ones).
+    Returns ``(records used, state, slot, masks)``; -1 records when the tree is cut short."""
+    nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
+    nb_all = nbx * nby * nbz
+    state = np.full(nb_all, FULL if init_blocked else EMPTY, np.int8)
+    slot = np.full(nb_all, -1, np.int32)
+    masks = np.zeros((1024, 8), np.uint64)
+    used = 0
+    gx, gy, gz = nbx * BLOCK, nby * BLOCK, nbz * BLOCK
+    n = codes.shape[0]
+    keys = np.zeros((TREE_DEPTH + 1, 3), np.int64)
+    bits = np.zeros(TREE_DEPTH + 1, np.uint32)
+    nxt = np.zeros(TREE_DEPTH + 1, np.int64)
+    if n == 0:
+        return -1, state, slot, masks[:0].copy()
+    pos = 1
+    sp = 0
+    bits[0] = codes[0]
+    root_leaf = kind == 1 and codes[0] == 0
+    while sp >= 0 and not root_leaf:
+        i = nxt[sp]
+        if i == 8:
+            sp -= 1
+            continue
+        nxt[sp] = i + 1
+        if kind == 0:
+            code = (bits[sp] >> (2 * i)) & 3
+        else:
+            code = 3 if (bits[sp] >> i) & 1 else 0
+        if code == 0:
+            continue
+        half = np.int64(1) << (TREE_DEPTH - 1 - sp)
+        cx = keys[sp, 0] + (i & 1) * half - okey[0]
+        cy = keys[sp, 1] + ((i >> 1) & 1) * half - okey[1]
+        cz = keys[sp, 2] + ((i >> 2) & 1) * half - okey[2]
+        if kind == 0:
+            if code == 3:
+                if pos >= n or sp + 1 >= TREE_DEPTH:
+                    return -1, state, slot, masks[:used].copy()
+                sp += 1
+                keys[sp, 0] = cx + okey[0]
+                keys[sp, 1] = cy + okey[1]
+                keys[sp, 2] = cz + okey[2]
+                bits[sp] = codes[pos]
+                nxt[sp] = 0
+                pos += 1
+                continue
+            occ = code == 2
+        else:
+            if pos >= n:
+                return -1, state, slot, masks[:used].copy()
+            mask = codes[pos]
+            val = values[pos]
+            pos += 1
+            if mask != 0 and sp + 1 < TREE_DEPTH:
+                sp += 1
+                keys[sp, 0] = cx + okey[0]
+                keys[sp, 1] = cy + okey[1]
+                keys[sp, 2] = cz + okey[2]
+                bits[sp] = mask
+                nxt[sp] = 0
+                continue
+            occ = val >= 0.0
+        if occ == init_blocked:
+            continue  # the block already holds what this leaf says
+        # clip the leaf to the grid
+        x0, y0, z0 = max(cx, 0), max(cy, 0), max(cz, 0)
+        x1, y1, z1 = min(cx + half, gx), min(cy + half, gy), min(cz + half, gz)
+        if x0 >= x1 or y0 >= y1 or z0 >= z1:
+            continue
+        if half >= BLOCK:
+            v = FULL if occ else EMPTY
+            for a in range(x0 // BLOCK, x1 // BLOCK):
+                for b in range(y0 // BLOCK, y1 // BLOCK):
+                    for c in range(z0 // BLOCK, z1 // BLOCK):
+                        state[(a * nby + b) * nbz + c] = v
+            continue
+        blk = ((x0 // BLOCK) * nby + y0 // BLOCK) * nbz + z0 // BLOCK
+        s = slot[blk]
+        if s < 0:
+            if used == masks.shape[0]:
+                grown = np.zeros((2 * used, 8), np.uint64)
+                grown[:used] = masks
+                masks = grown
+            s = used
+            used += 1
+            fill = ~np.uint64(0) if state[blk] == FULL else np.uint64(0)
+            for a in range(8):
+                masks[s, a] = fill
+            slot[blk] = s
+            state[blk] = MIXED
+        for a in range(x0 % BLOCK, x0 % BLOCK + (x1 - x0)):
+            for b in range(y0 % BLOCK, y0 % BLOCK + (y1 - y0)):
+                for c in range(z0 % BLOCK, z0 % BLOCK + (z1 - z0)):
+                    bit = np.uint64(1) << np.uint64(b * 8 + c)
+                    if occ:
+                        masks[s, a] |= bit
+                    else:
+                        masks[s, a] &= ~bit
+    if root_leaf:
+        v = FULL if values[0] >= 0.0 else EMPTY
+        state[:] = v
+    # a mask the leaves filled or emptied is a uniform block
+    for blk in range(nb_all):
+        s = slot[blk]
+        if s < 0:
+            continue
+        anyb = np.uint64(0)
+        allb = ~np.uint64(0)
+        for a in range(8):
+            anyb |= masks[s, a]
+            allb &= masks[s, a]
+        if anyb == 0:
+            state[blk] = EMPTY
+        elif allb == ~np.uint64(0):
+            state[blk] = FULL
+    return pos, state, slot, masks[:used].copy()
+
+
+# -- pages ------------------------------------------------------------------------------------
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _need_pages_nb(state, nblk, rb, pad_blocked):  # pragma: no cover - compiled
+    """Per block: 1 when it needs a page (not all blocked, and a block with a blocked cell,
+    or the outside when it counts as blocked, lies within ``rb`` blocks)."""
+    nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
+    need = np.zeros(nbx * nby * nbz, np.int8)
+    for bi in nb.prange(nbx):
+        for bj in range(nby):
+            for bk in range(nbz):
+                n = (bi * nby + bj) * nbz + bk
+                if state[n] == FULL:
+                    continue
+                hit = False
+                for a in range(bi - rb, bi + rb + 1):
+                    for b in range(bj - rb, bj + rb + 1):
+                        for c in range(bk - rb, bk + rb + 1):
+                            if a < 0 or b < 0 or c < 0 or a >= nbx or b >= nby or c >= nbz:
+                                if pad_blocked:
+                                    hit = True
+                            elif state[(a * nby + b) * nbz + c] != EMPTY:
+                                hit = True
+                need[n] = 1 if hit else 0
+    return need
+
+
+@nb.njit(cache=True, nogil=True)
+def _fill_window(win, state, slot, masks, nblk, bi, bj, bk, rb,
+                 pad_blocked):  # pragma: no cover - compiled
+    """``win`` (w, w, w) uint8: the blocked cells of the blocks within ``rb`` of block
+    (bi, bj, bk)."""
+    nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
+    for a in range(2 * rb + 1):
+        for b in range(2 * rb + 1):
+            for c in range(2 * rb + 1):
+                x, y, z = bi + a - rb, bj + b - rb, bk + c - rb
+                if x < 0 or y < 0 or z < 0 or x >= nbx or y >= nby or z >= nbz:
+                    v = 1 if pad_blocked else 0
+                    s = -1
+                else:
+                    n = (x * nby + y) * nbz + z
+                    st = state[n]
+                    v = 1 if st == FULL else 0
+                    s = slot[n] if st == MIXED else -1
+                for u in range(BLOCK):
+                    for w in range(BLOCK):
+                        if s >= 0:
+                            word = masks[s, u]
+                            for t in range(BLOCK):
+                                win[a * BLOCK + u, b * BLOCK + w, c * BLOCK + t] = \
+                                    (word >> np.uint64(w * 8 + t)) & np.uint64(1)
+                        else:
+                            for t in range(BLOCK):
+                                win[a * BLOCK + u, b * BLOCK + w, c * BLOCK + t] = v
+
+
+@nb.njit(cache=True, nogil=True)
+def _page_of_window(win, rb, cap, out):  # pragma: no cover - compiled
+    """The centre block's squared distances (capped at ``cap**2 + 1``) into ``out`` (512,):
+    an exact separable transform of the window ``win`` restricted to the centre's cells."""
+    w = win.shape[0]
+    big = 1 << 20
+    c0 = rb * BLOCK
+    cap2 = cap * cap
+    g2 = np.empty((w, w, BLOCK), np.int32)  # per column: the squared 1D distance along z
+    for x in range(w):
+        for y in range(w):
+            for t in range(BLOCK):
+                z = c0 + t
+                best = big
+                for d in range(0, cap + 1):
+                    if (z - d >= 0 and win[x, y, z - d]) or (z + d < w and win[x, y, z + d]):
+                        best = d * d
+                        break
+                g2[x, y, t] = best
+    h2 = np.empty((w, BLOCK, BLOCK), np.int32)  # then along y
+    for x in range(w):
+        for u in range(BLOCK):
+            y = c0 + u
+            for t in range(BLOCK):
+                best = big
+                for q in range(max(0, y - cap), min(w, y + cap + 1)):
+                    v = g2[x, q, t]
+                    if v < big:
+                        v += (q - y) * (q - y)
+                        if v < best:
+                            best = v
+                h2[x, u, t] = best
+    for s in range(BLOCK):  # then along x
+        x = c0 + s
+        for u in range(BLOCK):
+            for t in range(BLOCK):
+                best = big
+                for q in range(max(0, x - cap), min(w, x + cap + 1)):
+                    v = h2[q, u, t]
+                    if v < big:
+                        v += (q - x) * (q - x)
+                        if v < best:
+                            best = v
+                out[(s << 6) | (u << 3) | t] = best if best <= cap2 else cap2 + 1
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _pages_nb(state, slot, masks, nblk, cap, pad_blocked):  # pragma: no cover - compiled
+    """The block table and the pages (see the module docstring)."""
+    rb = (cap + BLOCK - 1) // BLOCK
+    need = _need_pages_nb(state, nblk, rb, pad_blocked)
+    nb_all = state.shape[0]
+    table = np.empty(nb_all, np.int32)
+    count = 0
+    for n in range(nb_all):
+        if need[n]:
+            table[n] = count
+            count += 1
+        else:
+            table[n] = SOLID if state[n] == FULL else FAR
+    pages = np.empty((count, BLOCK ** 3), np.uint8)
+    nby, nbz = nblk[1], nblk[2]
+    w = (2 * rb + 1) * BLOCK
+    chunks = (nb_all + PAGE_CHUNK - 1) // PAGE_CHUNK
+    for ch in nb.prange(chunks):
+        win = np.empty((w, w, w), np.uint8)
+        for n in range(ch * PAGE_CHUNK, min(nb_all, (ch + 1) * PAGE_CHUNK)):
+            p = table[n]
+            if p < 0:
+                continue
+            bi, bj, bk = n // (nby * nbz), (n // nbz) % nby, n % nbz
+            _fill_window(win, state, slot, masks, nblk, bi, bj, bk, rb, pad_blocked)
+            _page_of_window(win, rb, cap, pages[p])
+    return table, pages
+
+
+# -- the map ----------------------------------------------------------------------------------
+
+class SparseMap:
+    """An occupancy map of blocks and pages (see the module docstring), read by
+    :class:`~octopilot.collision.CollisionChecker` like an
+    :class:`~octopilot.occupancy.OccupancyMap`.
+
+    Build one with :meth:`from_octomap` (a ``.bt``/``.ot`` read from its bytes, never as a
+    dense grid) or :meth:`from_occupancy`. ``cap`` is the page cap in cells
+    (:func:`cap_cells_for` of the largest radius it will serve, by default 1.0 m).
+
+    Attributes
+    ----------
+    resolution, origin_key, origin, shape, bounds, unknown, georef : as an OccupancyMap's;
+        the grid is snapped outward to whole blocks (``shape`` a multiple of 8).
+    nblk : blocks per axis.
+    table : (nbx * nby * nbz,) int32; pages : (n, 512) uint8; cap : int, cells.
+    """
+
+    def __init__(self, *, resolution: float, origin_key: np.ndarray, nblk: np.ndarray,
+                 table: np.ndarray, pages: np.ndarray, cap: int, bounds: np.ndarray,
+                 unknown: str, georef: GeoReference | None = None) -> None:
+        self.resolution = float(resolution)
+        self.origin_key = np.asarray(origin_key, np.int64).reshape(3)
+        self.origin = (self.origin_key - KEY_CENTER) * self.resolution
+        self.nblk: tuple[int, int, int] = tuple(int(b) for b in nblk)  # type: ignore
+        self.shape: tuple[int, int, int] = tuple(b * BLOCK for b in self.nblk)  # type: ignore
+        self.table = table
+        self.pages = pages
+        self.cap = int(cap)
+        self.bounds = np.asarray(bounds, np.float64)
+        self.bounds.setflags(write=False)
+        self.unknown = _check_unknown(unknown)
+        self.georef = georef
+
+    # -- construction ---------------------------------------------------------------------
+    @staticmethod
+    def _cap(cap: int | None, radius: float | None, res: float) -> int:
+        if cap is None:
+            cap = cap_cells_for(1.0 if radius is None else as_positive(radius, "radius"), res)
+        cap = int(cap)
+        if not 1 <= cap <= MAX_CAP_CELLS:
+            most = (MAX_CAP_CELLS - 1 - 0.25 - SQRT3) * res
+            raise InputError(
+                f"a sparse map's page cap must be 1..{MAX_CAP_CELLS} cells, got {cap} (a "
+                f"{res:g} m map serves radii up to {most:.2f} m; use a coarser map)")
+        return cap
+
+    @classmethod
+    def from_occupancy(cls, occupancy: OccupancyMap, *, cap: int | None = None,
+                       radius: float | None = None) -> SparseMap:
+        """The same cells as a dense map (its bounds, policy and georeference)."""
+        res = occupancy.resolution
+        c = cls._cap(cap, radius, res)
+        okey, shape = _block_grid(occupancy.origin_key, np.asarray(occupancy.shape))
+        nblk = shape // BLOCK
+        state, slot, masks = _blocks_from_grid_nb(
+            np.ascontiguousarray(occupancy.blocked), occupancy.origin_key - okey, nblk,
+            occupancy.outside_blocked)
+        table, pages = _pages_nb(state, slot, masks, nblk, c, occupancy.outside_blocked)
+        return cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages,
+                   cap=c, bounds=occupancy.bounds, unknown=occupancy.unknown,
+                   georef=occupancy.georef)
+
+    @classmethod
+    def from_octomap(cls, path: str | os.PathLike[str], *, bounds: object = None,
+                     unknown: str = "free", cap: int | None = None,
+                     radius: float | None = None) -> SparseMap:
+        """Read a ``.bt``/``.ot`` file: its tree's bytes are walked once into blocks (no
+        dense grid at any point). ``bounds`` default to the leaves' bounding box."""
+        return cls.from_tree(read_tree(Path(path)), bounds=bounds, unknown=unknown, cap=cap,
+                             radius=radius)
+
+    @classmethod
+    def from_tree(cls, tree: TreeData, *, bounds: object = None, unknown: str = "free",
+                  cap: int | None = None, radius: float | None = None) -> SparseMap:
+        """:meth:`from_octomap` of a tree already read."""
+        from .occupancy import _keys_for_bounds
+
+        _check_unknown(unknown)
+        res = float(tree.resolution)
+        c = cls._cap(cap, radius, res)
+        b = tree.metric_bounds if bounds is None else as_bounds(bounds)
+        okey0, shape0 = _keys_for_bounds(b, res, max_cells=math.inf)
+        okey, shape = _block_grid(okey0, shape0)
+        nblk = shape // BLOCK
+        blocks = float(np.prod(nblk.astype(np.float64)))
+        _check_memory(blocks, res, b)
+        init = unknown == "occupied"
+        used, state, slot, masks = _paint_tree_blocks_nb(
+            tree.kind, tree.codes, tree.values, okey, nblk, init)
+        if used < 0:
+            from .errors import MapFormatError
+
+            raise MapFormatError(f"{tree.path}: corrupt tree data (it ends inside the tree)")
+        table, pages = _pages_nb(state, slot, masks, nblk, c, init)
+        return cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages,
+                   cap=c, bounds=b, unknown=unknown,
+                   georef=GeoReference.from_comment_lines(list(tree.comments)))
+
+    # -- queries --------------------------------------------------------------------------
+    @property
+    def outside_blocked(self) -> bool:
+        """Whether space outside the grid counts as blocked (only when unknown is occupied)."""
+        return self.unknown == "occupied"
+
+    def contains(self, point: object) -> bool:
+        """Whether ``point`` (3,) lies inside :attr:`bounds` (faces included)."""
+        p = as_point(point)
+        return bool(np.all(p >= self.bounds[0] - BOUNDS_SLACK)
+                    and np.all(p <= self.bounds[1] + BOUNDS_SLACK))
+
+    def index_of(self, points: object) -> np.ndarray:
+        """Cell indices ``(n, 3) int64`` of ``points`` (may be outside the grid)."""
+        return np.floor((as_points(points) - self.origin) / self.resolution).astype(np.int64)
+
+    def cell_centers(self, idx: object) -> np.ndarray:
+        """Centres ``(n, 3)`` of cells with indices ``idx`` ``(n, 3)``."""
+        i = np.asarray(idx, dtype=np.float64).reshape(-1, 3)
+        return self.origin + (i + 0.5) * self.resolution
+
+    def counts(self) -> dict[str, int]:
+        """Blocks by kind: ``solid``, ``far`` and ``paged``."""
+        return {"solid": int(np.count_nonzero(self.table == SOLID)),
+                "far": int(np.count_nonzero(self.table == FAR)),
+                "paged": int(self.pages.shape[0])}
+
+    def clear_fraction(self, radius: float) -> float:
+        """The fraction of the grid's cells whose centre is at least ``radius`` from every
+        blocked cell's centre (a radius beyond the cap counts every cell beyond the cap)."""
+        need = min(math.ceil((radius / self.resolution) ** 2 - 1e-9), self.cap * self.cap + 1)
+        far = int(np.count_nonzero(self.table == FAR)) * BLOCK ** 3
+        paged = int(np.count_nonzero(self.pages >= need))
+        return (far + paged) / float(self.table.size * BLOCK ** 3)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held: the block table and the pages."""
+        return int(self.table.nbytes + self.pages.nbytes)
+
+    def squared_distances(self) -> np.ndarray:
+        """The whole grid's page values (``shape`` uint8): for tests and small maps only."""
+        nbx, nby, nbz = self.nblk
+        far = self.cap * self.cap + 1
+        t = self.table.reshape(self.nblk)
+        out = np.empty(self.shape, np.uint8)
+        view = out.reshape(nbx, BLOCK, nby, BLOCK, nbz, BLOCK).transpose(0, 2, 4, 1, 3, 5)
+        pages = self.pages.reshape(-1, BLOCK, BLOCK, BLOCK)
+        view[t == SOLID] = 0
+        view[t == FAR] = far
+        paged = t >= 0
+        view[paged] = pages[t[paged]]
+        return out
+
+    def __repr__(self) -> str:
+        b, c = self.bounds, self.counts()
+        return (f"SparseMap(resolution={self.resolution:g}, shape={self.shape}, bounds=x "
+                f"{b[0, 0]:g}..{b[1, 0]:g} y {b[0, 1]:g}..{b[1, 1]:g} z {b[0, 2]:g}..{b[1, 2]:g}, "
+                f"unknown={self.unknown!r}, cap={self.cap}, {c['paged']} pages)")
+
+
+def _check_memory(blocks: float, res: float, bounds: np.ndarray) -> None:
+    """Refuse, before anything is allocated, a block table that would not fit (the pages
+    are sized only once the blocks are known, and are checked then)."""
+    need = blocks * 6.0  # int8 state, int32 slot (the table takes the slot's place later)
+    mem = physical_memory()
+    if mem and need > 0.5 * mem:
+        ext = bounds[1] - bounds[0]
+        raise InputError(
+            f"a {ext[0]:g} x {ext[1]:g} x {ext[2]:g} m sparse map at {res:g} m needs "
+            f"{need / 1e9:.3g} GB for its block table alone ({blocks:.3g} blocks; this "
+            f"machine has {mem / 1e9:.3g} GB): give smaller --bounds or a coarser map")
