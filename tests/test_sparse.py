@@ -41,10 +41,10 @@ def _scene(seed: int, shape=(45, 37, 48)) -> np.ndarray:
     return s
 
 
-def _maps(seed: int, unknown: str, res: float = 0.1):
-    m = OccupancyMap.from_array(_scene(seed), resolution=res, origin=(-1.3, 0.6, -0.4),
+def _maps(seed: int, unknown: str, radius: float = 0.3):
+    m = OccupancyMap.from_array(_scene(seed), resolution=0.1, origin=(-1.3, 0.6, -0.4),
                                 unknown=unknown)
-    return m, SparseMap.from_occupancy(m, radius=0.3)
+    return m, SparseMap.from_occupancy(m, radius=radius)
 
 
 def _padded(m: OccupancyMap, s: SparseMap) -> OccupancyMap:
@@ -57,13 +57,17 @@ def _padded(m: OccupancyMap, s: SparseMap) -> OccupancyMap:
 
 
 @pytest.mark.parametrize("unknown", ["free", "occupied"])
-@pytest.mark.parametrize("seed", [0, 1])
-def test_pages_hold_the_dense_field_squared_and_capped(seed, unknown):
-    m, s = _maps(seed, unknown)
+@pytest.mark.parametrize(("seed", "radius"), [(0, 0.3), (1, 0.3), (2, 0.8)])
+def test_pages_hold_the_dense_field_squared_and_capped(seed, radius, unknown):
+    """Caps of 6 cells (a window of one block around) and 11 (two blocks around)."""
+    m, s = _maps(seed, unknown, radius=radius)
+    assert s.cap == cap_cells_for(radius, 0.1)
     assert s.shape[0] % 8 == 0 and np.all(s.origin_key % 8 == 0)
     counts = s.counts()
     assert counts["solid"] > 0 and counts["paged"] > 0
-    assert counts["far"] > 0 or unknown == "occupied"  # there, the outside is near everywhere
+    # far blocks need open air two blocks deep (three at the larger cap); with unknown space
+    # occupied the outside is near everywhere in a map this small
+    assert counts["far"] > 0 or unknown == "occupied" or s.cap > 8
     d = _padded(m, s).clearance_field.astype(np.float64) / m.resolution
     cap2 = s.cap * s.cap
     want = np.where(np.round(d * d) <= cap2, np.round(d * d), cap2 + 1)

@@ -220,7 +220,8 @@ _OT_RECORD = 5  # .ot OcTree node: float32 log-odds, then one byte of child-exis
 _BYTE_CODES = (np.arange(256)[:, None] >> np.array([0, 2, 4, 6])) & 3
 _BT_CHILDREN = np.count_nonzero(_BYTE_CODES, axis=1).astype(np.uint8)
 _BT_INNER = np.count_nonzero(_BYTE_CODES == _INNER, axis=1).astype(np.uint8)
-_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1)
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(
+    axis=1).astype(np.uint8)
 
 
 @dataclass(frozen=True)
@@ -423,34 +424,27 @@ def _check_tree_data(p: Path, data: bytes, h: _Header) -> int:
     (``.ot``); it is complete after the first ``n`` records exactly when the root plus the
     children announced by them as having records of their own is ``n``. Returns ``n``.
     """
+    from ._octree_read import tree_extent_nb
+
     if h.size == 0:
         raise MapFormatError(f"{p}: the octree is empty (header size 0)")
     body = np.frombuffer(data, dtype=np.uint8, offset=h.data_at)
     if h.kind == ".bt":
-        records = body[: body.size // 2 * 2].reshape(-1, 2)  # 8 child codes per record
-        opens = _BT_INNER[records].sum(axis=1, dtype=np.int64)
-        existing = np.cumsum(_BT_CHILDREN[records].sum(axis=1, dtype=np.int64))
+        n, nodes, pending = tree_extent_nb(body, 0, _BT_CHILDREN, _BT_INNER)
         unit = 2
     else:
-        masks = body[: body.size // _OT_RECORD * _OT_RECORD][_OT_RECORD - 1::_OT_RECORD]
-        opens = _POPCOUNT[masks].astype(np.int64)
-        existing = np.cumsum(opens)  # every .ot node has a record
+        n, nodes, pending = tree_extent_nb(body, 1, _POPCOUNT, _POPCOUNT)
         unit = _OT_RECORD
-    pending = 1 + np.cumsum(opens) - np.arange(1, opens.size + 1)
-    complete = np.flatnonzero(pending == 0)
-    if complete.size == 0:
-        missing = int(pending[-1]) if pending.size else 1
+    if n < 0:
         raise MapFormatError(
             f"{p}: truncated {h.kind}: the tree data stops after {body.size} bytes with at "
-            f"least {missing * unit} more bytes of the tree still to come"
+            f"least {pending * unit} more bytes of the tree still to come"
         )
-    n = int(complete[0]) + 1
-    nodes = 1 + int(existing[n - 1])  # the root and every child the records create
     if nodes != h.size:
         raise MapFormatError(
             f"{p}: corrupt {h.kind}: the header says {h.size} nodes, the tree data holds {nodes}"
         )
-    return n
+    return int(n)
 
 
 def _read_with_octomap(p: Path, h: _Header):

@@ -25,7 +25,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["bt_records", "ot_records", "walk_nb", "walk_py", "FREE_CODE", "OCC_CODE"]
+__all__ = ["bt_records", "ot_records", "walk_nb", "walk_py", "tree_extent_nb", "FREE_CODE",
+           "OCC_CODE"]
 
 TREE_DEPTH = 16
 #: what the walk paints (the map's FREE and OCCUPIED)
@@ -35,8 +36,8 @@ FREE_CODE, OCC_CODE = 0, 1
 def bt_records(body: np.ndarray, n_records: int) -> tuple[np.ndarray, np.ndarray]:
     """``(codes, values)`` of a ``.bt`` body: per record the 16 bits of its 8 child codes
     (uint32), and no values."""
-    b = np.asarray(body[: 2 * n_records], dtype=np.uint32)
-    return np.ascontiguousarray(b[0::2] | (b[1::2] << 8)), np.zeros(0, dtype=np.float32)
+    pairs = np.ascontiguousarray(body[: 2 * n_records]).view("<u2")  # byte 0 low, as written
+    return pairs.astype(np.uint32), np.zeros(0, dtype=np.float32)
 
 
 def ot_records(body: np.ndarray, n_records: int) -> tuple[np.ndarray, np.ndarray]:
@@ -45,6 +46,39 @@ def ot_records(body: np.ndarray, n_records: int) -> tuple[np.ndarray, np.ndarray
     rec = np.asarray(body[: 5 * n_records]).reshape(-1, 5)
     values = np.ascontiguousarray(rec[:, :4]).view("<f4").reshape(-1).astype(np.float32)
     return np.ascontiguousarray(rec[:, 4].astype(np.uint32)), values
+
+
+@nb.njit(cache=True, nogil=True)
+def tree_extent_nb(body, kind, children, inner):  # pragma: no cover - compiled
+    """Where the tree ends in ``body`` (uint8, the data after the header): ``(records,
+    nodes, pending)``. The tree is complete after the first ``records`` records exactly when
+    the root plus the children announced as having records of their own is ``records``;
+    ``nodes`` counts the root and every child the records create. ``records`` is -1 when the
+    data ends first, with ``pending`` records still owed. ``kind`` 0 ``.bt`` (two bytes a
+    record; ``children``/``inner``: per byte value, how many of its four child codes exist /
+    have records), 1 ``.ot`` (five bytes a record, the child bits last; ``children`` then per
+    byte its set bits). One pass: the numpy form of this check held four arrays of the
+    records' size and took 10.6 s of a 212 MB file's 14.6 s read (issue 11's 1 km world)."""
+    pending = 1
+    nodes = 1
+    records = 0
+    if kind == 0:
+        for pos in range(0, body.shape[0] - 1, 2):
+            a, b = body[pos], body[pos + 1]
+            nodes += children[a] + children[b]
+            pending += inner[a] + inner[b] - 1
+            records += 1
+            if pending == 0:
+                return records, nodes, 0
+    else:
+        for pos in range(0, body.shape[0] - 4, 5):
+            c = children[body[pos + 4]]
+            nodes += c
+            pending += c - 1
+            records += 1
+            if pending == 0:
+                return records, nodes, 0
+    return -1, nodes, pending
 
 
 @nb.njit(cache=True)
@@ -107,6 +141,32 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
             if code == 3:
                 if pos >= n or sp + 1 >= TREE_DEPTH:  # data ends / a node below the finest
                     return -1, leaves, kmin, kmax
+                if sp + 2 == TREE_DEPTH:
+                    # the child's children are cells: its record says all of them at once
+                    # (most records of a fine map are these; no stack push and pop for them)
+                    rec = codes[pos]
+                    pos += 1
+                    for c in range(8):
+                        cc = (rec >> (2 * c)) & 3
+                        if cc == 0:
+                            continue
+                        if cc == 3:
+                            return -1, leaves, kmin, kmax  # a node below the finest
+                        leaves += 1
+                        qx = cx + (c & 1)
+                        qy = cy + ((c >> 1) & 1)
+                        qz = cz + ((c >> 2) & 1)
+                        kmin[0] = min(kmin[0], qx)
+                        kmin[1] = min(kmin[1], qy)
+                        kmin[2] = min(kmin[2], qz)
+                        kmax[0] = max(kmax[0], qx + 1)
+                        kmax[1] = max(kmax[1], qy + 1)
+                        kmax[2] = max(kmax[2], qz + 1)
+                        if paint:
+                            a, b, d = qx - okey[0], qy - okey[1], qz - okey[2]
+                            if 0 <= a < nx and 0 <= b < ny and 0 <= d < nz:
+                                state[a, b, d] = OCC_CODE if cc == 2 else FREE_CODE
+                    continue
                 sp += 1
                 keys[sp, 0] = cx
                 keys[sp, 1] = cy

@@ -21,9 +21,10 @@ the blocks that are neither all blocked nor all clear (read from a ``.bt``/``.ot
 of the tree's bytes that paints whole blocks from coarse leaves, or taken from a dense map),
 then a page for every block with a non-clear block within the cap: an exact Euclidean
 distance transform on the window of its neighbouring blocks, separable (per column the 1D
-distance, then per row and per line the lower envelope by brute force over the cap's
-``2 cap + 1`` cells, which at caps of 5-15 cells beats the linear-time parabola envelope's
-bookkeeping), output for the block's own cells only.
+distance from the column's bits, then per row and per line the lower envelope by brute force
+over the cap's ``2 cap + 1`` cells, which at caps of 5-15 cells beats the linear-time parabola
+envelope's bookkeeping), output for the block's own cells only. The window is at most 40
+cells per axis (a cap of 9-15 cells reaches two blocks), so a column fits a uint64.
 
 The collision checker and every kernel read a sparse map through the accessors of
 :mod:`octopilot._geom` (:class:`~octopilot._geom.SparseGeom`).
@@ -37,6 +38,7 @@ from pathlib import Path
 
 import numba as nb
 import numpy as np
+from numba.cpython.unsafe.numbers import leading_zeros, trailing_zeros
 
 from ._geom import BLOCK, FAR, SOLID
 from ._octree_io import KEY_CENTER, TREE_DEPTH, TreeData, read_tree
@@ -170,6 +172,45 @@ def _paint_tree_blocks_nb(kind, codes, values, okey, nblk, init_blocked
             if code == 3:
                 if pos >= n or sp + 1 >= TREE_DEPTH:
                     return -1, state, slot, masks[:used].copy()
+                if sp + 2 == TREE_DEPTH:
+                    # the child's children are cells, all in one block: its record paints
+                    # them at once (most records of a fine map are these)
+                    rec = codes[pos]
+                    pos += 1
+                    if (rec >> 1) & rec & 0x5555:
+                        return -1, state, slot, masks[:used].copy()
+                    want = 1 if init_blocked else 2  # the child code that changes the block
+                    m8 = 0
+                    for c in range(8):
+                        if ((rec >> (2 * c)) & 3) == want:
+                            m8 |= 1 << c
+                    if m8 == 0 or cx < 0 or cy < 0 or cz < 0 or cx >= gx or cy >= gy \
+                            or cz >= gz:
+                        continue
+                    blk = ((cx // BLOCK) * nby + cy // BLOCK) * nbz + cz // BLOCK
+                    s = slot[blk]
+                    if s < 0:
+                        if used == masks.shape[0]:
+                            grown = np.zeros((2 * used, 8), np.uint64)
+                            grown[:used] = masks
+                            masks = grown
+                        s = used
+                        used += 1
+                        fill = ~np.uint64(0) if state[blk] == FULL else np.uint64(0)
+                        for a in range(8):
+                            masks[s, a] = fill
+                        slot[blk] = s
+                        state[blk] = MIXED
+                    x0, y0, z0 = cx % BLOCK, cy % BLOCK, cz % BLOCK
+                    for c in range(8):
+                        if (m8 >> c) & 1:
+                            bit = np.uint64(1) << np.uint64((y0 + ((c >> 1) & 1)) * 8 + z0
+                                                            + ((c >> 2) & 1))
+                            if init_blocked:
+                                masks[s, x0 + (c & 1)] &= ~bit
+                            else:
+                                masks[s, x0 + (c & 1)] |= bit
+                    continue
                 sp += 1
                 keys[sp, 0] = cx + okey[0]
                 keys[sp, 1] = cy + okey[1]
@@ -278,79 +319,98 @@ def _need_pages_nb(state, nblk, rb, pad_blocked):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _fill_window(win, state, slot, masks, nblk, bi, bj, bk, rb,
-                 pad_blocked):  # pragma: no cover - compiled
-    """``win`` (w, w, w) uint8: the blocked cells of the blocks within ``rb`` of block
-    (bi, bj, bk)."""
+def _fill_columns(cols, state, slot, masks, nblk, bi, bj, bk, rb,
+                  pad_blocked):  # pragma: no cover - compiled
+    """``cols`` (w, w) uint64: bit ``z`` of ``cols[x, y]`` says whether cell (x, y, z) of the
+    window of blocks within ``rb`` of block (bi, bj, bk) is blocked (a block's mask holds
+    its z runs as bytes, so a column is a few shifts and ors)."""
     nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
-    for a in range(2 * rb + 1):
-        for b in range(2 * rb + 1):
-            for c in range(2 * rb + 1):
+    n = 2 * rb + 1
+    for a in range(n):
+        for b in range(n):
+            for u in range(BLOCK):
+                for w in range(BLOCK):
+                    cols[a * BLOCK + u, b * BLOCK + w] = 0
+            for c in range(n):
                 x, y, z = bi + a - rb, bj + b - rb, bk + c - rb
                 if x < 0 or y < 0 or z < 0 or x >= nbx or y >= nby or z >= nbz:
-                    v = 1 if pad_blocked else 0
+                    st = FULL if pad_blocked else EMPTY
                     s = -1
                 else:
-                    n = (x * nby + y) * nbz + z
-                    st = state[n]
-                    v = 1 if st == FULL else 0
-                    s = slot[n] if st == MIXED else -1
+                    blk = (x * nby + y) * nbz + z
+                    st = state[blk]
+                    s = slot[blk]
+                if st == EMPTY:
+                    continue
+                shift = np.uint64(c * BLOCK)
                 for u in range(BLOCK):
+                    word = masks[s, u] if st == MIXED else ~np.uint64(0)
                     for w in range(BLOCK):
-                        if s >= 0:
-                            word = masks[s, u]
-                            for t in range(BLOCK):
-                                win[a * BLOCK + u, b * BLOCK + w, c * BLOCK + t] = \
-                                    (word >> np.uint64(w * 8 + t)) & np.uint64(1)
-                        else:
-                            for t in range(BLOCK):
-                                win[a * BLOCK + u, b * BLOCK + w, c * BLOCK + t] = v
+                        byte = (word >> np.uint64(w * 8)) & np.uint64(0xFF)
+                        cols[a * BLOCK + u, b * BLOCK + w] |= byte << shift
 
 
 @nb.njit(cache=True, nogil=True)
-def _page_of_window(win, rb, cap, out):  # pragma: no cover - compiled
+def _page_of_columns(cols, rb, cap, g2, h2, out):  # pragma: no cover - compiled
     """The centre block's squared distances (capped at ``cap**2 + 1``) into ``out`` (512,):
-    an exact separable transform of the window ``win`` restricted to the centre's cells."""
-    w = win.shape[0]
-    big = 1 << 20
+    an exact separable transform of the window, restricted to the centre's cells. ``g2``
+    (w, w, 8) and ``h2`` (w, 64) int32 scratch.
+
+    Along z, per column, the distance of each centre cell to the nearest blocked one from the
+    column's bits (trailing and leading zeros); then along y and along x the lower envelope,
+    by brute force over the ``2 cap + 1`` cells within the cap, with inner loops over 8 or 64
+    contiguous values that the compiler vectorises."""
+    w = cols.shape[0]
+    big = np.int32(1 << 20)
     c0 = rb * BLOCK
     cap2 = cap * cap
-    g2 = np.empty((w, w, BLOCK), np.int32)  # per column: the squared 1D distance along z
+    rowany = np.zeros(w, np.bool_)
+    colany = np.zeros((w, w), np.bool_)
     for x in range(w):
         for y in range(w):
+            col = cols[x, y]
+            if col == 0:
+                continue
+            colany[x, y] = True
+            rowany[x] = True
             for t in range(BLOCK):
                 z = c0 + t
-                best = big
-                for d in range(0, cap + 1):
-                    if (z - d >= 0 and win[x, y, z - d]) or (z + d < w and win[x, y, z + d]):
-                        best = d * d
-                        break
-                g2[x, y, t] = best
-    h2 = np.empty((w, BLOCK, BLOCK), np.int32)  # then along y
+                up = col >> np.uint64(z)  # bit 0: cell z itself
+                dn = col << np.uint64(63 - z)  # bit 63: cell z itself
+                d = 1 << 20
+                if up != 0:
+                    d = trailing_zeros(up)
+                if dn != 0:
+                    d = min(d, leading_zeros(dn))
+                g2[x, y, t] = d * d if d <= cap else big
     for x in range(w):
-        for u in range(BLOCK):
-            y = c0 + u
-            for t in range(BLOCK):
-                best = big
-                for q in range(max(0, y - cap), min(w, y + cap + 1)):
-                    v = g2[x, q, t]
-                    if v < big:
-                        v += (q - y) * (q - y)
-                        if v < best:
-                            best = v
-                h2[x, u, t] = best
-    for s in range(BLOCK):  # then along x
+        if not rowany[x]:
+            continue
+        for ut in range(BLOCK * BLOCK):
+            h2[x, ut] = big
+        for q in range(max(0, c0 - cap), min(w, c0 + BLOCK + cap)):
+            if not colany[x, q]:
+                continue
+            lo = max(0, q - cap - c0)
+            hi = min(BLOCK, q + cap - c0 + 1)
+            for u in range(lo, hi):
+                dq = (q - c0 - u) * (q - c0 - u)
+                for t in range(BLOCK):
+                    h2[x, u * BLOCK + t] = min(h2[x, u * BLOCK + t], g2[x, q, t] + dq)
+    best = np.empty(BLOCK * BLOCK, np.int32)
+    for s in range(BLOCK):
         x = c0 + s
-        for u in range(BLOCK):
-            for t in range(BLOCK):
-                best = big
-                for q in range(max(0, x - cap), min(w, x + cap + 1)):
-                    v = h2[q, u, t]
-                    if v < big:
-                        v += (q - x) * (q - x)
-                        if v < best:
-                            best = v
-                out[(s << 6) | (u << 3) | t] = best if best <= cap2 else cap2 + 1
+        for ut in range(BLOCK * BLOCK):
+            best[ut] = big
+        for q in range(max(0, x - cap), min(w, x + cap + 1)):
+            if not rowany[q]:
+                continue
+            dq = (q - x) * (q - x)
+            for ut in range(BLOCK * BLOCK):
+                best[ut] = min(best[ut], h2[q, ut] + dq)
+        for ut in range(BLOCK * BLOCK):
+            v = best[ut]
+            out[(s << 6) | ut] = v if v <= cap2 else cap2 + 1
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
@@ -372,14 +432,16 @@ def _pages_nb(state, slot, masks, nblk, cap, pad_blocked):  # pragma: no cover -
     w = (2 * rb + 1) * BLOCK
     chunks = (nb_all + PAGE_CHUNK - 1) // PAGE_CHUNK
     for ch in nb.prange(chunks):
-        win = np.empty((w, w, w), np.uint8)
+        cols = np.empty((w, w), np.uint64)
+        g2 = np.empty((w, w, BLOCK), np.int32)
+        h2 = np.empty((w, BLOCK * BLOCK), np.int32)
         for n in range(ch * PAGE_CHUNK, min(nb_all, (ch + 1) * PAGE_CHUNK)):
             p = table[n]
             if p < 0:
                 continue
             bi, bj, bk = n // (nby * nbz), (n // nbz) % nby, n % nbz
-            _fill_window(win, state, slot, masks, nblk, bi, bj, bk, rb, pad_blocked)
-            _page_of_window(win, rb, cap, pages[p])
+            _fill_columns(cols, state, slot, masks, nblk, bi, bj, bk, rb, pad_blocked)
+            _page_of_columns(cols, rb, cap, g2, h2, pages[p])
     return table, pages
 
 
