@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from pathlib import Path
 
 import numba as nb
@@ -54,8 +55,6 @@ __all__ = ["SparseMap", "cap_cells_for", "MAX_CAP_CELLS"]
 MAX_CAP_CELLS = 15
 #: block states while building: no blocked cell, every cell blocked, a mask says
 EMPTY, FULL, MIXED = 0, 1, 2
-#: blocks per parallel work item of the page kernel (one scratch window each)
-PAGE_CHUNK = 512
 SQRT3 = math.sqrt(3.0)
 
 
@@ -319,129 +318,201 @@ def _need_pages_nb(state, nblk, rb, pad_blocked):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _fill_columns(cols, state, slot, masks, nblk, bi, bj, bk, rb,
-                  pad_blocked):  # pragma: no cover - compiled
-    """``cols`` (w, w) uint64: bit ``z`` of ``cols[x, y]`` says whether cell (x, y, z) of the
-    window of blocks within ``rb`` of block (bi, bj, bk) is blocked (a block's mask holds
-    its z runs as bytes, so a column is a few shifts and ors)."""
+def _slab_passes(bi, state, slot, masks, need, nblk, rb, cap, pad_blocked, g, gany, h,
+                 hany):  # pragma: no cover - compiled
+    """The first two passes of the transform for the blocks of x-slab ``bi`` that the last
+    pass will read: ``g`` (nby, nbz, 512) uint8, per cell (y-major) the squared distance
+    along z to the nearest blocked cell; ``h`` (nby, nbz, 512) uint8, per cell (x-major) the
+    lower envelope of ``g`` along y
+    (both capped at ``cap**2 + 1``, which keeps every final value up to ``cap**2`` exact);
+    ``gany``/``hany`` (nby, nbz) flag the blocks whose values are not all capped."""
     nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
-    n = 2 * rb + 1
-    for a in range(n):
-        for b in range(n):
-            for u in range(BLOCK):
-                for w in range(BLOCK):
-                    cols[a * BLOCK + u, b * BLOCK + w] = 0
-            for c in range(n):
-                x, y, z = bi + a - rb, bj + b - rb, bk + c - rb
-                if x < 0 or y < 0 or z < 0 or x >= nbx or y >= nby or z >= nbz:
-                    st = FULL if pad_blocked else EMPTY
-                    s = -1
+    far = cap * cap + 1
+    p2 = np.zeros((nby, nbz), np.bool_)  # read by the last pass of a paged block
+    for bj in range(nby):
+        for bk in range(nbz):
+            hany[bj, bk] = False
+            for a in range(max(0, bi - rb), min(nbx, bi + rb + 1)):
+                if need[(a * nby + bj) * nbz + bk]:
+                    p2[bj, bk] = True
+                    break
+    # along z, for blocks within rb (in y) of one the second pass computes
+    kinds = np.empty(2 * rb + 1, np.int8)
+    slots = np.zeros(2 * rb + 1, np.int32)
+    words = np.empty(2 * rb + 1, np.uint64)
+    for bj in range(nby):
+        for bk in range(nbz):
+            gany[bj, bk] = False
+            used = False
+            for b in range(max(0, bj - rb), min(nby, bj + rb + 1)):
+                if p2[b, bk]:
+                    used = True
+                    break
+            if not used:
+                continue
+            # the column of blocks bk - rb .. bk + rb: a byte of each holds a cell column
+            for c in range(2 * rb + 1):
+                z = bk + c - rb
+                if z < 0 or z >= nbz:
+                    kinds[c] = FULL if pad_blocked else EMPTY
                 else:
-                    blk = (x * nby + y) * nbz + z
-                    st = state[blk]
-                    s = slot[blk]
-                if st == EMPTY:
-                    continue
-                shift = np.uint64(c * BLOCK)
+                    blk = (bi * nby + bj) * nbz + z
+                    kinds[c] = state[blk]
+                    slots[c] = slot[blk]
+            for u in range(BLOCK):
+                for c in range(2 * rb + 1):
+                    words[c] = masks[slots[c], u] if kinds[c] == MIXED else (
+                        ~np.uint64(0) if kinds[c] == FULL else np.uint64(0))
+                for w in range(BLOCK):
+                    col = np.uint64(0)  # bit z: cell (u, w, z) of the column is blocked
+                    for c in range(2 * rb + 1):
+                        col |= ((words[c] >> np.uint64(w * 8)) & np.uint64(0xFF)) \
+                            << np.uint64(c * BLOCK)
+                    base = w * 64 + u * 8  # y-major: the pass along y reads 64 in a row
+                    if col == 0:
+                        for t in range(BLOCK):
+                            g[bj, bk, base + t] = far
+                        continue
+                    gany[bj, bk] = True
+                    for t in range(BLOCK):
+                        z = rb * BLOCK + t
+                        up = col >> np.uint64(z)  # bit 0: cell z itself
+                        dn = col << np.uint64(63 - z)  # bit 63: cell z itself
+                        d = cap + 1
+                        if up != 0:
+                            d = min(d, trailing_zeros(up))
+                        if dn != 0:
+                            d = min(d, leading_zeros(dn))
+                        g[bj, bk, base + t] = d * d if d <= cap else far
+    # along y
+    best = np.empty(BLOCK * BLOCK, np.int16)
+    ny = nby * BLOCK
+    for bj in range(nby):
+        for bk in range(nbz):
+            if not p2[bj, bk]:
+                continue
+            anyv = False
+            for a in range(BLOCK):
+                y = bj * BLOCK + a
+                for ut in range(BLOCK * BLOCK):
+                    best[ut] = far
+                for q in range(y - cap, y + cap + 1):
+                    dq = np.int16((q - y) * (q - y))
+                    if q < 0 or q >= ny:
+                        if pad_blocked:  # the outside is blocked: g = 0 there
+                            for ut in range(BLOCK * BLOCK):
+                                best[ut] = min(best[ut], dq)
+                        continue
+                    qb = q >> 3
+                    if not gany[qb, bk]:
+                        continue
+                    base = (q & 7) * 64
+                    for ut in range(BLOCK * BLOCK):
+                        v = np.int16(np.int16(g[qb, bk, base + ut]) + dq)
+                        best[ut] = min(best[ut], v)
                 for u in range(BLOCK):
-                    word = masks[s, u] if st == MIXED else ~np.uint64(0)
-                    for w in range(BLOCK):
-                        byte = (word >> np.uint64(w * 8)) & np.uint64(0xFF)
-                        cols[a * BLOCK + u, b * BLOCK + w] |= byte << shift
+                    for t in range(BLOCK):
+                        v = best[u * BLOCK + t]
+                        h[bj, bk, u * 64 + a * 8 + t] = v  # x-major, for the pass along x
+                        if v < far:
+                            anyv = True
+            hany[bj, bk] = anyv
 
 
 @nb.njit(cache=True, nogil=True)
-def _page_of_columns(cols, rb, cap, g2, h2, out):  # pragma: no cover - compiled
-    """The centre block's squared distances (capped at ``cap**2 + 1``) into ``out`` (512,):
-    an exact separable transform of the window, restricted to the centre's cells. ``g2``
-    (w, w, 8) and ``h2`` (w, 64) int32 scratch.
-
-    Along z, per column, the distance of each centre cell to the nearest blocked one from the
-    column's bits (trailing and leading zeros); then along y and along x the lower envelope,
-    by brute force over the ``2 cap + 1`` cells within the cap, with inner loops over 8 or 64
-    contiguous values that the compiler vectorises."""
-    w = cols.shape[0]
-    big = np.int32(1 << 20)
-    c0 = rb * BLOCK
-    cap2 = cap * cap
-    rowany = np.zeros(w, np.bool_)
-    colany = np.zeros((w, w), np.bool_)
-    for x in range(w):
-        for y in range(w):
-            col = cols[x, y]
-            if col == 0:
-                continue
-            colany[x, y] = True
-            rowany[x] = True
-            for t in range(BLOCK):
-                z = c0 + t
-                up = col >> np.uint64(z)  # bit 0: cell z itself
-                dn = col << np.uint64(63 - z)  # bit 63: cell z itself
-                d = 1 << 20
-                if up != 0:
-                    d = trailing_zeros(up)
-                if dn != 0:
-                    d = min(d, leading_zeros(dn))
-                g2[x, y, t] = d * d if d <= cap else big
-    for x in range(w):
-        if not rowany[x]:
-            continue
-        for ut in range(BLOCK * BLOCK):
-            h2[x, ut] = big
-        for q in range(max(0, c0 - cap), min(w, c0 + BLOCK + cap)):
-            if not colany[x, q]:
-                continue
-            lo = max(0, q - cap - c0)
-            hi = min(BLOCK, q + cap - c0 + 1)
-            for u in range(lo, hi):
-                dq = (q - c0 - u) * (q - c0 - u)
-                for t in range(BLOCK):
-                    h2[x, u * BLOCK + t] = min(h2[x, u * BLOCK + t], g2[x, q, t] + dq)
-    best = np.empty(BLOCK * BLOCK, np.int32)
-    for s in range(BLOCK):
-        x = c0 + s
-        for ut in range(BLOCK * BLOCK):
-            best[ut] = big
-        for q in range(max(0, x - cap), min(w, x + cap + 1)):
-            if not rowany[q]:
-                continue
-            dq = (q - x) * (q - x)
-            for ut in range(BLOCK * BLOCK):
-                best[ut] = min(best[ut], h2[q, ut] + dq)
-        for ut in range(BLOCK * BLOCK):
-            v = best[ut]
-            out[(s << 6) | ut] = v if v <= cap2 else cap2 + 1
-
-
-@nb.njit(cache=True, nogil=True, parallel=True)
-def _pages_nb(state, slot, masks, nblk, cap, pad_blocked):  # pragma: no cover - compiled
-    """The block table and the pages (see the module docstring)."""
+def _pages_of_slabs(b0, b1, state, slot, masks, need, table, pages, nblk, cap,
+                    pad_blocked):  # pragma: no cover - compiled
+    """The pages of the paged blocks of x-slabs ``b0 .. b1 - 1``: the first two passes per
+    slab (:func:`_slab_passes`) into a ring of ``2 rb + 1`` slabs, then along x."""
+    nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
     rb = (cap + BLOCK - 1) // BLOCK
-    need = _need_pages_nb(state, nblk, rb, pad_blocked)
-    nb_all = state.shape[0]
-    table = np.empty(nb_all, np.int32)
+    ring = 2 * rb + 1
+    far = cap * cap + 1
+    g = np.empty((nby, nbz, BLOCK ** 3), np.uint8)
+    gany = np.zeros((nby, nbz), np.bool_)
+    h = np.empty((ring, nby, nbz, BLOCK ** 3), np.uint8)
+    hany = np.zeros((ring, nby, nbz), np.bool_)
+    for s in range(max(0, b0 - rb), min(nbx, b0 + rb)):
+        _slab_passes(s, state, slot, masks, need, nblk, rb, cap, pad_blocked, g, gany,
+                     h[s % ring], hany[s % ring])
+    best = np.empty(BLOCK * BLOCK, np.int16)
+    nx = nbx * BLOCK
+    for bi in range(b0, b1):
+        if bi + rb < nbx:
+            _slab_passes(bi + rb, state, slot, masks, need, nblk, rb, cap, pad_blocked, g,
+                         gany, h[(bi + rb) % ring], hany[(bi + rb) % ring])
+        for bj in range(nby):
+            for bk in range(nbz):
+                p = table[(bi * nby + bj) * nbz + bk]
+                if p < 0:
+                    continue
+                for u in range(BLOCK):
+                    x = bi * BLOCK + u
+                    for at in range(BLOCK * BLOCK):
+                        best[at] = far
+                    for q in range(x - cap, x + cap + 1):
+                        dq = np.int16((q - x) * (q - x))
+                        if q < 0 or q >= nx:
+                            if pad_blocked:
+                                for at in range(BLOCK * BLOCK):
+                                    best[at] = min(best[at], dq)
+                            continue
+                        r = (q >> 3) % ring
+                        if not hany[r, bj, bk]:
+                            continue
+                        base = (q & 7) * 64
+                        for at in range(BLOCK * BLOCK):
+                            v = np.int16(np.int16(h[r, bj, bk, base + at]) + dq)
+                            best[at] = min(best[at], v)
+                    for at in range(BLOCK * BLOCK):
+                        pages[p, u * 64 + at] = best[at]
+
+
+@nb.njit(cache=True, nogil=True)
+def _table_nb(state, need):  # pragma: no cover - compiled
+    """The block table (pages numbered in block order) and the number of pages."""
+    table = np.empty(state.shape[0], np.int32)
     count = 0
-    for n in range(nb_all):
+    for n in range(state.shape[0]):
         if need[n]:
             table[n] = count
             count += 1
         else:
             table[n] = SOLID if state[n] == FULL else FAR
+    return table, count
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _fill_pages_nb(state, slot, masks, need, table, pages, nblk, cap, pad_blocked,
+                   runs):  # pragma: no cover - compiled
+    """Every page, the x-slabs cut into ``runs`` runs computed in parallel (each recomputes
+    the 2 rb slabs before it)."""
+    nbx = nblk[0]
+    runs = max(1, min(nbx, runs))
+    for r in nb.prange(runs):
+        _pages_of_slabs(r * nbx // runs, (r + 1) * nbx // runs, state, slot, masks, need,
+                        table, pages, nblk, cap, pad_blocked)
+
+
+def _pages(state, slot, masks, nblk, cap: int, pad_blocked: bool,
+           timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The block table and the pages of painted blocks; refuses pages that would not fit in
+    memory before allocating them."""
+    t = time.perf_counter()
+    rb = (cap + BLOCK - 1) // BLOCK
+    need = _need_pages_nb(state, nblk, rb, pad_blocked)
+    table, count = _table_nb(state, need)
+    need_bytes = float(count) * BLOCK ** 3
+    mem = physical_memory()
+    if need_bytes > 0.6 * mem:
+        raise InputError(
+            f"the sparse map would need {need_bytes / 1e9:.3g} GB of pages ({count:,} blocks "
+            f"near obstacles; this machine has {mem / 1e9:.3g} GB): give smaller --bounds, a "
+            "coarser map or a smaller radius")
     pages = np.empty((count, BLOCK ** 3), np.uint8)
-    nby, nbz = nblk[1], nblk[2]
-    w = (2 * rb + 1) * BLOCK
-    chunks = (nb_all + PAGE_CHUNK - 1) // PAGE_CHUNK
-    for ch in nb.prange(chunks):
-        cols = np.empty((w, w), np.uint64)
-        g2 = np.empty((w, w, BLOCK), np.int32)
-        h2 = np.empty((w, BLOCK * BLOCK), np.int32)
-        for n in range(ch * PAGE_CHUNK, min(nb_all, (ch + 1) * PAGE_CHUNK)):
-            p = table[n]
-            if p < 0:
-                continue
-            bi, bj, bk = n // (nby * nbz), (n // nbz) % nby, n % nbz
-            _fill_columns(cols, state, slot, masks, nblk, bi, bj, bk, rb, pad_blocked)
-            _page_of_columns(cols, rb, cap, g2, h2, pages[p])
+    _fill_pages_nb(state, slot, masks, need, table, pages, nblk, cap, pad_blocked,
+                   4 * nb.get_num_threads())
+    timings["pages"] = time.perf_counter() - t
     return table, pages
 
 
@@ -479,6 +550,8 @@ class SparseMap:
         self.bounds.setflags(write=False)
         self.unknown = _check_unknown(unknown)
         self.georef = georef
+        #: seconds per build phase (``read``, ``blocks``, ``pages``), where it was built
+        self.timings: dict[str, float] = {}
 
     # -- construction ---------------------------------------------------------------------
     @staticmethod
@@ -499,51 +572,74 @@ class SparseMap:
         """The same cells as a dense map (its bounds, policy and georeference)."""
         res = occupancy.resolution
         c = cls._cap(cap, radius, res)
+        t = time.perf_counter()
         okey, shape = _block_grid(occupancy.origin_key, np.asarray(occupancy.shape))
         nblk = shape // BLOCK
         state, slot, masks = _blocks_from_grid_nb(
             np.ascontiguousarray(occupancy.blocked), occupancy.origin_key - okey, nblk,
             occupancy.outside_blocked)
-        table, pages = _pages_nb(state, slot, masks, nblk, c, occupancy.outside_blocked)
-        return cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages,
-                   cap=c, bounds=occupancy.bounds, unknown=occupancy.unknown,
-                   georef=occupancy.georef)
+        timings = {"blocks": time.perf_counter() - t}
+        table, pages = _pages(state, slot, masks, nblk, c, occupancy.outside_blocked, timings)
+        m = cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages, cap=c,
+                bounds=occupancy.bounds, unknown=occupancy.unknown, georef=occupancy.georef)
+        m.timings = timings
+        return m
 
     @classmethod
     def from_octomap(cls, path: str | os.PathLike[str], *, bounds: object = None,
                      unknown: str = "free", cap: int | None = None,
                      radius: float | None = None) -> SparseMap:
-        """Read a ``.bt``/``.ot`` file: its tree's bytes are walked once into blocks (no
-        dense grid at any point). ``bounds`` default to the leaves' bounding box."""
-        return cls.from_tree(read_tree(Path(path)), bounds=bounds, unknown=unknown, cap=cap,
-                             radius=radius)
+        """Read a ``.bt``/``.ot`` file: its bytes are checked and walked by compiled code,
+        once for the leaves' bounding box and once into blocks (no dense grid at any point;
+        the tree's records are let go before the pages are made). ``bounds`` default to the
+        leaves' bounding box. :attr:`timings` says where the time went."""
+        t = time.perf_counter()
+        tree = read_tree(Path(path))
+        timings = {"read": time.perf_counter() - t}
+        built = cls._blocks_of(tree, bounds, unknown, cap, radius, timings)
+        del tree
+        return cls._from_blocks(*built, timings)
 
     @classmethod
     def from_tree(cls, tree: TreeData, *, bounds: object = None, unknown: str = "free",
                   cap: int | None = None, radius: float | None = None) -> SparseMap:
         """:meth:`from_octomap` of a tree already read."""
+        timings: dict[str, float] = {}
+        return cls._from_blocks(*cls._blocks_of(tree, bounds, unknown, cap, radius, timings),
+                                timings)
+
+    @classmethod
+    def _blocks_of(cls, tree: TreeData, bounds: object, unknown: str, cap: int | None,
+                   radius: float | None, timings: dict[str, float]) -> tuple:
+        from .errors import MapFormatError
         from .occupancy import _keys_for_bounds
 
         _check_unknown(unknown)
+        t = time.perf_counter()
         res = float(tree.resolution)
         c = cls._cap(cap, radius, res)
         b = tree.metric_bounds if bounds is None else as_bounds(bounds)
         okey0, shape0 = _keys_for_bounds(b, res, max_cells=math.inf)
         okey, shape = _block_grid(okey0, shape0)
         nblk = shape // BLOCK
-        blocks = float(np.prod(nblk.astype(np.float64)))
-        _check_memory(blocks, res, b)
+        _check_memory(float(np.prod(nblk.astype(np.float64))), res, b)
         init = unknown == "occupied"
         used, state, slot, masks = _paint_tree_blocks_nb(
             tree.kind, tree.codes, tree.values, okey, nblk, init)
         if used < 0:
-            from .errors import MapFormatError
-
             raise MapFormatError(f"{tree.path}: corrupt tree data (it ends inside the tree)")
-        table, pages = _pages_nb(state, slot, masks, nblk, c, init)
-        return cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages,
-                   cap=c, bounds=b, unknown=unknown,
-                   georef=GeoReference.from_comment_lines(list(tree.comments)))
+        timings["blocks"] = time.perf_counter() - t
+        georef = GeoReference.from_comment_lines(list(tree.comments))
+        return res, okey, nblk, state, slot, masks, c, b, unknown, georef
+
+    @classmethod
+    def _from_blocks(cls, res, okey, nblk, state, slot, masks, c, b, unknown, georef,
+                     timings) -> SparseMap:
+        table, pages = _pages(state, slot, masks, nblk, c, unknown == "occupied", timings)
+        m = cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages, cap=c,
+                bounds=b, unknown=unknown, georef=georef)
+        m.timings = timings
+        return m
 
     # -- queries --------------------------------------------------------------------------
     @property
@@ -604,6 +700,12 @@ class SparseMap:
         return (f"SparseMap(resolution={self.resolution:g}, shape={self.shape}, bounds=x "
                 f"{b[0, 0]:g}..{b[1, 0]:g} y {b[0, 1]:g}..{b[1, 1]:g} z {b[0, 2]:g}..{b[1, 2]:g}, "
                 f"unknown={self.unknown!r}, cap={self.cap}, {c['paged']} pages)")
+
+
+def _runs() -> int:
+    """Runs of slabs for the page kernel: a few per thread, so that the threads finish
+    together."""
+    return 4 * nb.get_num_threads()
 
 
 def _check_memory(blocks: float, res: float, bounds: np.ndarray) -> None:
