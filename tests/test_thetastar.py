@@ -233,8 +233,10 @@ def test_refinement_kernels_equal_twins(q):
     code, path, *_ = grid_search(chk, *ends, theta=False, weight=1.0)
     if code != K.FOUND:
         return
-    cut, _ = K.shortcut_greedy_nb(chk.geom, path)
+    cut, _ = K.shortcut_greedy_nb(chk.geom, path, 0)
     np.testing.assert_array_equal(cut, K.shortcut_greedy_py(chk.geom, path)[0])
+    cut, _ = K.shortcut_greedy_nb(chk.geom, path, 3)
+    np.testing.assert_array_equal(cut, K.shortcut_greedy_py(chk.geom, path, 3)[0])
     opt, _ = K.shortcut_optimal_nb(chk.geom, path)
     opt2 = K.shortcut_optimal_py(chk.geom, path)
 
@@ -323,13 +325,13 @@ def test_refinement_cut_into_calls_equals_one_call_per_round_and_stops_at_the_de
     chk = CollisionChecker(door_map(), R)
     raw = make_planner("thetastar", chk, refine=False).solve([1, 0.5, 0.5], [3, 0.5, 0.5])
     # one polish call per round, as before the rounds were cut for the clock
-    p, q = K.shortcut_greedy_nb(chk.geom, raw.path.copy())
+    p, q = K.shortcut_greedy_nb(chk.geom, raw.path.copy(), 0)
     for spacing, sweeps, min_move in REFINE_SCHEDULE:
         p, dq = K.subdivide_nb(chk.geom, p, spacing)
         q += dq
         dq, _ = K.polish_nb(chk.geom, p, sweeps, min_move, 1e-4)
         q += dq
-        p, dq = K.shortcut_greedy_nb(chk.geom, p)
+        p, dq = K.shortcut_greedy_nb(chk.geom, p, 0)
         q += dq
     out, q2, complete = refine_path(chk.geom, raw.path)
     assert complete

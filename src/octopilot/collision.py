@@ -336,11 +336,13 @@ def _clearance_batch(geom, pts, cap):
 
 
 @nb.njit(cache=True, nogil=True)
-def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compiled
+def connectable_nb(geom, a, b, need, mark, queue, limit):  # pragma: no cover - compiled
     """Whether cell ``b`` (3,) int64 is reached from cell ``a`` through 26-connected cells
     of the bounds' cells whose field is at least ``need``: a flood fill over a superset of
     the cells any free path crosses (see :meth:`CollisionChecker.connectable`). ``mark``
-    (nx, ny, nz) uint8 zeros, ``queue`` flat int64 scratch of the grid's size."""
+    (nx, ny, nz) uint8 zeros, ``queue`` flat int64 scratch of the grid's size (``limit``
+    + 27 with a limit). Returns 1 reached, 0 cut off, -1 when ``limit`` cells (> 0) were
+    marked first: undecided (a small pocket around ``a`` is found in a few milliseconds)."""
     origin, res = geom.origin, geom.res
     nx, ny, nz = grid_shape(geom)
     lo = np.empty(3, np.int64)
@@ -351,9 +353,9 @@ def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compile
         hi[d] = min(n[d] - 1, int(math.floor((geom.bmax[d] - origin[d]) / res)))
     for d in range(3):
         if not (lo[d] <= a[d] <= hi[d] and lo[d] <= b[d] <= hi[d]):
-            return False
+            return 0
     if field_at(geom, a[0], a[1], a[2]) < need or field_at(geom, b[0], b[1], b[2]) < need:
-        return False
+        return 0
     head, tail = 0, 0
     mark[a[0], a[1], a[2]] = 1
     queue[tail] = (a[0] * ny + a[1]) * nz + a[2]
@@ -363,7 +365,9 @@ def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compile
         x = queue[head]
         head += 1
         if x == target:
-            return True
+            return 1
+        if 0 < limit <= tail:
+            return -1
         i, j, k = x // (ny * nz), (x // nz) % ny, x % nz
         for di in range(-1, 2):
             u = i + di
@@ -381,7 +385,7 @@ def connectable_nb(geom, a, b, need, mark, queue):  # pragma: no cover - compile
                     mark[u, v, w] = 1
                     queue[tail] = (u * ny + v) * nz + w
                     tail += 1
-    return False
+    return 0
 
 
 def _offset_table(radius_cells: float, *,
@@ -541,7 +545,7 @@ class CollisionChecker:
         need = self.radius - 1e-6  # the field is float32: a hair less
         mark = np.zeros(m.shape, np.uint8)
         queue = np.empty(int(np.prod(m.shape)), np.int64)
-        return bool(connectable_nb(self.geom, ia, ib, need, mark, queue))
+        return bool(connectable_nb(self.geom, ia, ib, need, mark, queue, 0) == 1)
 
     def clearance(self, points: object) -> np.ndarray:
         """``(n,)`` exact distance in metres from each point to the nearest blocked cube.

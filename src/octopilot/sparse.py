@@ -420,7 +420,7 @@ def _slab_passes(bi, state, slot, masks, need, nblk, rb, cap, pad_blocked, g, ga
 
 
 @nb.njit(cache=True, nogil=True)
-def _pages_of_slabs(b0, b1, state, slot, masks, need, table, pages, nblk, cap,
+def _pages_of_slabs(b0, b1, state, slot, masks, need, table, pages, pmax, nblk, cap,
                     pad_blocked):  # pragma: no cover - compiled
     """The pages of the paged blocks of x-slabs ``b0 .. b1 - 1``: the first two passes per
     slab (:func:`_slab_passes`) into a ring of ``2 rb + 1`` slabs, then along x."""
@@ -446,6 +446,7 @@ def _pages_of_slabs(b0, b1, state, slot, masks, need, table, pages, nblk, cap,
                 p = table[(bi * nby + bj) * nbz + bk]
                 if p < 0:
                     continue
+                top = np.int16(0)
                 for u in range(BLOCK):
                     x = bi * BLOCK + u
                     for at in range(BLOCK * BLOCK):
@@ -466,6 +467,8 @@ def _pages_of_slabs(b0, b1, state, slot, masks, need, table, pages, nblk, cap,
                             best[at] = min(best[at], v)
                     for at in range(BLOCK * BLOCK):
                         pages[p, u * 64 + at] = best[at]
+                        top = max(top, best[at])
+                pmax[p] = top
 
 
 @nb.njit(cache=True, nogil=True)
@@ -483,7 +486,7 @@ def _table_nb(state, need):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True, parallel=True)
-def _fill_pages_nb(state, slot, masks, need, table, pages, nblk, cap, pad_blocked,
+def _fill_pages_nb(state, slot, masks, need, table, pages, pmax, nblk, cap, pad_blocked,
                    runs):  # pragma: no cover - compiled
     """Every page, the x-slabs cut into ``runs`` runs computed in parallel (each recomputes
     the 2 rb slabs before it)."""
@@ -491,13 +494,13 @@ def _fill_pages_nb(state, slot, masks, need, table, pages, nblk, cap, pad_blocke
     runs = max(1, min(nbx, runs))
     for r in nb.prange(runs):
         _pages_of_slabs(r * nbx // runs, (r + 1) * nbx // runs, state, slot, masks, need,
-                        table, pages, nblk, cap, pad_blocked)
+                        table, pages, pmax, nblk, cap, pad_blocked)
 
 
 def _pages(state, slot, masks, nblk, cap: int, pad_blocked: bool,
-           timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
-    """The block table and the pages of painted blocks; refuses pages that would not fit in
-    memory before allocating them."""
+           timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The block table, the pages of painted blocks and each page's largest value; refuses
+    pages that would not fit in memory before allocating them."""
     t = time.perf_counter()
     rb = (cap + BLOCK - 1) // BLOCK
     need = _need_pages_nb(state, nblk, rb, pad_blocked)
@@ -510,10 +513,11 @@ def _pages(state, slot, masks, nblk, cap: int, pad_blocked: bool,
             f"near obstacles; this machine has {mem / 1e9:.3g} GB): give smaller --bounds, a "
             "coarser map or a smaller radius")
     pages = np.empty((count, BLOCK ** 3), np.uint8)
-    _fill_pages_nb(state, slot, masks, need, table, pages, nblk, cap, pad_blocked,
+    pmax = np.empty(count, np.uint8)
+    _fill_pages_nb(state, slot, masks, need, table, pages, pmax, nblk, cap, pad_blocked,
                    4 * nb.get_num_threads())
     timings["pages"] = time.perf_counter() - t
-    return table, pages
+    return table, pages, pmax
 
 
 # -- the map ----------------------------------------------------------------------------------
@@ -532,12 +536,13 @@ class SparseMap:
     resolution, origin_key, origin, shape, bounds, unknown, georef : as an OccupancyMap's;
         the grid is snapped outward to whole blocks (``shape`` a multiple of 8).
     nblk : blocks per axis.
-    table : (nbx * nby * nbz,) int32; pages : (n, 512) uint8; cap : int, cells.
+    table : (nbx * nby * nbz,) int32; pages : (n, 512) uint8; page_max : (n,) uint8, each
+        page's largest value; cap : int, cells.
     """
 
     def __init__(self, *, resolution: float, origin_key: np.ndarray, nblk: np.ndarray,
-                 table: np.ndarray, pages: np.ndarray, cap: int, bounds: np.ndarray,
-                 unknown: str, georef: GeoReference | None = None) -> None:
+                 table: np.ndarray, pages: np.ndarray, page_max: np.ndarray, cap: int,
+                 bounds: np.ndarray, unknown: str, georef: GeoReference | None = None) -> None:
         self.resolution = float(resolution)
         self.origin_key = np.asarray(origin_key, np.int64).reshape(3)
         self.origin = (self.origin_key - KEY_CENTER) * self.resolution
@@ -545,6 +550,7 @@ class SparseMap:
         self.shape: tuple[int, int, int] = tuple(b * BLOCK for b in self.nblk)  # type: ignore
         self.table = table
         self.pages = pages
+        self.page_max = page_max
         self.cap = int(cap)
         self.bounds = np.asarray(bounds, np.float64)
         self.bounds.setflags(write=False)
@@ -579,8 +585,10 @@ class SparseMap:
             np.ascontiguousarray(occupancy.blocked), occupancy.origin_key - okey, nblk,
             occupancy.outside_blocked)
         timings = {"blocks": time.perf_counter() - t}
-        table, pages = _pages(state, slot, masks, nblk, c, occupancy.outside_blocked, timings)
-        m = cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages, cap=c,
+        table, pages, pmax = _pages(state, slot, masks, nblk, c, occupancy.outside_blocked,
+                                   timings)
+        m = cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages,
+                page_max=pmax, cap=c,
                 bounds=occupancy.bounds, unknown=occupancy.unknown, georef=occupancy.georef)
         m.timings = timings
         return m
@@ -635,8 +643,10 @@ class SparseMap:
     @classmethod
     def _from_blocks(cls, res, okey, nblk, state, slot, masks, c, b, unknown, georef,
                      timings) -> SparseMap:
-        table, pages = _pages(state, slot, masks, nblk, c, unknown == "occupied", timings)
-        m = cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages, cap=c,
+        table, pages, pmax = _pages(state, slot, masks, nblk, c, unknown == "occupied",
+                                   timings)
+        m = cls(resolution=res, origin_key=okey, nblk=nblk, table=table, pages=pages,
+                page_max=pmax, cap=c,
                 bounds=b, unknown=unknown, georef=georef)
         m.timings = timings
         return m
@@ -680,6 +690,43 @@ class SparseMap:
     def nbytes(self) -> int:
         """Memory held: the block table and the pages."""
         return int(self.table.nbytes + self.pages.nbytes)
+
+    @property
+    def cells(self) -> int:
+        """Cells of the grid (present or not)."""
+        return int(np.prod(np.asarray(self.shape, dtype=np.int64)))
+
+    def window(self, lo: object, hi: object) -> SparseMap:
+        """The blocks ``lo <= b < hi`` (block indices per axis, clipped to the grid) as a map
+        of their own, sharing this map's pages (a copy of their part of the table only), with
+        the bounds cut to the window. A search whose state is sized to the grid runs in a
+        window of a map too large for it."""
+        lo = np.clip(np.asarray(lo, np.int64), 0, self.nblk)
+        hi = np.clip(np.asarray(hi, np.int64), lo + 1, self.nblk)
+        t = self.table.reshape(self.nblk)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        okey = self.origin_key + lo * BLOCK
+        wlo = (okey - KEY_CENTER) * self.resolution
+        whi = wlo + (hi - lo) * BLOCK * self.resolution
+        b = np.stack([np.maximum(self.bounds[0], wlo), np.minimum(self.bounds[1], whi)])
+        b[1] = np.maximum(b[1], b[0])
+        m = SparseMap(resolution=self.resolution, origin_key=okey, nblk=hi - lo,
+                      table=np.ascontiguousarray(t).reshape(-1), pages=self.pages,
+                      page_max=self.page_max, cap=self.cap, bounds=b, unknown=self.unknown,
+                      georef=self.georef)
+        return m
+
+    def passable_blocks(self, radius: float) -> np.ndarray:
+        """``nblk`` uint8: 1 where a block holds a cell whose centre is at least ``radius``
+        from every blocked cell's centre (every far block; no solid one). A free path of a
+        ball of that radius passes only through such cells (see
+        :meth:`~octopilot.collision.CollisionChecker.connectable`), so a path over these
+        blocks, 26-connected, exists wherever a free path does."""
+        need = min(math.ceil((radius / self.resolution) ** 2 - 1e-9), self.cap * self.cap + 1)
+        t = self.table
+        out = (t == FAR).astype(np.uint8)
+        paged = t >= 0
+        out[paged] = self.page_max[t[paged]] >= need
+        return out.reshape(self.nblk)
 
     def squared_distances(self) -> np.ndarray:
         """The whole grid's page values (``shape`` uint8): for tests and small maps only."""

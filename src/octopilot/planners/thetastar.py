@@ -31,8 +31,10 @@ import numpy as np
 
 from ..collision import CollisionChecker
 from ..errors import InputError
+from ..sparse import SparseMap
 from . import _grid_kernels as K
 from .base import Planner, PlanStatus, RawPlan, path_length, register_planner, warmup_detour
+from .corridor import SEARCH_CELLS, coarse_to_fine
 
 __all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
 
@@ -67,16 +69,16 @@ _SWEEP_CHUNK = 5
 
 
 def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE, *,
-                deadline: float = float("inf")) -> tuple[np.ndarray, int, bool]:
+                deadline: float = float("inf"), reach: int = 0) -> tuple[np.ndarray, int, bool]:
     """Shortcut then polish ``path`` (every segment free) in rounds; returns (path, checks,
-    whether every round ran).
+    whether every round ran). ``reach``: the shortcuts' longest jump in vertices (0: any).
 
     Each round subdivides to the round's spacing, polishes, then shortcuts greedily (which
     drops the vertices a straight stretch no longer needs). Anytime: every step keeps every
     segment free, so past ``deadline`` (``time.perf_counter()`` seconds) it stops between
     polish calls and returns the path so far.
     """
-    p, q = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, dtype=np.float64))
+    p, q = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, dtype=np.float64), reach)
     for spacing, sweeps, min_move in schedule:
         if len(p) < 3:
             break  # a straight segment: nothing to polish
@@ -92,7 +94,7 @@ def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE, *,
             left = 0 if done < chunk else left - chunk  # fewer sweeps done: converged
         if left > 0 and time.perf_counter() >= deadline:
             return p, q, False  # subdivided, partly polished: longer lists, still free
-        p, dq = K.shortcut_greedy_nb(geom, p)
+        p, dq = K.shortcut_greedy_nb(geom, p, reach)
         q += dq
     return p, q, True
 
@@ -324,7 +326,7 @@ class ThetaStar(Planner):
             p = np.ascontiguousarray(around, dtype=np.float64)
             K.polish_nb(chk.geom, p.copy(), 1, 1e-3, 1e-4)
             K.subdivide_nb(chk.geom, p, 0.5)
-            K.shortcut_greedy_nb(chk.geom, p)
+            K.shortcut_greedy_nb(chk.geom, p, 0)
         K.make_checked_nb(chk.geom, around, 8)
         compile_search(chk, start, goal, theta=True, weight=self.weight, init=True)
 
@@ -336,6 +338,9 @@ class ThetaStar(Planner):
             return RawPlan(PlanStatus.SOLVED, np.stack([start, goal]), 0, 1,
                            stats={"exact_checks": 1, "sight_checks": 0,
                                   "search_length": float(np.linalg.norm(goal - start))})
+        if isinstance(chk.map, SparseMap) and chk.map.cells > SEARCH_CELLS:
+            return coarse_to_fine(self, start, goal, deadline=deadline,
+                                  max_iterations=max_iterations)
         levels = cell_levels(chk)
         if self._ws is None:
             self._ws = _Workspace(levels.size)
@@ -357,8 +362,8 @@ class ThetaStar(Planner):
             exact += exact2
             los += los2
             if code2 == K.FOUND:
-                a, qa = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, np.float64))
-                b, qb = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path2, np.float64))
+                a, qa = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, np.float64), 0)
+                b, qb = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path2, np.float64), 0)
                 exact += qa + qb
                 stats["alternate_length"] = path_length(path2)
                 if path_length(b) < path_length(a):

@@ -1,0 +1,215 @@
+"""Coarse-to-fine planning on maps whose grid is too large for a search state of its size.
+
+thetastar's search state takes 10 bytes a cell of the grid (levels, costs, parents, flags):
+the 1 km world of issue 11 has 8.4 G cells. On a :class:`~octopilot.sparse.SparseMap` larger
+than :data:`SEARCH_CELLS` it plans in three steps:
+
+1. **Coarse:** A* over the map's blocks (8^3 cells), passable where a block holds a cell
+   whose centre clears the radius (:func:`~._block_kernels.block_astar_nb`). Every free path
+   runs through passable blocks, so no coarse path proves that there is no free path.
+2. **Fine:** the coarse path is cut into runs of about :data:`CHUNK` blocks. A run ends at
+   a free point of a block of the coarse path that a flood fill does not find in a pocket
+   (the coarse blocks pass through hollow tree crowns: a cloud marks only their surface).
+   Each run is searched by thetastar at full resolution in a window of the map
+   (:meth:`~octopilot.sparse.SparseMap.window`, the run's blocks plus :data:`MARGIN` blocks
+   around; twice that, then four times, when the window holds no path: the coarse
+   passability is optimistic).
+3. **Refine:** the runs' paths, joined, are shortcut and polished on the whole map (which
+   straightens the joins) and verified like every path.
+
+How far from the shortest path: the result is a locally shortest path (polished) through the
+coarse path's corridor; where the shortest path takes another way around an obstacle than
+the coarse path over whole blocks (which ignores what lies inside a block), it can be longer.
+``benchmarks/bench_scale.py`` measures it against a reference searched without the cut into
+runs.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .._geom import BLOCK, FAR
+from ..collision import CollisionChecker, connectable_nb
+from ..sparse import SparseMap
+from . import _block_kernels as B
+from ._grid_kernels import new_heap
+from .base import PlanStatus, RawPlan, path_length
+
+__all__ = ["coarse_to_fine", "coarse_blocks", "SEARCH_CELLS", "CHUNK", "MARGIN"]
+
+#: larger sparse maps are planned coarse-to-fine (10 bytes a cell of search state: 600 MB)
+SEARCH_CELLS = 60_000_000
+#: coarse blocks per fine search, and blocks of room around them
+CHUNK = 24
+MARGIN = 3
+#: times the margin doubles before a run counts as without a path
+GROW = 2
+#: cells a flood fill from a run's end may fill before the end counts as open (a crown of
+#: 5 m radius holds 65,000 cells at 0.2 m)
+POCKET = 150_000
+#: expansions of a run's search before a flood fill asks whether its window joins its ends
+SEARCH_CAP = 30_000
+#: ends tried per run
+ENDS_TRIED = 4
+#: the refinement's longest shortcut, in vertices (its cost grows with the square of it)
+REACH = 64
+
+
+def coarse_blocks(m: SparseMap, radius: float, start: np.ndarray, goal: np.ndarray,
+                  ) -> tuple[np.ndarray | None, int]:
+    """The coarse path, ``(n, 3)`` block indices from the start's block to the goal's (None
+    when there is none), and the blocks expanded."""
+    passable = m.passable_blocks(radius)
+    bs = (m.index_of(start)[0] // BLOCK).clip(0, np.array(m.nblk) - 1)
+    bt = (m.index_of(goal)[0] // BLOCK).clip(0, np.array(m.nblk) - 1)
+    passable[tuple(bs)] = passable[tuple(bt)] = 1  # they hold the free end points
+    n = passable.size
+    g = np.empty(n, np.float32)
+    parent = np.empty(n, np.int32)
+    flags = np.empty(n, np.uint8)
+    heap = new_heap(1 << 20)
+    while True:
+        code, pops = B.block_astar_nb(passable, bs, bt, g, parent, flags, *heap)
+        if code != B.HEAP_FULL:
+            break
+        heap = new_heap(2 * len(heap[0]))
+    if code != B.FOUND:
+        return None, int(pops)
+    nodes = []
+    node = int(np.ravel_multi_index(tuple(bt), passable.shape))
+    while node >= 0:
+        nodes.append(node)
+        node = int(parent[node])
+    return np.stack(np.unravel_index(np.array(nodes[::-1]), passable.shape), axis=1), int(pops)
+
+
+def _free_point(m: SparseMap, chk: CollisionChecker, block: np.ndarray) -> np.ndarray | None:
+    """A free point in ``block``: the centre of its cell farthest from every blocked cell
+    (the block's centre in a far block), if that point is free."""
+    t = int(m.table.reshape(m.nblk)[tuple(block)])
+    if t == FAR:
+        cell = block * BLOCK + BLOCK // 2
+    elif t >= 0:
+        c = int(np.argmax(m.pages[t]))
+        cell = block * BLOCK + np.array([c >> 6, (c >> 3) & 7, c & 7])
+    else:
+        return None
+    p = m.cell_centers(cell)[0]
+    return p if chk.point_free(p) else None
+
+
+def _flood(m: SparseMap, radius: float, run: np.ndarray, margin: int, a: np.ndarray,
+           b: np.ndarray, limit: int) -> int:
+    """:func:`~octopilot.collision.connectable_nb` from ``a`` to ``b`` in the window of
+    ``run``'s blocks: 1 joined, 0 cut off in the window, -1 more than ``limit`` cells (> 0)
+    reached first (so ``a`` is in no pocket of that size)."""
+    win = m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1)
+    chk = CollisionChecker(win, radius)
+    ia, ib = win.index_of(np.stack([a, b]))
+    mark = np.zeros(win.shape, np.uint8)
+    queue = np.empty(win.cells if limit <= 0 else limit + 32, np.int64)
+    return int(connectable_nb(chk.geom, ia, ib, radius - 1e-6, mark, queue, limit))
+
+
+def _ends(m: SparseMap, chk: CollisionChecker, blocks: np.ndarray, first: int,
+          here: np.ndarray, goal: np.ndarray):
+    """Where a run from ``blocks[first]`` (the point ``here``) may end, best first: the goal
+    when it is at most two runs on; else free points of the blocks from :data:`CHUNK` on that
+    a flood fill does not find in a pocket (the coarse blocks pass through hollow tree
+    crowns: a cloud marks only their surface)."""
+    if len(blocks) - 1 - first <= 2 * CHUNK:
+        yield len(blocks) - 1, goal
+        return
+    for idx in range(first + CHUNK, first + 2 * CHUNK):
+        p = _free_point(m, chk, blocks[idx])
+        if p is not None and _flood(m, chk.radius, blocks[first:idx + 1], MARGIN, p, here,
+                                    POCKET) != 0:
+            yield idx, p
+
+
+def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.ndarray,
+         deadline: float, max_iterations: int | None, tally: dict):
+    """One run of the fine search: ``(last block, its end point, path)`` or the RawPlan of a
+    failure. A search that has not met its end within :data:`SEARCH_CAP` expansions asks a
+    flood fill whether the window joins the two at all (milliseconds, where the search would
+    take seconds to exhaust the window); if not, the window grows, then another end is
+    tried."""
+    from .thetastar import ThetaStar
+
+    chk = planner.checker
+    m: SparseMap = chk.map
+    res = None
+    for tried, (last, there) in enumerate(_ends(m, chk, blocks, first, here, goal)):
+        if tried >= ENDS_TRIED:
+            break
+        run = blocks[first:last + 1]
+        margin = MARGIN
+        for _ in range(GROW + 1):
+            win = m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1)
+            tally["window_cells"] = max(tally["window_cells"], win.cells)
+            sub = ThetaStar(CollisionChecker(win, chk.radius), weight=planner.weight,
+                            coarse=planner.coarse, refine=False)
+            for cap in (SEARCH_CAP, max_iterations):
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    return RawPlan(PlanStatus.TIMEOUT, None, tally["iters"], tally["queries"],
+                                   "thetastar: time limit reached in the fine searches")
+                res = sub.solve(here, there, time_limit=left, max_iterations=cap)
+                tally["iters"] += res.iterations
+                tally["queries"] += res.map_queries
+                if res.status == PlanStatus.SOLVED:
+                    return last, there, res.path
+                if cap == max_iterations:
+                    break
+                tally["floods"] += 1
+                if _flood(m, chk.radius, run, margin, here, there, 0) != 1:
+                    break  # cut off in this window
+            margin *= 2
+    why = res.message if res is not None else "no end point found"
+    status = PlanStatus.TIMEOUT if res is not None and res.status == PlanStatus.TIMEOUT \
+        and time.perf_counter() >= deadline else PlanStatus.NO_PATH
+    return RawPlan(status, None, tally["iters"], tally["queries"],
+                   f"thetastar: no path found along coarse blocks {first}-"
+                   f"{min(first + 2 * CHUNK, len(blocks) - 1)} of {len(blocks)} ({why})")
+
+
+def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: float,
+                   max_iterations: int | None) -> RawPlan:
+    """Plan ``start`` to ``goal`` on the planner's (large, sparse) map as the module says;
+    ``planner`` is the :class:`~.thetastar.ThetaStar` whose options the runs use."""
+    from .thetastar import refine_path
+
+    chk = planner.checker
+    m: SparseMap = chk.map
+    t0 = time.perf_counter()
+    blocks, pops = coarse_blocks(m, chk.radius, start, goal)
+    stats: dict = {"coarse_expansions": pops, "coarse_s": time.perf_counter() - t0}
+    if blocks is None:
+        return RawPlan(PlanStatus.NO_PATH, None, pops, 0,
+                       f"thetastar: no collision-free path (the goal's blocks are cut off "
+                       f"from the start's; {pops} blocks expanded)", stats)
+    pieces = []
+    tally = {"iters": pops, "queries": 0, "window_cells": 0, "floods": 0}
+    first, here = 0, start
+    while first < len(blocks) - 1:
+        found = _run(planner, blocks, first, here, goal, deadline, max_iterations, tally)
+        if isinstance(found, RawPlan):
+            found.stats.update(stats)
+            return found
+        last, there, piece = found
+        pieces.append(piece if not pieces else piece[1:])
+        first, here = last, there
+    iters, queries = tally["iters"], tally["queries"]
+    stats.update(window_cells=tally["window_cells"], floods=tally["floods"])
+    path = np.vstack(pieces)
+    stats.update(coarse_blocks=len(blocks), runs=len(pieces),
+                 search_length=path_length(path), search_vertices=len(path))
+    if planner.refine and time.perf_counter() < deadline:
+        path, q, complete = refine_path(chk.geom, path, deadline=deadline, reach=REACH)
+        queries += q
+        stats["refined"] = complete
+    else:
+        stats["refined"] = False
+    return RawPlan(PlanStatus.SOLVED, path, iters, queries, stats=stats)
