@@ -20,11 +20,18 @@ Steps (``--steps``, comma-separated):
   an estimate from its node layout),
   the real library's check that the writer's trees are well formed.
 
-Not measured yet (issue 11 is open): loading into a sparse map with its clearance, planning
-at scale (thetastar, rrtstar-opt), and the warehouse quality comparison.
+- ``load``: ``SparseMap.from_octomap`` of that ``.bt`` (radius 1.0 m) in its own process:
+  wall time by phase and peak resident memory, against issue 11's 20 s and 4 GB.
+- ``plan``: thetastar (coarse-to-fine on the sparse map) corner to corner and between
+  ``--pairs`` seeded random pairs (ends 2-20 m above the ground, 100 m apart or more), each
+  path verified; its length against a reference planned slowly (the same decomposition
+  with runs twice as long, windows 8 blocks wide around them instead of 3, an unweighted
+  search and shortcuts four times as long; it measures what the fast settings give up, not the
+  distance to the shortest path, for which the straight line is printed as a lower bound);
+  rrtstar-opt on the same pairs within ``--rrt-limit`` seconds.
 
 Run: ``python benchmarks/bench_scale.py [--size 1000] [--trees 50000] [--seed 0]
-[--out DIR] [--steps world,convert,read]``
+[--out DIR] [--steps world,convert,read,load,plan] [--pairs 20] [--rrt-limit 10]``
 """
 
 from __future__ import annotations
@@ -248,6 +255,148 @@ def read(bt: Path) -> None:
           f"in {float(secs):.1f} s ({ours.leaves:,} leaves by our reader)")
 
 
+def load(bt: Path) -> None:
+    """``SparseMap.from_octomap`` in a process of its own: its wall time by phase and its
+    peak resident memory (the process's ``ru_maxrss``), against 20 s and 4 GB."""
+    code = ("import json, os, resource, sys, time; from octopilot.sparse import SparseMap; "
+            "SparseMap.from_octomap(sys.argv[2], radius=1.0, bounds=[[0, 0, 0], [1, 1, 1]]); "
+            "t = time.perf_counter(); m = SparseMap.from_octomap(sys.argv[1], radius=1.0); "
+            "took = time.perf_counter() - t; "
+            "rss = int(open('/proc/self/statm').read().split()[1]) * os.sysconf('SC_PAGE_SIZE');"
+            "print(json.dumps({'took': took, 'timings': m.timings, 'counts': m.counts(), "
+            "'nbytes': m.nbytes, 'cells': m.cells, 'cap': m.cap, 'rss': rss, "
+            "'peak': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))")
+    import json
+
+    # the kernels' first load happens on the crop (small), the timed load is the world's
+    r = subprocess.run([sys.executable, "-c", code, str(bt), str(bt.with_name("crop_200m.bt"))],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"load failed: {r.stderr.strip()}")
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    t = d["timings"]
+    c = d["counts"]
+    print(f"load      {bt.name} into a sparse map with its clearance (radius 1.0 m, page cap "
+          f"{d['cap']} cells): {d['took']:.1f} s (target 20 s): reading and checking the file "
+          f"{t['read']:.1f} s, blocks {t['blocks']:.1f} s, pages {t['pages']:.1f} s")
+    print(f"load      peak {d['peak'] / 1e9:.2f} GB resident (target 4 GB), "
+          f"{d['rss'] / 1e9:.2f} GB after; the map holds {d['nbytes'] / 1e9:.2f} GB for "
+          f"{d['cells'] / 1e9:.2f} G cells: {c['paged']:,} paged blocks, {c['solid']:,} "
+          f"solid, {c['far']:,} far")
+
+
+def _above_ground(chk, x: float, y: float, height: float):
+    """A free point about ``height`` metres above the lowest free point of column (x, y)
+    (lower, a metre at a time, where a crown is in the way), or None."""
+    b = chk.map.bounds
+    for z in np.arange(b[0, 2] + 1.2, b[1, 2] - 1.2, 0.4):
+        if chk.point_free([x, y, z], count=False):
+            for h in np.arange(height, -0.5, -1.0):
+                p = np.array([x, y, min(z + h, b[1, 2] - 1.2)])
+                if chk.point_free(p, count=False):
+                    return p
+            return None
+    return None
+
+
+def _open(chk, p: np.ndarray) -> bool:
+    """Whether ``p`` is in open space, not in a hollow tree crown (the cloud marks a crown's
+    surface only, so its inside is free but shut): a flood fill from it over the cells that
+    clear the radius does not close within 150,000 cells."""
+    from octopilot.planners.corridor import DEFAULT, _flood
+
+    block = (chk.map.index_of(p)[0] // 8)[None, :]
+    return _flood(chk.map, chk.radius, block, 8, p, None, DEFAULT.pocket) != 0
+
+
+def scale_pairs(chk, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The diagonal (corners 20 m in, 3 m above the ground) and ``n`` seeded random pairs:
+    ends 2-20 m above the ground, free and in open space (not inside a hollow crown), at
+    least 100 m apart."""
+    b = chk.map.bounds
+    lo, hi = b[0, :2] + 20.0, b[1, :2] - 20.0
+    pairs = [(_above_ground(chk, lo[0], lo[1], 3.0), _above_ground(chk, hi[0], hi[1], 3.0))]
+    rng = np.random.default_rng(seed)
+    while len(pairs) < n + 1:
+        ends = []
+        while len(ends) < 2:
+            xy = rng.uniform(lo, hi)
+            p = _above_ground(chk, xy[0], xy[1], rng.uniform(2.0, 20.0))
+            if p is not None and _open(chk, p):
+                ends.append(p)
+        if np.linalg.norm(ends[1] - ends[0]) >= 100.0:
+            pairs.append((ends[0], ends[1]))
+    return pairs
+
+
+def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool) -> None:
+    """thetastar (coarse-to-fine) on the diagonal and the random pairs, each path verified,
+    against a reference planned slowly; rrtstar-opt on the same pairs within ``rrt_limit``."""
+    from octopilot.collision import CollisionChecker
+    from octopilot.planners import make_planner
+    from octopilot.planners.base import path_length
+    from octopilot.planners.corridor import Corridor, coarse_to_fine
+    from octopilot.planners.thetastar import ThetaStar
+    from octopilot.sparse import SparseMap
+
+    m = SparseMap.from_octomap(bt, radius=1.0)
+    chk = CollisionChecker(m, 1.0)
+    pairs = scale_pairs(chk, n_pairs, seed)
+    fast = make_planner("thetastar", chk)
+    # the reference: the same decomposition with runs twice as long, windows of 8 blocks
+    # (12.8 m) around them instead of 3, an unweighted search, shortcuts 4 times as long
+    # (unlimited, the greedy shortcut of a 1.4 km path of 11,000 vertices would make some
+    # 60 M segment checks)
+    slow = ThetaStar(chk, weight=1.0)
+    slow_how = Corridor(chunk=48, margin=8, reach=256)
+    rrt = make_planner("rrtstar-opt", chk)
+    a, b = pairs[1]
+    fast.solve(a, b, time_limit=60)  # compiles (or loads) every kernel a solve runs
+    rows = []
+    for i, (a, b) in enumerate(tqdm(pairs, desc="plan", unit="pair")):
+        r = fast.solve(a, b, time_limit=30.0)
+        ok = bool(r) and bool(np.all(chk.segments_free(r.path[:-1], r.path[1:], count=False)))
+        ref, ref_s = float("nan"), float("nan")
+        if reference:
+            t0 = time.perf_counter()
+            raw = coarse_to_fine(slow, a, b, deadline=time.perf_counter() + 300.0,
+                                 max_iterations=None, how=slow_how)
+            ref_s = time.perf_counter() - t0
+            ref = path_length(raw.path) if raw.path is not None else float("inf")
+            if raw.path is not None and not np.all(chk.segments_free(
+                    raw.path[:-1], raw.path[1:], count=False)):
+                ref = float("inf")  # the reference is verified like every path
+        q = rrt.solve(a, b, time_limit=rrt_limit, seed=i) if rrt_limit > 0 else None
+        w = {"pair": "diagonal" if i == 0 else f"random {i}",
+             "straight": float(np.linalg.norm(b - a)), "solved": bool(r), "verified": ok,
+             "time": r.time_s, "length": r.length, "ref": ref, "ref_s": ref_s,
+             "rrt": bool(q), "rrt_length": q.length if q else float("nan")}
+        rows.append(w)
+        if i == 0:
+            tqdm.write(f"plan      {'pair':<10} {'straight m':>10} {'thetastar m':>11} "
+                       f"{'s':>6} {'reference m':>11} {'ratio':>7} {'rrtstar-opt m':>13}")
+        tqdm.write(f"plan      {w['pair']:<10} {w['straight']:10.1f} {w['length']:11.1f} "
+                   f"{w['time']:6.2f} {w['ref']:11.1f} {w['length'] / w['ref']:7.4f} "
+                   f"{w['rrt_length']:13.1f}")
+    solved = sum(w["solved"] and w["verified"] for w in rows)
+    times = [w["time"] for w in rows if w["solved"]]
+    ratios = [w["length"] / w["ref"] for w in rows if w["solved"] and np.isfinite(w["ref"])] \
+        or [float("nan")]
+    to_line = [w["length"] / w["straight"] for w in rows if w["solved"]]
+    print(f"plan      thetastar: {solved}/{len(rows)} solved and verified; time median "
+          f"{np.median(times):.2f} s, largest {max(times):.2f} s (target: median 2 s); length "
+          f"over the reference median {np.median(ratios):.4f}, largest {max(ratios):.4f} "
+          f"(target 1.02); over the straight line (a lower bound of the shortest) median "
+          f"{np.median(to_line):.4f}, largest {max(to_line):.4f}")
+    if reference:
+        print(f"plan      reference: {sum(np.isfinite(w['ref']) for w in rows)}/{len(rows)} "
+              f"solved, {np.median([w['ref_s'] for w in rows]):.1f} s median")
+    if rrt_limit > 0:
+        rrt_ok = sum(w["rrt"] for w in rows)
+        print(f"plan      rrtstar-opt within {rrt_limit:g} s: {rrt_ok}/{len(rows)} solved "
+              f"({100.0 * rrt_ok / len(rows):.0f}%, target 90%)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=float, default=1000.0, help="side of the world, metres")
@@ -258,7 +407,12 @@ def main() -> None:
     ap.add_argument("--margin", type=float, default=5.0,
                     help="free space above the highest point, metres")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "octopilot-scale")
-    ap.add_argument("--steps", default="world,convert,read")
+    ap.add_argument("--steps", default="world,convert,read,load,plan")
+    ap.add_argument("--pairs", type=int, default=20, help="random pairs to plan")
+    ap.add_argument("--rrt-limit", type=float, default=10.0,
+                    help="rrtstar-opt's seconds (0: leave it out)")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="leave the slow reference out (it takes about a minute a pair)")
     a = ap.parse_args()
     steps = set(a.steps.split(","))
     out = a.out / f"s{a.size:g}_t{a.trees}_seed{a.seed}"
@@ -283,6 +437,11 @@ def main() -> None:
               "(target 8 GB)")
     if "read" in steps:
         read(out / f"world_{a.resolution:g}.bt")
+    if "load" in steps:
+        load(out / f"world_{a.resolution:g}.bt")
+    if "plan" in steps:
+        plan(out / f"world_{a.resolution:g}.bt", a.pairs, a.seed, a.rrt_limit,
+             not a.no_reference)
 
 
 if __name__ == "__main__":

@@ -339,3 +339,43 @@ def test_plan_subprocess_no_path_exits_1_with_its_outputs(tmp_path, maps) -> Non
     assert proc.stdout == "" and proc.stderr.startswith("octopilot: no path: ")
     assert json.loads(out.read_text())["status"] == "no_path"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 1000
+
+
+@pytest.fixture(scope="module")
+def wide_bt(tmp_path_factory) -> Path:
+    """A .bt 500 x 200 x 40 m at 0.2 m (5e8 cells: beyond the dense grid's limit) written by
+    OctoMap itself: a corner post at each end and a wall across the middle, 30 m high."""
+    import octomap
+
+    t = octomap.OcTree(0.2)
+    for c in ([0.1, 0.1, 0.1], [499.9, 199.9, 39.9]):
+        t.updateNode(np.array(c), True)
+    ys, zs = np.meshgrid(np.arange(0.1, 200, 0.2), np.arange(0.1, 30, 0.2), indexing="ij")
+    for x in (250.1, 250.3):
+        for y, z in zip(ys.ravel(), zs.ravel(), strict=True):
+            t.updateNode(np.array([x, y, z]), True)
+    p = tmp_path_factory.mktemp("wide") / "wide.bt"
+    assert t.writeBinary(str(p).encode())
+    return p
+
+
+def test_plan_reads_a_map_too_large_for_a_dense_grid_as_a_sparse_map(capsys, tmp_path,
+                                                                      wide_bt) -> None:
+    """The layout is chosen by size: 5e8 cells go sparse, and thetastar plans coarse to fine
+    over the wall; drawing the whole map is refused in one line."""
+    from octopilot.sparse import SparseMap
+
+    out = tmp_path / "path.json"
+    rc, lines, err = _run(capsys, str(wide_bt), "--start", "10,100,10", "--goal", "490,100,10",
+                          "--radius", "1.0", "-o", str(out))
+    assert rc == 0, err
+    data = json.loads(out.read_text())
+    p = np.asarray(data["path"], float)
+    assert p[:, 2].max() > 30.0  # over the wall
+    assert data["length"] < 1.05 * (480.0 + 2 * 21.0)
+    m = SparseMap.from_octomap(wide_bt, radius=1.0)
+    assert m.cells > 4e8
+    assert CollisionChecker(m, 1.0).segments_free(p[:-1], p[1:], count=False).all()
+    rc, lines, err = _run(capsys, str(wide_bt), "--start", "10,100,10", "--goal", "490,100,10",
+                          "--radius", "1.0", "--plot", str(tmp_path / "p.png"))
+    assert rc == 2 and len(err) == 1 and "sparse map" in err[0], err

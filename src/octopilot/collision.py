@@ -342,7 +342,8 @@ def connectable_nb(geom, a, b, need, mark, queue, limit):  # pragma: no cover - 
     the cells any free path crosses (see :meth:`CollisionChecker.connectable`). ``mark``
     (nx, ny, nz) uint8 zeros, ``queue`` flat int64 scratch of the grid's size (``limit``
     + 27 with a limit). Returns 1 reached, 0 cut off, -1 when ``limit`` cells (> 0) were
-    marked first: undecided (a small pocket around ``a`` is found in a few milliseconds)."""
+    marked first: undecided (a small pocket around ``a`` is found in a few milliseconds).
+    ``b`` = (-1, -1, -1) sets no target: 0 when the flood closes, -1 at the limit."""
     origin, res = geom.origin, geom.res
     nx, ny, nz = grid_shape(geom)
     lo = np.empty(3, np.int64)
@@ -351,16 +352,18 @@ def connectable_nb(geom, a, b, need, mark, queue, limit):  # pragma: no cover - 
     for d in range(3):
         lo[d] = max(0, int(math.floor((geom.bmin[d] - origin[d]) / res)))
         hi[d] = min(n[d] - 1, int(math.floor((geom.bmax[d] - origin[d]) / res)))
+    aim = b[0] >= 0  # b (-1, -1, -1): no target, only whether the flood closes
     for d in range(3):
-        if not (lo[d] <= a[d] <= hi[d] and lo[d] <= b[d] <= hi[d]):
+        if not (lo[d] <= a[d] <= hi[d] and (not aim or lo[d] <= b[d] <= hi[d])):
             return 0
-    if field_at(geom, a[0], a[1], a[2]) < need or field_at(geom, b[0], b[1], b[2]) < need:
+    if field_at(geom, a[0], a[1], a[2]) < need or \
+            (aim and field_at(geom, b[0], b[1], b[2]) < need):
         return 0
     head, tail = 0, 0
     mark[a[0], a[1], a[2]] = 1
     queue[tail] = (a[0] * ny + a[1]) * nz + a[2]
     tail += 1
-    target = (b[0] * ny + b[1]) * nz + b[2]
+    target = (b[0] * ny + b[1]) * nz + b[2] if aim else -1
     while head < tail:
         x = queue[head]
         head += 1

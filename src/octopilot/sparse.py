@@ -16,15 +16,15 @@ ask the field for ``r + tol + h*sqrt(3)`` at most, and a field capped lower stil
 answers (it is a lower bound, and the exact point-to-cube scan reads ``blocked_at``, exact
 everywhere) only slower. :func:`cap_cells_for` picks it from the largest radius to serve.
 
-Building (compiled, parallel over blocks): the blocked cells per block as 512-bit masks for
-the blocks that are neither all blocked nor all clear (read from a ``.bt``/``.ot`` by a walk
-of the tree's bytes that paints whole blocks from coarse leaves, or taken from a dense map),
-then a page for every block with a non-clear block within the cap: an exact Euclidean
-distance transform on the window of its neighbouring blocks, separable (per column the 1D
-distance from the column's bits, then per row and per line the lower envelope by brute force
-over the cap's ``2 cap + 1`` cells, which at caps of 5-15 cells beats the linear-time parabola
-envelope's bookkeeping), output for the block's own cells only. The window is at most 40
-cells per axis (a cap of 9-15 cells reaches two blocks), so a column fits a uint64.
+Building (compiled): the blocked cells per block as 512-bit masks for the blocks that are
+neither all blocked nor all clear (read from a ``.bt``/``.ot`` by a walk of the tree's bytes
+that paints whole blocks from coarse leaves, or taken from a dense map), then a page for every
+block with a non-clear block within the cap: an exact separable Euclidean distance transform,
+computed per x-slab of blocks (along z per cell column from the masks' bytes, then along y,
+into a ring of slabs; then along x per paged block), the lower envelopes by brute force over
+the ``2 cap + 1`` cells within the cap, which at caps of 5-15 cells beats the linear-time
+parabola envelope's bookkeeping. Runs of slabs go to the threads. ``docs/DESIGN.md`` has the
+figures.
 
 The collision checker and every kernel read a sparse map through the accessors of
 :mod:`octopilot._geom` (:class:`~octopilot._geom.SparseGeom`).
@@ -49,7 +49,7 @@ from .errors import InputError
 from .geo import GeoReference
 from .occupancy import BOUNDS_SLACK, OccupancyMap, _check_unknown
 
-__all__ = ["SparseMap", "cap_cells_for", "MAX_CAP_CELLS"]
+__all__ = ["SparseMap", "open_map", "cap_cells_for", "MAX_CAP_CELLS"]
 
 #: a page byte holds squared distances up to cap**2 + 1 <= 255
 MAX_CAP_CELLS = 15
@@ -467,6 +467,7 @@ def _pages_of_slabs(b0, b1, state, slot, masks, need, table, pages, pmax, nblk, 
                             best[at] = min(best[at], v)
                     for at in range(BLOCK * BLOCK):
                         pages[p, u * 64 + at] = best[at]
+                    for at in range(BLOCK * BLOCK):
                         top = max(top, best[at])
                 pmax[p] = top
 
@@ -558,6 +559,7 @@ class SparseMap:
         self.georef = georef
         #: seconds per build phase (``read``, ``blocks``, ``pages``), where it was built
         self.timings: dict[str, float] = {}
+        self._passable: dict[int, np.ndarray] = {}
 
     # -- construction ---------------------------------------------------------------------
     @staticmethod
@@ -722,11 +724,14 @@ class SparseMap:
         :meth:`~octopilot.collision.CollisionChecker.connectable`), so a path over these
         blocks, 26-connected, exists wherever a free path does."""
         need = min(math.ceil((radius / self.resolution) ** 2 - 1e-9), self.cap * self.cap + 1)
-        t = self.table
-        out = (t == FAR).astype(np.uint8)
-        paged = t >= 0
-        out[paged] = self.page_max[t[paged]] >= need
-        return out.reshape(self.nblk)
+        if need not in self._passable:  # kept: 0.2 s a call on the 1 km world's 16 M blocks
+            t = self.table
+            out = (t == FAR).astype(np.uint8)
+            paged = t >= 0
+            out[paged] = self.page_max[t[paged]] >= need
+            out.setflags(write=False)
+            self._passable[need] = out.reshape(self.nblk)
+        return self._passable[need].copy()
 
     def squared_distances(self) -> np.ndarray:
         """The whole grid's page values (``shape`` uint8): for tests and small maps only."""
@@ -753,6 +758,28 @@ def _runs() -> int:
     """Runs of slabs for the page kernel: a few per thread, so that the threads finish
     together."""
     return 4 * nb.get_num_threads()
+
+
+def open_map(path: str | os.PathLike[str], *, bounds: object = None, unknown: str = "free",
+             radius: float = 1.0) -> OccupancyMap | SparseMap:
+    """Read a map as the layout that suits its size: a dense
+    :class:`~octopilot.occupancy.OccupancyMap` (faster to query) up to its cell limit, a
+    :class:`SparseMap` whose pages serve ``radius`` beyond it (a ``.npz`` is always dense)."""
+    from .occupancy import MAX_GRID_CELLS, _keys_for_bounds
+
+    p = Path(path)
+    if p.suffix.lower() == ".npz":
+        return OccupancyMap.load(p, bounds=bounds, unknown=unknown)
+    _check_unknown(unknown)
+    tree = read_tree(p)
+    b = tree.metric_bounds if bounds is None else as_bounds(bounds)
+    _, shape = _keys_for_bounds(b, tree.resolution, max_cells=math.inf)
+    if float(np.prod(shape.astype(np.float64))) <= MAX_GRID_CELLS:
+        return OccupancyMap.from_tree(tree, bounds=b, unknown=unknown)
+    timings: dict[str, float] = {}
+    built = SparseMap._blocks_of(tree, b, unknown, None, radius, timings)
+    del tree
+    return SparseMap._from_blocks(*built, timings)
 
 
 def _check_memory(blocks: float, res: float, bounds: np.ndarray) -> None:

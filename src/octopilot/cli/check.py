@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from .._validate import as_radius
-from ._common import add_map_args, load_map, point_arg
+from ._common import add_map_args, bounds_arg, point_arg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,10 +18,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..collision import CollisionChecker
+    from ..sparse import open_map
 
     point = point_arg(args.point, "--point")
     radius = as_radius(args.radius, "--radius")
-    m = load_map(args)
+    m = open_map(args.map, bounds=bounds_arg(args.bounds), unknown=args.unknown, radius=radius)
     chk = CollisionChecker(m, radius, clearance_range=max(2.0, 2 * radius))
     inside = m.contains(point)
     clearance = float(chk.clearance(point.reshape(1, 3))[0])

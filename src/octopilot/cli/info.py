@@ -67,8 +67,8 @@ def _tree_info(path, tree, b, cells: float, georef, t_load: float) -> int:
     what = "inner nodes" if tree.kind == 0 else "nodes"  # .bt records inner nodes only
     print(f"tree        {tree.leaves:,} leaves, {len(tree.codes):,} {what}")
     print(f"grid        {cells:,.0f} cells: about {cells * 6 / 1e9:.3g} GB as a dense grid with "
-          "its clearance field, too big to hold; plan, check and fly read a part of it with "
-          "--bounds")
+          "its clearance field, too big to hold; plan and check read it as a sparse map "
+          "(blocks near obstacles only), fly reads a part of it with --bounds")
     if georef is not None:
         print(f"georef      {georef.describe()}")
     print(f"loaded in   {t_load:.2f} s")

@@ -239,8 +239,8 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     from .._validate import as_bounds, as_radius, parse_floats
     from ..collision import CollisionChecker
     from ..errors import InputError, MapFormatError
-    from ..occupancy import OccupancyMap
     from ..planners import available_planners, make_planner
+    from ..sparse import SparseMap, open_map
 
     # all the cheap checks first, so a typo fails before a big map is read
     points = endpoint_args(args)
@@ -272,8 +272,10 @@ def _run(args: argparse.Namespace, opened: list[Any]) -> int:
     clock = _Clock()
     # a cold compile's helper starts on the warm-up problem while the map is read
     _compile.prestart(get_planner(args.planner), radius, defaults=not options)
-    occupancy = OccupancyMap.load(map_path, bounds=bounds, unknown=args.unknown)
+    occupancy = open_map(map_path, bounds=bounds, unknown=args.unknown, radius=radius)
     clock.lap("reading the map")
+    if isinstance(occupancy, SparseMap):
+        _sparse_outputs(args, occupancy, plots, live)
     start = resolve_endpoint(points, "start", occupancy)
     goal = resolve_endpoint(points, "goal", occupancy)
     checker = CollisionChecker(occupancy, radius)  # computes the clearance field
@@ -331,11 +333,27 @@ def _finish(args, result, occupancy, radius, plots, map_path, start, goal) -> in
     return 1
 
 
+def _sparse_outputs(args, occupancy: Any, plots: list, live: Any) -> None:
+    """Refuse the outputs that draw or send the whole map, for a map too large to be dense."""
+    from ..errors import InputError
+
+    wanted = [name for name, on in (
+        ("--plot", bool(plots)), ("--rerun", live is not None),
+        ("a bag (-o .mcap/.db3)", args.output is not None
+         and Path(args.output).suffix.lower() in (".mcap", ".db3"))) if on]
+    if wanted:
+        raise InputError(
+            f"{' and '.join(wanted)}: this map is read as a sparse map ({occupancy.cells:.3g} "
+            "cells, too many for a dense grid), and only dense maps are drawn or written "
+            "out whole; plan without it, or give smaller --bounds")
+
+
 def _unknown_hint(occupancy: Any, point: Any) -> str:
     """Why a point in open space is 'in collision': its cell is unknown, counted as blocked."""
     from ..occupancy import UNKNOWN
 
-    if occupancy.unknown != "occupied" or not occupancy.contains(point):
+    if occupancy.unknown != "occupied" or not occupancy.contains(point) or \
+            not hasattr(occupancy, "state"):
         return ""
     i = occupancy.index_of(point.reshape(1, 3))[0]
     i = [min(max(int(c), 0), n - 1) for c, n in zip(i, occupancy.shape, strict=True)]

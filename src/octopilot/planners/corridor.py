@@ -7,11 +7,11 @@ than :data:`SEARCH_CELLS` it plans in three steps:
 1. **Coarse:** A* over the map's blocks (8^3 cells), passable where a block holds a cell
    whose centre clears the radius (:func:`~._block_kernels.block_astar_nb`). Every free path
    runs through passable blocks, so no coarse path proves that there is no free path.
-2. **Fine:** the coarse path is cut into runs of about :data:`CHUNK` blocks. A run ends at
+2. **Fine:** the coarse path is cut into runs of about ``chunk`` blocks. A run ends at
    a free point of a block of the coarse path that a flood fill does not find in a pocket
    (the coarse blocks pass through hollow tree crowns: a cloud marks only their surface).
    Each run is searched by thetastar at full resolution in a window of the map
-   (:meth:`~octopilot.sparse.SparseMap.window`, the run's blocks plus :data:`MARGIN` blocks
+   (:meth:`~octopilot.sparse.SparseMap.window`, the run's blocks plus ``margin`` blocks
    around; twice that, then four times, when the window holds no path: the coarse
    passability is optimistic).
 3. **Refine:** the runs' paths, joined, are shortcut and polished on the whole map (which
@@ -27,6 +27,7 @@ runs.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,24 +38,37 @@ from . import _block_kernels as B
 from ._grid_kernels import new_heap
 from .base import PlanStatus, RawPlan, path_length
 
-__all__ = ["coarse_to_fine", "coarse_blocks", "SEARCH_CELLS", "CHUNK", "MARGIN"]
+__all__ = ["coarse_to_fine", "coarse_blocks", "Corridor", "SEARCH_CELLS"]
 
 #: larger sparse maps are planned coarse-to-fine (10 bytes a cell of search state: 600 MB)
 SEARCH_CELLS = 60_000_000
-#: coarse blocks per fine search, and blocks of room around them
-CHUNK = 24
-MARGIN = 3
-#: times the margin doubles before a run counts as without a path
-GROW = 2
-#: cells a flood fill from a run's end may fill before the end counts as open (a crown of
-#: 5 m radius holds 65,000 cells at 0.2 m)
-POCKET = 150_000
-#: expansions of a run's search before a flood fill asks whether its window joins its ends
-SEARCH_CAP = 30_000
-#: ends tried per run
-ENDS_TRIED = 4
-#: the refinement's longest shortcut, in vertices (its cost grows with the square of it)
-REACH = 64
+
+
+@dataclass(frozen=True)
+class Corridor:
+    """How coarse-to-fine planning cuts and searches (the defaults are thetastar's).
+
+    chunk : coarse blocks per run; margin : blocks of room around a run's blocks; grow :
+    times the margin doubles before another end is tried; ends : ends tried per run;
+    search_cap : expansions of a run's search before a flood fill asks whether its window
+    joins its ends; pocket : cells a flood fill from a run's end may fill before the end
+    counts as open (a crown of 5 m radius holds 65,000 cells at 0.2 m); reach : the
+    refinement's longest shortcut in vertices (0: any; the checks grow with its square).
+    """
+
+    chunk: int = 24
+    margin: int = 3
+    grow: int = 2
+    ends: int = 4
+    search_cap: int = 30_000
+    pocket: int = 150_000
+    reach: int = 64
+
+
+DEFAULT = Corridor()
+#: the refinement's rounds (subdivision spacing m, polish sweeps, smallest move m): thetastar's
+#: first two; its third (0.12 m, 40 sweeps) took 1-3 s of a kilometre's plan for centimetres
+SCHEDULE = ((1.0, 30, 2e-3), (0.3, 40, 1e-3))
 
 
 def coarse_blocks(m: SparseMap, radius: float, start: np.ndarray, goal: np.ndarray,
@@ -101,38 +115,44 @@ def _free_point(m: SparseMap, chk: CollisionChecker, block: np.ndarray) -> np.nd
 
 
 def _flood(m: SparseMap, radius: float, run: np.ndarray, margin: int, a: np.ndarray,
-           b: np.ndarray, limit: int) -> int:
+           b: np.ndarray | None, limit: int) -> int:
     """:func:`~octopilot.collision.connectable_nb` from ``a`` to ``b`` in the window of
     ``run``'s blocks: 1 joined, 0 cut off in the window, -1 more than ``limit`` cells (> 0)
-    reached first (so ``a`` is in no pocket of that size)."""
+    reached first (so ``a`` is in no pocket of that size); ``b`` None: 0 or -1 only."""
     win = m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1)
     chk = CollisionChecker(win, radius)
-    ia, ib = win.index_of(np.stack([a, b]))
+    ia, ib = win.index_of(np.stack([a, a if b is None else b]))
+    if b is None:
+        ib[:] = -1
     mark = np.zeros(win.shape, np.uint8)
     queue = np.empty(win.cells if limit <= 0 else limit + 32, np.int64)
     return int(connectable_nb(chk.geom, ia, ib, radius - 1e-6, mark, queue, limit))
 
 
 def _ends(m: SparseMap, chk: CollisionChecker, blocks: np.ndarray, first: int,
-          here: np.ndarray, goal: np.ndarray):
+          here: np.ndarray, goal: np.ndarray, how: Corridor, tally: dict):
     """Where a run from ``blocks[first]`` (the point ``here``) may end, best first: the goal
-    when it is at most two runs on; else free points of the blocks from :data:`CHUNK` on that
+    when it is at most two runs on; else free points of the blocks a run on that
     a flood fill does not find in a pocket (the coarse blocks pass through hollow tree
     crowns: a cloud marks only their surface)."""
-    if len(blocks) - 1 - first <= 2 * CHUNK:
+    if len(blocks) - 1 - first <= 2 * how.chunk:
         yield len(blocks) - 1, goal
         return
-    for idx in range(first + CHUNK, first + 2 * CHUNK):
+    for idx in range(first + how.chunk, first + 2 * how.chunk):
         p = _free_point(m, chk, blocks[idx])
-        if p is not None and _flood(m, chk.radius, blocks[first:idx + 1], MARGIN, p, here,
-                                    POCKET) != 0:
-            yield idx, p
+        if p is None:
+            continue
+        if _flood(m, chk.radius, blocks[first:idx + 1], how.margin, p, here,
+                  how.pocket) == 0:
+            tally["pockets"] += 1
+            continue
+        yield idx, p
 
 
 def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.ndarray,
-         deadline: float, max_iterations: int | None, tally: dict):
+         deadline: float, max_iterations: int | None, tally: dict, how: Corridor):
     """One run of the fine search: ``(last block, its end point, path)`` or the RawPlan of a
-    failure. A search that has not met its end within :data:`SEARCH_CAP` expansions asks a
+    failure. A search that has not met its end within ``how.search_cap`` expansions asks a
     flood fill whether the window joins the two at all (milliseconds, where the search would
     take seconds to exhaust the window); if not, the window grows, then another end is
     tried."""
@@ -141,17 +161,19 @@ def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.nda
     chk = planner.checker
     m: SparseMap = chk.map
     res = None
-    for tried, (last, there) in enumerate(_ends(m, chk, blocks, first, here, goal)):
-        if tried >= ENDS_TRIED:
+    for tried, (last, there) in enumerate(_ends(m, chk, blocks, first, here, goal, how,
+                                                tally)):
+        if tried >= how.ends:
             break
         run = blocks[first:last + 1]
-        margin = MARGIN
-        for _ in range(GROW + 1):
+        margin = how.margin
+        for _ in range(how.grow + 1):
             win = m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1)
             tally["window_cells"] = max(tally["window_cells"], win.cells)
             sub = ThetaStar(CollisionChecker(win, chk.radius), weight=planner.weight,
                             coarse=planner.coarse, refine=False)
-            for cap in (SEARCH_CAP, max_iterations):
+            sub.fine_only = True  # a window grown past SEARCH_CELLS is still one search
+            for cap in (how.search_cap, max_iterations):
                 left = deadline - time.perf_counter()
                 if left <= 0:
                     return RawPlan(PlanStatus.TIMEOUT, None, tally["iters"], tally["queries"],
@@ -172,11 +194,11 @@ def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.nda
         and time.perf_counter() >= deadline else PlanStatus.NO_PATH
     return RawPlan(status, None, tally["iters"], tally["queries"],
                    f"thetastar: no path found along coarse blocks {first}-"
-                   f"{min(first + 2 * CHUNK, len(blocks) - 1)} of {len(blocks)} ({why})")
+                   f"{min(first + 2 * how.chunk, len(blocks) - 1)} of {len(blocks)} ({why})")
 
 
 def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: float,
-                   max_iterations: int | None) -> RawPlan:
+                   max_iterations: int | None, how: Corridor = DEFAULT) -> RawPlan:
     """Plan ``start`` to ``goal`` on the planner's (large, sparse) map as the module says;
     ``planner`` is the :class:`~.thetastar.ThetaStar` whose options the runs use."""
     from .thetastar import refine_path
@@ -191,10 +213,10 @@ def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: fl
                        f"thetastar: no collision-free path (the goal's blocks are cut off "
                        f"from the start's; {pops} blocks expanded)", stats)
     pieces = []
-    tally = {"iters": pops, "queries": 0, "window_cells": 0, "floods": 0}
+    tally = {"iters": pops, "queries": 0, "window_cells": 0, "floods": 0, "pockets": 0}
     first, here = 0, start
     while first < len(blocks) - 1:
-        found = _run(planner, blocks, first, here, goal, deadline, max_iterations, tally)
+        found = _run(planner, blocks, first, here, goal, deadline, max_iterations, tally, how)
         if isinstance(found, RawPlan):
             found.stats.update(stats)
             return found
@@ -202,12 +224,14 @@ def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: fl
         pieces.append(piece if not pieces else piece[1:])
         first, here = last, there
     iters, queries = tally["iters"], tally["queries"]
-    stats.update(window_cells=tally["window_cells"], floods=tally["floods"])
+    stats.update(window_cells=tally["window_cells"], floods=tally["floods"],
+                 pockets=tally["pockets"])
     path = np.vstack(pieces)
     stats.update(coarse_blocks=len(blocks), runs=len(pieces),
                  search_length=path_length(path), search_vertices=len(path))
     if planner.refine and time.perf_counter() < deadline:
-        path, q, complete = refine_path(chk.geom, path, deadline=deadline, reach=REACH)
+        path, q, complete = refine_path(chk.geom, path, SCHEDULE, deadline=deadline,
+                                        reach=how.reach)
         queries += q
         stats["refined"] = complete
     else:

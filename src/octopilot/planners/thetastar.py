@@ -301,6 +301,8 @@ class ThetaStar(Planner):
         self.refine = bool(refine)
         self.alternate = bool(alternate) and weight != 1.0
         self._ws: _Workspace | None = None
+        #: search the whole grid even where it is large (coarse-to-fine's runs do)
+        self.fine_only = False
 
     def _helper_job(self):
         # the helper searches without the coarse heuristic (its hfield argument is of the same
@@ -338,7 +340,8 @@ class ThetaStar(Planner):
             return RawPlan(PlanStatus.SOLVED, np.stack([start, goal]), 0, 1,
                            stats={"exact_checks": 1, "sight_checks": 0,
                                   "search_length": float(np.linalg.norm(goal - start))})
-        if isinstance(chk.map, SparseMap) and chk.map.cells > SEARCH_CELLS:
+        if isinstance(chk.map, SparseMap) and chk.map.cells > SEARCH_CELLS and \
+                not self.fine_only:
             return coarse_to_fine(self, start, goal, deadline=deadline,
                                   max_iterations=max_iterations)
         levels = cell_levels(chk)

@@ -1,0 +1,134 @@
+"""Coarse-to-fine planning on sparse maps (issue 11): the coarse search equals its twin, the
+bounded flood fill tells pockets from open space, and the plans it makes are verified, near the
+full search's, steer around hollow obstacles the coarse blocks pass through, and prove a cut-off
+goal unreachable."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from octopilot import OccupancyMap
+from octopilot.collision import CollisionChecker, connectable_nb
+from octopilot.planners import corridor, make_planner
+from octopilot.planners._block_kernels import FOUND, NONE, block_astar_nb, block_astar_py
+from octopilot.planners._grid_kernels import new_heap
+from octopilot.planners.base import PlanStatus
+from octopilot.planners.corridor import Corridor, coarse_to_fine
+from octopilot.planners.thetastar import ThetaStar
+from octopilot.sparse import SparseMap
+
+
+def _hollow(lo, hi, wall=0.2):
+    """The six walls of a closed box (a hollow crown: a cloud marks only its surface)."""
+    (x0, y0, z0), (x1, y1, z1) = lo, hi
+    return [(x0, x1, y0, y1, z0, z0 + wall), (x0, x1, y0, y1, z1 - wall, z1),
+            (x0, x0 + wall, y0, y1, z0, z1), (x1 - wall, x1, y0, y1, z0, z1),
+            (x0, x1, y0, y0 + wall, z0, z1), (x0, x1, y1 - wall, y1, z0, z1)]
+
+
+@pytest.fixture(scope="module")
+def forest():
+    """40 x 16 x 8 m at 0.2 m: a floor, pillars, a wall with a gap, and a hollow box 5 m
+    across on the straight line from start to goal."""
+    boxes = [(-1, 41, -1, 17, -1, 0.4)]
+    rng = np.random.default_rng(5)
+    for x, y in rng.uniform([2, 1], [38, 15], (30, 2)):
+        if abs(y - 8) > 3.5 or x < 10 or x > 22:
+            boxes.append((x, x + 0.4, y, y + 0.4, 0, 8))
+    boxes += [(28, 28.4, 0, 10, 0, 8), (28, 28.4, 12, 16, 0, 8)]  # a wall, a 2 m gap at y 10-12
+    boxes += _hollow((13, 5.5, 1.5), (18, 10.5, 6.5))
+    m = OccupancyMap.from_boxes(boxes, resolution=0.2, bounds=[0, 40, 0, 16, 0, 8])
+    return m, SparseMap.from_occupancy(m, radius=0.4)
+
+
+def test_the_block_search_equals_its_twin():
+    rng = np.random.default_rng(0)
+    for trial in range(6):
+        passable = (rng.random((9, 8, 7)) < 0.7).astype(np.uint8)
+        s, t = np.array([0, 0, 0]), np.array([8, 7, 6])
+        passable[tuple(s)] = passable[tuple(t)] = 1
+        n = passable.size
+        g, parent, flags = np.empty(n, np.float32), np.empty(n, np.int32), np.empty(n, np.uint8)
+        code, _ = block_astar_nb(passable, s, t, g, parent, flags, *new_heap(4096))
+        want = block_astar_py(passable, s, t)
+        assert (code == FOUND) == (want is not None), trial
+        if want is None:
+            assert code == NONE
+            continue
+        node, got = int(np.ravel_multi_index(tuple(t), passable.shape)), []
+        while node >= 0:
+            got.append(tuple(int(v) for v in np.unravel_index(node, passable.shape)))
+            node = int(parent[node])
+        assert got[::-1] == want, trial
+
+
+def test_a_bounded_flood_fill_tells_a_pocket_from_open_space(forest):
+    m, s = forest
+    chk = CollisionChecker(s, 0.4)
+    inside, outside, far = [15.5, 8, 4], [5, 8, 4], [38, 14, 4]
+    ia, ib, ic = s.index_of(np.array([inside, outside, far]))
+
+    def flood(a, b, limit):
+        mark = np.zeros(s.shape, np.uint8)
+        queue = np.empty(s.cells if limit == 0 else limit + 32, np.int64)
+        return connectable_nb(chk.geom, a, b, 0.4 - 1e-6, mark, queue, limit)
+
+    assert flood(ia, ib, 0) == 0  # the hollow box is closed
+    assert flood(ia, ib, 200_000) == 0  # and small: the limit is not reached
+    assert flood(ib, ia, 1000) == -1  # open space: undecided within 1,000 cells
+    assert flood(ib, ic, 0) == 1  # through the gap in the wall
+    assert CollisionChecker(m, 0.4).connectable(outside, far)
+
+
+def test_coarse_to_fine_plans_around_what_the_blocks_pass_through(forest, monkeypatch):
+    """Runs of 4 blocks put run ends inside the hollow box unless the flood fill refuses
+    them; the plan is verified and within 2% of thetastar's on the whole grid."""
+    m, s = forest
+    monkeypatch.setattr("octopilot.planners.thetastar.SEARCH_CELLS", 1000)
+    start, goal = np.array([2.0, 8.0, 4.0]), np.array([38.0, 11.0, 4.0])
+    chk = CollisionChecker(s, 0.4)
+    planner = ThetaStar(chk)
+    how = Corridor(chunk=4, margin=2)
+    raw = coarse_to_fine(planner, start, goal, deadline=float("inf"), max_iterations=None,
+                         how=how)
+    assert raw.status == PlanStatus.SOLVED, raw.message
+    assert raw.stats["runs"] >= 3
+    assert raw.stats["pockets"] >= 1  # ends in the hollow box were refused
+    path = raw.path
+    assert np.all(chk.segments_free(path[:-1], path[1:], count=False))
+    inside = np.all((path > [13, 5.5, 1.5]) & (path < [18, 10.5, 6.5]), axis=1)
+    assert not inside.any()
+    full = make_planner("thetastar", CollisionChecker(m, 0.4)).solve(start, goal)
+    got = planner.solve(start, goal)  # through Planner.solve: the same decomposition
+    assert got.stats["runs"] >= 1 and got.length <= 1.02 * full.length, (got.length, full.length)
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() <= 1.02 * full.length
+
+
+def test_coarse_to_fine_finds_no_path_to_a_sealed_goal(forest, monkeypatch):
+    m, s = forest
+    monkeypatch.setattr("octopilot.planners.thetastar.SEARCH_CELLS", 1000)
+    res = ThetaStar(CollisionChecker(s, 0.4)).solve([2.0, 8.0, 4.0], [15.5, 8.0, 4.0],
+                                                    time_limit=60)
+    assert res.status == PlanStatus.NO_PATH, res.message
+    # a wall a block thick (cells 48-55 along x): the coarse search proves it
+    boxes = [(9.6, 11.2, -1, 9, -1, 9)]
+    wall = OccupancyMap.from_boxes(boxes, resolution=0.2, bounds=[0, 20, 0, 8, 0, 8])
+    chk = CollisionChecker(SparseMap.from_occupancy(wall, radius=0.4), 0.4)
+    res = ThetaStar(chk).solve([2.0, 4.0, 4.0], [18.0, 4.0, 4.0], time_limit=60)
+    assert res.status == PlanStatus.NO_PATH
+    assert "cut off" in res.message
+    assert corridor.coarse_blocks(chk.map, 0.4, np.array([2.0, 4, 4]),
+                                  np.array([18.0, 4, 4]))[0] is None
+
+
+def test_a_flood_fill_without_a_target_says_whether_it_closes(forest):
+    m, s = forest
+    chk = CollisionChecker(s, 0.4)
+    none = np.array([-1, -1, -1])
+    for p, want in (([15.5, 8, 4], 0), ([5, 8, 4], -1)):
+        mark = np.zeros(s.shape, np.uint8)
+        queue = np.empty(200_032, np.int64)
+        got = connectable_nb(chk.geom, s.index_of(np.array(p))[0], none, 0.4 - 1e-6, mark,
+                             queue, 200_000)
+        assert got == want, p
