@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -204,14 +205,19 @@ def test_good_bt_in_a_real_process_loads_with_nothing_on_stderr(case, map_bt, tm
     assert "resolution  0.1 m" in r.stdout and "occupied" in r.stdout
 
 
-@pytest.mark.parametrize("case", ["huge-bounds", "huge-radius", "empty-npz", "junk-npz",
+def test_check_reads_bounds_too_large_for_a_dense_grid_as_a_sparse_map(map_bt, capsys):
+    """Bounds of 8e9 cells (once refused: a dense grid would need 48 GB) are read sparse."""
+    code, out, err = run(["check", map_bt, "--point", "0,0,1", "--bounds",
+                          "-1000,1000,-1000,1000,0,2"], capsys)
+    assert code in (0, 1), err
+    assert "clearance" in out
+
+
+@pytest.mark.parametrize("case", ["huge-radius", "empty-npz", "junk-npz",
                                   "plot-unwritable", "suite-not-utf8", "astar-tiny-step"])
 def test_review_cases_one_line_exit_2(case, map_bt, tmp_path, capsys):
     """Inputs found in review that used to end in a traceback or a memory blow-up."""
-    if case == "huge-bounds":
-        args, expect = ["check", map_bt, "--point", "0,0,1",
-                        "--bounds", "-1000,1000,-1000,1000,0,2"], "would have"
-    elif case == "huge-radius":
+    if case == "huge-radius":
         args, expect = ["check", map_bt, "--point", "0,0,1", "--radius", "50"], "too large"
     elif case == "empty-npz":
         args, expect = ["info", _bad(tmp_path, "e.npz", b"")], "not an octopilot .npz map"
@@ -246,7 +252,8 @@ def test_plan_refuses_unwritable_outputs_before_planning(out, expect, map_bt, ca
 
 def test_info_and_plan_on_a_tree_too_big_to_hold_densely(tmp_path, capsys):
     """A 400 x 400 x 40 m tree at 0.1 m (6.4 G cells): info reports the tree without a grid;
-    plan refuses it with the estimate and plans on a part of it given --bounds."""
+    plan reads it as a sparse map and goes round the wall's end, and plans on a part of it
+    given --bounds as before."""
     from octopilot._octree_io import write_bt_columns
 
     tops = np.full((4000, 4000), 10, dtype=np.int32)  # 1 m of ground, free above
@@ -257,8 +264,12 @@ def test_info_and_plan_on_a_tree_too_big_to_hold_densely(tmp_path, capsys):
     code, out, err = run(["info", p], capsys)
     assert code == 0, err
     assert "too big to hold" in out and "6,400,000,000 cells" in out and "leaves" in out
-    code, out, err = run(["plan", p, "--start", "-110,150,5", "--goal", "-90,150,5"], capsys)
-    assert code == 2 and "give smaller --bounds" in err and "GB as a dense grid" in err
+    path = tmp_path / "round.json"
+    code, out, err = run(["plan", p, "--start", "-110,150,5", "--goal", "-90,150,5", "-o",
+                          path], capsys)
+    assert code == 0, err
+    pts = np.asarray(json.loads(path.read_text())["path"])
+    assert pts[:, 1].max() > 195.0  # through the gap at the wall's end
     code, out, err = run(["plan", p, "--bounds", "-120,-80,140,200,0,8", "--start",
                           "-110,150,5", "--goal", "-90,150,5", "--radius", "0.5"], capsys)
     assert code == 0, err

@@ -42,6 +42,7 @@ import numpy as np
 from numba.cpython.unsafe.numbers import leading_zeros, trailing_zeros
 
 from ._geom import BLOCK, FAR, SOLID
+from ._jit import helper
 from ._octree_io import KEY_CENTER, TREE_DEPTH, TreeData, read_tree
 from ._threads import physical_memory
 from ._validate import as_bounds, as_point, as_points, as_positive
@@ -78,6 +79,26 @@ def _block_grid(okey: np.ndarray, shape: np.ndarray) -> tuple[np.ndarray, np.nda
 
 # -- blocks from a dense grid (the slow twin of the tree walk's painting) ---------------------
 
+@helper
+def _mask_of(state, slot, masks, used, blk):
+    """``(mask slot, masks, used)``: block ``blk``'s mask, made (filled as the block's uniform
+    state, the masks grown when full) if it has none yet."""
+    s = slot[blk]
+    if s >= 0:
+        return s, masks, used
+    if used == masks.shape[0]:
+        grown = np.zeros((2 * used, 8), np.uint64)
+        grown[:used] = masks
+        masks = grown
+    s = used
+    fill = ~np.uint64(0) if state[blk] == FULL else np.uint64(0)
+    for a in range(8):
+        masks[s, a] = fill
+    slot[blk] = s
+    state[blk] = MIXED
+    return s, masks, used + 1
+
+
 @nb.njit(cache=True, nogil=True)
 def _blocks_from_grid_nb(blocked, off, nblk, pad_blocked):  # pragma: no cover - compiled
     """Block states and masks of the dense ``blocked`` grid placed at cell ``off`` of the
@@ -113,14 +134,9 @@ def _blocks_from_grid_nb(blocked, off, nblk, pad_blocked):  # pragma: no cover -
                 elif ones == BLOCK ** 3:
                     state[n] = FULL
                 else:
-                    state[n] = MIXED
-                    if used == masks.shape[0]:
-                        grown = np.zeros((2 * used, 8), np.uint64)
-                        grown[:used] = masks
-                        masks = grown
-                    masks[used] = m
-                    slot[n] = used
-                    used += 1
+                    state[n] = EMPTY
+                    sl, masks, used = _mask_of(state, slot, masks, used, n)
+                    masks[sl] = m
     return state, slot, masks[:used].copy()
 
 
@@ -187,19 +203,7 @@ def _paint_tree_blocks_nb(kind, codes, values, okey, nblk, init_blocked
                             or cz >= gz:
                         continue
                     blk = ((cx // BLOCK) * nby + cy // BLOCK) * nbz + cz // BLOCK
-                    s = slot[blk]
-                    if s < 0:
-                        if used == masks.shape[0]:
-                            grown = np.zeros((2 * used, 8), np.uint64)
-                            grown[:used] = masks
-                            masks = grown
-                        s = used
-                        used += 1
-                        fill = ~np.uint64(0) if state[blk] == FULL else np.uint64(0)
-                        for a in range(8):
-                            masks[s, a] = fill
-                        slot[blk] = s
-                        state[blk] = MIXED
+                    s, masks, used = _mask_of(state, slot, masks, used, blk)
                     x0, y0, z0 = cx % BLOCK, cy % BLOCK, cz % BLOCK
                     for c in range(8):
                         if (m8 >> c) & 1:
@@ -249,19 +253,7 @@ def _paint_tree_blocks_nb(kind, codes, values, okey, nblk, init_blocked
                         state[(a * nby + b) * nbz + c] = v
             continue
         blk = ((x0 // BLOCK) * nby + y0 // BLOCK) * nbz + z0 // BLOCK
-        s = slot[blk]
-        if s < 0:
-            if used == masks.shape[0]:
-                grown = np.zeros((2 * used, 8), np.uint64)
-                grown[:used] = masks
-                masks = grown
-            s = used
-            used += 1
-            fill = ~np.uint64(0) if state[blk] == FULL else np.uint64(0)
-            for a in range(8):
-                masks[s, a] = fill
-            slot[blk] = s
-            state[blk] = MIXED
+        s, masks, used = _mask_of(state, slot, masks, used, blk)
         for a in range(x0 % BLOCK, x0 % BLOCK + (x1 - x0)):
             for b in range(y0 % BLOCK, y0 % BLOCK + (y1 - y0)):
                 for c in range(z0 % BLOCK, z0 % BLOCK + (z1 - z0)):
