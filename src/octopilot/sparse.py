@@ -603,14 +603,6 @@ class SparseMap:
         return cls._from_blocks(*built, timings)
 
     @classmethod
-    def from_tree(cls, tree: TreeData, *, bounds: object = None, unknown: str = "free",
-                  cap: int | None = None, radius: float | None = None) -> SparseMap:
-        """:meth:`from_octomap` of a tree already read."""
-        timings: dict[str, float] = {}
-        return cls._from_blocks(*cls._blocks_of(tree, bounds, unknown, cap, radius, timings),
-                                timings)
-
-    @classmethod
     def _blocks_of(cls, tree: TreeData, bounds: object, unknown: str, cap: int | None,
                    radius: float | None, timings: dict[str, float]) -> tuple:
         from .errors import MapFormatError
