@@ -85,7 +85,7 @@ def test_coarse_to_fine_plans_around_what_the_blocks_pass_through(forest, monkey
     """Runs of 4 blocks put run ends inside the hollow box unless the flood fill refuses
     them; the plan is verified and within 2% of thetastar's on the whole grid."""
     m, s = forest
-    monkeypatch.setattr("octopilot.planners.thetastar.SEARCH_CELLS", 1000)
+    monkeypatch.setattr("octopilot.planners.corridor.SEARCH_CELLS", 1000)
     start, goal = np.array([2.0, 8.0, 4.0]), np.array([38.0, 11.0, 4.0])
     chk = CollisionChecker(s, 0.4)
     planner = ThetaStar(chk)
@@ -105,9 +105,31 @@ def test_coarse_to_fine_plans_around_what_the_blocks_pass_through(forest, monkey
     assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() <= 1.02 * full.length
 
 
+@pytest.mark.parametrize("name", ["astar", "rrtstar", "rrtstar-opt"])
+def test_every_planner_family_plans_coarse_to_fine(forest, monkeypatch, name):
+    """astar and the RRT* family search the same runs in windows (rrtstar-opt filters the
+    joined path on the whole map): verified, out of the hollow box, near the whole-map
+    plan's length."""
+    m, s = forest
+    monkeypatch.setattr("octopilot.planners.corridor.SEARCH_CELLS", 1000)
+    start, goal = np.array([2.0, 8.0, 4.0]), np.array([38.0, 11.0, 4.0])
+    planner = make_planner(name, CollisionChecker(s, 0.4))
+    planner.corridor = Corridor(chunk=4, margin=2)
+    res = planner.solve(start, goal, seed=1, time_limit=60)
+    assert res.status == PlanStatus.SOLVED, res.message
+    assert res.stats["runs"] >= 3 and res.stats["pockets"] >= 1
+    inside = np.all((res.path > [13, 5.5, 1.5]) & (res.path < [18, 10.5, 6.5]), axis=1)
+    assert not inside.any()
+    whole = make_planner(name, CollisionChecker(m, 0.4)).solve(start, goal, seed=1)
+    assert res.length <= 1.1 * whole.length, (res.length, whole.length)
+    if name == "rrtstar-opt":  # the joins filtered: spacing as the study's, no kink left
+        assert np.diff(res.path, axis=0).max() <= 0.7 + 1e-9
+        assert res.stats["filtered_waypoints"] < res.stats["raw_waypoints"]
+
+
 def test_coarse_to_fine_finds_no_path_to_a_sealed_goal(forest, monkeypatch):
     m, s = forest
-    monkeypatch.setattr("octopilot.planners.thetastar.SEARCH_CELLS", 1000)
+    monkeypatch.setattr("octopilot.planners.corridor.SEARCH_CELLS", 1000)
     res = ThetaStar(CollisionChecker(s, 0.4)).solve([2.0, 8.0, 4.0], [15.5, 8.0, 4.0],
                                                     time_limit=60)
     assert res.status == PlanStatus.NO_PATH, res.message

@@ -76,6 +76,12 @@ def test_pages_hold_the_dense_field_squared_and_capped(seed, radius, unknown):
     assert s.nbytes < s.table.size * 512
     assert s.clear_fraction(0.3) == pytest.approx(
         np.count_nonzero(d * m.resolution >= 0.3) / d.size)
+    # a window counts its own cells, not the pages it shares with the map
+    w = s.window([1, 0, 0], [3, 2, 2])
+    dw = d[8:24, 0:16, 0:16]
+    assert w.counts()["paged"] == np.count_nonzero(w.table >= 0) < counts["paged"]
+    assert w.clear_fraction(0.3) == pytest.approx(
+        np.count_nonzero(dw * m.resolution >= 0.3) / dw.size)
 
 
 @pytest.mark.parametrize("unknown", ["free", "occupied"])

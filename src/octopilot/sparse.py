@@ -515,6 +515,19 @@ def _pages(state, slot, masks, nblk, cap: int, pad_blocked: bool,
 
 # -- the map ----------------------------------------------------------------------------------
 
+@nb.njit(cache=True, nogil=True)
+def _clear_cells_nb(table, pages, need):  # pragma: no cover - compiled
+    """Cells of the pages ``table`` refers to whose squared distance is at least ``need``."""
+    n = 0
+    for b in range(table.size):
+        t = table[b]
+        if t >= 0:
+            for c in range(pages.shape[1]):
+                if pages[t, c] >= need:
+                    n += 1
+    return n
+
+
 class SparseMap:
     """An occupancy map of blocks and pages (see the module docstring), read by
     :class:`~octopilot.collision.CollisionChecker` like an
@@ -659,17 +672,20 @@ class SparseMap:
         return self.origin + (i + 0.5) * self.resolution
 
     def counts(self) -> dict[str, int]:
-        """Blocks by kind: ``solid``, ``far`` and ``paged``."""
+        """Blocks of this map's table by kind: ``solid``, ``far`` and ``paged`` (a window
+        counts its own blocks, not every page it shares)."""
         return {"solid": int(np.count_nonzero(self.table == SOLID)),
                 "far": int(np.count_nonzero(self.table == FAR)),
-                "paged": int(self.pages.shape[0])}
+                "paged": int(np.count_nonzero(self.table >= 0))}
 
     def clear_fraction(self, radius: float) -> float:
         """The fraction of the grid's cells whose centre is at least ``radius`` from every
         blocked cell's centre (a radius beyond the cap counts every cell beyond the cap)."""
         need = min(math.ceil((radius / self.resolution) ** 2 - 1e-9), self.cap * self.cap + 1)
         far = int(np.count_nonzero(self.table == FAR)) * BLOCK ** 3
-        paged = int(np.count_nonzero(self.pages >= need))
+        # compiled, over this table's pages only: a window shares every page of its map, and
+        # numpy's ``pages >= need`` on the 1 km world is a 3.2 GB temporary
+        paged = int(_clear_cells_nb(self.table, self.pages, need))
         return (far + paged) / float(self.table.size * BLOCK ** 3)
 
     @property

@@ -23,6 +23,7 @@ from ..collision import CollisionChecker
 from ..errors import InputError
 from . import _grid_kernels as K
 from .base import Planner, PlanStatus, RawPlan, register_planner
+from .corridor import Corridor
 
 __all__ = ["AStar"]
 
@@ -87,6 +88,7 @@ class AStar(Planner):
     kernels: ClassVar[tuple[tuple[str, str], ...]] = (
         ("octopilot.planners._grid_kernels", "lattice_astar_nb"),)
     compile_estimate: ClassVar[float] = 8.0
+    corridor = Corridor()
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.4,
                  retry_step: float | None = 0.1, goal_probe: bool = True) -> None:

@@ -139,11 +139,38 @@ class Planner:
     #: seconds a cold compile of those kernels took on a 2-core machine (what the CLI announces)
     compile_estimate: ClassVar[float] = 0.0
 
+    #: how the planner plans coarse-to-fine on a sparse map too large for a search state of
+    #: its grid (:mod:`.corridor`); None: it plans on the whole map, however large
+    corridor: ClassVar[Any] = None
+
     def __init__(self, checker: CollisionChecker, **options: Any) -> None:
         if not isinstance(checker, CollisionChecker):
             raise InputError(f"checker must be a CollisionChecker, got {type(checker).__name__}")
         self.checker = checker
         self.options: dict[str, Any] = dict(options)
+        #: plan on the whole map even where it is large (a coarse-to-fine run's window is)
+        self._whole = False
+
+    # -- coarse-to-fine at scale (see :mod:`.corridor`) ----------------------------------------
+    def _at_scale(self) -> bool:
+        from .corridor import at_scale
+
+        return self.corridor is not None and not self._whole and at_scale(self.checker.map)
+
+    def window_planner(self, checker: CollisionChecker) -> Planner:
+        """A planner of this kind and options for ``checker`` (a window of this planner's
+        map) that plans on it whole: what coarse-to-fine runs search with."""
+        sub = type(self)(checker, **self._window_options())
+        sub._whole = True
+        return sub
+
+    def _window_options(self) -> dict[str, Any]:
+        return dict(self.options)
+
+    def _join(self, path: np.ndarray, deadline: float, how: Any) -> tuple[np.ndarray, int, dict]:
+        """What coarse-to-fine (cutting as ``how`` says) does with the runs' paths joined, on
+        the whole map: the path, the checks it made and stats. As they are, by default."""
+        return path, 0, {}
 
     # -- compiling, once, outside the clock -------------------------------------------------
     def prepare(self) -> float:
@@ -286,7 +313,13 @@ class Planner:
         if bad:
             return self._result(PlanStatus.INVALID_GOAL, None, t0, q0, 0, seed, s, g, bad)
         deadline = t0 + float(time_limit) if time_limit is not None else float("inf")
-        raw = self._solve(s, g, rng=rng, deadline=deadline, max_iterations=max_iterations)
+        if self._at_scale():
+            from .corridor import coarse_to_fine
+
+            raw = coarse_to_fine(self, s, g, rng=rng, deadline=deadline,
+                                 max_iterations=max_iterations)
+        else:
+            raw = self._solve(s, g, rng=rng, deadline=deadline, max_iterations=max_iterations)
         if compile_s > 0:
             raw.stats = {**raw.stats, "compile_s": compile_s}
         if raw.status is not PlanStatus.SOLVED:

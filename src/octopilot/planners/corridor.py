@@ -38,7 +38,7 @@ from . import _block_kernels as B
 from ._grid_kernels import new_heap
 from .base import PlanStatus, RawPlan, path_length
 
-__all__ = ["coarse_to_fine", "coarse_blocks", "Corridor", "SEARCH_CELLS"]
+__all__ = ["coarse_to_fine", "coarse_blocks", "at_scale", "Corridor", "SEARCH_CELLS", "SCHEDULE"]
 
 #: larger sparse maps are planned coarse-to-fine (10 bytes a cell of search state: 600 MB)
 SEARCH_CELLS = 60_000_000
@@ -150,14 +150,13 @@ def _ends(m: SparseMap, chk: CollisionChecker, blocks: np.ndarray, first: int,
 
 
 def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.ndarray,
-         deadline: float, max_iterations: int | None, tally: dict, how: Corridor):
+         deadline: float, max_iterations: int | None, rng: np.random.Generator, tally: dict,
+         how: Corridor):
     """One run of the fine search: ``(last block, its end point, path)`` or the RawPlan of a
-    failure. A search that has not met its end within ``how.search_cap`` expansions asks a
+    failure. A search that has not met its end within ``how.search_cap`` iterations asks a
     flood fill whether the window joins the two at all (milliseconds, where the search would
     take seconds to exhaust the window); if not, the window grows, then another end is
     tried."""
-    from .thetastar import ThetaStar
-
     chk = planner.checker
     m: SparseMap = chk.map
     res = None
@@ -170,15 +169,14 @@ def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.nda
         for _ in range(how.grow + 1):
             win = m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1)
             tally["window_cells"] = max(tally["window_cells"], win.cells)
-            sub = ThetaStar(CollisionChecker(win, chk.radius), weight=planner.weight,
-                            coarse=planner.coarse, refine=False)
-            sub.fine_only = True  # a window grown past SEARCH_CELLS is still one search
+            sub = planner.window_planner(CollisionChecker(win, chk.radius))
             for cap in (how.search_cap, max_iterations):
                 left = deadline - time.perf_counter()
                 if left <= 0:
                     return RawPlan(PlanStatus.TIMEOUT, None, tally["iters"], tally["queries"],
-                                   "thetastar: time limit reached in the fine searches")
-                res = sub.solve(here, there, time_limit=left, max_iterations=cap)
+                                   f"{planner.name}: time limit reached in the fine searches")
+                res = sub.solve(here, there, time_limit=left, max_iterations=cap,
+                                seed=int(rng.integers(1 << 62)) if planner.randomized else None)
                 tally["iters"] += res.iterations
                 tally["queries"] += res.map_queries
                 if res.status == PlanStatus.SOLVED:
@@ -193,30 +191,42 @@ def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.nda
     status = PlanStatus.TIMEOUT if res is not None and res.status == PlanStatus.TIMEOUT \
         and time.perf_counter() >= deadline else PlanStatus.NO_PATH
     return RawPlan(status, None, tally["iters"], tally["queries"],
-                   f"thetastar: no path found along coarse blocks {first}-"
+                   f"{planner.name}: no path found along coarse blocks {first}-"
                    f"{min(first + 2 * how.chunk, len(blocks) - 1)} of {len(blocks)} ({why})")
 
 
-def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: float,
-                   max_iterations: int | None, how: Corridor = DEFAULT) -> RawPlan:
-    """Plan ``start`` to ``goal`` on the planner's (large, sparse) map as the module says;
-    ``planner`` is the :class:`~.thetastar.ThetaStar` whose options the runs use."""
-    from .thetastar import refine_path
+def at_scale(m) -> bool:
+    """Whether planners plan coarse-to-fine on ``m``: a sparse map over :data:`SEARCH_CELLS`."""
+    return isinstance(m, SparseMap) and m.cells > SEARCH_CELLS
 
+
+def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: float,
+                   max_iterations: int | None, rng: np.random.Generator | None = None,
+                   how: Corridor | None = None) -> RawPlan:
+    """Plan ``start`` to ``goal`` on the planner's (large, sparse) map as the module says:
+    the runs are searched by :meth:`~.base.Planner.window_planner` planners, the joined path
+    goes through the planner's :meth:`~.base.Planner._join`; ``how`` says how to cut
+    (default: the planner's ``corridor``); ``rng`` seeds a randomised planner's runs."""
+    how = planner.corridor if how is None else how
+    rng = np.random.default_rng() if rng is None else rng
     chk = planner.checker
     m: SparseMap = chk.map
+    if chk.segment_free(start, goal, count=False):  # in sight: every planner's answer
+        return RawPlan(PlanStatus.SOLVED, np.stack([start, goal]), 0, 1,
+                       stats={"search_length": float(np.linalg.norm(goal - start))})
     t0 = time.perf_counter()
     blocks, pops = coarse_blocks(m, chk.radius, start, goal)
     stats: dict = {"coarse_expansions": pops, "coarse_s": time.perf_counter() - t0}
     if blocks is None:
-        return RawPlan(PlanStatus.NO_PATH, None, pops, 0,
-                       f"thetastar: no collision-free path (the goal's blocks are cut off "
-                       f"from the start's; {pops} blocks expanded)", stats)
+        return RawPlan(PlanStatus.NO_PATH, None, pops, 1,
+                       f"{planner.name}: no collision-free path (the goal's blocks are cut "
+                       f"off from the start's; {pops} blocks expanded)", stats)
     pieces = []
-    tally = {"iters": pops, "queries": 0, "window_cells": 0, "floods": 0, "pockets": 0}
+    tally = {"iters": pops, "queries": 1, "window_cells": 0, "floods": 0, "pockets": 0}
     first, here = 0, start
     while first < len(blocks) - 1:
-        found = _run(planner, blocks, first, here, goal, deadline, max_iterations, tally, how)
+        found = _run(planner, blocks, first, here, goal, deadline, max_iterations, rng, tally,
+                     how)
         if isinstance(found, RawPlan):
             found.stats.update(stats)
             return found
@@ -224,16 +234,11 @@ def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: fl
         pieces.append(piece if not pieces else piece[1:])
         first, here = last, there
     iters, queries = tally["iters"], tally["queries"]
-    stats.update(window_cells=tally["window_cells"], floods=tally["floods"],
-                 pockets=tally["pockets"])
     path = np.vstack(pieces)
-    stats.update(coarse_blocks=len(blocks), runs=len(pieces),
+    stats.update(window_cells=tally["window_cells"], floods=tally["floods"],
+                 pockets=tally["pockets"], coarse_blocks=len(blocks), runs=len(pieces),
                  search_length=path_length(path), search_vertices=len(path))
-    if planner.refine and time.perf_counter() < deadline:
-        path, q, complete = refine_path(chk.geom, path, SCHEDULE, deadline=deadline,
-                                        reach=how.reach)
-        queries += q
-        stats["refined"] = complete
-    else:
-        stats["refined"] = False
-    return RawPlan(PlanStatus.SOLVED, path, iters, queries, stats=stats)
+    t1 = time.perf_counter()
+    path, q, more = planner._join(path, deadline, how)
+    stats.update(more, join_s=time.perf_counter() - t1)
+    return RawPlan(PlanStatus.SOLVED, path, iters, queries + q, stats=stats)

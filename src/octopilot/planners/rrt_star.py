@@ -37,6 +37,7 @@ from ..errors import InputError
 from ..postprocess import oversample, shortcut
 from ._tree_kernels import Tree
 from .base import Planner, PlanStatus, RawPlan, path_length, register_planner, warmup_detour
+from .corridor import Corridor
 
 __all__ = ["RRTStar", "RRTStarOpt", "default_gamma"]
 
@@ -109,6 +110,7 @@ class RRTStar(Planner):
     compile_estimate: ClassVar[float] = 9.0
 
     randomized: ClassVar[bool] = True
+    corridor = Corridor()
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.7,
                  rewire_radius: float = 2.0, gamma: float | None = None, i_min: int = 500,
@@ -233,16 +235,26 @@ class RRTStarOpt(RRTStar):
                              max_iterations=max_iterations)
         if raw.status is not PlanStatus.SOLVED or raw.path is None:
             return raw
+        raw.path, more = self._postprocess(raw.path)
+        raw.stats.update(more)
+        return raw
+
+    def _postprocess(self, path: np.ndarray) -> tuple[np.ndarray, dict]:
+        """The study's post-processing of ``path``, and its stats."""
         t0 = time.perf_counter()
         chk = self.checker
-        path = raw.path
-        raw.stats["raw_length"] = path_length(path)
-        raw.stats["raw_waypoints"] = len(path)
+        stats = {"raw_length": path_length(path), "raw_waypoints": len(path)}
         # every step checks what it adds, so the path stays verified from one step to the next
         for k in range(self.filter_passes):
             path = shortcut(oversample(path, self.filter_spacing, checker=chk), chk,
                             reverse=k % 2 == 1)
-        raw.stats["filtered_waypoints"] = len(path)
-        raw.path = oversample(path, self.spacing, checker=chk)
-        raw.stats["postprocess_s"] = time.perf_counter() - t0
-        return raw
+        stats["filtered_waypoints"] = len(path)
+        path = oversample(path, self.spacing, checker=chk)
+        stats["postprocess_s"] = time.perf_counter() - t0
+        return path, stats
+
+    def _join(self, path, deadline, how):
+        # each run's path is post-processed in its window; the joins are filtered once more
+        # on the whole map (the filter's checks are counted by the checker, not here)
+        path, stats = self._postprocess(path)
+        return path, 0, stats

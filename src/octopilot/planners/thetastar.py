@@ -31,10 +31,9 @@ import numpy as np
 
 from ..collision import CollisionChecker
 from ..errors import InputError
-from ..sparse import SparseMap
 from . import _grid_kernels as K
 from .base import Planner, PlanStatus, RawPlan, path_length, register_planner, warmup_detour
-from .corridor import SEARCH_CELLS, coarse_to_fine
+from .corridor import DEFAULT, SCHEDULE
 
 __all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
 
@@ -301,8 +300,18 @@ class ThetaStar(Planner):
         self.refine = bool(refine)
         self.alternate = bool(alternate) and weight != 1.0
         self._ws: _Workspace | None = None
-        #: search the whole grid even where it is large (coarse-to-fine's runs do)
-        self.fine_only = False
+
+    corridor = DEFAULT
+
+    def _window_options(self):
+        return {**self.options, "refine": False}  # the joined path is refined whole
+
+    def _join(self, path, deadline, how):
+        if not self.refine or time.perf_counter() >= deadline:
+            return path, 0, {"refined": False}
+        path, q, complete = refine_path(self.checker.geom, path, SCHEDULE, deadline=deadline,
+                                        reach=how.reach)
+        return path, q, {"refined": complete}
 
     def _helper_job(self):
         # the helper searches without the coarse heuristic (its hfield argument is of the same
@@ -340,10 +349,6 @@ class ThetaStar(Planner):
             return RawPlan(PlanStatus.SOLVED, np.stack([start, goal]), 0, 1,
                            stats={"exact_checks": 1, "sight_checks": 0,
                                   "search_length": float(np.linalg.norm(goal - start))})
-        if isinstance(chk.map, SparseMap) and chk.map.cells > SEARCH_CELLS and \
-                not self.fine_only:
-            return coarse_to_fine(self, start, goal, deadline=deadline,
-                                  max_iterations=max_iterations)
         levels = cell_levels(chk)
         if self._ws is None:
             self._ws = _Workspace(levels.size)
