@@ -28,10 +28,12 @@ Steps (``--steps``, comma-separated):
   with runs twice as long, windows 8 blocks wide around them instead of 3, an unweighted
   search and shortcuts four times as long; it measures what the fast settings give up, not the
   distance to the shortest path, for which the straight line is printed as a lower bound);
-  rrtstar-opt on the same pairs within ``--rrt-limit`` seconds.
+  rrtstar-opt on the same pairs within ``--rrt-limit`` seconds and astar within
+  ``--astar-limit`` (both coarse-to-fine as well).
 
 Run: ``python benchmarks/bench_scale.py [--size 1000] [--trees 50000] [--seed 0]
-[--out DIR] [--steps world,convert,read,load,plan] [--pairs 20] [--rrt-limit 10]``
+[--out DIR] [--steps world,convert,read,load,plan] [--pairs 20] [--rrt-limit 10]
+[--astar-limit 30] [--no-reference]``
 """
 
 from __future__ import annotations
@@ -224,6 +226,20 @@ def convert(out: Path, res: float, margin: float) -> tuple[float, float, str]:
     return took, peak * 1024.0, r.stdout.strip()
 
 
+def crop_of(bt: Path, res: float) -> Path:
+    """The world's 200 m square crop at ``res`` beside ``bt`` (converted once)."""
+    crop = bt.with_name("crop_200m.bt")
+    if crop.exists():
+        return crop
+    r = subprocess.run([sys.executable, "-m", "octopilot", "convert", str(bt.parent / "dem.tif"),
+                        str(bt.parent / "trees.laz"), "-o", str(crop), "--resolution",
+                        f"{res:g}", "--bounds", "-100,100,-100,100,290,370", "-q"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"convert of the crop failed: {r.stderr.strip()}")
+    return crop
+
+
 def read(bt: Path) -> None:
     from octopilot._octree_io import read_tree
 
@@ -236,13 +252,7 @@ def read(bt: Path) -> None:
     # OctoMap's nodes take about 16 B each and 64 B more per inner node (an estimate from its
     # layout, not measured): some 20 GB for this tree, so the real library reads the same
     # world's tree over a 200 m square
-    crop = bt.with_name("crop_200m.bt")
-    r = subprocess.run([sys.executable, "-m", "octopilot", "convert", str(bt.parent / "dem.tif"),
-                        str(bt.parent / "trees.laz"), "-o", str(crop), "--resolution",
-                        f"{tree.resolution:g}", "--bounds", "-100,100,-100,100,290,370", "-q"],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        sys.exit(f"convert of the crop failed: {r.stderr.strip()}")
+    crop = crop_of(bt, tree.resolution)
     code = ("import octomap, sys, time; t = time.perf_counter(); "
             "tr = octomap.OcTree(sys.argv[1].encode()); "
             "print(tr.size(), tr.getResolution(), round(time.perf_counter() - t, 2))")
@@ -255,7 +265,7 @@ def read(bt: Path) -> None:
           f"in {float(secs):.1f} s ({ours.leaves:,} leaves by our reader)")
 
 
-def load(bt: Path) -> None:
+def load(bt: Path, res: float) -> None:
     """``SparseMap.from_octomap`` in a process of its own: its wall time by phase and its
     peak resident memory (the process's ``ru_maxrss``), against 20 s and 4 GB."""
     code = ("import json, os, resource, sys, time; from octopilot.sparse import SparseMap; "
@@ -269,7 +279,7 @@ def load(bt: Path) -> None:
     import json
 
     # the kernels' first load happens on the crop (small), the timed load is the world's
-    r = subprocess.run([sys.executable, "-c", code, str(bt), str(bt.with_name("crop_200m.bt"))],
+    r = subprocess.run([sys.executable, "-c", code, str(bt), str(crop_of(bt, res))],
                        capture_output=True, text=True)
     if r.returncode != 0:
         sys.exit(f"load failed: {r.stderr.strip()}")
@@ -306,7 +316,7 @@ def _open(chk, p: np.ndarray) -> bool:
     from octopilot.planners.corridor import DEFAULT, _flood
 
     block = (chk.map.index_of(p)[0] // 8)[None, :]
-    return _flood(chk.map, chk.radius, block, 8, p, None, DEFAULT.pocket) != 0
+    return _flood(chk, block, 8, p, None, DEFAULT.pocket) != 0
 
 
 def scale_pairs(chk, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -329,9 +339,11 @@ def scale_pairs(chk, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     return pairs
 
 
-def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool) -> None:
+def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool,
+         astar_limit: float) -> None:
     """thetastar (coarse-to-fine) on the diagonal and the random pairs, each path verified,
-    against a reference planned slowly; rrtstar-opt on the same pairs within ``rrt_limit``."""
+    against a reference planned slowly; rrtstar-opt on the same pairs within ``rrt_limit``
+    and astar within ``astar_limit`` (both coarse-to-fine too)."""
     from octopilot.collision import CollisionChecker
     from octopilot.planners import make_planner
     from octopilot.planners.base import path_length
@@ -350,8 +362,11 @@ def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool) -
     slow = ThetaStar(chk, weight=1.0)
     slow_how = Corridor(chunk=48, margin=8, reach=256)
     rrt = make_planner("rrtstar-opt", chk)
+    lattice = make_planner("astar", chk)
     a, b = pairs[1]
     fast.solve(a, b, time_limit=60)  # compiles (or loads) every kernel a solve runs
+    for p in (rrt, lattice):
+        p.solve(a, a + [1.0, 0, 0], time_limit=60)  # compiles theirs (in sight: nothing else)
     rows = []
     for i, (a, b) in enumerate(tqdm(pairs, desc="plan", unit="pair")):
         r = fast.solve(a, b, time_limit=30.0)
@@ -367,17 +382,23 @@ def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool) -
                     raw.path[:-1], raw.path[1:], count=False)):
                 ref = float("inf")  # the reference is verified like every path
         q = rrt.solve(a, b, time_limit=rrt_limit, seed=i) if rrt_limit > 0 else None
+        z = lattice.solve(a, b, time_limit=astar_limit) if astar_limit > 0 else None
         w = {"pair": "diagonal" if i == 0 else f"random {i}",
              "straight": float(np.linalg.norm(b - a)), "solved": bool(r), "verified": ok,
              "time": r.time_s, "length": r.length, "ref": ref, "ref_s": ref_s,
-             "rrt": bool(q), "rrt_length": q.length if q else float("nan")}
+             "rrt": bool(q), "rrt_length": q.length if q else float("nan"),
+             "rrt_s": q.time_s if q else float("nan"), "astar": bool(z),
+             "astar_length": z.length if z else float("nan"),
+             "astar_s": z.time_s if z else float("nan")}
         rows.append(w)
         if i == 0:
             tqdm.write(f"plan      {'pair':<10} {'straight m':>10} {'thetastar m':>11} "
-                       f"{'s':>6} {'reference m':>11} {'ratio':>7} {'rrtstar-opt m':>13}")
+                       f"{'s':>6} {'reference m':>11} {'ratio':>7} {'rrtstar-opt m':>13} "
+                       f"{'s':>6} {'astar m':>8} {'s':>6}")
         tqdm.write(f"plan      {w['pair']:<10} {w['straight']:10.1f} {w['length']:11.1f} "
                    f"{w['time']:6.2f} {w['ref']:11.1f} {w['length'] / w['ref']:7.4f} "
-                   f"{w['rrt_length']:13.1f}")
+                   f"{w['rrt_length']:13.1f} {w['rrt_s']:6.2f} {w['astar_length']:8.1f} "
+                   f"{w['astar_s']:6.2f}")
     solved = sum(w["solved"] and w["verified"] for w in rows)
     times = [w["time"] for w in rows if w["solved"]]
     ratios = [w["length"] / w["ref"] for w in rows if w["solved"] and np.isfinite(w["ref"])] \
@@ -393,8 +414,19 @@ def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool) -
               f"solved, {np.median([w['ref_s'] for w in rows]):.1f} s median")
     if rrt_limit > 0:
         rrt_ok = sum(w["rrt"] for w in rows)
+        rt = [w["rrt_s"] for w in rows if w["rrt"]] or [float("nan")]
+        rl = [w["rrt_length"] / w["straight"] for w in rows if w["rrt"]] or [float("nan")]
         print(f"plan      rrtstar-opt within {rrt_limit:g} s: {rrt_ok}/{len(rows)} solved "
-              f"({100.0 * rrt_ok / len(rows):.0f}%, target 90%)")
+              f"({100.0 * rrt_ok / len(rows):.0f}%, target 90%); time median "
+              f"{np.median(rt):.2f} s, largest {max(rt):.2f} s; length over the straight "
+              f"line median {np.median(rl):.4f}, largest {max(rl):.4f}")
+    if astar_limit > 0:
+        ok = sum(w["astar"] for w in rows)
+        at = [w["astar_s"] for w in rows if w["astar"]] or [float("nan")]
+        al = [w["astar_length"] / w["straight"] for w in rows if w["astar"]] or [float("nan")]
+        print(f"plan      astar within {astar_limit:g} s: {ok}/{len(rows)} solved; time "
+              f"median {np.median(at):.2f} s, largest {max(at):.2f} s; length over the "
+              f"straight line median {np.median(al):.4f}, largest {max(al):.4f}")
 
 
 def main() -> None:
@@ -411,6 +443,8 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=20, help="random pairs to plan")
     ap.add_argument("--rrt-limit", type=float, default=10.0,
                     help="rrtstar-opt's seconds (0: leave it out)")
+    ap.add_argument("--astar-limit", type=float, default=30.0,
+                    help="astar's seconds (0: leave it out)")
     ap.add_argument("--no-reference", action="store_true",
                     help="leave the slow reference out (it takes about a minute a pair)")
     a = ap.parse_args()
@@ -438,10 +472,10 @@ def main() -> None:
     if "read" in steps:
         read(out / f"world_{a.resolution:g}.bt")
     if "load" in steps:
-        load(out / f"world_{a.resolution:g}.bt")
+        load(out / f"world_{a.resolution:g}.bt", a.resolution)
     if "plan" in steps:
         plan(out / f"world_{a.resolution:g}.bt", a.pairs, a.seed, a.rrt_limit,
-             not a.no_reference)
+             not a.no_reference, a.astar_limit)
 
 
 if __name__ == "__main__":

@@ -154,3 +154,30 @@ def test_a_flood_fill_without_a_target_says_whether_it_closes(forest):
         got = connectable_nb(chk.geom, s.index_of(np.array(p))[0], none, 0.4 - 1e-6, mark,
                              queue, 200_000)
         assert got == want, p
+
+
+def test_a_window_calls_free_only_what_the_whole_map_calls_free(forest):
+    """A window knows nothing beyond its grid: with its bounds inset by the checks' reach,
+    every point and segment it calls free is free on the whole map; without the inset some
+    near its faces are not (what once made an astar plan at 1 km fail verification)."""
+    m, s = forest
+    chk = CollisionChecker(s, 0.4)
+    rng = np.random.default_rng(3)
+    missed = {0: 0, chk.geom.reach + 1: 0}
+    for trial in range(12):
+        lo = rng.integers([0, 0, 0], np.array(s.nblk) - 3)
+        hi = lo + rng.integers(2, 5, 3)
+        for inset in missed:
+            win = s.window(lo, hi, inset)
+            wc = CollisionChecker(win, 0.4)
+            b = win.bounds
+            a = rng.uniform(b[0], b[1], (400, 3))
+            z = np.clip(a + rng.normal(0, 1.0, a.shape), b[0], b[1])
+            for p in (a, z):
+                ok = wc.points_free(p, count=False)
+                missed[inset] += int(np.count_nonzero(ok & ~chk.points_free(p, count=False)))
+            ok = wc.segments_free(a, z, count=False)
+            missed[inset] += int(np.count_nonzero(ok & ~chk.segments_free(a, z, count=False)))
+    inset = chk.geom.reach + 1
+    assert missed[inset] == 0, missed
+    assert missed[0] > 0, missed  # the hazard is real: the test could fail

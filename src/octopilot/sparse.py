@@ -698,17 +698,27 @@ class SparseMap:
         """Cells of the grid (present or not)."""
         return int(np.prod(np.asarray(self.shape, dtype=np.int64)))
 
-    def window(self, lo: object, hi: object) -> SparseMap:
+    def window(self, lo: object, hi: object, inset: int = 0) -> SparseMap:
         """The blocks ``lo <= b < hi`` (block indices per axis, clipped to the grid) as a map
         of their own, sharing this map's pages (a copy of their part of the table only), with
-        the bounds cut to the window. A search whose state is sized to the grid runs in a
-        window of a map too large for it."""
+        the bounds cut to the window and ``inset`` cells more where the window's face is
+        inside this map. A search whose state is sized to the grid runs in a window of a map
+        too large for it.
+
+        Beyond its grid a window knows nothing: with unknown space free, a check near its
+        face would miss what lies just outside (an astar path at 1 km once touched a crown
+        one cell past the face). Points and segments are checked only inside the bounds, and
+        the checks read cells up to the checker's table reach (``geom.reach``) away from
+        them: an ``inset`` of that many cells keeps every read inside the window."""
         lo = np.clip(np.asarray(lo, np.int64), 0, self.nblk)
         hi = np.clip(np.asarray(hi, np.int64), lo + 1, self.nblk)
         t = self.table.reshape(self.nblk)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
         okey = self.origin_key + lo * BLOCK
         wlo = (okey - KEY_CENTER) * self.resolution
         whi = wlo + (hi - lo) * BLOCK * self.resolution
+        cut = inset * self.resolution
+        wlo = np.where(lo > 0, wlo + cut, wlo)
+        whi = np.where(hi < np.asarray(self.nblk), whi - cut, whi)
         b = np.stack([np.maximum(self.bounds[0], wlo), np.minimum(self.bounds[1], whi)])
         b[1] = np.maximum(b[1], b[0])
         m = SparseMap(resolution=self.resolution, origin_key=okey, nblk=hi - lo,

@@ -64,6 +64,13 @@ class Corridor:
     pocket: int = 150_000
     reach: int = 64
 
+    def __post_init__(self) -> None:
+        # a run's ends lie in its blocks, and a window's bounds are inset by the checks'
+        # reach (up to 16 cells, two blocks): a margin of 2 keeps the ends inside
+        if self.chunk < 1 or self.margin < 2 or self.grow < 0 or self.ends < 1:
+            raise ValueError(f"Corridor needs chunk >= 1, margin >= 2, grow >= 0, ends >= 1: "
+                             f"{self}")
+
 
 DEFAULT = Corridor()
 #: the refinement's rounds (subdivision spacing m, polish sweeps, smallest move m): thetastar's
@@ -114,12 +121,20 @@ def _free_point(m: SparseMap, chk: CollisionChecker, block: np.ndarray) -> np.nd
     return p if chk.point_free(p) else None
 
 
-def _flood(m: SparseMap, radius: float, run: np.ndarray, margin: int, a: np.ndarray,
+def _window(m: SparseMap, run: np.ndarray, margin: int, inset: int) -> SparseMap:
+    """The window of ``run``'s blocks and ``margin`` blocks around them, its bounds inset
+    (see :meth:`~octopilot.sparse.SparseMap.window`): checks in it read no cell beyond it."""
+    return m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1, inset)
+
+
+def _flood(chk: CollisionChecker, run: np.ndarray, margin: int, a: np.ndarray,
            b: np.ndarray | None, limit: int) -> int:
     """:func:`~octopilot.collision.connectable_nb` from ``a`` to ``b`` in the window of
-    ``run``'s blocks: 1 joined, 0 cut off in the window, -1 more than ``limit`` cells (> 0)
-    reached first (so ``a`` is in no pocket of that size); ``b`` None: 0 or -1 only."""
-    win = m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1)
+    ``run``'s blocks of ``chk``'s map: 1 joined, 0 cut off in the window, -1 more than
+    ``limit`` cells (> 0) reached first (so ``a`` is in no pocket of that size); ``b`` None:
+    0 or -1 only."""
+    radius = chk.radius
+    win = _window(chk.map, run, margin, chk.geom.reach + 1)
     chk = CollisionChecker(win, radius)
     ia, ib = win.index_of(np.stack([a, a if b is None else b]))
     if b is None:
@@ -142,7 +157,7 @@ def _ends(m: SparseMap, chk: CollisionChecker, blocks: np.ndarray, first: int,
         p = _free_point(m, chk, blocks[idx])
         if p is None:
             continue
-        if _flood(m, chk.radius, blocks[first:idx + 1], how.margin, p, here,
+        if _flood(chk, blocks[first:idx + 1], how.margin, p, here,
                   how.pocket) == 0:
             tally["pockets"] += 1
             continue
@@ -167,7 +182,7 @@ def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.nda
         run = blocks[first:last + 1]
         margin = how.margin
         for _ in range(how.grow + 1):
-            win = m.window(run.min(axis=0) - margin, run.max(axis=0) + margin + 1)
+            win = _window(m, run, margin, chk.geom.reach + 1)
             tally["window_cells"] = max(tally["window_cells"], win.cells)
             sub = planner.window_planner(CollisionChecker(win, chk.radius))
             for cap in (how.search_cap, max_iterations):
@@ -184,7 +199,7 @@ def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.nda
                 if cap == max_iterations:
                     break
                 tally["floods"] += 1
-                if _flood(m, chk.radius, run, margin, here, there, 0) != 1:
+                if _flood(chk, run, margin, here, there, 0) != 1:
                     break  # cut off in this window
             margin *= 2
     why = res.message if res is not None else "no end point found"
