@@ -316,7 +316,7 @@ def _open(chk, p: np.ndarray) -> bool:
     from octopilot.planners.corridor import DEFAULT, _flood
 
     block = (chk.map.index_of(p)[0] // 8)[None, :]
-    return _flood(chk, block, 8, p, None, DEFAULT.pocket) != 0
+    return _flood(chk, block, 8, p, None, DEFAULT.pocket, apron=True) != 0
 
 
 def scale_pairs(chk, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -164,7 +164,7 @@ def test_a_window_calls_free_only_what_the_whole_map_calls_free(forest):
     chk = CollisionChecker(s, 0.4)
     rng = np.random.default_rng(3)
     missed = {0: 0, chk.geom.reach + 1: 0}
-    for trial in range(12):
+    for _ in range(12):
         lo = rng.integers([0, 0, 0], np.array(s.nblk) - 3)
         hi = lo + rng.integers(2, 5, 3)
         for inset in missed:

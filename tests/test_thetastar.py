@@ -249,7 +249,7 @@ def test_refinement_kernels_equal_twins(q):
     fine, _ = K.subdivide_nb(chk.geom, cut, 0.15)
     assert chk.segments_free(fine[:-1], fine[1:], count=False).all()
     want = K.polish_py(chk.geom, fine, 20, 1e-3, 1e-5)
-    K.polish_nb(chk.geom, fine, 20, 1e-3, 1e-5)
+    K.polish_nb(chk.geom, fine, 20, 1e-3, 1e-5, K.polish_memo(len(fine)))
     np.testing.assert_array_equal(fine, want)
     assert chk.segments_free(fine[:-1], fine[1:], count=False).all()
 
@@ -329,7 +329,7 @@ def test_refinement_cut_into_calls_equals_one_call_per_round_and_stops_at_the_de
     for spacing, sweeps, min_move in REFINE_SCHEDULE:
         p, dq = K.subdivide_nb(chk.geom, p, spacing)
         q += dq
-        dq, _ = K.polish_nb(chk.geom, p, sweeps, min_move, 1e-4)
+        dq, _ = K.polish_nb(chk.geom, p, sweeps, min_move, 1e-4, K.polish_memo(len(p)))
         q += dq
         p, dq = K.shortcut_greedy_nb(chk.geom, p, 0)
         q += dq

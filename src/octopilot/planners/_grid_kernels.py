@@ -1450,22 +1450,38 @@ def make_checked_nb(geom, path, max_depth):
     return _head(out, m + 1), q, True
 
 
+def polish_memo(n: int) -> np.ndarray:
+    """A fresh memo for :func:`polish_nb` on a path of ``n`` vertices (every vertex to try)."""
+    return np.zeros(2 * n + 1, np.int64)
+
+
 @nb.njit(cache=True, nogil=True)
-def polish_nb(geom, path, sweeps, min_move, gain_tol):
+def polish_nb(geom, path, sweeps, min_move, gain_tol, memo):
     """Vertex polishing, in place: move each inner vertex toward a point of the segment joining
     its neighbours (its projection on it, or its midpoint), as far as the two new segments stay
     free (halving the move down to ``min_move`` metres), sweep after sweep until a sweep gains
     less than ``gain_tol`` metres. Every point of that segment minimises the vertex's two
     segment lengths, and the length is convex along the move, so each accepted move shortens
     the path; midpoint moves spread the vertices along the arcs the path wraps around
-    obstacles. Returns (segment checks, sweeps done)."""
+    obstacles. Returns (segment checks, sweeps done).
+
+    A vertex that did not move is not tried again until it or a neighbour moves: the try
+    would compute the same, so the result is that of trying every vertex every sweep (as
+    :func:`polish_py`, the twin, does), with fewer checks: a long path is straight but where
+    it bends (polishing took 4.7 s of 13 s of six plans at 1 km before).
+    ``memo`` (:func:`polish_memo`, kept from call to call on the same path) holds per vertex
+    the change count at its last move and at its last unmoved try, and the count itself."""
     n = path.shape[0]
     q = 0
     done = 0
+    ver = memo[2 * n]
     for _ in range(sweeps):
         done += 1
         gain = 0.0
         for i in range(1, n - 1):
+            last = max(memo[i - 1], memo[i], memo[i + 1])
+            if memo[n + i] > last:
+                continue  # unmoved, and nothing around it has moved since
             ax, ay, az = path[i - 1, 0], path[i - 1, 1], path[i - 1, 2]
             vx, vy, vz = path[i, 0], path[i, 1], path[i, 2]
             bx, by, bz = path[i + 1, 0], path[i + 1, 1], path[i + 1, 2]
@@ -1500,10 +1516,17 @@ def polish_nb(geom, path, sweeps, min_move, gain_tol):
                             nx_, ny_, nz_ = cx, cy, cz
                             break
                     f *= 0.5
-            path[i, 0], path[i, 1], path[i, 2] = nx_, ny_, nz_
+            if best_l < l0:
+                path[i, 0], path[i, 1], path[i, 2] = nx_, ny_, nz_
+                ver += 1
+                memo[i] = ver
+                memo[n + i] = 0
+            else:
+                memo[n + i] = ver + 1
             gain += l0 - best_l
         if gain < gain_tol:
             break
+    memo[2 * n] = ver
     return q, done
 
 

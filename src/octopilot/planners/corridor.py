@@ -128,13 +128,17 @@ def _window(m: SparseMap, run: np.ndarray, margin: int, inset: int) -> SparseMap
 
 
 def _flood(chk: CollisionChecker, run: np.ndarray, margin: int, a: np.ndarray,
-           b: np.ndarray | None, limit: int) -> int:
+           b: np.ndarray | None, limit: int, apron: bool = False) -> int:
     """:func:`~octopilot.collision.connectable_nb` from ``a`` to ``b`` in the window of
     ``run``'s blocks of ``chk``'s map: 1 joined, 0 cut off in the window, -1 more than
     ``limit`` cells (> 0) reached first (so ``a`` is in no pocket of that size); ``b`` None:
-    0 or -1 only."""
+    0 or -1 only. ``apron``: the window grows by its inset, so that the fill has the whole
+    ``margin`` of room (a pocket test; a search's own window has not)."""
     radius = chk.radius
-    win = _window(chk.map, run, margin, chk.geom.reach + 1)
+    inset = chk.geom.reach + 1
+    if apron:
+        margin += -(-inset // BLOCK)
+    win = _window(chk.map, run, margin, inset)
     chk = CollisionChecker(win, radius)
     ia, ib = win.index_of(np.stack([a, a if b is None else b]))
     if b is None:
@@ -157,8 +161,8 @@ def _ends(m: SparseMap, chk: CollisionChecker, blocks: np.ndarray, first: int,
         p = _free_point(m, chk, blocks[idx])
         if p is None:
             continue
-        if _flood(chk, blocks[first:idx + 1], how.margin, p, here,
-                  how.pocket) == 0:
+        if _flood(chk, blocks[first:idx + 1], how.margin, p, here, how.pocket,
+                  apron=True) == 0:
             tally["pockets"] += 1
             continue
         yield idx, p

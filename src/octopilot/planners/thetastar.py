@@ -86,9 +86,10 @@ def refine_path(geom, path: np.ndarray, schedule=REFINE_SCHEDULE, *,
         p, dq = K.subdivide_nb(geom, p, spacing)
         q += dq
         left = sweeps
+        memo = K.polish_memo(len(p))
         while left > 0 and time.perf_counter() < deadline:
             chunk = min(_SWEEP_CHUNK, left)
-            dq, done = K.polish_nb(geom, p, chunk, min_move, 1e-4)
+            dq, done = K.polish_nb(geom, p, chunk, min_move, 1e-4, memo)
             q += dq
             left = 0 if done < chunk else left - chunk  # fewer sweeps done: converged
         if left > 0 and time.perf_counter() >= deadline:
@@ -335,7 +336,7 @@ class ThetaStar(Planner):
         chk.segments_free(around[:-1], around[1:], count=False)  # as Planner.verify does
         if self.refine:  # refine_path's kernels, last first
             p = np.ascontiguousarray(around, dtype=np.float64)
-            K.polish_nb(chk.geom, p.copy(), 1, 1e-3, 1e-4)
+            K.polish_nb(chk.geom, p.copy(), 1, 1e-3, 1e-4, K.polish_memo(len(p)))
             K.subdivide_nb(chk.geom, p, 0.5)
             K.shortcut_greedy_nb(chk.geom, p, 0)
         K.make_checked_nb(chk.geom, around, 8)
