@@ -309,20 +309,27 @@ def _above_ground(chk, x: float, y: float, height: float):
     return None
 
 
+#: cells a flood fill from an end must reach to call it open: more than the largest hollow
+#: building holds (40 x 40 x 30 m, 6 M cells at 0.2 m)
+OPEN_CELLS = 8_000_000
+
+
 def _open(chk, p: np.ndarray) -> bool:
-    """Whether ``p`` is in open space, not in a hollow tree crown (the cloud marks a crown's
-    surface only, so its inside is free but shut): a flood fill from it over the cells that
-    clear the radius does not close within 150,000 cells."""
+    """Whether ``p`` is in open space, not in a hollow tree crown or building (the cloud
+    marks their surfaces only, so their inside is free but shut): a flood fill from it over
+    the cells that clear the radius does not close within 150,000 cells (a crown; quick),
+    then within :data:`OPEN_CELLS` (a building; a 304 m pair's goal was inside one)."""
     from octopilot.planners.corridor import DEFAULT, _flood
 
     block = (chk.map.index_of(p)[0] // 8)[None, :]
-    return _flood(chk, block, 8, p, None, DEFAULT.pocket, apron=True) != 0
+    return (_flood(chk, block, 8, p, None, DEFAULT.pocket, apron=True) != 0
+            and _flood(chk, block, 24, p, None, OPEN_CELLS, apron=True) != 0)
 
 
 def scale_pairs(chk, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """The diagonal (corners 20 m in, 3 m above the ground) and ``n`` seeded random pairs:
-    ends 2-20 m above the ground, free and in open space (not inside a hollow crown), at
-    least 100 m apart."""
+    ends 2-20 m above the ground, free and in open space (not inside a hollow crown or
+    building), at least 100 m apart."""
     b = chk.map.bounds
     lo, hi = b[0, :2] + 20.0, b[1, :2] - 20.0
     pairs = [(_above_ground(chk, lo[0], lo[1], 3.0), _above_ground(chk, hi[0], hi[1], 3.0))]

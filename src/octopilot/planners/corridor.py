@@ -1,8 +1,10 @@
 """Coarse-to-fine planning on maps whose grid is too large for a search state of its size.
 
-thetastar's search state takes 10 bytes a cell of the grid (levels, costs, parents, flags):
-the 1 km world of issue 11 has 8.4 G cells. On a :class:`~octopilot.sparse.SparseMap` larger
-than :data:`SEARCH_CELLS` it plans in three steps:
+thetastar's search state takes 10 bytes a cell of the grid (levels, costs, parents, flags),
+astar's lattice and RRT*'s samples span the bounds: the 1 km world of issue 11 has 8.4 G
+cells. On a :class:`~octopilot.sparse.SparseMap` larger than :data:`SEARCH_CELLS` every
+planner with a ``corridor`` (thetastar, astar, rrtstar, rrtstar-opt; see
+:meth:`~.base.Planner.solve`) plans in three steps:
 
 1. **Coarse:** A* over the map's blocks (8^3 cells), passable where a block holds a cell
    whose centre clears the radius (:func:`~._block_kernels.block_astar_nb`). Every free path
@@ -10,18 +12,22 @@ than :data:`SEARCH_CELLS` it plans in three steps:
 2. **Fine:** the coarse path is cut into runs of about ``chunk`` blocks. A run ends at
    a free point of a block of the coarse path that a flood fill does not find in a pocket
    (the coarse blocks pass through hollow tree crowns: a cloud marks only their surface).
-   Each run is searched by thetastar at full resolution in a window of the map
+   Each run is planned at full resolution by the same planner, with the same options
+   (:meth:`~.base.Planner.window_planner`), in a window of the map
    (:meth:`~octopilot.sparse.SparseMap.window`, the run's blocks plus ``margin`` blocks
-   around; twice that, then four times, when the window holds no path: the coarse
-   passability is optimistic).
-3. **Refine:** the runs' paths, joined, are shortcut and polished on the whole map (which
-   straightens the joins) and verified like every path.
+   around, its bounds inset by the checks' reach so that nothing it calls free is near
+   what lies outside it; twice that margin, then four times, when the window holds no
+   path: the coarse passability is optimistic).
+3. **Join:** the runs' paths, joined, go through the planner's
+   :meth:`~.base.Planner._join` on the whole map: thetastar shortcuts and polishes them
+   (which straightens the joins), rrtstar-opt runs the study's filter over the whole path,
+   astar and rrtstar keep them as they are. The base verifies the result like every path.
 
 How far from the shortest path: the result is a locally shortest path (polished) through the
 coarse path's corridor; where the shortest path takes another way around an obstacle than
 the coarse path over whole blocks (which ignores what lies inside a block), it can be longer.
-``benchmarks/bench_scale.py`` measures it against a reference searched without the cut into
-runs.
+``benchmarks/bench_scale.py`` measures it against a reference searched with longer runs in
+wider windows.
 """
 
 from __future__ import annotations
