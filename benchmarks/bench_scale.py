@@ -393,7 +393,8 @@ def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool,
         w = {"pair": "diagonal" if i == 0 else f"random {i}",
              "straight": float(np.linalg.norm(b - a)), "solved": bool(r), "verified": ok,
              "time": r.time_s, "length": r.length, "ref": ref, "ref_s": ref_s,
-             "rrt": bool(q), "rrt_length": q.length if q else float("nan"),
+             "rrt": bool(q) and q.time_s <= rrt_limit,
+             "rrt_length": q.length if q else float("nan"),
              "rrt_s": q.time_s if q else float("nan"), "astar": bool(z),
              "astar_length": z.length if z else float("nan"),
              "astar_s": z.time_s if z else float("nan")}
@@ -421,8 +422,9 @@ def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool,
               f"solved, {np.median([w['ref_s'] for w in rows]):.1f} s median")
     if rrt_limit > 0:
         rrt_ok = sum(w["rrt"] for w in rows)
-        rt = [w["rrt_s"] for w in rows if w["rrt"]] or [float("nan")]
+        rt = [w["rrt_s"] for w in rows if np.isfinite(w["rrt_length"])] or [float("nan")]
         rl = [w["rrt_length"] / w["straight"] for w in rows if w["rrt"]] or [float("nan")]
+        # solved within the limit: a plan that overran it by its last kernel call is not
         print(f"plan      rrtstar-opt within {rrt_limit:g} s: {rrt_ok}/{len(rows)} solved "
               f"({100.0 * rrt_ok / len(rows):.0f}%, target 90%); time median "
               f"{np.median(rt):.2f} s, largest {max(rt):.2f} s; length over the straight "

@@ -255,6 +255,9 @@ class RRTStarOpt(RRTStar):
 
     def _join(self, path, deadline, how):
         # each run's path is post-processed in its window; the joins are filtered once more
-        # on the whole map (the filter's checks are counted by the checker, not here)
+        # on the whole map (the filter's checks are counted by the checker, not here), unless
+        # the time is up: the runs' paths are verified as they are
+        if time.perf_counter() >= deadline:
+            return path, 0, {"joins_filtered": False}
         path, stats = self._postprocess(path)
-        return path, 0, stats
+        return path, 0, {**stats, "joins_filtered": True}
