@@ -379,3 +379,11 @@ def test_plan_reads_a_map_too_large_for_a_dense_grid_as_a_sparse_map(capsys, tmp
     rc, lines, err = _run(capsys, str(wide_bt), "--start", "10,100,10", "--goal", "490,100,10",
                           "--radius", "1.0", "--plot", str(tmp_path / "p.png"))
     assert rc == 2 and len(err) == 1 and "sparse map" in err[0], err
+    # the lattice and the sampling planners plan it coarse to fine too
+    for name in ("astar", "rrtstar-opt"):
+        rc, lines, err = _run(capsys, str(wide_bt), "--start", "10,100,10", "--goal",
+                              "490,100,10", "--radius", "1.0", "--planner", name, "-o", str(out))
+        assert rc == 0, (name, err)
+        p = np.asarray(json.loads(out.read_text())["path"], float)
+        assert p[:, 2].max() > 30.0, name
+        assert CollisionChecker(m, 1.0).segments_free(p[:-1], p[1:], count=False).all()

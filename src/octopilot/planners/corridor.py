@@ -59,16 +59,22 @@ class Corridor:
     search_cap : expansions of a run's search before a flood fill asks whether its window
     joins its ends; pocket : cells a flood fill from a run's end may fill before the end
     counts as open (a crown of 5 m radius holds 65,000 cells at 0.2 m); reach : the
-    refinement's longest shortcut in vertices (0: any; the checks grow with its square).
+    refinement's longest shortcut in vertices (0: any; the checks grow with its square);
+    backtracks : times a run whose start reaches none of its ends sends the run before it to
+    another end; enclosure : cells a flood fill from a run's start must reach, once an end
+    has failed, for the start to count as open (a hollow building 40 x 40 x 30 m holds 6 M
+    cells at 0.2 m).
     """
 
-    chunk: int = 24
+    chunk: int = 48
     margin: int = 3
     grow: int = 2
     ends: int = 4
     search_cap: int = 30_000
     pocket: int = 150_000
     reach: int = 64
+    backtracks: int = 4
+    enclosure: int = 8_000_000
 
     def __post_init__(self) -> None:
         # a run's ends lie in its blocks, and a window's bounds are inset by the checks'
@@ -155,15 +161,18 @@ def _flood(chk: CollisionChecker, run: np.ndarray, margin: int, a: np.ndarray,
 
 
 def _ends(m: SparseMap, chk: CollisionChecker, blocks: np.ndarray, first: int,
-          here: np.ndarray, goal: np.ndarray, how: Corridor, tally: dict):
+          here: np.ndarray, goal: np.ndarray, how: Corridor, tally: dict,
+          refused: frozenset = frozenset()):
     """Where a run from ``blocks[first]`` (the point ``here``) may end, best first: the goal
     when it is at most two runs on; else free points of the blocks a run on that
     a flood fill does not find in a pocket (the coarse blocks pass through hollow tree
-    crowns: a cloud marks only their surface)."""
+    crowns: a cloud marks only their surface), but for the blocks ``refused``."""
     if len(blocks) - 1 - first <= 2 * how.chunk:
         yield len(blocks) - 1, goal
         return
     for idx in range(first + how.chunk, first + 2 * how.chunk):
+        if idx in refused:
+            continue
         p = _free_point(m, chk, blocks[idx])
         if p is None:
             continue
@@ -176,20 +185,26 @@ def _ends(m: SparseMap, chk: CollisionChecker, blocks: np.ndarray, first: int,
 
 def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.ndarray,
          deadline: float, max_iterations: int | None, rng: np.random.Generator, tally: dict,
-         how: Corridor):
+         how: Corridor, refused: frozenset = frozenset()):
     """One run of the fine search: ``(last block, its end point, path)`` or the RawPlan of a
     failure. A search that has not met its end within ``how.search_cap`` iterations asks a
     flood fill whether the window joins the two at all (milliseconds, where the search would
     take seconds to exhaust the window); if not, the window grows, then another end is
-    tried."""
+    tried, unless the start itself proves shut in the largest window (the run before it
+    ended inside a hollow building it had entered from far off: every end would fail,
+    each after exhausting the inside)."""
     chk = planner.checker
     m: SparseMap = chk.map
     res = None
     for tried, (last, there) in enumerate(_ends(m, chk, blocks, first, here, goal, how,
-                                                tally)):
+                                                tally, refused)):
         if tried >= how.ends:
             break
         run = blocks[first:last + 1]
+        if tried > 0 and _flood(chk, run, how.margin << how.grow, here, None,
+                                how.enclosure) == 0:
+            tally["shut"] += 1
+            break
         margin = how.margin
         for _ in range(how.grow + 1):
             win = _window(m, run, margin, chk.geom.reach + 1)
@@ -246,22 +261,37 @@ def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: fl
         return RawPlan(PlanStatus.NO_PATH, None, pops, 1,
                        f"{planner.name}: no collision-free path (the goal's blocks are cut "
                        f"off from the start's; {pops} blocks expanded)", stats)
-    pieces = []
-    tally = {"iters": pops, "queries": 1, "window_cells": 0, "floods": 0, "pockets": 0}
+    pieces: list[np.ndarray] = []
+    tally = {"iters": pops, "queries": 1, "window_cells": 0, "floods": 0, "pockets": 0,
+             "shut": 0}
+    taken: list[tuple[int, np.ndarray]] = []  # each run's first block and start point
+    refused: dict[int, set] = {}  # per run's first block: ends whose next run failed
+    backtracks = 0
     first, here = 0, start
     while first < len(blocks) - 1:
         found = _run(planner, blocks, first, here, goal, deadline, max_iterations, rng, tally,
-                     how)
+                     how, frozenset(refused.get(first, ())))
         if isinstance(found, RawPlan):
-            found.stats.update(stats)
+            if (found.status is PlanStatus.NO_PATH and taken and backtracks < how.backtracks
+                    and time.perf_counter() < deadline):
+                # no end reached from this run's start: the run before ends elsewhere
+                prev, prev_here = taken.pop()
+                pieces.pop()
+                refused.setdefault(prev, set()).add(first)
+                first, here = prev, prev_here
+                backtracks += 1
+                continue
+            found.stats.update(stats, backtracks=backtracks)
             return found
         last, there, piece = found
+        taken.append((first, here))
         pieces.append(piece if not pieces else piece[1:])
         first, here = last, there
     iters, queries = tally["iters"], tally["queries"]
     path = np.vstack(pieces)
     stats.update(window_cells=tally["window_cells"], floods=tally["floods"],
-                 pockets=tally["pockets"], coarse_blocks=len(blocks), runs=len(pieces),
+                 pockets=tally["pockets"], shut=tally["shut"], backtracks=backtracks,
+                 coarse_blocks=len(blocks), runs=len(pieces),
                  search_length=path_length(path), search_vertices=len(path))
     t1 = time.perf_counter()
     path, q, more = planner._join(path, deadline, how)
