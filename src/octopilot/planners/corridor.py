@@ -66,7 +66,7 @@ class Corridor:
     cells at 0.2 m).
     """
 
-    chunk: int = 48
+    chunk: int = 24
     margin: int = 3
     grow: int = 2
     ends: int = 4
