@@ -360,8 +360,10 @@ def test_read_only_inputs_reuse_the_compiled_kernels(door_checker):
     first = make_planner("rrtstar-opt", door_checker).solve([0.8, 3.4, 1.0], [3.2, 0.6, 1.0],
                                                             seed=0)
     assert not first.path.flags.writeable and not first.goal.flags.writeable
+    # versions compiled so far (other tests may have compiled the sparse map's too)
+    versions = len(grow_nb.signatures), len(_shortcut_nb.signatures)
     again = make_planner("rrtstar-opt", door_checker).solve(first.start, first.goal, seed=0)
     shortcut(first.path, door_checker)
     assert np.array_equal(first.path, again.path)
-    # one machine-code version each: read-only arrays would have compiled another
-    assert len(grow_nb.signatures) == 1 and len(_shortcut_nb.signatures) == 1
+    # no new machine-code version: read-only arrays would have compiled another
+    assert (len(grow_nb.signatures), len(_shortcut_nb.signatures)) == versions
