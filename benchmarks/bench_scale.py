@@ -393,9 +393,8 @@ def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool,
         w = {"pair": "diagonal" if i == 0 else f"random {i}",
              "straight": float(np.linalg.norm(b - a)), "solved": bool(r), "verified": ok,
              "time": r.time_s, "length": r.length, "ref": ref, "ref_s": ref_s,
-             "rrt": bool(q) and q.time_s <= rrt_limit,
              "rrt_length": q.length if q else float("nan"),
-             "rrt_s": q.time_s if q else float("nan"), "astar": bool(z),
+             "rrt_s": q.time_s if q else float("nan"),
              "astar_length": z.length if z else float("nan"),
              "astar_s": z.time_s if z else float("nan")}
         rows.append(w)
@@ -421,21 +420,25 @@ def plan(bt: Path, n_pairs: int, seed: int, rrt_limit: float, reference: bool,
         print(f"plan      reference: {sum(np.isfinite(w['ref']) for w in rows)}/{len(rows)} "
               f"solved, {np.median([w['ref_s'] for w in rows]):.1f} s median")
     if rrt_limit > 0:
-        rrt_ok = sum(w["rrt"] for w in rows)
-        rt = [w["rrt_s"] for w in rows if np.isfinite(w["rrt_length"])] or [float("nan")]
-        rl = [w["rrt_length"] / w["straight"] for w in rows if w["rrt"]] or [float("nan")]
-        # solved within the limit: a plan that overran it by its last kernel call is not
-        print(f"plan      rrtstar-opt within {rrt_limit:g} s: {rrt_ok}/{len(rows)} solved "
-              f"({100.0 * rrt_ok / len(rows):.0f}%, target 90%); time median "
-              f"{np.median(rt):.2f} s, largest {max(rt):.2f} s; length over the straight "
-              f"line median {np.median(rl):.4f}, largest {max(rl):.4f}")
+        _summary(rows, "rrt", "rrtstar-opt", rrt_limit, 90.0)
     if astar_limit > 0:
-        ok = sum(w["astar"] for w in rows)
-        at = [w["astar_s"] for w in rows if w["astar"]] or [float("nan")]
-        al = [w["astar_length"] / w["straight"] for w in rows if w["astar"]] or [float("nan")]
-        print(f"plan      astar within {astar_limit:g} s: {ok}/{len(rows)} solved; time "
-              f"median {np.median(at):.2f} s, largest {max(at):.2f} s; length over the "
-              f"straight line median {np.median(al):.4f}, largest {max(al):.4f}")
+        _summary(rows, "astar", "astar", astar_limit)
+
+
+def _summary(rows: list[dict], key: str, label: str, limit: float,
+             target: float | None = None) -> None:
+    """The plan step's line for a planner: the pairs solved within ``limit`` (a plan that
+    overran it by its last kernel call is not), then the time and the length over the
+    straight line of every plan it returned."""
+    solved = [w for w in rows if np.isfinite(w[f"{key}_length"])]
+    ok = sum(w[f"{key}_s"] <= limit for w in solved)
+    times = [w[f"{key}_s"] for w in solved] or [float("nan")]
+    ratios = [w[f"{key}_length"] / w["straight"] for w in solved] or [float("nan")]
+    aim = f", target {target:g}%" if target is not None else ""
+    print(f"plan      {label} within {limit:g} s: {ok}/{len(rows)} solved "
+          f"({100.0 * ok / len(rows):.0f}%{aim}); time median {np.median(times):.2f} s, "
+          f"largest {max(times):.2f} s; length over the straight line median "
+          f"{np.median(ratios):.4f}, largest {max(ratios):.4f}")
 
 
 def main() -> None:
