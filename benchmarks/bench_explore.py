@@ -17,10 +17,12 @@ Per flight, in its own sim process:
 - **explore**: :func:`octopilot.flight.explore.explore` with the same sim and vehicle.
 
 Printed: each flight's outcome, flight times and their ratio, replans, the true smallest
-clearance; then the success rate, the median time ratio, the median and 95th percentile of
-frame integration (ray casting + map update + clearance update) and the median replanning
-time, OctoMap's own ``insertPointCloud`` on one frame beside ours, and how many of the built
-maps' occupied cells lie within one cell of an occupied truth cell.
+clearance, and whether the truth grown by a cell (:func:`grown_has_path`) has a path; then the
+success rate (as the issue counts it, and with the built map's one-cell allowance), the
+median time ratio, the median and 95th percentile of frame integration (ray casting + map
+update + clearance update) and the median replanning time, OctoMap's own
+``insertPointCloud`` on one frame beside ours, and how many of the built maps' occupied
+cells lie within one cell of an occupied truth cell.
 
 Results go to ``--out`` (JSON lines, one per flight) as they come; a second run resumes.
 
@@ -151,6 +153,33 @@ def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float, margin: f
             "full_length": float(res.length), "full_clearance": fr.true_min_clearance}
 
 
+def grown_has_path(m: OccupancyMap, start, goal, margin: float) -> bool:
+    """Whether the truth with every occupied cell grown by its six face neighbours still has
+    a path for radius + margin (the full-map flight's bounds): the map the issue's own target
+    lets the vehicle build (every occupied cell within one cell of the truth) may be this
+    one, so a way that needs every surface cell exactly where it is cannot be asked of it.
+    A depth return from a surface on a cell face lands in the cell in front of it whenever
+    its noise is negative: offline, half the occupied cells of warehouse flights' maps lay one
+    cell in front of the truth."""
+    from scipy import ndimage
+
+    grown = ndimage.binary_dilation(m.state == OCCUPIED,
+                                    structure=ndimage.generate_binary_structure(3, 1))
+    st = m.state.copy()
+    st[grown] = OCCUPIED
+    mg = OccupancyMap(st, resolution=m.resolution, origin_key=m.origin_key,
+                      bounds=m.bounds.T.ravel(), unknown="free")
+    b = m.bounds.copy()
+    b[1, 2] = min(b[1, 2], max(start[2], goal[2]) + 1.5)
+    b[0, 2] = min(max(b[0, 2], support(m, start) + RADIUS + margin), start[2], goal[2])
+    try:
+        res, kept = plan_for_flight(mg.cropped(b.T.ravel()), RADIUS, start, goal,
+                                    margin=margin, seed=0)
+    except OctopilotError:
+        return False
+    return bool(res) and kept >= margin - 1e-9
+
+
 def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
                 out_bt: Path, margin: float | str, sensor: str = "depth") -> dict:
     o = np.array([start[0], start[1], support(m, start)])
@@ -278,6 +307,7 @@ def main() -> None:
                 rec.update(fly_full(m, p, s, g, args.speedup, full_margin))
             except OctopilotError as exc:
                 rec.update({"full": "failed", "full_error": str(exc), "full_time": None})
+            rec["full_grown"] = "path" if grown_has_path(m, s, g, full_margin) else "no path"
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             done[(world, case)] = rec
@@ -285,9 +315,9 @@ def main() -> None:
 
 
 def report(recs: list[dict], maps: dict, sensor: str = "depth") -> None:
-    print(f"\n{'world':11s} {'case':6s} {'full map':>9s} {'explore':>12s} {'ratio':>6s} "
-          f"{'replans':>7s} {'clear':>6s} {'Hz':>5s}  message")
-    ratios, ok, n_ok_target = [], 0, 0
+    print(f"\n{'world':11s} {'case':6s} {'full map':>9s} {'grown':>7s} {'explore':>12s} "
+          f"{'ratio':>6s} {'replans':>7s} {'clear':>6s} {'Hz':>5s}  message")
+    ratios, ok, n_ok_target, n_ok_grown = [], 0, 0, 0
     frames, casts, replans = [], [], []
     occ = one = two = 0
     for r in recs:
@@ -298,6 +328,8 @@ def report(recs: list[dict], maps: dict, sensor: str = "depth") -> None:
         good = (r.get("explore") == "reached") or (
             r.get("explore") == "unreachable" and r.get("full") == "no path")
         n_ok_target += good
+        n_ok_grown += (r.get("explore") == "reached") or (
+            r.get("explore") == "unreachable" and r.get("full_grown") == "no path")
         ok += r.get("explore") == "reached"
         frames += r.get("frame_ms", [])
         casts += r.get("cast_ms", [])
@@ -307,14 +339,17 @@ def report(recs: list[dict], maps: dict, sensor: str = "depth") -> None:
         two += r.get("within_two", 0)
         full = f"{ft:7.1f} s" if ft else f"{r.get('full', '?'):>9s}"
         ex = f"{r.get('explore', '?')[:5]} {et:5.1f}" if et else f"{r.get('explore', '?'):>12s}"
-        print(f"{r['world']:11s} {r['case']:6s} {full:>9s} {ex:>12s} "
+        grown = r.get("full_grown", "?")
+        print(f"{r['world']:11s} {r['case']:6s} {full:>9s} {grown:>7s} {ex:>12s} "
               f"{ratio if ratio else float('nan'):6.2f} {r.get('replans', 0):7d} "
               f"{r.get('explore_clearance', float('nan')):6.3f} "
               f"{r.get('frame_rate', float('nan')):5.1f}  {r.get('message', '')[:70]}")
     n = len(recs)
     clear = [r.get("explore_clearance", np.nan) for r in recs]
     print(f"\nflights {n}: reached {ok}; as the target asks (reached, or unreachable where the "
-          f"full map has no path either) {n_ok_target}/{n}")
+          f"full map has no path either) {n_ok_target}/{n}; with the built map's one-cell "
+          f"allowance (unreachable where the truth grown by a cell has no path either) "
+          f"{n_ok_grown}/{n}")
     print(f"true smallest clearance over all explore flights: {np.nanmin(clear):.3f} m "
           f"(radius {RADIUS} m)")
     if ratios:

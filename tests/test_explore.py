@@ -54,6 +54,44 @@ def test_incremental_field_equals_a_full_distance_transform():
     assert back > 0  # noise freed some cells it had marked: the removal path was exercised
 
 
+def test_a_veto_blocks_unknown_cells_until_a_frame_observes_them():
+    """Vetoed cells are blocked for planning (the field counts them) while unknown; a frame
+    that observes one, free or occupied, gives it back to the map (it was observable after
+    all), and the field is edt's again; an observed cell is never vetoed. (Vetoes had held
+    whatever was observed: a climb vetoed at a warehouse start closed the way the full map
+    takes, seen free from afar later.)"""
+    lm = LiveMap([0, 4, -2, 2, 0, 2], 0.1, field_cap=LiveMap.cap_for(0.5, 0.1) + 0.05,
+                 max_range=5.0)
+    shape = lm.builder.shape
+
+    def flat(lo, hi):
+        i0, i1 = np.floor((np.array(lo) - lm.map.origin) / 0.1).astype(int), \
+            np.floor((np.array(hi) - lm.map.origin) / 0.1).astype(int)
+        ijk = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(i0, i1, strict=True)],
+                                   indexing="ij"), axis=-1).reshape(-1, 3)
+        return np.ravel_multi_index(tuple(ijk.T), shape)
+
+    def field_is_edt():
+        blocked = lm.map.blocked
+        full = edt.edt((~blocked).view(np.uint8), anisotropy=(0.1,) * 3,
+                       black_border=False).astype(np.float32)
+        assert np.abs(lm.map.clearance_field - np.minimum(full, lm.field_cap)).max() <= 2e-6
+
+    crossed, aside = flat((1.8, -0.2, 0.9), (2.2, 0.2, 1.1)), flat((2.0, 1.5, 1.7), (2.3, 1.8, 1.9))
+    assert lm.veto(np.concatenate([crossed, aside])) == len(crossed) + len(aside)
+    assert lm.map.blocked.ravel()[crossed].all() and lm.map.blocked.ravel()[aside].all()
+    field_is_edt()
+    # a wall at x = 3.85 seen from (0.5, 0, 1): the rays to its middle cross the first cube
+    y, z = np.meshgrid(np.linspace(-0.5, 0.5, 41), np.linspace(0.6, 1.4, 33), indexing="ij")
+    pts = np.stack([np.full(y.size, 3.85), y.ravel(), z.ravel()], axis=1)
+    lm.insert(np.array([0.5, 0.0, 1.0]), pts)
+    assert np.all(lm.builder.state[crossed] == FREE)
+    assert not lm.map.blocked.ravel()[crossed].any()  # observed: the veto is gone
+    assert np.all(lm.builder.state[aside] == UNKNOWN) and lm.map.blocked.ravel()[aside].all()
+    field_is_edt()
+    assert lm.veto(crossed) == 0  # observed cells are the map's, not vetoed
+
+
 def test_two_traversals_build_the_same_map_as_one():
     truth, frames = _frames(12, seed=3)
     b1 = MapBuilder(truth.bounds.T.ravel(), 0.1, max_range=5.0, threads=1)
@@ -255,22 +293,28 @@ def test_explorer_rule_holds_on_its_own():
     assert ex.v < 0.05
 
 
-def test_plans_keep_the_vehicles_ball_inside_the_grid():
-    """Cells beyond the grid are never observed: the explorer's plans keep the centre r +
-    margin + a cell inside each face (a plan along the edge waited there for ever: a stuck
-    warehouse flight), except towards an end that lies nearer the edge."""
-    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 0, 0, 3)], resolution=0.1,
+def test_the_vehicles_grid_reaches_past_the_truth_so_a_way_along_its_face_is_observed():
+    """The vehicle's grid reaches past the truth's by the planning ball and two cells, and its
+    plans may use the truth's whole bounds, as the full-map flight's do: the only way past
+    the wall runs between its end and the truth's face. Rays that leave the truth are misses,
+    so the cells beyond it are observed free and the flight passes there. (With the grid
+    the truth's and the plans inset by the ball, such a warehouse aisle between the shelves
+    and the map's face, which the full-map flight takes, was closed to the explorer.)"""
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 2.0, 0, 3)], resolution=0.1,
                                     bounds=[-1, 12, -3, 3, 0, 3])
-    ex = Explorer(truth, (0, 0, 1), (11.5, 2.0, 1.2), sensor=make_sensor("depth"), radius=0.4,
+    ex = Explorer(truth, (0, 0, 1), (10, 0, 1), sensor=make_sensor("depth"), radius=0.4,
                   margin=0.1, map_range=5.0)
-    b = ex.live.map.bounds
-    edge = 0.5 + 0.1
-    assert b[0, 0] == pytest.approx(-1 + edge) and b[0, 1] == pytest.approx(-3 + edge)
-    assert b[1, 0] == pytest.approx(11.5) and b[1, 1] == pytest.approx(3 - edge)  # the goal
-    assert b[1, 2] <= 3 - edge + 1e-9
-    ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
-    assert ex.replan(0.0)
-    assert np.all(ex.path[:, 1] <= 3 - edge + 1e-9) and np.all(ex.path[:, 0] >= -1 + edge)
+    plan, grid = ex.live.map.bounds, ex.live.builder.bounds
+    assert np.allclose(plan[:, :2], truth.bounds[:, :2])
+    assert np.all(grid[0] <= plan[0] - 0.6 + 1e-9) and np.all(grid[1] >= plan[1] + 0.6 - 1e-9)
+    status, pos = _fly_offline(ex, seconds=90.0)
+    assert status == "reached", ex.message
+    flown = np.vstack(ex.history)
+    at_wall = flown[np.abs(flown[:, 0] - 6.15) < 0.1]
+    assert len(at_wall) and np.all(at_wall[:, 1] > 2.4)  # beyond the old inset (3 - 0.6)
+    # the ball there lay in cells observed free, beyond the truth's face among them
+    assert ex._ball_free(at_wall[len(at_wall) // 2])
+    assert CollisionChecker(truth, 0.4).clearance(flown).min() >= 0.4
 
 
 def test_explore_cli_against_the_sim(tmp_path):

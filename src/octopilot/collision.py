@@ -350,8 +350,11 @@ def connectable_nb(geom, a, b, need, mark, queue, limit):  # pragma: no cover - 
     hi = np.empty(3, np.int64)
     n = (nx, ny, nz)
     for d in range(3):
+        # the cells whose closed cube holds a point of the bounds: a bound on a cell face
+        # does not bring in the layer beyond it (that layer had let the flood over a wall's
+        # unseen top just above an explorer's ceiling, where no plan may go)
         lo[d] = max(0, int(math.floor((geom.bmin[d] - origin[d]) / res)))
-        hi[d] = min(n[d] - 1, int(math.floor((geom.bmax[d] - origin[d]) / res)))
+        hi[d] = min(n[d] - 1, int(math.ceil((geom.bmax[d] - origin[d]) / res)) - 1)
     aim = b[0] >= 0  # b (-1, -1, -1): no target, only whether the flood closes
     for d in range(3):
         if not (lo[d] <= a[d] <= hi[d] and (not aim or lo[d] <= b[d] <= hi[d])):
@@ -543,8 +546,12 @@ class CollisionChecker:
         on an explore map of the test zone)."""
         pa, pb = as_point(a, "a"), as_point(b, "b")
         m = self.map
-        ia = np.floor((pa - m.origin) / m.resolution).astype(np.int64)
-        ib = np.floor((pb - m.origin) / m.resolution).astype(np.int64)
+        # a point on the bounds' top face lies in the closed cube of the cell below it (the
+        # flood's last layer; see connectable_nb)
+        top = np.ceil((m.bounds[1] - m.origin) / m.resolution).astype(np.int64) - 1
+        ia, ib = (np.where(p <= m.bounds[1], np.minimum(c, top), c) for p, c in (
+            (pa, np.floor((pa - m.origin) / m.resolution).astype(np.int64)),
+            (pb, np.floor((pb - m.origin) / m.resolution).astype(np.int64))))
         need = self.radius - 1e-6  # the field is float32: a hair less
         mark = np.zeros(m.shape, np.uint8)
         queue = np.empty(int(np.prod(m.shape)), np.int64)

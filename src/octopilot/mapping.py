@@ -571,6 +571,7 @@ class LiveMap:
         n = b.state.size
         self._blocked = np.zeros(n, np.bool_)
         self._veto = np.zeros(n, np.uint8)
+        self._vetoed = np.zeros(0, np.int64)  # the vetoed cells, sorted
         self._field = np.full(n, self.field_cap, np.float32)
         self._mark = np.zeros(n, np.uint32)
         self._epoch = 0
@@ -607,6 +608,13 @@ class LiveMap:
         b = self.builder
         b.insert(origin, points, misses=misses)
         flips = b.flipped
+        if len(self._vetoed):  # vetoes end where a frame has observed the cell
+            seen = b.state[self._vetoed] != UNKNOWN
+            if seen.any():
+                lifted = self._vetoed[seen]
+                self._veto[lifted] = 0
+                self._vetoed = self._vetoed[~seen]
+                flips = np.union1d(flips, lifted)
         self._update(flips)
         return len(flips)
 
@@ -621,13 +629,15 @@ class LiveMap:
                 self._mark, np.uint32(self._epoch), self._dirty)
 
     def veto(self, cells: np.ndarray) -> int:
-        """Count flat cell indices blocked for planning from now on, whatever is observed
-        there (cells a sensor cannot observe from where the vehicle can be: a plan through
-        them would wait for ever); the built map is not changed. Returns how many were not
-        blocked yet."""
+        """Block unknown cells (flat indices) for planning until a frame observes them: cells
+        the sensor cannot observe from where the vehicle is (a plan through them would wait
+        for ever). A vetoed cell a later frame observes, free or occupied, is the map's again
+        (:meth:`insert`): it was observable after all. The built map is not changed. Returns
+        how many were not blocked yet."""
         idx = np.unique(np.asarray(cells, dtype=np.int64).ravel())
-        idx = idx[~self._blocked[idx]]
+        idx = idx[~self._blocked[idx] & (self.builder.state[idx] == UNKNOWN)]
         self._veto[idx] = 1
+        self._vetoed = np.union1d(self._vetoed, idx)
         self._update(np.ascontiguousarray(idx))
         return len(idx)
 

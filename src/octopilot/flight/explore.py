@@ -337,21 +337,20 @@ class Explorer:
         self.ceiling = top
         pb = np.stack([b[0], b[1]], axis=1).ravel()
         pb[5] = top
-        # the vehicle's ball stays inside the grid (cells beyond it are never observed: a
-        # plan along the map's edge waits there for ever), unless an end lies nearer the edge
-        edge = self.r_plan + res
-        for ax in range(3):
-            lo = min(float(b[0, ax]) + edge, self.start[ax], self.goal[ax])
-            hi = max(float(b[1, ax]) - edge, self.start[ax], self.goal[ax])
-            pb[2 * ax] = max(pb[2 * ax], lo)
-            pb[2 * ax + 1] = min(pb[2 * ax + 1], hi)
+        # the vehicle's grid reaches past the truth's by the ball and two cells, so the ball of
+        # a plan anywhere in the truth's bounds lies on it, where frames can observe it (rays
+        # that leave the truth are misses and clear what they cross). The grid had been the
+        # truth's, the plans then inset by the ball: a warehouse aisle between the shelves and
+        # the map's face, which the full-map flight takes, was closed to the explorer
+        pad = self.r_plan + 2.0 * res
+        grid = np.stack([b[0] - pad, b[1] + pad], axis=1).ravel()
         # nor below the ground the vehicle stands on (a world may have no floor cells)
         pb[4] = min(max(pb[4], float(ground) + self.r_plan),
                     min(self.start[2], self.goal[2]))
         # the map ignores returns beyond its range: frames are cast no further (plus noise)
         limit = getattr(sensor, "cast_limit", None)
         self.cast_range = float(limit(rng)) if limit is not None else None
-        self.live = LiveMap(np.stack([b[0], b[1]], axis=1).ravel(), res,
+        self.live = LiveMap(grid, res,
                             field_cap=LiveMap.cap_for(self.r_search, res) + 0.05,
                             max_range=rng, discretize=True, plan_bounds=pb)
         check_ends(truth, self.start, self.goal, self.radius)
