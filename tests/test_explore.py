@@ -376,6 +376,28 @@ def test_a_goal_nearer_an_obstacle_than_the_planning_radius_ends_unreachable():
     assert ex._ball_free(pos)
 
 
+def test_a_goal_a_built_cell_in_front_of_a_surface_crowds_is_reached_within_a_cell():
+    """The goal keeps 0.78 m from the wall in the truth, more than the 0.735 m a plan's end
+    keeps; the built map calls the cells in front of the wall's face occupied (depth noise
+    lands half the returns there), which leaves the goal 0.68 m from an obstacle. The plan
+    then ends at the free point nearest the goal within a cell (the goal tolerance), and the
+    flight is reached there; the end keeps the planning radius on the map. (A warehouse
+    flight had ended "unreachable" 9 m short of a goal 0.826 m from a shelf, 0.729 m on
+    its map.)"""
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 8, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (5.22, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31)
+    status, pos = _fly_offline(ex)
+    assert status == "reached", ex.message
+    chk = CollisionChecker(ex.live.map, ex.r_search)
+    assert not chk.point_free(ex.goal, count=False)  # the built map crowds the goal
+    assert chk.point_free(ex.aim, count=False)
+    assert 0.0 < float(np.linalg.norm(ex.aim - ex.goal)) <= ex.goal_tolerance + 1e-9
+    assert np.allclose(ex.path[-1], ex.aim)
+    assert CollisionChecker(truth, 0.4).clearance(np.vstack(ex.history)).min() >= 0.4
+
+
 def test_a_goal_the_search_cannot_rule_out_in_time_is_proved_cut_off():
     """A wall across the whole map with a door too narrow for the planning ball: the search
     runs out of its time limit without exhausting the optimistic map, and the flood fill

@@ -89,6 +89,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--ceiling", type=float, default=None, metavar="Z",
                    help="world z plans stay below (default 1.5 m above the higher of start and "
                         "goal: the camera cannot see what a steep climb enters)")
+    p.add_argument("--goal-tolerance", type=float, default=None, metavar="M",
+                   help="where the built map has an obstacle nearer the goal than a plan's "
+                        "end keeps, plans end at the free point nearest it within M (default "
+                        "a cell of the map)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="vehicle seconds before giving up (default 4x the straight line at "
                         "--speed, plus 60)")
@@ -171,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
                       log_path=args.log, timeout=args.timeout, seed=args.seed,
                       progress=lambda line: print(line, flush=True),
                       heartbeat_timeout=args.heartbeat_timeout, ceiling=args.ceiling,
-                      live=live, listeners=[live.flight_row] if live is not None else ())
+                      goal_tolerance=args.goal_tolerance, live=live,
+                      listeners=[live.flight_row] if live is not None else ())
     finally:
         if live is not None:
             live.close()

@@ -285,6 +285,9 @@ class Explorer:
         :data:`MAP_RANGE` for a depth camera (or its range if shorter), a lidar's range.
     ceiling : float, world z plans stay below (default :data:`CEILING` above the higher of
         start and goal, at most the map's top).
+    goal_tolerance : float, metres (default a cell of the vehicle's map): where the map has
+        an obstacle nearer the goal than a plan's end keeps, plans end at the free point
+        nearest the goal within this distance (:meth:`_aim`).
     """
 
     def __init__(self, truth: OccupancyMap, start: object, goal: object, *, sensor: Any,
@@ -293,7 +296,8 @@ class Explorer:
                  time_limit: float = 0.3, replan_period: float = 2.0, ground: float = 0.0,
                  map_range: float | None = None, seed: int | None = 0,
                  planner_options: dict[str, Any] | None = None,
-                 ceiling: float | None = None) -> None:
+                 ceiling: float | None = None,
+                 goal_tolerance: float | None = None) -> None:
         from ..collision import CollisionChecker
         from ..mapping import LiveMap
         from ..planners import get_planner
@@ -369,6 +373,18 @@ class Explorer:
                                         + 0.5) * res
         self.live.mark_free(room[np.abs(zc - self.start[2]) < self.r_plan + res])
         self.checker = CollisionChecker(self.live.map, self.r_search)
+        tol = res if goal_tolerance is None else float(goal_tolerance)
+        if not (tol >= 0 and math.isfinite(tol)):
+            raise InputError(f"goal tolerance must be metres >= 0, got {goal_tolerance!r}")
+        self.goal_tolerance = tol
+        # the offsets _aim tries, nearest first: a lattice of an eighth of the tolerance
+        step = tol / 8.0
+        g = np.arange(-8, 9) * step
+        off = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+        off = off[np.linalg.norm(off, axis=1) <= tol + 1e-12] if tol > 0 else np.zeros((0, 3))
+        self._aim_offsets = off[np.argsort(np.linalg.norm(off, axis=1), kind="stable")]
+        #: where plans end: the goal, or the point :meth:`_aim` found near it
+        self.aim = self.goal.copy()
         self.path: np.ndarray = np.stack([self.start, self.start])
         self.arc = _arc(self.path)
         self.s = 0.0  # setpoint's arc length on the plan
@@ -506,10 +522,11 @@ class Explorer:
         here = self.setpoint
         chk = CollisionChecker(self.live.map, self.r_search)
         lead: list[np.ndarray] = []
-        if not chk.point_free(self.goal, count=False):
-            # the map has seen an obstacle within the planning radius of the goal: no plan
-            # can end there, as none can through a wall (the old plan would hold the vehicle
-            # short of it for ever)
+        aim = self._aim(chk)
+        if aim is None:
+            # the map has seen an obstacle within the planning radius of the goal and of every
+            # point within the tolerance: no plan can end there, as none can through a wall
+            # (the old plan would hold the vehicle short of it for ever)
             return self._no_path(here, float(chk.clearance(self.goal.reshape(1, 3))[0]))
         if not chk.point_free(here, count=False):
             out = self._escape_point(chk, here)
@@ -524,12 +541,12 @@ class Explorer:
                                           if self.v < BRAKED else 0)
         try:
             pl = make_planner(self.planner_name, chk, **self.planner_options)
-            res = pl.solve(here, self.goal, seed=int(self.rng.integers(1 << 31)),
+            res = pl.solve(here, aim, seed=int(self.rng.integers(1 << 31)),
                            time_limit=limit)
         except PlanningError:
             return False
         self.timeouts = self.timeouts + 1 if res.status.name == "TIMEOUT" else 0
-        if res.status.name == "TIMEOUT" and not chk.connectable(here, self.goal):
+        if res.status.name == "TIMEOUT" and not chk.connectable(here, aim):
             # out of time, but the goal is cut off: what the search would prove given
             # seconds (a flood fill proves it in tens of milliseconds)
             return self._no_path(here)
@@ -538,6 +555,7 @@ class Explorer:
         if not res:
             return False
         self.no_path = 0
+        self.aim = aim
         self.path = np.ascontiguousarray(np.vstack([*lead, res.path]) if lead else res.path,
                                          dtype=np.float64)
         self.arc = _arc(self.path)
@@ -545,6 +563,23 @@ class Explorer:
         self.plans.append(self.path.copy())
         self._brake_if_turning(t)
         return True
+
+    def _aim(self, chk: Any) -> np.ndarray | None:
+        """Where the next plan ends: the goal when the map leaves it free for the planning
+        radius, else the free point nearest it within :attr:`goal_tolerance` (a lattice of an
+        eighth of it), else None. The built map may call a cell in front of a surface
+        occupied (a depth return from a surface on a cell face lands in front of it whenever
+        its noise is negative): a goal 0.826 m from a warehouse shelf lay 0.729 m from the
+        built map's nearest obstacle, 6 mm inside what a plan's end keeps, and the flight
+        ended "unreachable" 9 m from it. Every point a plan ends at keeps the planning radius
+        on the map, as every plan does."""
+        if chk.point_free(self.goal, count=False):
+            return self.goal
+        if not len(self._aim_offsets):
+            return None
+        pts = self.goal + self._aim_offsets
+        ok = chk.points_free(pts, count=False)
+        return pts[int(np.argmax(ok))].copy() if ok.any() else None
 
     def _no_path(self, here: np.ndarray, goal_clearance: float | None = None) -> bool:
         """A plan that could not be: the second in a row ends the flight "unreachable"
@@ -557,7 +592,8 @@ class Explorer:
                    if goal_clearance is None else
                    f"the map built so far has an obstacle {goal_clearance:.3f} m from the goal,"
                    f" nearer than the {self.checker.radius + self.checker.tol:.3f} m a plan's "
-                   f"end keeps (radius {self.r_plan:g} m)")
+                   f"end keeps (radius {self.r_plan:g} m), and so has every point within "
+                   f"{self.goal_tolerance:g} m of it")
             self.message = f"goal unreachable: {why}{vetoed}; stopped at {here.round(2).tolist()}"
         return False
 
@@ -655,7 +691,7 @@ class Explorer:
         # there carried a maze flight's vehicle 0.66 m ahead of its setpoint)
         moved = (self.s - s_before) / dt if dt > 0 else 0.0
         if self.v < 0.02 and not (self.s >= length - 1e-6 and float(
-                np.linalg.norm(self.path[-1] - self.goal)) < 1e-6):
+                np.linalg.norm(self.path[-1] - self.aim)) < 1e-6):
             if self.hold_since is None:
                 self.hold_since = t
             elif t - self.hold_since > 1.0 and self.look_until is None and err < TURN_FIRST:
@@ -827,7 +863,7 @@ class Explorer:
 
     def at_goal(self) -> bool:
         return self.status == "exploring" and self.s >= self.arc[-1] - 1e-6 and \
-            float(np.linalg.norm(self.path[-1] - self.goal)) < 1e-6
+            float(np.linalg.norm(self.path[-1] - self.aim)) < 1e-6
 
     def built_map(self) -> OccupancyMap:
         return self.live.builder.occupancy(unknown="free")
@@ -845,7 +881,7 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
             progress: Callable[[str], None] | None = None,
             listeners: Sequence[Callable[[dict[str, Any]], None]] = (),
             heartbeat_timeout: float = 10.0, ceiling: float | None = None,
-            live: Any = None) -> ExploreResult:
+            live: Any = None, goal_tolerance: float | None = None) -> ExploreResult:
     """Fly from ``start`` to ``goal`` (world ENU) through ``truth``, seen only by the sensor.
 
     The vehicle (PX4 or ``octopilot sim --map TRUTH``) stands on the ground below ``start``
@@ -856,6 +892,7 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
     ``speed``. Returns an :class:`ExploreResult`; ``progress`` is told a line now and then.
     ``live``: a :class:`~octopilot.liveview.LiveView` shown the truth, every plan and the
     map as it is built (give it the flight rows too: ``listeners=[live.flight_row]``).
+    ``goal_tolerance``: see :class:`Explorer` (default a cell of the vehicle's map).
     """
     from .log import FlightLog
     from .mission import FlightSession
@@ -888,7 +925,8 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
         explorer = Explorer(truth, start, goal, sensor=sens, radius=radius, margin=m,
                             speed=speed, resolution=resolution, planner=planner,
                             time_limit=time_limit, replan_period=replan_period,
-                            ground=o[2], map_range=map_range, seed=seed, ceiling=ceiling)
+                            ground=o[2], map_range=map_range, seed=seed, ceiling=ceiling,
+                            goal_tolerance=goal_tolerance)
         log = FlightLog(log_path, listeners=listeners)
         if live is not None:
             live.map(truth, translucent=True)
