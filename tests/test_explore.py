@@ -376,6 +376,21 @@ def test_a_goal_nearer_an_obstacle_than_the_planning_radius_ends_unreachable():
     assert ex._ball_free(pos)
 
 
+def test_the_true_clearance_counts_the_space_past_the_truths_face_as_free():
+    """The explorer flies to the truth's faces, and tracking takes the vehicle a little past
+    them: the true clearance there is the distance to what the truth holds, as the sim
+    (padded by the ball) sees it, not the 0 a checker gives outside its grid."""
+    from octopilot.flight.mission import grown_checker
+
+    truth = OccupancyMap.from_boxes([(3, 3.5, -1, 1, 0, 2)], resolution=0.1,
+                                    bounds=[0, 4, -1, 1, 0, 2])
+    pts = np.array([[3.9, 0.0, 1.0], [3.9, 1.15, 1.0], [4.2, 0.0, 1.0]])
+    plain = CollisionChecker(truth, 0.4).clearance(pts)
+    assert plain[1] == 0.0 and plain[2] == 0.0  # outside the grid: what the flights read
+    got = grown_checker(CollisionChecker(truth, 0.4), pts).clearance(pts)
+    assert np.allclose(got, [0.4, np.hypot(0.4, 0.15), 0.7], atol=1e-6)
+
+
 def test_a_goal_a_built_cell_in_front_of_a_surface_crowds_is_reached_within_a_cell():
     """The goal keeps 0.78 m from the wall in the truth, more than the 0.735 m a plan's end
     keeps; the built map calls the cells in front of the wall's face occupied (depth noise

@@ -1187,12 +1187,14 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
     from ..collision import CollisionChecker
     from ._model import GROUND_Z, airborne, support_heights
     from .frames import ned_to_enu
-    from .mission import stream_gaps
+    from .mission import grown_checker, stream_gaps
 
     a = fl.log.arrays()
     sel = (a["time_boot_ms"] >= t_arm_ms) & (a["time_boot_ms"] <= t_end_ms)
     track = np.stack([a["x"][sel], a["y"][sel], a["z"][sel]], axis=1)
-    chk = CollisionChecker(ex.truth, ex.radius)
+    t_ned, ned = fl.session.truth_since(fl.t_arm, fl.t_touchdown)
+    chk = grown_checker(CollisionChecker(ex.truth, ex.radius),
+                        np.vstack([track, ned_to_enu(ned, fl.origin) if len(ned) else track]))
     ground = min(GROUND_Z, float(fl.origin[2]))
 
     def min_clear(points: np.ndarray) -> float:
@@ -1204,7 +1206,6 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
 
     truth = None
     true_clear = landing_clear = math.nan
-    t_ned, ned = fl.session.truth_since(fl.t_arm, fl.t_touchdown)
     if len(ned):
         truth = ned_to_enu(ned, fl.origin)
         flying = t_ned < fl.t_land

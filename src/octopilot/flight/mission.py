@@ -1153,6 +1153,29 @@ def largest_gap(times: list[float], t0: float, t1: float) -> float:
     return float(np.diff(t).max())
 
 
+def grown_checker(checker: Any, points: np.ndarray) -> Any:
+    """``checker``, or where ``points`` come within its ball and two cells of its dense map's
+    faces, a checker of its radius on that map grown past every point by as much (the sim's
+    own padding, unknown cells as the map counts them): outside its grid a checker answers 0,
+    and flights go to the map's faces (a warehouse explore flight 0.11 m past one had read
+    "clearance 0.000 m" where the sim, padded, saw 0.423 m)."""
+    from ..collision import CollisionChecker
+    from ..occupancy import OccupancyMap
+
+    m = checker.map
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if not isinstance(m, OccupancyMap) or not len(pts):
+        return checker
+    reach = checker.radius + 2.0 * m.resolution
+    lo, hi = m.origin, m.origin + np.array(m.shape) * m.resolution
+    if np.all(pts.min(axis=0) - reach >= lo) and np.all(pts.max(axis=0) + reach <= hi):
+        return checker
+    lo = np.minimum(lo, pts.min(axis=0) - reach)
+    hi = np.maximum(hi, pts.max(axis=0) + reach)
+    return CollisionChecker(m.cropped(np.stack([lo, hi])), checker.radius)
+
+
 def stream_gaps(fl: Any) -> dict[str, float]:
     """The largest silence of the setpoint stream and of the vision forwarder (nan without
     one) from arming to touchdown, wall seconds. PX4 holds after COM_OF_LOSS_T (1 s) without
@@ -1179,7 +1202,7 @@ def _result(fl: _Flight, t_arm_ms: int, t_end_ms: int, speed: float,
 
     def figures(points: np.ndarray) -> tuple[float, float]:
         dev = polyline_distance(points, polyline)
-        clearance = fl.checker.clearance(points)
+        clearance = grown_checker(fl.checker, points).clearance(points)
         height = points[:, 2] - support_heights(fl.checker.map, points, ground)
         up = airborne(height, clearance, r)
         return float(dev.max()), float(clearance[up].min() if up.any() else clearance.min())
