@@ -270,6 +270,16 @@ def test_explore_bad_input_is_one_line(tmp_path, extra, words):
     assert len(lines) == 1 and words in lines[0], r.stderr
 
 
+def test_the_cli_defaults_are_the_explorers():
+    """The CLI's parser holds literals (importing the flight stack for every command's parser
+    would slow them all); they must stay the explorer's own defaults."""
+    from octopilot.cli import build_parser
+    from octopilot.flight.explore import DECIMATION
+
+    args = build_parser().parse_args(["explore", "m.bt", "--start", "0,0,1", "--goal", "1,0,1"])
+    assert args.decimation == DECIMATION
+
+
 def test_explorer_rule_holds_on_its_own():
     """Without a vehicle: from a pose, the explorer plans, and its setpoint never advances
     past what its map has observed free (the first look, two frames from the start, maps 5 m

@@ -57,6 +57,8 @@ def register(subparsers: Any) -> None:
                    help="returns beyond M metres clear space but mark nothing (default 5 for "
                         "the depth camera: its raw noise there is 0.1 m, a cell; the lidar's "
                         "range)")
+    # the literal is flight.explore.DECIMATION (importing it here would load numpy and the
+    # flight stack for every command's parser); a test holds the two equal
     p.add_argument("--decimation", type=int, default=4, metavar="K",
                    help="the depth camera's decimation filter: each K x K block of pixels "
                         "to the median of its depths before mapping (default 4; 1: raw)")
