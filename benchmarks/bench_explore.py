@@ -134,11 +134,17 @@ def cases(maps: dict, n_pairs: int) -> list[tuple[str, str, np.ndarray, np.ndarr
     return out
 
 
-def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float, margin: float) -> dict:
-    # the same ceiling and floor as explore's plans (1.5 m above the higher end; the ground)
+def flight_bounds(m: OccupancyMap, start, goal, margin: float) -> np.ndarray:
+    """The full-map flight's plan bounds (2, 3): the truth's, with explore's ceiling (1.5 m
+    above the higher end) and floor (the ground below the start plus radius and margin)."""
     b = m.bounds.copy()
     b[1, 2] = min(b[1, 2], max(start[2], goal[2]) + 1.5)
     b[0, 2] = min(max(b[0, 2], support(m, start) + RADIUS + margin), start[2], goal[2])
+    return b
+
+
+def fly_full(m: OccupancyMap, path: Path, start, goal, speedup: float, margin: float) -> dict:
+    b = flight_bounds(m, start, goal, margin)
     res, kept = plan_for_flight(m.cropped(b.T.ravel()), RADIUS, start, goal, margin=margin,
                                 seed=0)
     if not res or kept < margin - 1e-9:
@@ -169,9 +175,7 @@ def grown_has_path(m: OccupancyMap, start, goal, margin: float) -> bool:
     st[grown] = OCCUPIED
     mg = OccupancyMap(st, resolution=m.resolution, origin_key=m.origin_key,
                       bounds=m.bounds.T.ravel(), unknown="free")
-    b = m.bounds.copy()
-    b[1, 2] = min(b[1, 2], max(start[2], goal[2]) + 1.5)
-    b[0, 2] = min(max(b[0, 2], support(m, start) + RADIUS + margin), start[2], goal[2])
+    b = flight_bounds(m, start, goal, margin)
     try:
         res, kept = plan_for_flight(mg.cropped(b.T.ravel()), RADIUS, start, goal,
                                     margin=margin, seed=0)

@@ -369,16 +369,22 @@ def _fly_offline(ex, seconds=60.0, dt=0.02):
     return ex.status, pos
 
 
+def _fly_to_wall(goal_x):
+    """Offline, from (0, 0, 1) to (goal_x, 0, 1) before a wall whose face is at x = 6 m (a
+    0.4 m vehicle, margin 0.31 m): the truth, the explorer, its status and end."""
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 8, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (goal_x, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31)
+    return (truth, ex, *_fly_offline(ex))
+
+
 def test_a_goal_nearer_an_obstacle_than_the_planning_radius_ends_unreachable():
     """The goal is clear for the vehicle (0.4 m) but not for its planning radius (0.71 m):
     once the map has seen the wall, no plan can end there; the flight ends "unreachable"
     naming the obstacle, stopped in observed-free space (it had waited short of the goal
     for ever: test zone B and C)."""
-    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
-                                    bounds=[-1, 8, -3, 3, 0, 3])
-    ex = Explorer(truth, (0, 0, 1), (5.4, 0, 1), sensor=make_sensor("depth"), radius=0.4,
-                  margin=0.31)
-    status, pos = _fly_offline(ex)
+    truth, ex, status, pos = _fly_to_wall(5.4)
     assert status == "unreachable", ex.message
     assert "from the goal" in ex.message  # 0.6 m from the wall's face, or a cell or two less
     d = float(ex.message.split("an obstacle ")[1].split(" m")[0])
@@ -409,11 +415,7 @@ def test_a_goal_a_built_cell_in_front_of_a_surface_crowds_is_reached_within_a_ce
     flight is reached there; the end keeps the planning radius on the map. (A warehouse
     flight had ended "unreachable" 9 m short of a goal 0.826 m from a shelf, 0.729 m on
     its map.)"""
-    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
-                                    bounds=[-1, 8, -3, 3, 0, 3])
-    ex = Explorer(truth, (0, 0, 1), (5.22, 0, 1), sensor=make_sensor("depth"), radius=0.4,
-                  margin=0.31)
-    status, pos = _fly_offline(ex)
+    truth, ex, status, pos = _fly_to_wall(5.22)
     assert status == "reached", ex.message
     chk = CollisionChecker(ex.live.map, ex.r_search)
     assert not chk.point_free(ex.goal, count=False)  # the built map crowds the goal

@@ -549,9 +549,12 @@ class CollisionChecker:
         # a point on the bounds' top face lies in the closed cube of the cell below it (the
         # flood's last layer; see connectable_nb)
         top = np.ceil((m.bounds[1] - m.origin) / m.resolution).astype(np.int64) - 1
-        ia, ib = (np.where(p <= m.bounds[1], np.minimum(c, top), c) for p, c in (
-            (pa, np.floor((pa - m.origin) / m.resolution).astype(np.int64)),
-            (pb, np.floor((pb - m.origin) / m.resolution).astype(np.int64))))
+
+        def cell(p: np.ndarray) -> np.ndarray:
+            c = np.floor((p - m.origin) / m.resolution).astype(np.int64)
+            return np.where(p <= m.bounds[1], np.minimum(c, top), c)
+
+        ia, ib = cell(pa), cell(pb)
         need = self.radius - 1e-6  # the field is float32: a hair less
         mark = np.zeros(m.shape, np.uint8)
         queue = np.empty(int(np.prod(m.shape)), np.int64)

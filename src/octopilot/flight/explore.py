@@ -690,8 +690,7 @@ class Explorer:
         # what is observed free, or at a vertex, it moves slower than v (a feed-forward of v
         # there carried a maze flight's vehicle 0.66 m ahead of its setpoint)
         moved = (self.s - s_before) / dt if dt > 0 else 0.0
-        if self.v < 0.02 and not (self.s >= length - 1e-6 and float(
-                np.linalg.norm(self.path[-1] - self.aim)) < 1e-6):
+        if self.v < 0.02 and not self.at_goal():
             if self.hold_since is None:
                 self.hold_since = t
             elif t - self.hold_since > 1.0 and self.look_until is None and err < TURN_FIRST:
@@ -1193,8 +1192,9 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
     sel = (a["time_boot_ms"] >= t_arm_ms) & (a["time_boot_ms"] <= t_end_ms)
     track = np.stack([a["x"][sel], a["y"][sel], a["z"][sel]], axis=1)
     t_ned, ned = fl.session.truth_since(fl.t_arm, fl.t_touchdown)
+    truth = ned_to_enu(ned, fl.origin) if len(ned) else None
     chk = grown_checker(CollisionChecker(ex.truth, ex.radius),
-                        np.vstack([track, ned_to_enu(ned, fl.origin) if len(ned) else track]))
+                        track if truth is None else np.vstack([track, truth]))
     ground = min(GROUND_Z, float(fl.origin[2]))
 
     def min_clear(points: np.ndarray) -> float:
@@ -1204,10 +1204,8 @@ def _result(ex: Explorer, fl: _ExploreFlight, t_arm_ms: int, t_end_ms: int,
         up = airborne(points[:, 2] - support_heights(ex.truth, points, ground), c, ex.radius)
         return float(c[up].min() if up.any() else c.min())
 
-    truth = None
     true_clear = landing_clear = math.nan
-    if len(ned):
-        truth = ned_to_enu(ned, fl.origin)
+    if truth is not None:
         flying = t_ned < fl.t_land
         # in flight (take-off to the stop before landing): what the safety rule answers for;
         # PX4's Land puts it down straight below, a surface it may sit on
