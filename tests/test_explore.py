@@ -425,19 +425,45 @@ def test_a_goal_a_built_cell_in_front_of_a_surface_crowds_is_reached_within_a_ce
     assert CollisionChecker(truth, 0.4).clearance(np.vstack(ex.history)).min() >= 0.4
 
 
+def _door_wall():
+    """A wall across the whole map (y from -6 to 6 m, up to the truth's top) with a door 1 m
+    wide: too narrow for the 0.71 m planning ball of a 0.4 m vehicle with margin 0.31 m."""
+    return OccupancyMap.from_boxes([(5, 5.3, -6, -0.5, 0, 3), (5, 5.3, 0.5, 6, 0, 3)],
+                                   resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
+
+
 def test_a_goal_the_search_cannot_rule_out_in_time_is_proved_cut_off():
-    """A wall across the whole map with a door too narrow for the planning ball: the search
-    runs out of its time limit without exhausting the optimistic map, and the flood fill
-    (CollisionChecker.connectable) proves the goal cut off: "unreachable", not held for
-    ever (test zone D)."""
-    truth = OccupancyMap.from_boxes([(5, 5.3, -6, -0.5, 0, 3), (5, 5.3, 0.5, 6, 0, 3)],
-                                    resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
+    """The wall observed from end to end: a search that runs out of its time limit without
+    exhausting the optimistic map (the unknown beyond the wall is free to it) cannot rule the
+    goal out, and the flood fill (CollisionChecker.connectable) proves it cut off: the
+    second such replan ends the flight "unreachable", not held for ever (test zone D)."""
+    ex = Explorer(_door_wall(), (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"),
+                  radius=0.4, margin=0.31)
+    for y in (-5.0, -3.0, -1.0, 1.0, 3.0, 5.0):  # 1.5 m before the wall, its face in view
+        for z in (1.0, 2.0):
+            ex.sense(np.array([3.5, y, z]), rotation(0.0))
+    ex.time_limit = 1e-6  # no search can finish
+    assert not ex.checker.connectable(ex.setpoint, ex.goal)
+    ex.replan(0.0)
+    assert ex.status == "exploring" and ex.timeouts == 1  # one failed plan is not a proof
+    ex.replan(1.0)
+    assert ex.status == "unreachable" and ex.timeouts == 2, ex.message
+    assert "no path for radius 0.71 m" in ex.message
+
+
+def test_a_wall_whose_door_the_ball_cannot_pass_ends_the_flight_unreachable():
+    """Flown offline with a short time limit: the flight ends "unreachable", on a proof
+    whichever way it came. A search that exhausts the optimistic map proves it (the map's
+    unseen far ends may leave the flood's superset a way round that no plan fits); a search
+    that ran out of time leaves it to the flood."""
+    truth = _door_wall()
+    assert not CollisionChecker(truth, 0.71).connectable((0, 0, 1), (9, 0, 1))
     ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
                   margin=0.31, time_limit=0.02)
-    status, _ = _fly_offline(ex, seconds=90.0)
+    status, pos = _fly_offline(ex, seconds=90.0)
     assert status == "unreachable", ex.message
-    chk = ex.checker
-    assert not chk.connectable(ex.setpoint, ex.goal)
+    assert ex.timeouts == 0 or not ex.checker.connectable(ex.setpoint, ex.goal)
+    assert ex._ball_free(pos) and pos[0] < 5.0 - 0.71
 
 
 def test_the_trusted_room_is_the_layer_of_the_start_not_the_space_above_it():
