@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from octopilot.collision import CollisionChecker, _offset_table
-from octopilot.flight.explore import Explorer, explore, make_sensor
+from octopilot.flight.explore import Explorer, explore, fly_offline, make_sensor
 from octopilot.flight.sim import SimProcess
 from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb
 from octopilot.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
@@ -317,7 +317,7 @@ def test_the_vehicles_grid_reaches_past_the_truth_so_a_way_along_its_face_is_obs
     plan, grid = ex.live.map.bounds, ex.live.builder.bounds
     assert np.allclose(plan[:, :2], truth.bounds[:, :2])
     assert np.all(grid[0] <= plan[0] - 0.6 + 1e-9) and np.all(grid[1] >= plan[1] + 0.6 - 1e-9)
-    status, pos = _fly_offline(ex, seconds=90.0)
+    status, pos = fly_offline(ex, seconds=90.0)
     assert status == "reached", ex.message
     flown = np.vstack(ex.history)
     at_wall = flown[np.abs(flown[:, 0] - 6.15) < 0.1]
@@ -351,24 +351,6 @@ def test_explore_cli_against_the_sim(tmp_path):
     assert "plotly" in (tmp_path / "x.html").read_text()[:200000].lower()
 
 
-def _fly_offline(ex, seconds=60.0, dt=0.02):
-    """The explorer driven without a vehicle: the vehicle is where its setpoint is, its
-    heading turns towards the yaw target at 1.5 rad/s, a frame every 1/15 s."""
-    from octopilot.flight.explore import _wrap
-
-    pos, heading, t, last = ex.start.copy(), ex.yaw_target, 0.0, -1.0
-    while t < seconds and ex.status == "exploring":
-        if t - last >= 1 / 15:
-            last = t
-            ex.sense(pos, rotation(heading))
-        pos, yaw, _ = ex.advance(t, dt, pos)
-        heading += max(-1.5 * dt, min(1.5 * dt, _wrap(yaw - heading)))
-        t += dt
-        if ex.at_goal() and np.linalg.norm(pos - ex.goal) < 0.1:
-            return "reached", pos
-    return ex.status, pos
-
-
 def _fly_to_wall(goal_x):
     """Offline, from (0, 0, 1) to (goal_x, 0, 1) before a wall whose face is at x = 6 m (a
     0.4 m vehicle, margin 0.31 m): the truth, the explorer, its status and end."""
@@ -376,7 +358,7 @@ def _fly_to_wall(goal_x):
                                     bounds=[-1, 8, -3, 3, 0, 3])
     ex = Explorer(truth, (0, 0, 1), (goal_x, 0, 1), sensor=make_sensor("depth"), radius=0.4,
                   margin=0.31)
-    return (truth, ex, *_fly_offline(ex))
+    return (truth, ex, *fly_offline(ex))
 
 
 def test_a_goal_nearer_an_obstacle_than_the_planning_radius_ends_unreachable():
@@ -460,7 +442,7 @@ def test_a_wall_whose_door_the_ball_cannot_pass_ends_the_flight_unreachable():
     assert not CollisionChecker(truth, 0.71).connectable((0, 0, 1), (9, 0, 1))
     ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
                   margin=0.31, time_limit=0.02)
-    status, pos = _fly_offline(ex, seconds=90.0)
+    status, pos = fly_offline(ex, seconds=90.0)
     assert status == "unreachable", ex.message
     assert ex.timeouts == 0 or not ex.checker.connectable(ex.setpoint, ex.goal)
     assert ex._ball_free(pos) and pos[0] < 5.0 - 0.71
@@ -517,7 +499,7 @@ def test_a_start_in_a_corridor_narrower_than_the_planning_ball_ends_unreachable(
                                     resolution=0.1, bounds=[-1, 8, -3, 3, 0, 3])
     ex = Explorer(truth, (0, 0, 1), (6, 0, 1), sensor=make_sensor("depth"), radius=0.4,
                   margin=0.31)
-    status, _ = _fly_offline(ex)
+    status, _ = fly_offline(ex)
     assert status == "unreachable", ex.message
     assert "no plan can start" in ex.message
 
@@ -535,7 +517,7 @@ def test_the_setpoint_leaves_the_start_only_after_a_look_from_there():
     for i in range(100):  # two seconds of vehicle time without a frame
         point, _, vel = ex.advance(0.02 * i, 0.02, ex.start)
         assert np.allclose(point, ex.start) and not vel.any()
-    _fly_offline(ex, seconds=40.0)
+    fly_offline(ex, seconds=40.0)
     track = np.array(ex.history)
     chk = CollisionChecker(truth, 0.4)
     assert chk.clearance(track).min() >= 0.4

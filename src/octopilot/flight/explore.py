@@ -52,7 +52,7 @@ from .._validate import as_point, as_radius
 from ..errors import FlightError, InputError, PlanningError, VehicleTimeoutError
 from ..occupancy import OccupancyMap
 
-__all__ = ["Explorer", "ExploreResult", "explore", "make_sensor", "SENSORS",
+__all__ = ["Explorer", "ExploreResult", "explore", "fly_offline", "make_sensor", "SENSORS",
            "quaternion_to_enu_rotation"]
 
 SENSORS = ("depth", "lidar")
@@ -866,6 +866,31 @@ class Explorer:
 
     def built_map(self) -> OccupancyMap:
         return self.live.builder.occupancy(unknown="free")
+
+
+def fly_offline(ex: Explorer, seconds: float = 60.0, dt: float = 0.02, *,
+                progress: Any = None) -> tuple[str, np.ndarray]:
+    """The explorer's loop without a vehicle: the vehicle is where its setpoint is, its
+    heading turns towards the yaw target at 1.5 rad/s, a frame every 1/15 s from the true
+    pose, for at most ``seconds`` of flight in steps of ``dt``. Returns the status
+    (``"reached"`` once the setpoint rests within 0.1 m of the goal) and the last position.
+    What tests and benchmarks fly to study the explorer alone (no sim, no MAVLink);
+    ``progress``: called with the flight time after each step."""
+    from ..sensors import rotation
+
+    pos, heading, t, last = ex.start.copy(), ex.yaw_target, 0.0, -1.0
+    while t < seconds and ex.status == "exploring":
+        if t - last >= 1 / 15:
+            last = t
+            ex.sense(pos, rotation(heading))
+        pos, yaw, _ = ex.advance(t, dt, pos)
+        heading += max(-1.5 * dt, min(1.5 * dt, _wrap(yaw - heading)))
+        t += dt
+        if progress is not None:
+            progress(t)
+        if ex.at_goal() and np.linalg.norm(pos - ex.goal) < 0.1:
+            return "reached", pos
+    return ex.status, pos
 
 
 def explore(truth: OccupancyMap, start: object, goal: object, *,
