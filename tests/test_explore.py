@@ -3,6 +3,7 @@ rule, and flights through unseen worlds against ``octopilot sim`` over real MAVL
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -236,11 +237,27 @@ def test_explore_through_a_gap_it_has_never_seen(tmp_path, monkeypatch):
 
 def test_explore_ends_stopped_when_the_goal_is_sealed_off(tmp_path):
     truth, path = _corridor(tmp_path, sealed=True)
-    res = _fly(path, truth, np.array([0.0, -1.0, 1.0]), np.array([8.0, -1.0, 1.0]))
+    res = _fly(path, truth, np.array([0.0, -1.0, 1.0]), np.array([8.0, -1.0, 1.0]),
+               log_path=tmp_path / "flight.csv")
     assert res.status == "unreachable", res.message
     assert "goal unreachable" in res.message
     assert res.true_min_clearance >= 0.4
     assert res.truth[:, 0].max() < 4.0 - 0.4  # never went near the wall's far side
+    # the explorer's decisions beside the log, a line each: every replan with its search's
+    # outcome, and the end with the flight's own message
+    events = [json.loads(line)
+              for line in (tmp_path / "flight.events.jsonl").read_text().splitlines()]
+    plans = [e for e in events if e["kind"] == "plan"]
+    assert len(plans) == len(res.replan_ms)
+    assert sum(e["adopted"] for e in plans) == len(res.plans)
+    assert {e["search"] for e in plans} <= {"solved", "no_path", "timeout", "invalid_start",
+                                            "invalid_goal", "goal crowded",
+                                            "no start: retreat", "error"}
+    assert sum(e["search"] == "solved" for e in plans) >= len(res.plans)
+    assert [e["t"] for e in events] == sorted(e["t"] for e in events)
+    assert events[-1] == {**events[-1], "kind": "end", "status": "unreachable",
+                          "message": res.message}
+    assert sum(e["kind"] == "end" for e in events) == 1
 
 
 def _cli(*args):
@@ -431,6 +448,11 @@ def test_a_goal_the_search_cannot_rule_out_in_time_is_proved_cut_off():
     ex.replan(1.0)
     assert ex.status == "unreachable" and ex.timeouts == 2, ex.message
     assert "no path for radius 0.71 m" in ex.message
+    # what decided it, as the events record it: two searches out of time, the flood's "no"
+    plans = [e for e in ex.events if e["kind"] == "plan"]
+    assert [(e["search"], e["flood_joins"], e["adopted"]) for e in plans] == \
+        [("timeout", False, False)] * 2
+    assert ex.events[-1]["kind"] == "end" and ex.events[-1]["message"] == ex.message
 
 
 def test_a_wall_whose_door_the_ball_cannot_pass_ends_the_flight_unreachable():

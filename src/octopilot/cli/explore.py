@@ -100,7 +100,9 @@ def register(subparsers: Any) -> None:
                         "--speed, plus 60)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="sensor noise seed")
     p.add_argument("--map-out", metavar="MAP.bt", help="write the built map (.bt or .npz)")
-    p.add_argument("--log", metavar="FLIGHT.csv", help="write the flight log (CSV)")
+    p.add_argument("--log", metavar="FLIGHT.csv",
+                   help="write the flight log (CSV), and the explorer's decisions (each "
+                        "replan and its outcome, vetoes, retreats) to FLIGHT.events.jsonl")
     p.add_argument("--plot", metavar="FILE.html",
                    help="3D view of the truth, the built map, every plan and the flown track")
     p.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",

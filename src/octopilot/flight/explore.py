@@ -39,6 +39,7 @@ estimate is within a degree or two; the position estimate is what matters and is
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -159,6 +160,11 @@ def _yaw_of(rot: np.ndarray) -> float:
 
 def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
+
+
+def _rounded(p: np.ndarray) -> list[float]:
+    """A point as a JSON-ready list, to the millimetre."""
+    return [round(float(v), 3) for v in np.asarray(p).reshape(-1)]
 
 
 def _arc(path: np.ndarray) -> np.ndarray:
@@ -399,6 +405,7 @@ class Explorer:
         self.status = "exploring"
         self.message = ""
         self.need_replan = True
+        self._plan_note: dict[str, Any] = {}
         self.hold_since: float | None = None
         self.look_until: float | None = None
         self.look_yaw = 0.0
@@ -416,6 +423,18 @@ class Explorer:
         self.last_dir: np.ndarray | None = None  # unit direction the setpoint last moved in
         self.yaw_target = math.atan2(self.goal[1] - self.start[1], self.goal[0] - self.start[0])
         self.heading = self.yaw_target
+        #: what the explorer decided and why, in order (:meth:`_event`): every replan with
+        #: its search's outcome, vetoes, looks around, retreats, and how the flight ended
+        self.events: list[dict[str, Any]] = []
+        #: called with each event as it happens (``explore`` writes them to a file)
+        self.on_event: Callable[[dict[str, Any]], None] | None = None
+
+    def _event(self, kind: str, t: float, **fields: Any) -> None:
+        """Record an event: ``kind``, the flight time ``t`` and JSON-ready ``fields``."""
+        ev = {"kind": kind, "t": round(float(t), 3), **fields}
+        self.events.append(ev)
+        if self.on_event is not None:
+            self.on_event(ev)
 
     def warm_up(self) -> float:
         """Compile (or load) every kernel a flight runs, before the clock starts; returns the
@@ -509,11 +528,20 @@ class Explorer:
         :attr:`replan_ms`."""
         self.t_plan = t
         self.need_replan = False
+        self._plan_note: dict[str, Any] = {}
+        here = self.setpoint
         t0 = time.perf_counter()
+        adopted = False
         try:
-            return self._replan(t)
+            adopted = self._replan(t)
+            return adopted
         finally:
-            self.replan_ms.append(1e3 * (time.perf_counter() - t0))
+            ms = 1e3 * (time.perf_counter() - t0)
+            self.replan_ms.append(ms)
+            self._event("plan", t, at=_rounded(here), ms=round(ms, 2), adopted=adopted,
+                        **self._plan_note)
+            if self.status != "exploring":
+                self._event("end", t, status=self.status, message=self.message)
 
     def _replan(self, t: float) -> bool:
         from ..collision import CollisionChecker
@@ -527,10 +555,12 @@ class Explorer:
             # the map has seen an obstacle within the planning radius of the goal and of every
             # point within the tolerance: no plan can end there, as none can through a wall
             # (the old plan would hold the vehicle short of it for ever)
+            self._plan_note = {"search": "goal crowded"}
             return self._no_path(here, float(chk.clearance(self.goal.reshape(1, 3))[0]))
         if not chk.point_free(here, count=False):
             out = self._escape_point(chk, here)
             if out is None:
+                self._plan_note = {"search": "no start: retreat"}
                 self._retreat()
                 return False
             lead, here = [self.setpoint], out
@@ -543,13 +573,19 @@ class Explorer:
             pl = make_planner(self.planner_name, chk, **self.planner_options)
             res = pl.solve(here, aim, seed=int(self.rng.integers(1 << 31)),
                            time_limit=limit)
-        except PlanningError:
+        except PlanningError as exc:
+            self._plan_note = {"search": "error", "why": str(exc)}
             return False
+        self._plan_note = {"search": res.status.value, "limit_s": round(limit, 3),
+                           "search_s": round(float(res.time_s), 4)}
         self.timeouts = self.timeouts + 1 if res.status.name == "TIMEOUT" else 0
-        if res.status.name == "TIMEOUT" and not chk.connectable(here, aim):
-            # out of time, but the goal is cut off: what the search would prove given
-            # seconds (a flood fill proves it in tens of milliseconds)
-            return self._no_path(here)
+        if res.status.name == "TIMEOUT":
+            joined = chk.connectable(here, aim)
+            self._plan_note["flood_joins"] = bool(joined)
+            if not joined:
+                # out of time, but the goal is cut off: what the search would prove given
+                # seconds (a flood fill proves it in tens of milliseconds)
+                return self._no_path(here)
         if res.status.name == "NO_PATH":
             return self._no_path(here)
         if not res:
@@ -695,15 +731,21 @@ class Explorer:
                 self.hold_since = t
             elif t - self.hold_since > 1.0 and self.look_until is None and err < TURN_FIRST:
                 self.hold_since = t
+                before = self.vetoed
                 if self._veto_unobservable(position, s_free):
                     self.need_replan = True
+                    self._event("veto", t, at=_rounded(self.setpoint),
+                                cells=self.vetoed - before, every=False)
                 elif not self.looked:
                     self.looked = True
                     self.look_until, self.look_yaw = t + 6.0, self.heading
+                    self._event("look", t, at=_rounded(self.setpoint))
                 elif self.blind_vetoes < MAX_BLIND_VETOES and self._veto_unobservable(
                         position, s_free, every=True):
                     self.blind_vetoes += 1
                     self.need_replan = True
+                    self._event("veto", t, at=_rounded(self.setpoint),
+                                cells=self.vetoed - before, every=True)
                 elif not self.checker.point_free(self.setpoint, count=False):
                     # no plan can start here, and no observed-free way leads to where one
                     # can (escape and retreat found none): for this planning radius the goal
@@ -722,6 +764,8 @@ class Explorer:
                     self.message = (f"stuck: the way ahead stays unobserved (a look around "
                                     f"did not show it; {self.blind_vetoes} vetoes of what it "
                                     f"could not observe found no other way)")
+                if self.status != "exploring":
+                    self._event("end", t, status=self.status, message=self.message)
             elif t - self.t_plan > 0.5:
                 self.need_replan = True
         else:
@@ -791,6 +835,8 @@ class Explorer:
         self.path, self.arc, self.s = np.ascontiguousarray(path), _arc(path), 0.0
         self.retreating = True
         self.retreats += 1
+        self._event("retreat", self.t_plan, at=_rounded(here), to=_rounded(path[-1]),
+                    setpoints=len(path))
         self._brake_if_turning(self.t_plan)
         self.retreat_path = self.path
 
@@ -917,6 +963,9 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
     ``live``: a :class:`~octopilot.liveview.LiveView` shown the truth, every plan and the
     map as it is built (give it the flight rows too: ``listeners=[live.flight_row]``).
     ``goal_tolerance``: see :class:`Explorer` (default a cell of the vehicle's map).
+    With ``log_path``, the explorer's decisions (:attr:`Explorer.events`: each replan and its
+    search's outcome, vetoes, looks, retreats, the end) go to the same name with the suffix
+    ``.events.jsonl``, a line each as they happen.
     """
     from .log import FlightLog
     from .mission import FlightSession
@@ -952,14 +1001,29 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
                             ground=o[2], map_range=map_range, seed=seed, ceiling=ceiling,
                             goal_tolerance=goal_tolerance)
         log = FlightLog(log_path, listeners=listeners)
+        # the explorer's decisions, a JSON line each as they happen, beside the flight log
+        events = None if log_path is None else \
+            Path(log_path).with_suffix(".events.jsonl").open("w")
+        if events is not None:
+            def write(ev: dict[str, Any]) -> None:
+                events.write(json.dumps(ev) + "\n")
+                events.flush()
+
+            explorer.on_event = write
         if live is not None:
             live.map(truth, translucent=True)
         try:
-            return _drive(explorer, session, o, log, timeout=timeout, progress=progress,
-                          map_out=out, live=live)
+            res = _drive(explorer, session, o, log, timeout=timeout, progress=progress,
+                         map_out=out, live=live)
+            if not explorer.events or explorer.events[-1]["kind"] != "end":
+                explorer._event("end", res.flight_time_s, status=res.status,
+                                message=res.message)
+            return res
         finally:
             session.client.on_position = None
             log.close()
+            if events is not None:
+                events.close()
 
 
 class _ExploreFlight:
