@@ -22,6 +22,7 @@ from octopilot.planners.thetastar import (
     cell_levels,
     coarse_distances,
     grid_search,
+    lattice_joins,
     refine_path,
 )
 
@@ -369,3 +370,40 @@ def test_alternate_search_leaves_a_weighted_detour_in_the_warehouse(shared_world
     # weight 1 already: no second search
     one = make_planner("thetastar", chk, weight=1.0, alternate=True).solve(a, b)
     assert "alternate_length" not in one.stats
+
+
+def test_lattice_joins_says_no_only_where_the_search_exhausts():
+    """lattice_joins floods thetastar's own graph without its edge checks: where it says no,
+    the search (unlimited) ends NO_PATH; wherever the search finds a path past the straight
+    segment, it says yes. Random walls with gaps of random widths, both outcomes met; and a
+    door 1 m wide that the flood of connectable passes (its cells lie 0.5 m from the jambs'
+    cells centre to centre, more than the 0.47 m radius) but whose cells no lattice node
+    holds (their centres keep 0.45 m)."""
+    rng = np.random.default_rng(5)
+    seen = {True: 0, False: 0}
+    for _ in range(16):
+        boxes = []
+        for x in (2.0, 4.0):
+            lo = rng.uniform(0.3, 3.0)
+            w = rng.uniform(0.6, 1.4)  # the gap, about the 0.9 m ball
+            boxes += [(x, x + 0.2, 0.0, lo, 0.0, 2.0), (x, x + 0.2, lo + w, 4.0, 0.0, 2.0)]
+        m = OccupancyMap.from_boxes(boxes, resolution=0.1, bounds=[0, 6, 0, 4, 0, 2])
+        chk = CollisionChecker(m, 0.45)
+        s, g = np.array([0.8, 2.0, 1.0]), np.array([5.3, 2.0, 1.0])
+        if not (chk.point_free(s, count=False) and chk.point_free(g, count=False)):
+            continue
+        res = make_planner("thetastar", chk).solve(s, g)
+        joined = lattice_joins(chk, s, g)
+        if res.status is PlanStatus.SOLVED and not chk.segment_free(s, g, count=False):
+            assert joined
+        if not joined:
+            assert res.status is PlanStatus.NO_PATH
+        seen[joined] += 1
+    assert seen[True] and seen[False]
+    door = OccupancyMap.from_boxes([(3, 3.2, 0, 1.5, 0, 2), (3, 3.2, 2.5, 4, 0, 2)],
+                                   resolution=0.1, bounds=[0, 6, 0, 4, 0, 2])
+    chk = CollisionChecker(door, 0.47)
+    s, g = np.array([1.0, 1.0, 1.0]), np.array([5.0, 3.0, 1.0])
+    assert not chk.segment_free(s, g, count=False)
+    assert chk.connectable(s, g) and not lattice_joins(chk, s, g)
+    assert make_planner("thetastar", chk).solve(s, g).status is PlanStatus.NO_PATH

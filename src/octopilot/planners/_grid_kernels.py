@@ -683,6 +683,55 @@ def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
     return ci, cj, ck, q
 
 
+@nb.njit(cache=True, nogil=True)
+def lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark,
+                     queue):  # pragma: no cover - compiled
+    """Whether a cell the start links to (``slink`` around ``scell``, as
+    :func:`endpoint_links_nb` gives them) reaches one the goal links to through 26-connected
+    cells with a free centre (level 1 or 2): the graph the grid search expands, less its
+    edge checks, so a superset of it. False: the search could only exhaust. ``mark`` (the
+    map's shape, uint8 zeros) and ``queue`` (int64, the grid's size) are scratch."""
+    nx, ny, nz = levels.shape
+    lg = glink.shape[0] // 2
+    for a in range(glink.shape[0]):
+        for b in range(glink.shape[1]):
+            for c in range(glink.shape[2]):
+                i, j, k = gcell[0] + a - lg, gcell[1] + b - lg, gcell[2] + c - lg
+                if glink[a, b, c] and 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
+                    mark[i, j, k] = 2
+    ls = slink.shape[0] // 2
+    tail = 0
+    for a in range(slink.shape[0]):
+        for b in range(slink.shape[1]):
+            for c in range(slink.shape[2]):
+                i, j, k = scell[0] + a - ls, scell[1] + b - ls, scell[2] + c - ls
+                if not (slink[a, b, c] and 0 <= i < nx and 0 <= j < ny and 0 <= k < nz):
+                    continue
+                if mark[i, j, k] == 2:
+                    return True
+                if mark[i, j, k] == 0:
+                    mark[i, j, k] = 1
+                    queue[tail] = (i * ny + j) * nz + k
+                    tail += 1
+    head = 0
+    while head < tail:
+        x = queue[head]
+        head += 1
+        i, j, k = x // (ny * nz), (x // nz) % ny, x % nz
+        for q in range(26):
+            u, v, w = i + OFFS26[q, 0], j + OFFS26[q, 1], k + OFFS26[q, 2]
+            if u < 0 or v < 0 or w < 0 or u >= nx or v >= ny or w >= nz or mark[u, v, w] == 1:
+                continue
+            if _level(geom, levels, u, v, w) == 0:
+                continue
+            if mark[u, v, w] == 2:
+                return True
+            mark[u, v, w] = 1
+            queue[tail] = (u * ny + v) * nz + w
+            tail += 1
+    return False
+
+
 # -- an obstacle-aware heuristic: distances to the goal on a coarse grid --------------------
 
 @nb.njit(cache=True, nogil=True)

@@ -35,7 +35,7 @@ from . import _grid_kernels as K
 from .base import Planner, PlanStatus, RawPlan, path_length, register_planner, warmup_detour
 from .corridor import DEFAULT, SCHEDULE
 
-__all__ = ["ThetaStar", "cell_levels", "refine_path", "REFINE_SCHEDULE"]
+__all__ = ["ThetaStar", "cell_levels", "lattice_joins", "refine_path", "REFINE_SCHEDULE"]
 
 #: heap pops per kernel call between two looks at the clock
 _BUDGET = 1 << 11
@@ -147,6 +147,29 @@ def _links(geom, levels, p, to_p):
         if out.any():
             break
     return out, np.array(cell, np.int64), q
+
+
+def lattice_joins(checker: CollisionChecker, start: object, goal: object) -> bool:
+    """False when thetastar's search from ``start`` to ``goal`` could only exhaust (end
+    ``NO_PATH``) unless the straight segment is free: no cell the start links to reaches one
+    the goal links to through the 26-connected cells with a free centre, the graph the search
+    expands (:func:`~._grid_kernels.lattice_flood_nb`, which leaves out the edge checks:
+    True only says a path may exist). Tens of milliseconds where the search takes seconds to
+    exhaust a large optimistic map; tighter than :meth:`CollisionChecker.connectable`, which
+    floods cell centres by the clearance field alone (a superset that can join the ends
+    past cells no plan may hold: an explorer held on real PX4 ran out of time behind
+    4.8 s searches with that flood joined)."""
+    geom = checker.geom
+    levels = cell_levels(checker)
+    a = np.asarray(start, dtype=np.float64).reshape(3)
+    b = np.asarray(goal, dtype=np.float64).reshape(3)
+    slink, scell, _ = _links(geom, levels, a, False)
+    glink, gcell, _ = _links(geom, levels, b, True)
+    if not slink.any() or not glink.any():
+        return False
+    mark = np.zeros(levels.shape, np.uint8)
+    queue = np.empty(levels.size, np.int64)
+    return bool(K.lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark, queue))
 
 
 def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, *,
