@@ -474,10 +474,6 @@ class Explorer:
             chk.segments_free(p[:-1], p[1:], count=False)
             chk.clearance(p)
         chk.connectable(line[0], line[1])
-        if self.planner_name == "thetastar":
-            from ..planners.thetastar import lattice_joins
-
-            lattice_joins(chk, line[0], line[1])
         # once per planner, options and array kinds (the small map's are the live map's)
         make_planner(self.planner_name, self.checker, **self.planner_options).prepare()
         return time.perf_counter() - t0
@@ -586,15 +582,6 @@ class Explorer:
         if res.status.name == "TIMEOUT":
             joined = chk.connectable(here, aim)
             self._plan_note["flood_joins"] = bool(joined)
-            if joined and self.planner_name == "thetastar":
-                # the flood is a superset: thetastar's own graph (its ends' links, the cells
-                # with a free centre) floods tighter. Its "no" is what the search would end
-                # with once exhausted, NO_PATH, as the flight takes any NO_PATH (an explorer
-                # held on PX4 behind 4.8 s searches had run out of time with the flood joined)
-                from ..planners.thetastar import lattice_joins
-
-                joined = lattice_joins(chk, here, aim)
-                self._plan_note["lattice_joins"] = bool(joined)
             if not joined:
                 # out of time, but the goal is cut off: what the search would prove given
                 # seconds (a flood fill proves it in tens of milliseconds)
