@@ -21,7 +21,6 @@ Run: ``python benchmarks/bench_frames.py [--seconds 40]``
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,11 +28,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_explore import RADIUS, cases, support, truth_maps  # noqa: E402
-from octopilot.flight.explore import Explorer, fly_offline, make_sensor  # noqa: E402
-from octopilot.sensors import cast_rays, rotation  # noqa: E402
+from bench_explore import RADIUS, cases, support, truth_maps
+from octopilot.flight.explore import Explorer, fly_offline, make_sensor
+from octopilot.sensors import cast_rays, rotation
 
 
 def ray_rate(maps: dict, all_cases: list) -> None:

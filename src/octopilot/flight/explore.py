@@ -528,7 +528,7 @@ class Explorer:
         :attr:`replan_ms`."""
         self.t_plan = t
         self.need_replan = False
-        self._plan_note: dict[str, Any] = {}
+        self._plan_note = {}
         here = self.setpoint
         t0 = time.perf_counter()
         adopted = False
