@@ -16,6 +16,8 @@ from octopilot.flight.explore import Explorer, explore, fly_offline, make_sensor
 from octopilot.flight.sim import SimProcess
 from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb
 from octopilot.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
+from octopilot.planners import PlanStatus, make_planner
+from octopilot.planners.thetastar import lattice_joins
 from octopilot.sensors import DepthCamera, rotation
 from octopilot.testzone import test_zone_map
 
@@ -453,6 +455,44 @@ def test_a_goal_the_search_cannot_rule_out_in_time_is_proved_cut_off():
     assert [(e["search"], e["flood_joins"], e["adopted"]) for e in plans] == \
         [("timeout", False, False)] * 2
     assert ex.events[-1]["kind"] == "end" and ex.events[-1]["message"] == ex.message
+
+
+def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
+    """A door 1.4 m wide for a 0.69 m planning ball: the flood of connectable passes it
+    (the door's middle cells lie 0.7 m from the jambs' cells, centre to centre) but no
+    lattice node of thetastar lies in it (their centres keep 0.65 m from the jambs), so the
+    search could only exhaust. Held (as on PX4 in test zone D, behind 4.8 s searches), the
+    explorer asks lattice_joins after a search out of time, and its "no" ends the flight;
+    moving, it does not ask (0.25 s a call would slow every replan) and flies on."""
+    truth = OccupancyMap.from_boxes([(5, 5.3, -6, -0.6, 0, 3), (5, 5.3, 0.8, 6, 0, 3)],
+                                    resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
+
+    def looked() -> Explorer:
+        ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                      margin=0.29)
+        for y in (-5.0, -3.0, -1.0, 1.0, 3.0, 5.0):
+            for z in (1.0, 2.0):
+                ex.sense(np.array([3.5, y, z]), rotation(0.0))
+        ex.time_limit = 1e-6
+        return ex
+
+    ex = looked()
+    assert ex.checker.connectable(ex.setpoint, ex.goal)
+    assert not lattice_joins(ex.checker, ex.setpoint, ex.goal)
+    full = make_planner("thetastar", ex.checker).solve(ex.setpoint, ex.goal)
+    assert full.status is PlanStatus.NO_PATH  # what the "no" stands for
+    ex.replan(0.0)
+    ex.replan(1.0)
+    assert ex.status == "unreachable" and ex.timeouts == 2, ex.message
+    plans = [e for e in ex.events if e["kind"] == "plan"]
+    assert [(e["search"], e["flood_joins"], e["lattice_joins"]) for e in plans] == \
+        [("timeout", True, False)] * 2
+    moving = looked()
+    moving.v = 0.5
+    moving.replan(0.0)
+    moving.replan(1.0)
+    assert moving.status == "exploring"
+    assert all("lattice_joins" not in e for e in moving.events if e["kind"] == "plan")
 
 
 def test_a_wall_whose_door_the_ball_cannot_pass_ends_the_flight_unreachable():

@@ -474,6 +474,10 @@ class Explorer:
             chk.segments_free(p[:-1], p[1:], count=False)
             chk.clearance(p)
         chk.connectable(line[0], line[1])
+        if self.planner_name == "thetastar":
+            from ..planners.thetastar import lattice_joins
+
+            lattice_joins(chk, line[0], line[1])
         # once per planner, options and array kinds (the small map's are the live map's)
         make_planner(self.planner_name, self.checker, **self.planner_options).prepare()
         return time.perf_counter() - t0
@@ -582,6 +586,17 @@ class Explorer:
         if res.status.name == "TIMEOUT":
             joined = chk.connectable(here, aim)
             self._plan_note["flood_joins"] = bool(joined)
+            if joined and self.v < BRAKED and self.planner_name == "thetastar":
+                # held, the next search gets twice as long and frames wait on it: the flood
+                # (a cell-centre superset) may join the ends past cells no plan may hold, so
+                # ask the search's own graph (its "no" is the NO_PATH the search would reach
+                # by exhausting). About a quarter second on a test-zone map, against the
+                # 0.6-4.8 s held searches; moving, it would slow every replan (a maze flight
+                # whose searches all ran out of time took 0.57 s a replan and timed out)
+                from ..planners.thetastar import lattice_joins
+
+                joined = lattice_joins(chk, here, aim)
+                self._plan_note["lattice_joins"] = bool(joined)
             if not joined:
                 # out of time, but the goal is cut off: what the search would prove given
                 # seconds (a flood fill proves it in tens of milliseconds)
