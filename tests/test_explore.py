@@ -448,12 +448,13 @@ def test_a_goal_the_search_cannot_rule_out_in_time_is_proved_cut_off():
     ex.replan(0.0)
     assert ex.status == "exploring" and ex.timeouts == 1  # one failed plan is not a proof
     ex.replan(1.0)
-    assert ex.status == "unreachable" and ex.timeouts == 2, ex.message
+    assert ex.status == "unreachable" and ex.timeouts == 1, ex.message
     assert "no path for radius 0.71 m" in ex.message
-    # what decided it, as the events record it: two searches out of time, the flood's "no"
+    # what decided it, as the events record it: a search out of time, then (held) no second
+    # search: the flood's "no" both times
     plans = [e for e in ex.events if e["kind"] == "plan"]
     assert [(e["search"], e["flood_joins"], e["adopted"]) for e in plans] == \
-        [("timeout", False, False)] * 2
+        [("timeout", False, False), ("cut off", False, False)]
     assert ex.events[-1]["kind"] == "end" and ex.events[-1]["message"] == ex.message
 
 
@@ -462,8 +463,9 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     (the door's middle cells lie 0.7 m from the jambs' cells, centre to centre) but no
     lattice node of thetastar lies in it (their centres keep 0.65 m from the jambs), so the
     search could only exhaust. Held (as on PX4 in test zone D, behind 4.8 s searches), the
-    explorer asks lattice_joins after a search out of time, and its "no" ends the flight;
-    moving, it does not ask (0.25 s a call would slow every replan) and flies on."""
+    explorer asks lattice_joins after a search out of time, and before the next, longer,
+    one: its "no" twice ends the flight; moving, it does not ask (0.25 s or more a call
+    would slow every replan) and flies on."""
     truth = OccupancyMap.from_boxes([(5, 5.3, -6, -0.6, 0, 3), (5, 5.3, 0.8, 6, 0, 3)],
                                     resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
 
@@ -483,10 +485,11 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     assert full.status is PlanStatus.NO_PATH  # what the "no" stands for
     ex.replan(0.0)
     ex.replan(1.0)
-    assert ex.status == "unreachable" and ex.timeouts == 2, ex.message
+    assert ex.status == "unreachable" and ex.timeouts == 1, ex.message
     plans = [e for e in ex.events if e["kind"] == "plan"]
     assert [(e["search"], e["flood_joins"], e["lattice_joins"]) for e in plans] == \
-        [("timeout", True, False)] * 2
+        [("timeout", True, False), ("cut off", True, False)]
+    assert "search_s" not in plans[1]  # the second, longer, search was not run
     moving = looked()
     moving.v = 0.5
     moving.replan(0.0)
@@ -508,6 +511,34 @@ def test_a_wall_whose_door_the_ball_cannot_pass_ends_the_flight_unreachable():
     assert status == "unreachable", ex.message
     assert ex.timeouts == 0 or not ex.checker.connectable(ex.setpoint, ex.goal)
     assert ex._ball_free(pos) and pos[0] < 5.0 - 0.71
+
+
+def test_what_keeps_a_plan_from_starting_is_named_as_it_is():
+    """The "no plan can start" ending names what is near: an obstacle the map observed,
+    else vetoed unknown cells (a forward camera that cannot observe a climb vetoes them; a
+    flight on a full-width wall ended calling them "an obstacle 0.729 m away"), else the
+    bounds."""
+    truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
+                                    bounds=[-1, 8, -3, 3, 0, 3])
+    ex = Explorer(truth, (0, 0, 1), (5, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.31)
+    keep = ex.checker.radius + ex.checker.tol
+
+    def hold_at(p):
+        ex.path = np.array([p, p], dtype=np.float64)
+        ex.arc = np.zeros(2)
+        ex.s = 0.0
+
+    hold_at((3.0, 0.0, 1.5))  # unknown all round, far from the start's trusted room
+    assert ex._what_blocks(keep, 0.7).startswith("the map's bounds")
+    shell = np.setdiff1d(ex.live.cells_near_segment(ex.setpoint, ex.setpoint, 0.72),
+                         ex.live.cells_near_segment(ex.setpoint, ex.setpoint, 0.6))
+    assert ex.live.veto(shell) > 0
+    assert not ex.checker.point_free(ex.setpoint, count=False)
+    assert ex._what_blocks(keep, 0.6).startswith("unknown cells 0.600 m away")
+    ex.sense(np.array([5.0, 0.0, 1.5]), rotation(0.0))  # the wall, 1 m ahead of it
+    hold_at((5.4, 0.0, 1.5))
+    assert ex._what_blocks(keep, 0.6).startswith("an obstacle 0.600 m away")
 
 
 def test_the_trusted_room_is_the_layer_of_the_start_not_the_space_above_it():

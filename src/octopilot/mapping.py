@@ -653,6 +653,10 @@ class LiveMap:
         self._update(np.ascontiguousarray(idx))
         return len(idx)
 
+    def is_vetoed(self, cells: np.ndarray) -> np.ndarray:
+        """Whether each cell (flat indices) is vetoed now (:meth:`veto`)."""
+        return self._veto[np.asarray(cells, dtype=np.int64)] != 0
+
     def mark_free(self, cells: np.ndarray) -> None:
         """:meth:`MapBuilder.mark_free` (unknown cells only: the field does not change)."""
         self.builder.mark_free(cells)

@@ -51,7 +51,7 @@ import numpy as np
 
 from .._validate import as_point, as_radius
 from ..errors import FlightError, InputError, PlanningError, VehicleTimeoutError
-from ..occupancy import OccupancyMap
+from ..occupancy import OCCUPIED, OccupancyMap
 
 __all__ = ["Explorer", "ExploreResult", "explore", "fly_offline", "make_sensor", "SENSORS",
            "quaternion_to_enu_rotation"]
@@ -568,39 +568,33 @@ class Explorer:
                 self._retreat()
                 return False
             lead, here = [self.setpoint], out
+        held = self.v < BRAKED
+        lattice = self.planner_name == "thetastar"
+        asked = held and self.timeouts > 0
+        if asked and not self._joins(chk, here, aim, lattice):
+            # held behind a search that ran out of time, the next gets twice as long and
+            # frames wait on it: first ask whether it could find anything at all
+            self._plan_note["search"] = "cut off"
+            return self._no_path(here)
         # held still, a search that ran out of time gets twice as long the next time, up to
         # 16x (4.8 s): hovering costs nothing, and the plan it waits for may need the search
         # to cover most of the map (warehouse flights held for ever at 0.3 s a try)
-        limit = self.time_limit * 2.0 ** (min(self.timeouts, HELD_DOUBLINGS)
-                                          if self.v < BRAKED else 0)
+        limit = self.time_limit * 2.0 ** (min(self.timeouts, HELD_DOUBLINGS) if held else 0)
         try:
             pl = make_planner(self.planner_name, chk, **self.planner_options)
             res = pl.solve(here, aim, seed=int(self.rng.integers(1 << 31)),
                            time_limit=limit)
         except PlanningError as exc:
-            self._plan_note = {"search": "error", "why": str(exc)}
+            self._plan_note.update(search="error", why=str(exc))
             return False
-        self._plan_note = {"search": res.status.value, "limit_s": round(limit, 3),
-                           "search_s": round(float(res.time_s), 4)}
+        self._plan_note.update(search=res.status.value, limit_s=round(limit, 3),
+                               search_s=round(float(res.time_s), 4))
         self.timeouts = self.timeouts + 1 if res.status.name == "TIMEOUT" else 0
-        if res.status.name == "TIMEOUT":
-            joined = chk.connectable(here, aim)
-            self._plan_note["flood_joins"] = bool(joined)
-            if joined and self.v < BRAKED and self.planner_name == "thetastar":
-                # held, the next search gets twice as long and frames wait on it: the flood
-                # (a cell-centre superset) may join the ends past cells no plan may hold, so
-                # ask the search's own graph (its "no" is the NO_PATH the search would reach
-                # by exhausting). About a quarter second on a test-zone map, against the
-                # 0.6-4.8 s held searches; moving, it would slow every replan (a maze flight
-                # whose searches all ran out of time took 0.57 s a replan and timed out)
-                from ..planners.thetastar import lattice_joins
-
-                joined = lattice_joins(chk, here, aim)
-                self._plan_note["lattice_joins"] = bool(joined)
-            if not joined:
-                # out of time, but the goal is cut off: what the search would prove given
-                # seconds (a flood fill proves it in tens of milliseconds)
-                return self._no_path(here)
+        if res.status.name == "TIMEOUT" and not asked and \
+                not self._joins(chk, here, aim, lattice and held):
+            # out of time, but the goal is cut off: what the search would prove given
+            # seconds (a flood fill proves it in tens of milliseconds)
+            return self._no_path(here)
         if res.status.name == "NO_PATH":
             return self._no_path(here)
         if not res:
@@ -614,6 +608,25 @@ class Explorer:
         self.plans.append(self.path.copy())
         self._brake_if_turning(t)
         return True
+
+    def _joins(self, chk: Any, here: np.ndarray, aim: np.ndarray, lattice: bool) -> bool:
+        """Whether a path from ``here`` to ``aim`` may exist (False is a proof, as a search's
+        NO_PATH is), noted in the plan's event: the flood of
+        :meth:`~octopilot.collision.CollisionChecker.connectable` (cell centres by the field;
+        tens of milliseconds), then with ``lattice`` thetastar's own graph
+        (:func:`~octopilot.planners.thetastar.lattice_joins`: the flood is a superset that
+        can join the ends past cells no lattice node holds; on PX4, scenario D held behind
+        4.8 s searches with it joined). The graph's flood takes 0.25-1.8 s on a test-zone
+        map (its cells' levels are classified as it meets them), so only a held vehicle asks
+        it: moving, it slowed every replan of a maze flight to 0.57 s, which then timed out."""
+        joined = bool(chk.connectable(here, aim))
+        self._plan_note["flood_joins"] = joined
+        if joined and lattice:
+            from ..planners.thetastar import lattice_joins
+
+            joined = bool(lattice_joins(chk, here, aim))
+            self._plan_note["lattice_joins"] = joined
+        return joined
 
     def _aim(self, chk: Any) -> np.ndarray | None:
         """Where the next plan ends: the goal when the map leaves it free for the planning
@@ -767,12 +780,13 @@ class Explorer:
                     # is out of reach from here (a start in a corridor narrower than the
                     # planning ball: test zone C)
                     c = float(self.checker.clearance(self.setpoint.reshape(1, 3))[0])
+                    keep = self.checker.radius + self.checker.tol
                     self.status = "unreachable"
+                    what = self._what_blocks(keep, c)
                     self.message = (
-                        f"goal unreachable: no plan can start where the vehicle is (an obstacle "
-                        f"{c:.3f} m away, nearer than the "
-                        f"{self.checker.radius + self.checker.tol:.3f} m a plan keeps, radius "
-                        f"{self.r_plan:g} m) and no observed-free way leads out; stopped at "
+                        f"goal unreachable: no plan can start where the vehicle is ({what}, "
+                        f"nearer than the {keep:.3f} m a plan keeps, radius {self.r_plan:g} m)"
+                        f" and no observed-free way leads out; stopped at "
                         f"{self.setpoint.round(2).tolist()}")
                 else:
                     self.status = "stuck"
@@ -854,6 +868,18 @@ class Explorer:
                     setpoints=len(path))
         self._brake_if_turning(self.t_plan)
         self.retreat_path = self.path
+
+    def _what_blocks(self, within: float, clearance: float) -> str:
+        """What keeps a plan from starting at the setpoint, ``clearance`` metres away: a cell
+        the map observed occupied within ``within``, else vetoed unknown cells (a way the
+        sensor could not observe; the map holds no obstacle there), else the map's bounds."""
+        near = self.live.cells_near_segment(self.setpoint, self.setpoint, within)
+        if (self.live.builder.state[near] == OCCUPIED).any():
+            return f"an obstacle {clearance:.3f} m away"
+        if self.live.is_vetoed(near).any():
+            return (f"unknown cells {clearance:.3f} m away that its sensor could not observe "
+                    f"from here, vetoed; no obstacle observed")
+        return f"the map's bounds {clearance:.3f} m away"
 
     def _veto_unobservable(self, camera: np.ndarray, s_free: float, *,
                            every: bool = False) -> bool:
