@@ -385,8 +385,8 @@ def report(recs: list[dict], maps: dict, sensor: str = "depth") -> None:
               f"frame explore maps {1e3 * t_dec:.1f} ms (our whole frame, casting included: "
               f"{np.median(frames):.1f} ms median)")
     if occ:
-        print(f"built maps: {occ} occupied cells, {100 * one / occ:.1f}% within one cell of an "
-              f"occupied truth cell, {100 * two / occ:.1f}% within two")
+        print(f"built maps: {occ} occupied cells, {occ - one} beyond one cell of an occupied "
+              f"truth cell ({100 * one / occ:.3f}% within one), {occ - two} beyond two")
 
 
 if __name__ == "__main__":

@@ -167,6 +167,54 @@ def test_a_tree_is_read_into_blocks_as_the_dense_reader_reads_it(tmp_path, unkno
     assert (got.table == SOLID).any() and (got.table == FAR).any() == (unknown == "free")
 
 
+@pytest.mark.parametrize("unknown", ["free", "occupied"])
+def test_the_shared_out_painting_paints_what_the_one_walk_paints(tmp_path, unknown):
+    """The tree's subtrees painted in parallel (each into its own mask rows) and the rest
+    after them give every block the state and the mask the single walk gives, whatever
+    depth the subtrees are cut at (1: eight at most; 12: blocks of 16 cells), for .bt
+    files of our writer and of OctoMap (coarse leaves) and an .ot; a list that does not
+    match the tree is refused."""
+    from octopilot._octree_io import read_tree
+    from octopilot._octree_read import walk_nb
+    from octopilot.occupancy import _keys_for_bounds
+    from octopilot.sparse import _block_grid, _paint_parallel_nb, _paint_tree_blocks_nb
+
+    m = OccupancyMap.from_array(_scene(7, shape=(70, 45, 40)), resolution=0.1,
+                                origin=(-3.3, -1.2, -0.4))
+    t = _octomap_tree(m)
+    paths = [m.save(tmp_path / "ours.bt"), tmp_path / "theirs.bt", tmp_path / "theirs.ot"]
+    assert t.writeBinary(os.fsencode(paths[1])) and t.write(os.fsencode(paths[2]))
+    init = unknown == "occupied"
+    for p in paths:
+        tree = read_tree(p)
+        okey0, shape0 = _keys_for_bounds(tree.metric_bounds, tree.resolution,
+                                         max_cells=np.inf)
+        okey, shape = _block_grid(okey0, shape0)
+        nblk = shape // 8
+        want = _paint_tree_blocks_nb(tree.kind, tree.codes, tree.values, okey, nblk, init)
+        assert want[0] == len(tree.codes)
+        mixed = want[1] == 2
+        assert mixed.any() and (want[1] != 2).any()
+        counts = []
+        for split in (1, 3, 6, 9, 12):
+            r = walk_nb(tree.kind, tree.codes, tree.values, np.zeros((1, 1, 1), np.uint8),
+                        np.zeros(3, np.int64), False, split)
+            subs = r[4][:r[5]].copy()
+            counts.append(len(subs))
+            got = _paint_parallel_nb(tree.kind, tree.codes, tree.values, okey, nblk, init,
+                                     subs, split)
+            assert got[0] == want[0], (p, split)
+            np.testing.assert_array_equal(got[1], want[1], err_msg=f"{p} {split}")
+            np.testing.assert_array_equal(got[3][got[2][mixed]], want[3][want[2][mixed]])
+            assert len(got[3]) == mixed.sum()  # rows of blocks that came out uniform dropped
+            if len(subs) > 1:
+                broken = subs.copy()
+                broken[1, 1] += 1  # the second subtree said to end one record later
+                assert _paint_parallel_nb(tree.kind, tree.codes, tree.values, okey, nblk,
+                                          init, broken, split)[0] == -1
+        assert counts == sorted(counts) and counts[0] >= 2 and counts[-1] > counts[0], counts
+
+
 def test_planners_find_on_a_sparse_map_the_paths_they_find_on_the_dense_one():
     m = OccupancyMap.from_boxes([(1.5, 1.7, -3, -0.5, 0, 3), (1.5, 1.7, 0.5, 3, 0, 3),
                                  (3, 3.3, -1, 1, 0, 2)], resolution=0.1,

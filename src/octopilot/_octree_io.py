@@ -277,6 +277,9 @@ class TreeData:
     key_min: np.ndarray  # (3,) int64, lowest key of a leaf
     key_max: np.ndarray  # (3,) int64, one past the highest key of a leaf
     comments: tuple[str, ...] = ()  # the header's comment lines (after the first line)
+    #: (n, 6) int64, the subtrees at :data:`~._octree_read.SPLIT_DEPTH` (see
+    #: :func:`~._octree_read.walk_nb`): what the sparse map's painting shares out
+    subtrees: np.ndarray | None = None
 
     @property
     def metric_bounds(self) -> np.ndarray:
@@ -298,11 +301,13 @@ def read_tree(path: str | os.PathLike[str]) -> TreeData:
     if kind == 1:
         values = np.ascontiguousarray(values)
     dummy = np.zeros((1, 1, 1), dtype=np.uint8)
-    used, leaves, kmin, kmax = walk_nb(kind, codes, values, dummy, np.zeros(3, np.int64), False)
+    used, leaves, kmin, kmax, subs, nsub = walk_nb(kind, codes, values, dummy,
+                                                   np.zeros(3, np.int64), False)
     if used != n or leaves == 0:
         raise MapFormatError(f"{p}: corrupt {h.kind}: its tree data does not decode to a tree "
                              f"({n} records, {max(used, 0)} read, {leaves} leaves)")
-    return TreeData(p, kind, h.resolution, codes, values, int(leaves), kmin, kmax, h.comments)
+    return TreeData(p, kind, h.resolution, codes, values, int(leaves), kmin, kmax, h.comments,
+                    subs[:nsub].copy())
 
 
 def paint_tree(tree: TreeData, state: np.ndarray, origin_key: np.ndarray) -> None:

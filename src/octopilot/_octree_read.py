@@ -26,7 +26,7 @@ import numba as nb
 import numpy as np
 
 __all__ = ["bt_records", "ot_records", "walk_nb", "walk_py", "tree_extent_nb", "FREE_CODE",
-           "OCC_CODE"]
+           "OCC_CODE", "SPLIT_DEPTH", "BLOCK_DEPTH"]
 
 TREE_DEPTH = 16
 #: what the walk paints (the map's FREE and OCCUPIED)
@@ -81,15 +81,37 @@ def tree_extent_nb(body, kind, children, inner):  # pragma: no cover - compiled
     return -1, nodes, pending
 
 
+#: the depth of the subtrees :func:`walk_nb` lists (nodes of 1024 cells a side): a 1 km world
+#: at 0.2 m holds a few dozen, which the sparse map's painting shares out to the threads
+SPLIT_DEPTH = 6
+#: the depth of a sparse map's block (8**3 cells)
+BLOCK_DEPTH = TREE_DEPTH - 3
+
+
 @nb.njit(cache=True)
-def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - compiled
+def _grown(subs):  # pragma: no cover - compiled
+    out = np.zeros((2 * subs.shape[0], subs.shape[1]), np.int64)
+    out[:subs.shape[0]] = subs
+    return out
+
+
+@nb.njit(cache=True)
+def walk_nb(kind, codes, values, state, okey, paint, split=SPLIT_DEPTH
+            ):  # pragma: no cover - compiled
     """Walk the records; paint leaves into ``state`` (grid cell 0 at key ``okey``) when
     ``paint``, else only measure. ``kind`` 0 ``.bt``, 1 ``.ot``.
 
-    Returns ``(records used, leaves, kmin (3,), kmax (3,))``: ``kmax`` exclusive keys; -1
-    records when the data ends before the tree does.
+    Returns ``(records used, leaves, kmin (3,), kmax (3,), subtrees, count)``: ``kmax``
+    exclusive keys; -1 records when the data ends before the tree does. ``subtrees`` lists,
+    in walk order, the ``count`` nodes with children at depth ``split`` (1 .. 12), a row
+    each: its record, the record after its subtree, its key (3), and how many nodes with
+    children its subtree holds at a block's depth (:data:`BLOCK_DEPTH`: a block's mask at
+    most each; see :func:`~octopilot.sparse._paint_parallel_nb`).
     """
     # scalar loops, not np.full / slice assignment: a quarter of this kernel's cold compile
+    subs = np.zeros((64, 6), np.int64)
+    nsub = 0
+    cur = -1  # the row of the subtree being walked
     n = codes.shape[0]
     kmin = np.empty(3, dtype=np.int64)
     kmax = np.empty(3, dtype=np.int64)
@@ -103,7 +125,7 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
     nx, ny, nz = state.shape
     leaves = 0
     if n == 0:
-        return -1, 0, kmin, kmax
+        return -1, 0, kmin, kmax, subs, 0
     pos = 1
     if kind == 1 and codes[0] == 0:  # an .ot root without children: one leaf, everything
         leaves = 1
@@ -116,13 +138,15 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
                 for b in range(ny):
                     for c in range(nz):
                         state[a, b, c] = v
-        return 1, leaves, kmin, kmax
+        return 1, leaves, kmin, kmax, subs, 0
     sp = 0
     bits[0] = codes[0]
     nxt[0] = 0
     while sp >= 0:
         i = nxt[sp]
         if i == 8:
+            if sp == split:
+                subs[cur, 1] = pos
             sp -= 1
             continue
         nxt[sp] = i + 1
@@ -140,7 +164,7 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
         if kind == 0:
             if code == 3:
                 if pos >= n or sp + 1 >= TREE_DEPTH:  # data ends / a node below the finest
-                    return -1, leaves, kmin, kmax
+                    return -1, leaves, kmin, kmax, subs, nsub
                 if sp + 2 == TREE_DEPTH:
                     # the child's children are cells: its record says all of them at once
                     # (most records of a fine map are these; no stack push and pop for them)
@@ -151,7 +175,7 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
                         if cc == 0:
                             continue
                         if cc == 3:
-                            return -1, leaves, kmin, kmax  # a node below the finest
+                            return -1, leaves, kmin, kmax, subs, nsub  # below the finest
                         leaves += 1
                         qx = cx + (c & 1)
                         qy = cy + ((c >> 1) & 1)
@@ -168,6 +192,8 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
                                 state[a, b, d] = OCC_CODE if cc == 2 else FREE_CODE
                     continue
                 sp += 1
+                if sp == split or sp == BLOCK_DEPTH:
+                    cur, nsub, subs = _listed(subs, cur, nsub, sp == split, pos, cx, cy, cz)
                 keys[sp, 0] = cx
                 keys[sp, 1] = cy
                 keys[sp, 2] = cz
@@ -178,12 +204,15 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
             leaf_value = OCC_CODE if code == 2 else FREE_CODE
         else:
             if pos >= n:
-                return -1, leaves, kmin, kmax
+                return -1, leaves, kmin, kmax, subs, nsub
             mask = codes[pos]
             val = values[pos]
             pos += 1
             if mask != 0 and sp + 1 < TREE_DEPTH:
                 sp += 1
+                if sp == split or sp == BLOCK_DEPTH:
+                    cur, nsub, subs = _listed(subs, cur, nsub, sp == split, pos - 1, cx, cy,
+                                              cz)
                 keys[sp, 0] = cx
                 keys[sp, 1] = cy
                 keys[sp, 2] = cz
@@ -209,7 +238,24 @@ def walk_nb(kind, codes, values, state, okey, paint):  # pragma: no cover - comp
                 for b in range(y0, y1):
                     for c in range(z0, z1):
                         state[a, b, c] = leaf_value
-    return pos, leaves, kmin, kmax
+    return pos, leaves, kmin, kmax, subs, nsub
+
+
+@nb.njit(cache=True)
+def _listed(subs, cur, nsub, start, rec, cx, cy, cz):  # pragma: no cover - compiled
+    """:func:`walk_nb`'s subtree list met a node: one at the split depth (``start``) opens a
+    row (record ``rec``, key ``c``), one at a block's depth counts in the open row."""
+    if not start:
+        if cur >= 0:
+            subs[cur, 5] += 1
+        return cur, nsub, subs
+    if nsub == subs.shape[0]:
+        subs = _grown(subs)
+    subs[nsub, 0] = rec
+    subs[nsub, 2] = cx
+    subs[nsub, 3] = cy
+    subs[nsub, 4] = cz
+    return nsub, nsub + 1, subs
 
 
 def walk_py(kind: int, codes: np.ndarray, values: np.ndarray, state: np.ndarray,

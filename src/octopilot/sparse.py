@@ -44,6 +44,7 @@ from numba.cpython.unsafe.numbers import leading_zeros, trailing_zeros
 from ._geom import BLOCK, FAR, SOLID
 from ._jit import helper
 from ._octree_io import KEY_CENTER, TREE_DEPTH, TreeData, read_tree
+from ._octree_read import SPLIT_DEPTH
 from ._threads import physical_memory
 from ._validate import as_bounds, as_point, as_points, as_positive
 from .errors import InputError
@@ -280,6 +281,236 @@ def _paint_tree_blocks_nb(kind, codes, values, okey, nblk, init_blocked
         elif allb == ~np.uint64(0):
             state[blk] = FULL
     return pos, state, slot, masks[:used].copy()
+
+
+@helper
+def _row_of(state, slot, masks, rows, blk, row, row_end):
+    """``(mask row, next row)``: block ``blk``'s row of ``masks``, taken from ``row`` (filled
+    as the block's uniform state) if it has none yet; ``(-1, row)`` past ``row_end``."""
+    s = slot[blk]
+    if s >= 0:
+        return s, row
+    if row >= row_end:
+        return -1, row
+    fill = ~np.uint64(0) if state[blk] == FULL else np.uint64(0)
+    for a in range(8):
+        masks[row, a] = fill
+    slot[blk] = row
+    rows[row] = blk
+    state[blk] = MIXED
+    return row, row + 1
+
+
+@nb.njit(cache=True, nogil=True)
+def _paint_walk_nb(kind, codes, values, okey, nblk, init_blocked, state, slot, masks, rows,
+                   row0, row_end, rec0, depth0, key0, skip, split
+                   ):  # pragma: no cover - compiled
+    """Paint into blocks (as :func:`_paint_tree_blocks_nb` does) the leaves of the subtree
+    of the node at depth ``depth0`` >= 1 whose record is ``rec0`` and key ``key0`` (absolute),
+    its blocks' masks taken from rows ``row0 .. row_end - 1``; or, ``depth0`` 0, the whole
+    tree but the subtrees ``skip`` lists (:func:`~octopilot._octree_read.walk_nb`'s rows,
+    at depth ``split``, met in its order). Returns ``(record after, next row)``; -1 records
+    where the tree does not match its list or is cut short."""
+    nby, nbz = nblk[1], nblk[2]
+    gx, gy, gz = nblk[0] * BLOCK, nby * BLOCK, nbz * BLOCK
+    n = codes.shape[0]
+    keys = np.zeros((TREE_DEPTH + 1, 3), np.int64)
+    bits = np.zeros(TREE_DEPTH + 1, np.uint32)
+    nxt = np.zeros(TREE_DEPTH + 1, np.int64)
+    row = row0
+    if rec0 >= n:
+        return -1, row
+    sp = depth0
+    for a in range(3):
+        keys[sp, a] = key0[a]
+    bits[sp] = codes[rec0]
+    pos = rec0 + 1
+    k = 0
+    top = depth0 == 0
+    while sp >= depth0:
+        i = nxt[sp]
+        if i == 8:
+            sp -= 1
+            continue
+        nxt[sp] = i + 1
+        if kind == 0:
+            code = (bits[sp] >> (2 * i)) & 3
+        else:
+            code = 3 if (bits[sp] >> i) & 1 else 0
+        if code == 0:
+            continue
+        half = np.int64(1) << (TREE_DEPTH - 1 - sp)
+        cx = keys[sp, 0] + (i & 1) * half - okey[0]
+        cy = keys[sp, 1] + ((i >> 1) & 1) * half - okey[1]
+        cz = keys[sp, 2] + ((i >> 2) & 1) * half - okey[2]
+        if kind == 0:
+            if code == 3:
+                if pos >= n or sp + 1 >= TREE_DEPTH:
+                    return -1, row
+                if top and sp + 1 == split:  # a listed subtree: painted on its own
+                    if k >= skip.shape[0] or skip[k, 0] != pos:
+                        return -1, row
+                    pos = skip[k, 1]
+                    k += 1
+                    continue
+                if sp + 2 == TREE_DEPTH:
+                    rec = codes[pos]
+                    pos += 1
+                    if (rec >> 1) & rec & 0x5555:
+                        return -1, row
+                    want = 1 if init_blocked else 2
+                    m8 = 0
+                    for c in range(8):
+                        if ((rec >> (2 * c)) & 3) == want:
+                            m8 |= 1 << c
+                    if m8 == 0 or cx < 0 or cy < 0 or cz < 0 or cx >= gx or cy >= gy \
+                            or cz >= gz:
+                        continue
+                    blk = ((cx // BLOCK) * nby + cy // BLOCK) * nbz + cz // BLOCK
+                    s, row = _row_of(state, slot, masks, rows, blk, row, row_end)
+                    if s < 0:
+                        return -1, row
+                    x0, y0, z0 = cx % BLOCK, cy % BLOCK, cz % BLOCK
+                    for c in range(8):
+                        if (m8 >> c) & 1:
+                            bit = np.uint64(1) << np.uint64((y0 + ((c >> 1) & 1)) * 8 + z0
+                                                            + ((c >> 2) & 1))
+                            if init_blocked:
+                                masks[s, x0 + (c & 1)] &= ~bit
+                            else:
+                                masks[s, x0 + (c & 1)] |= bit
+                    continue
+                sp += 1
+                keys[sp, 0] = cx + okey[0]
+                keys[sp, 1] = cy + okey[1]
+                keys[sp, 2] = cz + okey[2]
+                bits[sp] = codes[pos]
+                nxt[sp] = 0
+                pos += 1
+                continue
+            occ = code == 2
+        else:
+            if pos >= n:
+                return -1, row
+            mask = codes[pos]
+            val = values[pos]
+            pos += 1
+            if mask != 0 and sp + 1 < TREE_DEPTH:
+                if top and sp + 1 == split:
+                    if k >= skip.shape[0] or skip[k, 0] != pos - 1:
+                        return -1, row
+                    pos = skip[k, 1]
+                    k += 1
+                    continue
+                sp += 1
+                keys[sp, 0] = cx + okey[0]
+                keys[sp, 1] = cy + okey[1]
+                keys[sp, 2] = cz + okey[2]
+                bits[sp] = mask
+                nxt[sp] = 0
+                continue
+            occ = val >= 0.0
+        if occ == init_blocked:
+            continue
+        x0, y0, z0 = max(cx, 0), max(cy, 0), max(cz, 0)
+        x1, y1, z1 = min(cx + half, gx), min(cy + half, gy), min(cz + half, gz)
+        if x0 >= x1 or y0 >= y1 or z0 >= z1:
+            continue
+        if half >= BLOCK:
+            v = FULL if occ else EMPTY
+            for a in range(x0 // BLOCK, x1 // BLOCK):
+                for b in range(y0 // BLOCK, y1 // BLOCK):
+                    for c in range(z0 // BLOCK, z1 // BLOCK):
+                        state[(a * nby + b) * nbz + c] = v
+            continue
+        blk = ((x0 // BLOCK) * nby + y0 // BLOCK) * nbz + z0 // BLOCK
+        s, row = _row_of(state, slot, masks, rows, blk, row, row_end)
+        if s < 0:
+            return -1, row
+        for a in range(x0 % BLOCK, x0 % BLOCK + (x1 - x0)):
+            for b in range(y0 % BLOCK, y0 % BLOCK + (y1 - y0)):
+                for c in range(z0 % BLOCK, z0 % BLOCK + (z1 - z0)):
+                    bit = np.uint64(1) << np.uint64(b * 8 + c)
+                    if occ:
+                        masks[s, a] |= bit
+                    else:
+                        masks[s, a] &= ~bit
+    if top and k != skip.shape[0]:
+        return -1, row
+    return pos, row
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def _paint_parallel_nb(kind, codes, values, okey, nblk, init_blocked, subs, split
+                       ):  # pragma: no cover - compiled
+    """:func:`_paint_tree_blocks_nb` with the work shared out: the subtrees ``subs`` lists
+    (:func:`~octopilot._octree_read.walk_nb`'s, at depth ``split`` <= 12: each covers whole
+    blocks, so no two write the same block) are painted in parallel, each into its own rows
+    of the masks (as many as its nodes at a block's depth: a mask at most each), then the
+    rest of the tree (leaves above ``split``: whole blocks). Masks that came out uniform
+    make their block uniform; the others are packed into rows in walk order. Returns
+    ``(records used, state, slot, masks)`` as that kernel does (-1: the tree does not
+    match its list)."""
+    nb_all = nblk[0] * nblk[1] * nblk[2]
+    state = np.full(nb_all, FULL if init_blocked else EMPTY, np.int8)
+    slot = np.full(nb_all, -1, np.int32)
+    m = subs.shape[0]
+    base = np.zeros(m + 1, np.int64)
+    for k in range(m):
+        base[k + 1] = base[k] + subs[k, 5]
+    total = base[m]
+    masks = np.empty((total, 8), np.uint64)
+    rows = np.full(total, -1, np.int64)
+    ok = np.zeros(m, np.bool_)
+    for k in nb.prange(m):
+        e, _ = _paint_walk_nb(kind, codes, values, okey, nblk, init_blocked, state, slot,
+                              masks, rows, base[k], base[k + 1], subs[k, 0], split,
+                              subs[k, 2:5], subs[:0], split)
+        ok[k] = e == subs[k, 1]
+    n = codes.shape[0]
+    root_leaf = kind == 1 and n > 0 and codes[0] == 0
+    used = -1
+    if root_leaf:
+        used = 1
+        state[:] = FULL if values[0] >= 0.0 else EMPTY
+    elif n > 0:
+        used, _ = _paint_walk_nb(kind, codes, values, okey, nblk, init_blocked, state, slot,
+                                 masks, rows, total, total, 0, 0, np.zeros(3, np.int64),
+                                 subs, split)
+    for k in range(m):
+        if not ok[k]:
+            used = -1
+    keep = np.zeros(total, np.bool_)
+    for r in nb.prange(total):
+        blk = rows[r]
+        if blk < 0:
+            continue
+        anyb = np.uint64(0)
+        allb = ~np.uint64(0)
+        for a in range(8):
+            anyb |= masks[r, a]
+            allb &= masks[r, a]
+        if anyb == 0:
+            state[blk] = EMPTY
+        elif allb == ~np.uint64(0):
+            state[blk] = FULL
+        else:
+            keep[r] = True
+    kept = 0
+    for r in range(total):
+        if keep[r]:
+            kept += 1
+    out = np.empty((kept, 8), np.uint64)
+    j = 0
+    for r in range(total):
+        if keep[r]:
+            for a in range(8):
+                out[j, a] = masks[r, a]
+            slot[rows[r]] = j
+            j += 1
+        elif rows[r] >= 0:
+            slot[rows[r]] = -1
+    return used, state, slot, out
 
 
 # -- pages ------------------------------------------------------------------------------------
@@ -631,8 +862,13 @@ class SparseMap:
         nblk = shape // BLOCK
         _check_memory(float(np.prod(nblk.astype(np.float64))), res, b)
         init = unknown == "occupied"
-        used, state, slot, masks = _paint_tree_blocks_nb(
-            tree.kind, tree.codes, tree.values, okey, nblk, init)
+        if tree.subtrees is None:
+            used, state, slot, masks = _paint_tree_blocks_nb(
+                tree.kind, tree.codes, tree.values, okey, nblk, init)
+        else:  # the subtrees the file's check listed, shared out to the threads
+            used, state, slot, masks = _paint_parallel_nb(
+                tree.kind, tree.codes, tree.values, okey, nblk, init, tree.subtrees,
+                SPLIT_DEPTH)
         if used < 0:
             raise MapFormatError(f"{tree.path}: corrupt tree data (it ends inside the tree)")
         timings["blocks"] = time.perf_counter() - t
