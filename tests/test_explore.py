@@ -464,7 +464,7 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     lattice node of thetastar lies in it (their centres keep 0.65 m from the jambs), so the
     search could only exhaust. Held (as on PX4 in test zone D, behind 4.8 s searches), the
     explorer asks lattice_joins after a search out of time, and before the next, longer,
-    one: its "no" twice ends the flight; moving, it does not ask (0.25 s or more a call
+    one: its "no" twice ends the flight; moving, it does not ask (0.08-1.8 s a call
     would slow every replan) and flies on."""
     truth = OccupancyMap.from_boxes([(5, 5.3, -6, -0.6, 0, 3), (5, 5.3, 0.8, 6, 0, 3)],
                                     resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])

@@ -168,16 +168,16 @@ def test_a_tree_is_read_into_blocks_as_the_dense_reader_reads_it(tmp_path, unkno
 
 
 @pytest.mark.parametrize("unknown", ["free", "occupied"])
-def test_the_shared_out_painting_paints_what_the_one_walk_paints(tmp_path, unknown):
+def test_the_shared_out_painting_paints_what_the_dense_reader_reads(tmp_path, unknown):
     """The tree's subtrees painted in parallel (each into its own mask rows) and the rest
-    after them give every block the state and the mask the single walk gives, whatever
-    depth the subtrees are cut at (1: eight at most; 12: blocks of 16 cells), for .bt
-    files of our writer and of OctoMap (coarse leaves) and an .ot; a list that does not
-    match the tree is refused."""
+    after them give every block the state and the mask that the dense map of the same file
+    gives (its slow twin), whatever depth the subtrees are cut at (1: eight at most; 12:
+    blocks of 16 cells), for .bt files of our writer and of OctoMap (coarse leaves) and an
+    .ot; a list that does not match the tree is refused."""
     from octopilot._octree_io import read_tree
     from octopilot._octree_read import walk_nb
     from octopilot.occupancy import _keys_for_bounds
-    from octopilot.sparse import _block_grid, _paint_parallel_nb, _paint_tree_blocks_nb
+    from octopilot.sparse import _block_grid, _blocks_from_grid_nb, _paint_parallel_nb
 
     m = OccupancyMap.from_array(_scene(7, shape=(70, 45, 40)), resolution=0.1,
                                 origin=(-3.3, -1.2, -0.4))
@@ -191,10 +191,12 @@ def test_the_shared_out_painting_paints_what_the_one_walk_paints(tmp_path, unkno
                                          max_cells=np.inf)
         okey, shape = _block_grid(okey0, shape0)
         nblk = shape // 8
-        want = _paint_tree_blocks_nb(tree.kind, tree.codes, tree.values, okey, nblk, init)
-        assert want[0] == len(tree.codes)
-        mixed = want[1] == 2
-        assert mixed.any() and (want[1] != 2).any()
+        dense = OccupancyMap.from_octomap(p, unknown=unknown)
+        assert np.all(dense.origin_key == okey0)
+        want = _blocks_from_grid_nb(np.ascontiguousarray(dense.blocked),
+                                    dense.origin_key - okey, nblk, dense.outside_blocked)
+        mixed = want[0] == 2
+        assert mixed.any() and (want[0] != 2).any()
         counts = []
         for split in (1, 3, 6, 9, 12):
             r = walk_nb(tree.kind, tree.codes, tree.values, np.zeros((1, 1, 1), np.uint8),
@@ -203,9 +205,9 @@ def test_the_shared_out_painting_paints_what_the_one_walk_paints(tmp_path, unkno
             counts.append(len(subs))
             got = _paint_parallel_nb(tree.kind, tree.codes, tree.values, okey, nblk, init,
                                      subs, split)
-            assert got[0] == want[0], (p, split)
-            np.testing.assert_array_equal(got[1], want[1], err_msg=f"{p} {split}")
-            np.testing.assert_array_equal(got[3][got[2][mixed]], want[3][want[2][mixed]])
+            assert got[0] == len(tree.codes), (p, split)
+            np.testing.assert_array_equal(got[1], want[0], err_msg=f"{p} {split}")
+            np.testing.assert_array_equal(got[3][got[2][mixed]], want[2][want[1][mixed]])
             assert len(got[3]) == mixed.sum()  # rows of blocks that came out uniform dropped
             if len(subs) > 1:
                 broken = subs.copy()

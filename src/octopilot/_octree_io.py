@@ -276,10 +276,10 @@ class TreeData:
     leaves: int
     key_min: np.ndarray  # (3,) int64, lowest key of a leaf
     key_max: np.ndarray  # (3,) int64, one past the highest key of a leaf
-    comments: tuple[str, ...] = ()  # the header's comment lines (after the first line)
     #: (n, 6) int64, the subtrees at :data:`~._octree_read.SPLIT_DEPTH` (see
     #: :func:`~._octree_read.walk_nb`): what the sparse map's painting shares out
-    subtrees: np.ndarray | None = None
+    subtrees: np.ndarray
+    comments: tuple[str, ...] = ()  # the header's comment lines (after the first line)
 
     @property
     def metric_bounds(self) -> np.ndarray:
@@ -306,8 +306,8 @@ def read_tree(path: str | os.PathLike[str]) -> TreeData:
     if used != n or leaves == 0:
         raise MapFormatError(f"{p}: corrupt {h.kind}: its tree data does not decode to a tree "
                              f"({n} records, {max(used, 0)} read, {leaves} leaves)")
-    return TreeData(p, kind, h.resolution, codes, values, int(leaves), kmin, kmax, h.comments,
-                    subs[:nsub].copy())
+    return TreeData(p, kind, h.resolution, codes, values, int(leaves), kmin, kmax,
+                    subs[:nsub].copy(), h.comments)
 
 
 def paint_tree(tree: TreeData, state: np.ndarray, origin_key: np.ndarray) -> None:

@@ -143,146 +143,6 @@ def _blocks_from_grid_nb(blocked, off, nblk, pad_blocked):  # pragma: no cover -
 
 # -- blocks from a tree's bytes ---------------------------------------------------------------
 
-@nb.njit(cache=True, nogil=True)
-def _paint_tree_blocks_nb(kind, codes, values, okey, nblk, init_blocked
-                          ):  # pragma: no cover - compiled
-    """Walk an OctoMap tree's records (as :func:`~octopilot._octree_read.walk_nb`) and paint
-    its leaves into blocks: a leaf of a block or more sets whole blocks, a smaller one bits of
-    its block's mask. Blocks start ``init_blocked`` (the unknown policy); only leaves that
-    change that are painted (free leaves on an unknown-is-occupied map, else occupied ones).
-    Returns ``(records used, state, slot, masks)``; -1 records when the tree is cut short."""
-    nbx, nby, nbz = nblk[0], nblk[1], nblk[2]
-    nb_all = nbx * nby * nbz
-    state = np.full(nb_all, FULL if init_blocked else EMPTY, np.int8)
-    slot = np.full(nb_all, -1, np.int32)
-    masks = np.zeros((1024, 8), np.uint64)
-    used = 0
-    gx, gy, gz = nbx * BLOCK, nby * BLOCK, nbz * BLOCK
-    n = codes.shape[0]
-    keys = np.zeros((TREE_DEPTH + 1, 3), np.int64)
-    bits = np.zeros(TREE_DEPTH + 1, np.uint32)
-    nxt = np.zeros(TREE_DEPTH + 1, np.int64)
-    if n == 0:
-        return -1, state, slot, masks[:0].copy()
-    pos = 1
-    sp = 0
-    bits[0] = codes[0]
-    root_leaf = kind == 1 and codes[0] == 0
-    while sp >= 0 and not root_leaf:
-        i = nxt[sp]
-        if i == 8:
-            sp -= 1
-            continue
-        nxt[sp] = i + 1
-        if kind == 0:
-            code = (bits[sp] >> (2 * i)) & 3
-        else:
-            code = 3 if (bits[sp] >> i) & 1 else 0
-        if code == 0:
-            continue
-        half = np.int64(1) << (TREE_DEPTH - 1 - sp)
-        cx = keys[sp, 0] + (i & 1) * half - okey[0]
-        cy = keys[sp, 1] + ((i >> 1) & 1) * half - okey[1]
-        cz = keys[sp, 2] + ((i >> 2) & 1) * half - okey[2]
-        if kind == 0:
-            if code == 3:
-                if pos >= n or sp + 1 >= TREE_DEPTH:
-                    return -1, state, slot, masks[:used].copy()
-                if sp + 2 == TREE_DEPTH:
-                    # the child's children are cells, all in one block: its record paints
-                    # them at once (most records of a fine map are these)
-                    rec = codes[pos]
-                    pos += 1
-                    if (rec >> 1) & rec & 0x5555:
-                        return -1, state, slot, masks[:used].copy()
-                    want = 1 if init_blocked else 2  # the child code that changes the block
-                    m8 = 0
-                    for c in range(8):
-                        if ((rec >> (2 * c)) & 3) == want:
-                            m8 |= 1 << c
-                    if m8 == 0 or cx < 0 or cy < 0 or cz < 0 or cx >= gx or cy >= gy \
-                            or cz >= gz:
-                        continue
-                    blk = ((cx // BLOCK) * nby + cy // BLOCK) * nbz + cz // BLOCK
-                    s, masks, used = _mask_of(state, slot, masks, used, blk)
-                    x0, y0, z0 = cx % BLOCK, cy % BLOCK, cz % BLOCK
-                    for c in range(8):
-                        if (m8 >> c) & 1:
-                            bit = np.uint64(1) << np.uint64((y0 + ((c >> 1) & 1)) * 8 + z0
-                                                            + ((c >> 2) & 1))
-                            if init_blocked:
-                                masks[s, x0 + (c & 1)] &= ~bit
-                            else:
-                                masks[s, x0 + (c & 1)] |= bit
-                    continue
-                sp += 1
-                keys[sp, 0] = cx + okey[0]
-                keys[sp, 1] = cy + okey[1]
-                keys[sp, 2] = cz + okey[2]
-                bits[sp] = codes[pos]
-                nxt[sp] = 0
-                pos += 1
-                continue
-            occ = code == 2
-        else:
-            if pos >= n:
-                return -1, state, slot, masks[:used].copy()
-            mask = codes[pos]
-            val = values[pos]
-            pos += 1
-            if mask != 0 and sp + 1 < TREE_DEPTH:
-                sp += 1
-                keys[sp, 0] = cx + okey[0]
-                keys[sp, 1] = cy + okey[1]
-                keys[sp, 2] = cz + okey[2]
-                bits[sp] = mask
-                nxt[sp] = 0
-                continue
-            occ = val >= 0.0
-        if occ == init_blocked:
-            continue  # the block already holds what this leaf says
-        # clip the leaf to the grid
-        x0, y0, z0 = max(cx, 0), max(cy, 0), max(cz, 0)
-        x1, y1, z1 = min(cx + half, gx), min(cy + half, gy), min(cz + half, gz)
-        if x0 >= x1 or y0 >= y1 or z0 >= z1:
-            continue
-        if half >= BLOCK:
-            v = FULL if occ else EMPTY
-            for a in range(x0 // BLOCK, x1 // BLOCK):
-                for b in range(y0 // BLOCK, y1 // BLOCK):
-                    for c in range(z0 // BLOCK, z1 // BLOCK):
-                        state[(a * nby + b) * nbz + c] = v
-            continue
-        blk = ((x0 // BLOCK) * nby + y0 // BLOCK) * nbz + z0 // BLOCK
-        s, masks, used = _mask_of(state, slot, masks, used, blk)
-        for a in range(x0 % BLOCK, x0 % BLOCK + (x1 - x0)):
-            for b in range(y0 % BLOCK, y0 % BLOCK + (y1 - y0)):
-                for c in range(z0 % BLOCK, z0 % BLOCK + (z1 - z0)):
-                    bit = np.uint64(1) << np.uint64(b * 8 + c)
-                    if occ:
-                        masks[s, a] |= bit
-                    else:
-                        masks[s, a] &= ~bit
-    if root_leaf:
-        v = FULL if values[0] >= 0.0 else EMPTY
-        state[:] = v
-    # a mask the leaves filled or emptied is a uniform block
-    for blk in range(nb_all):
-        s = slot[blk]
-        if s < 0:
-            continue
-        anyb = np.uint64(0)
-        allb = ~np.uint64(0)
-        for a in range(8):
-            anyb |= masks[s, a]
-            allb &= masks[s, a]
-        if anyb == 0:
-            state[blk] = EMPTY
-        elif allb == ~np.uint64(0):
-            state[blk] = FULL
-    return pos, state, slot, masks[:used].copy()
-
-
 @helper
 def _row_of(state, slot, masks, rows, blk, row, row_end):
     """``(mask row, next row)``: block ``blk``'s row of ``masks``, taken from ``row`` (filled
@@ -305,12 +165,17 @@ def _row_of(state, slot, masks, rows, blk, row, row_end):
 def _paint_walk_nb(kind, codes, values, okey, nblk, init_blocked, state, slot, masks, rows,
                    row0, row_end, rec0, depth0, key0, skip, split
                    ):  # pragma: no cover - compiled
-    """Paint into blocks (as :func:`_paint_tree_blocks_nb` does) the leaves of the subtree
-    of the node at depth ``depth0`` >= 1 whose record is ``rec0`` and key ``key0`` (absolute),
-    its blocks' masks taken from rows ``row0 .. row_end - 1``; or, ``depth0`` 0, the whole
-    tree but the subtrees ``skip`` lists (:func:`~octopilot._octree_read.walk_nb`'s rows,
-    at depth ``split``, met in its order). Returns ``(record after, next row)``; -1 records
-    where the tree does not match its list or is cut short."""
+    """Walk an OctoMap tree's records (as :func:`~octopilot._octree_read.walk_nb`) and paint
+    its leaves into blocks: a leaf of a block or more sets whole blocks, a smaller one bits
+    of its block's mask. Blocks start ``init_blocked`` (the unknown policy); only leaves that
+    change that are painted (free leaves on an unknown-is-occupied map, else occupied ones);
+    records whose children are cells are painted at once (most records of a fine map are
+    these). What is walked: the subtree of the node at depth ``depth0`` >= 1 whose record is
+    ``rec0`` and key ``key0`` (absolute), its blocks' masks taken from rows ``row0 ..
+    row_end - 1``; or, ``depth0`` 0, the whole tree but the subtrees ``skip`` lists
+    (:func:`~octopilot._octree_read.walk_nb`'s rows, at depth ``split``, met in its order).
+    Returns ``(record after, next row)``; -1 records where the tree does not match its list
+    or is cut short."""
     nby, nbz = nblk[1], nblk[2]
     gx, gy, gz = nblk[0] * BLOCK, nby * BLOCK, nbz * BLOCK
     n = codes.shape[0]
@@ -443,14 +308,16 @@ def _paint_walk_nb(kind, codes, values, okey, nblk, init_blocked, state, slot, m
 @nb.njit(cache=True, nogil=True, parallel=True)
 def _paint_parallel_nb(kind, codes, values, okey, nblk, init_blocked, subs, split
                        ):  # pragma: no cover - compiled
-    """:func:`_paint_tree_blocks_nb` with the work shared out: the subtrees ``subs`` lists
-    (:func:`~octopilot._octree_read.walk_nb`'s, at depth ``split`` <= 12: each covers whole
-    blocks, so no two write the same block) are painted in parallel, each into its own rows
-    of the masks (as many as its nodes at a block's depth: a mask at most each), then the
-    rest of the tree (leaves above ``split``: whole blocks). Masks that came out uniform
-    make their block uniform; the others are packed into rows in walk order. Returns
-    ``(records used, state, slot, masks)`` as that kernel does (-1: the tree does not
-    match its list)."""
+    """A tree's leaves painted into blocks (:func:`_paint_walk_nb`), the work shared out:
+    the subtrees ``subs`` lists (:func:`~octopilot._octree_read.walk_nb`'s, at depth
+    ``split`` <= 12: each covers whole blocks, so no two write the same block) are painted
+    in parallel, each into its own rows of the masks (as many as its nodes at a block's
+    depth: a mask at most each), then the rest of the tree (leaves above ``split``: whole
+    blocks). Masks that came out uniform make their block uniform; the others are packed
+    into rows in walk order. Returns ``(records used, state, slot, masks)``: per block its
+    state and mask row (-1 none), the masks (n, 8) uint64 (bit ``y * 8 + z`` of word ``x``);
+    -1 records where the tree does not match its list. The slow twin is the dense map's
+    :func:`_blocks_from_grid_nb` on the same file (the tests compare them)."""
     nb_all = nblk[0] * nblk[1] * nblk[2]
     state = np.full(nb_all, FULL if init_blocked else EMPTY, np.int8)
     slot = np.full(nb_all, -1, np.int32)
@@ -862,13 +729,9 @@ class SparseMap:
         nblk = shape // BLOCK
         _check_memory(float(np.prod(nblk.astype(np.float64))), res, b)
         init = unknown == "occupied"
-        if tree.subtrees is None:
-            used, state, slot, masks = _paint_tree_blocks_nb(
-                tree.kind, tree.codes, tree.values, okey, nblk, init)
-        else:  # the subtrees the file's check listed, shared out to the threads
-            used, state, slot, masks = _paint_parallel_nb(
-                tree.kind, tree.codes, tree.values, okey, nblk, init, tree.subtrees,
-                SPLIT_DEPTH)
+        # the subtrees the file's check listed, shared out to the threads
+        used, state, slot, masks = _paint_parallel_nb(
+            tree.kind, tree.codes, tree.values, okey, nblk, init, tree.subtrees, SPLIT_DEPTH)
         if used < 0:
             raise MapFormatError(f"{tree.path}: corrupt tree data (it ends inside the tree)")
         timings["blocks"] = time.perf_counter() - t

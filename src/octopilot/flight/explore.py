@@ -616,8 +616,9 @@ class Explorer:
         tens of milliseconds), then with ``lattice`` thetastar's own graph
         (:func:`~octopilot.planners.thetastar.lattice_joins`: the flood is a superset that
         can join the ends past cells no lattice node holds; on PX4, scenario D held behind
-        4.8 s searches with it joined). The graph's flood takes 0.25-1.8 s on a test-zone
-        map (its cells' levels are classified as it meets them), so only a held vehicle asks
+        4.8 s searches with it joined). The graph's flood took 0.08-0.57 s a call in the sim's
+        maze and warehouse flights and 0.8-1.8 s in test zone D on PX4 (its cells' levels are
+        classified as it meets them), so only a held vehicle asks
         it: moving, it slowed every replan of a maze flight to 0.57 s, which then timed out."""
         joined = bool(chk.connectable(here, aim))
         self._plan_note["flood_joins"] = joined
