@@ -17,7 +17,7 @@ from octopilot.flight.sim import SimProcess
 from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb
 from octopilot.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
 from octopilot.planners import PlanStatus, make_planner
-from octopilot.planners.thetastar import lattice_joins
+from octopilot.planners.thetastar import lattice_joins, lattice_path
 from octopilot.sensors import DepthCamera, rotation
 from octopilot.testzone import test_zone_map
 
@@ -496,6 +496,47 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     moving.replan(1.0)
     assert moving.status == "exploring"
     assert all("lattice_joins" not in e for e in moving.events if e["kind"] == "plan")
+
+
+def test_a_held_vehicle_whose_search_runs_out_of_time_flies_the_search_graphs_path():
+    """A door 2.4 m wide, off the straight line, that the 0.69 m planning ball passes. Held
+    (as on PX4 in test zone D, where six 4.8 s searches ran out of time with the graph
+    joined), the explorer's next replan after a search out of time asks the graph and,
+    joined, floods it breadth first with its edges checked: the path, shortcut and
+    polished, is the plan, collision-free on the vehicle's map and ending at the goal; the
+    longer search is not run. Moving, it searches as before."""
+    truth = OccupancyMap.from_boxes([(5, 5.3, -6, 1.0, 0, 3), (5, 5.3, 3.4, 6, 0, 3)],
+                                    resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
+
+    def looked() -> Explorer:
+        ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                      margin=0.29)
+        for y in (-5.0, -3.0, -1.0, 1.0, 3.0, 5.0):
+            for z in (1.0, 2.0):
+                ex.sense(np.array([3.5, y, z]), rotation(0.0))
+        ex.time_limit = 1e-6
+        return ex
+
+    ex = looked()
+    way, _ = lattice_path(ex.checker, ex.setpoint, ex.goal)
+    assert way is not None and not ex.checker.segment_free(ex.setpoint, ex.goal, count=False)
+    ex.replan(0.0)
+    assert ex.timeouts == 1 and not ex.plans  # out of time: no plan yet
+    ex.replan(1.0)
+    assert ex.status == "exploring" and ex.timeouts == 0, ex.message
+    plans = [e for e in ex.events if e["kind"] == "plan"]
+    assert [(e["search"], e["adopted"]) for e in plans] == [("timeout", False),
+                                                            ("lattice path", True)]
+    assert plans[1]["lattice_cells"] > 40 and "search_s" not in plans[1]
+    p = ex.plans[-1]
+    assert ex.checker.segments_free(p[:-1], p[1:], count=False).all()
+    assert np.allclose(p[0], ex.setpoint) and np.allclose(p[-1], ex.goal)
+    assert len(p) < plans[1]["lattice_cells"] / 4  # straightened
+    moving = looked()
+    moving.v = 0.5
+    moving.replan(0.0)
+    moving.replan(1.0)
+    assert all(e.get("search") == "timeout" for e in moving.events if e["kind"] == "plan")
 
 
 def test_a_wall_whose_door_the_ball_cannot_pass_ends_the_flight_unreachable():

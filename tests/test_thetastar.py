@@ -23,6 +23,8 @@ from octopilot.planners.thetastar import (
     coarse_distances,
     grid_search,
     lattice_joins,
+    lattice_path,
+    lattice_path_py,
     refine_path,
 )
 
@@ -407,3 +409,38 @@ def test_lattice_joins_says_no_only_where_the_search_exhausts():
     assert not chk.segment_free(s, g, count=False)
     assert chk.connectable(s, g) and not lattice_joins(chk, s, g)
     assert make_planner("thetastar", chk).solve(s, g).status is PlanStatus.NO_PATH
+
+
+def test_the_lattice_path_equals_its_twin_and_every_segment_is_free():
+    """lattice_path floods thetastar's graph breadth first with its grid edges checked: the
+    same path as its plain twin (same order, same checks), every segment free on the
+    checker, from the start to the goal; None (both) where the walls' gaps are too narrow
+    for any grid edge, and then the search (unlimited) finds no path either. Random walls
+    with gaps about the ball's width, both outcomes met."""
+    rng = np.random.default_rng(7)
+    seen = {True: 0, False: 0}
+    for _ in range(12):
+        boxes = []
+        for x in (1.5, 3.0):
+            w = rng.uniform(0.9, 1.5)
+            lo = rng.uniform(0.3, 2.7 - w)
+            boxes += [(x, x + 0.2, 0.0, lo, 0.0, 1.5), (x, x + 0.2, lo + w, 3.0, 0.0, 1.5)]
+        m = OccupancyMap.from_boxes(boxes, resolution=0.1, bounds=[0, 4.5, 0, 3, 0, 1.5])
+        chk = CollisionChecker(m, 0.45)
+        s, g = np.array([0.6, 1.5, 0.75]), np.array([4.0, 1.4, 0.75])
+        if not (chk.point_free(s, count=False) and chk.point_free(g, count=False)):
+            continue
+        got, checks = lattice_path(chk, s, g)
+        want = lattice_path_py(chk, s, g)
+        assert (got is None) == (want is None)
+        seen[got is not None] += 1
+        if got is None:
+            assert make_planner("thetastar", chk).solve(s, g).status is PlanStatus.NO_PATH
+            continue
+        assert np.array_equal(got, want)
+        assert np.array_equal(got[0], s) and np.array_equal(got[-1], g)
+        assert checks > 0
+        assert chk.segments_free(got[:-1], got[1:], count=False).all()
+        steps = np.abs(np.diff(got[1:-1], axis=0)).max(axis=1)
+        assert np.allclose(steps, 0.1)  # neighbouring cells, one step each
+    assert seen[True] and seen[False]

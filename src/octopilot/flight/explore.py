@@ -475,9 +475,10 @@ class Explorer:
             chk.clearance(p)
         chk.connectable(line[0], line[1])
         if self.planner_name == "thetastar":
-            from ..planners.thetastar import lattice_joins
+            from ..planners.thetastar import lattice_joins, lattice_path
 
             lattice_joins(chk, line[0], line[1])
+            lattice_path(chk, line[0], line[1])
         # once per planner, options and array kinds (the small map's are the live map's)
         make_planner(self.planner_name, self.checker, **self.planner_options).prepare()
         return time.perf_counter() - t0
@@ -576,6 +577,14 @@ class Explorer:
             # frames wait on it: first ask whether it could find anything at all
             self._plan_note["search"] = "cut off"
             return self._no_path(here)
+        if asked and lattice:
+            # the graph joins the ends: a breadth-first path over it, edges checked, is a
+            # flood's work where the search may again run out of time (on PX4, scenario D
+            # held for six 4.8 s searches with the graph joined and timed out)
+            way = self._lattice_way(chk, here, aim)
+            if way is not None:
+                self.timeouts = 0
+                return self._adopt(t, lead, way, aim)
         # held still, a search that ran out of time gets twice as long the next time, up to
         # 16x (4.8 s): hovering costs nothing, and the plan it waits for may need the search
         # to cover most of the map (warehouse flights held for ever at 0.3 s a try)
@@ -599,15 +608,44 @@ class Explorer:
             return self._no_path(here)
         if not res:
             return False
+        return self._adopt(t, lead, res.path, aim)
+
+    def _adopt(self, t: float, lead: list[np.ndarray], path: np.ndarray,
+               aim: np.ndarray) -> bool:
+        """Make ``path`` (after the ``lead`` points, if any) the plan; True."""
         self.no_path = 0
         self.aim = aim
-        self.path = np.ascontiguousarray(np.vstack([*lead, res.path]) if lead else res.path,
+        self.path = np.ascontiguousarray(np.vstack([*lead, path]) if lead else path,
                                          dtype=np.float64)
         self.arc = _arc(self.path)
         self.s = 0.0
         self.plans.append(self.path.copy())
         self._brake_if_turning(t)
         return True
+
+    def _lattice_way(self, chk: Any, here: np.ndarray, aim: np.ndarray) -> np.ndarray | None:
+        """A plan from ``here`` to ``aim`` without a search: thetastar's graph flooded breadth
+        first with its edges checked (:func:`~octopilot.planners.thetastar.lattice_path`),
+        shortcut and polished within the planner's time limit, every segment verified on the
+        map; None when the flood finds none. Noted in the plan's event (``search``
+        ``"lattice path"``, its time and cells)."""
+        from ..planners.thetastar import lattice_path, refine_path
+
+        t0 = time.perf_counter()
+        way, _ = lattice_path(chk, here, aim)
+        note: dict[str, Any] = {"lattice_path": way is not None}
+        if way is not None:
+            note["lattice_cells"] = len(way) - 2
+            way, _, _ = refine_path(chk.geom, way, deadline=time.perf_counter() +
+                                    self.time_limit, reach=64)
+            if not chk.segments_free(way[:-1], way[1:], count=False).all():
+                way = None  # refine_path keeps every segment free: never seen
+                note["lattice_path"] = False
+        note["lattice_s"] = round(time.perf_counter() - t0, 4)
+        if way is not None:
+            note["search"] = "lattice path"
+        self._plan_note.update(note)
+        return way
 
     def _joins(self, chk: Any, here: np.ndarray, aim: np.ndarray, lattice: bool) -> bool:
         """Whether a path from ``here`` to ``aim`` may exist (False is a proof, as a search's

@@ -732,6 +732,73 @@ def lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark,
     return False
 
 
+@nb.njit(cache=True, nogil=True)
+def lattice_path_nb(geom, levels, slink, scell, glink, gcell, mark, queue, parent,
+                    st):  # pragma: no cover - compiled
+    """A path of the grid search's own graph with every edge checked, found breadth first:
+    from a cell the start links to, through 26-connected cells with a free centre whose grid
+    edge is free (:func:`_edge_ok`, as the search checks it), to a cell the goal links to.
+    Returns that last cell's flat index (the path runs back through ``parent``, int32 of the
+    grid's size, to a start-linked cell, whose parent is -1), or -1 when the flood closes
+    first: then no path of grid edges joins the ends (the search's any-angle sight lines can
+    still pass where no grid edge does, so -1 is no proof). ``mark`` (the map's shape, uint8
+    zeros) and ``queue`` (int64, the grid's size) are scratch; ``st`` counts the exact checks
+    as the search's statistics do. A held explorer's search that ran out of time takes this
+    way instead (a flood has no heap and no sight checks)."""
+    nx, ny, nz = levels.shape
+    nyz = ny * nz
+    origin, res = geom.origin, geom.res
+    lg = glink.shape[0] // 2
+    for a in range(glink.shape[0]):
+        for b in range(glink.shape[1]):
+            for c in range(glink.shape[2]):
+                i, j, k = gcell[0] + a - lg, gcell[1] + b - lg, gcell[2] + c - lg
+                if glink[a, b, c] and 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
+                    mark[i, j, k] = 2
+    ls = slink.shape[0] // 2
+    tail = 0
+    for a in range(slink.shape[0]):
+        for b in range(slink.shape[1]):
+            for c in range(slink.shape[2]):
+                i, j, k = scell[0] + a - ls, scell[1] + b - ls, scell[2] + c - ls
+                if not (slink[a, b, c] and 0 <= i < nx and 0 <= j < ny and 0 <= k < nz):
+                    continue
+                x = (i * ny + j) * nz + k
+                if mark[i, j, k] == 2:
+                    parent[x] = -1
+                    return x
+                if mark[i, j, k] == 0:
+                    mark[i, j, k] = 1
+                    parent[x] = -1
+                    queue[tail] = x
+                    tail += 1
+    head = 0
+    while head < tail:
+        x = queue[head]
+        head += 1
+        i, j, k = x // nyz, (x // nz) % ny, x % nz
+        xx = origin[0] + (i + 0.5) * res
+        xy = origin[1] + (j + 0.5) * res
+        xz = origin[2] + (k + 0.5) * res
+        for q in range(26):
+            u, v, w = i + OFFS26[q, 0], j + OFFS26[q, 1], k + OFFS26[q, 2]
+            if u < 0 or v < 0 or w < 0 or u >= nx or v >= ny or w >= nz or mark[u, v, w] == 1:
+                continue
+            if _level(geom, levels, u, v, w) == 0:
+                continue
+            y = (u * ny + v) * nz + w
+            if not _edge_ok(geom, levels, nyz, nz, x, y, xx, xy, xz, origin[0] + (u + 0.5) * res,
+                            origin[1] + (v + 0.5) * res, origin[2] + (w + 0.5) * res, st):
+                continue
+            parent[y] = x
+            if mark[u, v, w] == 2:
+                return y
+            mark[u, v, w] = 1
+            queue[tail] = y
+            tail += 1
+    return -1
+
+
 # -- an obstacle-aware heuristic: distances to the goal on a coarse grid --------------------
 
 @nb.njit(cache=True, nogil=True)

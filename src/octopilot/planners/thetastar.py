@@ -35,7 +35,8 @@ from . import _grid_kernels as K
 from .base import Planner, PlanStatus, RawPlan, path_length, register_planner, warmup_detour
 from .corridor import DEFAULT, SCHEDULE
 
-__all__ = ["ThetaStar", "cell_levels", "lattice_joins", "refine_path", "REFINE_SCHEDULE"]
+__all__ = ["ThetaStar", "cell_levels", "lattice_joins", "lattice_path", "lattice_path_py",
+           "refine_path", "REFINE_SCHEDULE"]
 
 #: heap pops per kernel call between two looks at the clock
 _BUDGET = 1 << 11
@@ -170,6 +171,102 @@ def lattice_joins(checker: CollisionChecker, start: object, goal: object) -> boo
     mark = np.zeros(levels.shape, np.uint8)
     queue = np.empty(levels.size, np.int64)
     return bool(K.lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark, queue))
+
+
+def lattice_path(checker: CollisionChecker, start: object, goal: object,
+                 ) -> tuple[np.ndarray | None, int]:
+    """A path from ``start`` to ``goal`` over thetastar's own graph with every grid edge
+    checked, found breadth first (:func:`~._grid_kernels.lattice_path_nb`): ``(points, exact
+    checks)``, the points the start, cell centres, the goal (every segment free), or None when
+    no path of grid edges joins them (no proof: sight lines pass where grid edges do not).
+    Fewest cells, not shortest: :func:`refine_path` straightens it. What a held explorer flies
+    when its search has run out of time with the graph's flood joined: the flood is a second
+    where the search had not ended in 4.8 s (test zone D, real PX4)."""
+    geom = checker.geom
+    levels = cell_levels(checker)
+    a = np.asarray(start, dtype=np.float64).reshape(3)
+    b = np.asarray(goal, dtype=np.float64).reshape(3)
+    slink, scell, q1 = _links(geom, levels, a, False)
+    glink, gcell, q2 = _links(geom, levels, b, True)
+    if not slink.any() or not glink.any():
+        return None, q1 + q2
+    mark = np.zeros(levels.shape, np.uint8)
+    queue = np.empty(levels.size, np.int64)
+    parent = np.empty(levels.size, np.int32)
+    st = np.zeros(K.ST_LEN, np.int64)
+    last = int(K.lattice_path_nb(geom, levels, slink, scell, glink, gcell, mark, queue, parent,
+                                 st))
+    checks = q1 + q2 + int(st[K.ST_EXACT])
+    if last < 0:
+        return None, checks
+    cells = []
+    while last >= 0:
+        cells.append(last)
+        last = int(parent[last])
+    idx = np.stack(np.unravel_index(np.array(cells[::-1]), levels.shape), axis=1)
+    centres = geom.origin + (idx + 0.5) * geom.res
+    return np.vstack([a, centres, b]), checks
+
+
+def lattice_path_py(checker: CollisionChecker, start: object, goal: object) -> np.ndarray | None:
+    """Plain twin of :func:`lattice_path`: a dict-and-deque breadth-first search over the same
+    graph in the same order (levels from :func:`~._grid_kernels.cell_levels_nb`, edges by
+    :func:`~octopilot.collision.segment_free_nb` unless both cubes are free)."""
+    from collections import deque
+
+    geom = checker.geom
+    levels = np.full(checker.map.shape, K.UNSET, dtype=np.uint8)
+    K.cell_levels_nb(geom, levels)
+    a = np.asarray(start, dtype=np.float64).reshape(3)
+    b = np.asarray(goal, dtype=np.float64).reshape(3)
+    slink, scell, _ = _links(geom, levels, a, False)
+    glink, gcell, _ = _links(geom, levels, b, True)
+
+    def linked(mask, cell):
+        w = mask.shape[0] // 2
+        out = []
+        for o in np.argwhere(mask):  # C order, as the kernel's loops
+            c = tuple(int(v) for v in cell + o - w)
+            if all(0 <= c[d] < levels.shape[d] for d in range(3)):
+                out.append(c)
+        return out
+
+    def centre(c):
+        return geom.origin + (np.array(c) + 0.5) * geom.res
+
+    goals = set(linked(glink, gcell))
+    parent: dict = {}
+    queue: deque = deque()
+    found = None
+    for c in linked(slink, scell):
+        if c in goals:
+            parent[c], found = None, c
+            break
+        if c not in parent:
+            parent[c] = None
+            queue.append(c)
+    while queue and found is None:
+        c = queue.popleft()
+        for o in K.OFFS26:
+            n = tuple(int(v) for v in np.add(c, o))
+            if not all(0 <= n[d] < levels.shape[d] for d in range(3)) or n in parent:
+                continue
+            if levels[n] == 0:
+                continue
+            both_free = levels[c] == 2 and levels[n] == 2
+            if not both_free and not K.segment_free_nb(geom, *centre(c), *centre(n)):
+                continue
+            parent[n] = c
+            if n in goals:
+                found = n
+                break
+            queue.append(n)
+    if found is None:
+        return None
+    cells = [found]
+    while parent[cells[-1]] is not None:
+        cells.append(parent[cells[-1]])
+    return np.vstack([a, *[centre(c) for c in cells[::-1]], b])
 
 
 def grid_search(checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, *,
