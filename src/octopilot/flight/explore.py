@@ -31,7 +31,9 @@ Replanning: when a frame makes the rest of the plan collide on the vehicle's map
 ``replan_period`` seconds of vehicle time (the map grew), and when the setpoint is held.
 Every replan is bounded by the planner's ``time_limit``. When the optimistic map has no path
 twice in a row, the goal is unreachable: the vehicle stops where it is (observed free), and
-lands.
+lands. A held vehicle (thetastar) whose search ran out of time asks thetastar's graph next:
+not joined, that is the search's NO_PATH; joined, a breadth-first path over it
+(:func:`~octopilot.planners.thetastar.lattice_path`), straightened and verified, is the plan.
 
 Attitude: the vehicle's heading is read from the truth's attitude (an autopilot's attitude
 estimate is within a degree or two; the position estimate is what matters and is used).
