@@ -105,6 +105,30 @@ def test_coarse_to_fine_plans_around_what_the_blocks_pass_through(forest, monkey
     assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() <= 1.02 * full.length
 
 
+def test_searches_across_the_joins_only_shorten_the_runs_path(forest, monkeypatch):
+    """Runs of 3 blocks pin the path to a point of every third coarse block; staggered
+    rounds search again from halfway along each run to halfway along the next and keep what
+    is shorter: the joined search path is no longer with them (two rounds no longer than
+    one), some stretch is shorter, and the plan is verified."""
+    m, s = forest
+    monkeypatch.setattr("octopilot.planners.corridor.SEARCH_CELLS", 1000)
+    start, goal = np.array([2.0, 8.0, 4.0]), np.array([38.0, 11.0, 4.0])
+    chk = CollisionChecker(s, 0.4)
+    lengths = {}
+    for rounds in (0, 1, 2):
+        raw = coarse_to_fine(ThetaStar(chk), start, goal, deadline=float("inf"),
+                             max_iterations=None, how=Corridor(chunk=3, margin=2,
+                                                               stagger=rounds))
+        assert raw.status == PlanStatus.SOLVED, raw.message
+        assert np.all(chk.segments_free(raw.path[:-1], raw.path[1:], count=False))
+        assert raw.stats["runs"] >= 4
+        lengths[rounds] = raw.stats["search_length"]
+        assert (raw.stats.get("staggered_better", 0) > 0) == (rounds > 0)
+    assert lengths[2] <= lengths[1] + 1e-9 and lengths[1] < lengths[0] - 1e-6, lengths
+    with pytest.raises(ValueError):
+        Corridor(stagger=-1)
+
+
 @pytest.mark.parametrize("name", ["astar", "rrtstar", "rrtstar-opt"])
 def test_every_planner_family_plans_coarse_to_fine(forest, monkeypatch, name):
     """astar and the RRT* family search the same runs in windows (rrtstar-opt filters the

@@ -88,7 +88,7 @@ class AStar(Planner):
     kernels: ClassVar[tuple[tuple[str, str], ...]] = (
         ("octopilot.planners._grid_kernels", "lattice_astar_nb"),)
     compile_estimate: ClassVar[float] = 8.0
-    corridor = Corridor()
+    corridor = Corridor(stagger=0)  # staggered searches: measured for thetastar only
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.4,
                  retry_step: float | None = 0.1, goal_probe: bool = True) -> None:

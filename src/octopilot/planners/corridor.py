@@ -4,7 +4,7 @@ thetastar's search state takes 10 bytes a cell of the grid (levels, costs, paren
 astar's lattice and RRT*'s samples span the bounds: the 1 km world of issue 11 has 8.4 G
 cells. On a :class:`~octopilot.sparse.SparseMap` larger than :data:`SEARCH_CELLS` every
 planner with a ``corridor`` (thetastar, astar, rrtstar, rrtstar-opt; see
-:meth:`~.base.Planner.solve`) plans in three steps:
+:meth:`~.base.Planner.solve`) plans in these steps:
 
 1. **Coarse:** A* over the map's blocks (8^3 cells), passable where a block holds a cell
    whose centre clears the radius (:func:`~._block_kernels.block_astar_nb`). Every free path
@@ -18,7 +18,11 @@ planner with a ``corridor`` (thetastar, astar, rrtstar, rrtstar-opt; see
    around, its bounds inset by the checks' reach so that nothing it calls free is near
    what lies outside it; twice that margin, then four times, when the window holds no
    path: the coarse passability is optimistic).
-3. **Join:** the runs' paths, joined, go through the planner's
+3. **Stagger** (thetastar, ``stagger`` rounds): a run's end pins the path to one point of
+   one coarse block. Each round searches again from halfway along each run's path to
+   halfway along the next, in a window around that stretch, and keeps what is shorter; the
+   second round's stretches are centred near the runs' ends again.
+4. **Join:** the runs' paths, joined, go through the planner's
    :meth:`~.base.Planner._join` on the whole map: thetastar shortcuts and polishes them
    (which straightens the joins), rrtstar-opt runs the study's filter over the whole path,
    astar and rrtstar keep them as they are. The base verifies the result like every path.
@@ -63,7 +67,8 @@ class Corridor:
     backtracks : times a run whose start reaches none of its ends sends the run before it to
     another end; enclosure : cells a flood fill from a run's start must reach, once an end
     has failed, for the start to count as open (a hollow building 40 x 40 x 30 m holds 6 M
-    cells at 0.2 m).
+    cells at 0.2 m); stagger : rounds of searches across the runs' joins (each from halfway
+    along a run to halfway along the next, kept where shorter).
     """
 
     chunk: int = 24
@@ -75,13 +80,15 @@ class Corridor:
     reach: int = 64
     backtracks: int = 4
     enclosure: int = 8_000_000
+    stagger: int = 2
 
     def __post_init__(self) -> None:
         # a run's ends lie in its blocks, and a window's bounds are inset by the checks'
         # reach (up to 16 cells, two blocks): a margin of 2 keeps the ends inside
-        if self.chunk < 1 or self.margin < 2 or self.grow < 0 or self.ends < 1:
-            raise ValueError(f"Corridor needs chunk >= 1, margin >= 2, grow >= 0, ends >= 1: "
-                             f"{self}")
+        if self.chunk < 1 or self.margin < 2 or self.grow < 0 or self.ends < 1 or \
+                self.stagger < 0:
+            raise ValueError(f"Corridor needs chunk >= 1, margin >= 2, grow >= 0, ends >= 1, "
+                             f"stagger >= 0: {self}")
 
 
 DEFAULT = Corridor()
@@ -235,6 +242,58 @@ def _run(planner, blocks: np.ndarray, first: int, here: np.ndarray, goal: np.nda
                    f"{min(first + 2 * how.chunk, len(blocks) - 1)} of {len(blocks)} ({why})")
 
 
+def _halfway(chk: CollisionChecker, path: np.ndarray) -> tuple[int, np.ndarray]:
+    """The point halfway along ``path`` (its arc length) and the index of the segment it
+    lies on; the nearest inner vertex when that point is not free."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    i = int(np.clip(np.searchsorted(arc, arc[-1] / 2, side="right") - 1, 0, len(path) - 2))
+    f = (arc[-1] / 2 - arc[i]) / max(arc[i + 1] - arc[i], 1e-12)
+    p = path[i] + f * (path[i + 1] - path[i])
+    if chk.point_free(p, count=False):
+        return i, p
+    j = min(max(int(round(i + f)), 1), len(path) - 2) if len(path) > 2 else i
+    return j - 1 if j == i + 1 else j, path[j]
+
+
+def _stagger(planner, runs: list[np.ndarray], deadline: float, how: Corridor,
+             rng: np.random.Generator, tally: dict, stats: dict) -> list[np.ndarray]:
+    """One round of searches across the runs' joins: from halfway along each run's path to
+    halfway along the next, in the window of that stretch's blocks and ``how.margin``
+    around, by the run's planner with at most ``how.search_cap`` expansions; each result
+    kept where shorter than the stretch. A run's end pins the path to one point of one
+    coarse block, which the refinement cannot move around a tree; a second round joins at
+    the first round's joins' middles, near the runs' ends again, now chosen by searches.
+    Returns the new pieces (the first whole, each later one without its first point)."""
+    chk = planner.checker
+    m: SparseMap = chk.map
+    inset = chk.geom.reach + 1
+    mids = [_halfway(chk, r) for r in runs]
+    out = [np.vstack([runs[0][:mids[0][0] + 1], mids[0][1][None]])]
+    better = 0
+    for k in range(len(runs) - 1):
+        (i, a), (j, b) = mids[k], mids[k + 1]
+        old = np.vstack([a[None], runs[k][i + 1:], runs[k + 1][1:j + 1], b[None]])
+        piece = old
+        left = deadline - time.perf_counter()
+        if left > 0:
+            blocks = m.index_of(old) // BLOCK
+            win = m.window(blocks.min(axis=0) - how.margin, blocks.max(axis=0) + how.margin + 1,
+                           inset)
+            sub = planner.window_planner(CollisionChecker(win, chk.radius))
+            res = sub.solve(a, b, time_limit=left, max_iterations=how.search_cap,
+                            seed=int(rng.integers(1 << 62)) if planner.randomized else None)
+            tally["iters"] += res.iterations
+            tally["queries"] += res.map_queries
+            if res.status == PlanStatus.SOLVED and path_length(res.path) < path_length(old):
+                piece = res.path
+                better += 1
+        out.append(piece[1:])
+    i, b = mids[-1]
+    out.append(np.vstack([b[None], runs[-1][i + 1:]])[1:])
+    stats["staggered_better"] = stats.get("staggered_better", 0) + better
+    return out
+
+
 def at_scale(m) -> bool:
     """Whether planners plan coarse-to-fine on ``m``: a sparse map over :data:`SEARCH_CELLS`."""
     return isinstance(m, SparseMap) and m.cells > SEARCH_CELLS
@@ -287,11 +346,18 @@ def coarse_to_fine(planner, start: np.ndarray, goal: np.ndarray, *, deadline: fl
         taken.append((first, here))
         pieces.append(piece if not pieces else piece[1:])
         first, here = last, there
+    runs = len(pieces)
+    for _ in range(how.stagger if runs > 1 else 0):
+        full = [pieces[0]] + [np.vstack([pieces[k - 1][-1:], pieces[k]])
+                              for k in range(1, len(pieces))]
+        pieces = _stagger(planner, full, deadline, how, rng, tally, stats)
     iters, queries = tally["iters"], tally["queries"]
     path = np.vstack(pieces)
+    if how.stagger:  # a stretch's end at a vertex repeats it
+        path = path[np.r_[True, np.any(path[1:] != path[:-1], axis=1)]]
     stats.update(window_cells=tally["window_cells"], floods=tally["floods"],
                  pockets=tally["pockets"], shut=tally["shut"], backtracks=backtracks,
-                 coarse_blocks=len(blocks), runs=len(pieces),
+                 coarse_blocks=len(blocks), runs=runs,
                  search_length=path_length(path), search_vertices=len(path))
     t1 = time.perf_counter()
     path, q, more = planner._join(path, deadline, how)

@@ -110,7 +110,7 @@ class RRTStar(Planner):
     compile_estimate: ClassVar[float] = 9.0
 
     randomized: ClassVar[bool] = True
-    corridor = Corridor()
+    corridor = Corridor(stagger=0)  # staggered searches: measured for thetastar only
 
     def __init__(self, checker: CollisionChecker, *, step: float = 0.7,
                  rewire_radius: float = 2.0, gamma: float | None = None, i_min: int = 500,
