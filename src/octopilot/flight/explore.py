@@ -428,6 +428,7 @@ class Explorer:
         #: what the explorer decided and why, in order (:meth:`_event`): every replan with
         #: its search's outcome, vetoes, looks around, retreats, and how the flight ended
         self.events: list[dict[str, Any]] = []
+        self._end_recorded = False  # see end_event
         #: called with each event as it happens (``explore`` writes them to a file)
         self.on_event: Callable[[dict[str, Any]], None] | None = None
 
@@ -437,6 +438,17 @@ class Explorer:
         self.events.append(ev)
         if self.on_event is not None:
             self.on_event(ev)
+
+    def end_event(self, t: float, status: str | None = None, message: str | None = None,
+                  ) -> None:
+        """Record the flight's end (``status`` and ``message``, by default the explorer's),
+        once: the first caller that sees the flight over records it, later ones do
+        nothing."""
+        if self._end_recorded:
+            return
+        self._end_recorded = True
+        self._event("end", t, status=self.status if status is None else status,
+                    message=self.message if message is None else message)
 
     def warm_up(self) -> float:
         """Compile (or load) every kernel a flight runs, before the clock starts; returns the
@@ -548,7 +560,7 @@ class Explorer:
             self._event("plan", t, at=_rounded(here), ms=round(ms, 2), adopted=adopted,
                         **self._plan_note)
             if self.status != "exploring":
-                self._event("end", t, status=self.status, message=self.message)
+                self.end_event(t)
 
     def _replan(self, t: float) -> bool:
         from ..collision import CollisionChecker
@@ -835,7 +847,7 @@ class Explorer:
                                     f"did not show it; {self.blind_vetoes} vetoes of what it "
                                     f"could not observe found no other way)")
                 if self.status != "exploring":
-                    self._event("end", t, status=self.status, message=self.message)
+                    self.end_event(t)
             elif t - self.t_plan > 0.5:
                 self.need_replan = True
         else:
@@ -1097,9 +1109,7 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
         try:
             res = _drive(explorer, session, o, log, timeout=timeout, progress=progress,
                          map_out=out, live=live)
-            if not explorer.events or explorer.events[-1]["kind"] != "end":
-                explorer._event("end", res.flight_time_s, status=res.status,
-                                message=res.message)
+            explorer.end_event(res.flight_time_s, res.status, res.message)
             return res
         finally:
             session.client.on_position = None
