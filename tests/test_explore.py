@@ -458,6 +458,18 @@ def test_a_goal_the_search_cannot_rule_out_in_time_is_proved_cut_off():
     assert ex.events[-1]["kind"] == "end" and ex.events[-1]["message"] == ex.message
 
 
+def _looked_at_the_wall(truth: OccupancyMap) -> Explorer:
+    """An explorer from (0, 0, 1) to (9, 0, 1) whose map has seen the wall at x = 5 from
+    x = 3.5 (every 2 m along it, at two heights), its searches given no time at all."""
+    ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
+                  margin=0.29)
+    for y in (-5.0, -3.0, -1.0, 1.0, 3.0, 5.0):
+        for z in (1.0, 2.0):
+            ex.sense(np.array([3.5, y, z]), rotation(0.0))
+    ex.time_limit = 1e-6
+    return ex
+
+
 def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     """A door 1.4 m wide for a 0.69 m planning ball: the flood of connectable passes it
     (the door's middle cells lie 0.7 m from the jambs' cells, centre to centre) but no
@@ -468,17 +480,7 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     would slow every replan) and flies on."""
     truth = OccupancyMap.from_boxes([(5, 5.3, -6, -0.6, 0, 3), (5, 5.3, 0.8, 6, 0, 3)],
                                     resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
-
-    def looked() -> Explorer:
-        ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
-                      margin=0.29)
-        for y in (-5.0, -3.0, -1.0, 1.0, 3.0, 5.0):
-            for z in (1.0, 2.0):
-                ex.sense(np.array([3.5, y, z]), rotation(0.0))
-        ex.time_limit = 1e-6
-        return ex
-
-    ex = looked()
+    ex = _looked_at_the_wall(truth)
     assert ex.checker.connectable(ex.setpoint, ex.goal)
     assert not lattice_joins(ex.checker, ex.setpoint, ex.goal)
     full = make_planner("thetastar", ex.checker).solve(ex.setpoint, ex.goal)
@@ -490,7 +492,7 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     assert [(e["search"], e["flood_joins"], e["lattice_joins"]) for e in plans] == \
         [("timeout", True, False), ("cut off", True, False)]
     assert "search_s" not in plans[1]  # the second, longer, search was not run
-    moving = looked()
+    moving = _looked_at_the_wall(truth)
     moving.v = 0.5
     moving.replan(0.0)
     moving.replan(1.0)
@@ -507,17 +509,7 @@ def test_a_held_vehicle_whose_search_runs_out_of_time_flies_the_search_graphs_pa
     longer search is not run. Moving, it searches as before."""
     truth = OccupancyMap.from_boxes([(5, 5.3, -6, 1.0, 0, 3), (5, 5.3, 3.4, 6, 0, 3)],
                                     resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
-
-    def looked() -> Explorer:
-        ex = Explorer(truth, (0, 0, 1), (9, 0, 1), sensor=make_sensor("depth"), radius=0.4,
-                      margin=0.29)
-        for y in (-5.0, -3.0, -1.0, 1.0, 3.0, 5.0):
-            for z in (1.0, 2.0):
-                ex.sense(np.array([3.5, y, z]), rotation(0.0))
-        ex.time_limit = 1e-6
-        return ex
-
-    ex = looked()
+    ex = _looked_at_the_wall(truth)
     way, _ = lattice_path(ex.checker, ex.setpoint, ex.goal)
     assert way is not None and not ex.checker.segment_free(ex.setpoint, ex.goal, count=False)
     ex.replan(0.0)
@@ -532,7 +524,7 @@ def test_a_held_vehicle_whose_search_runs_out_of_time_flies_the_search_graphs_pa
     assert ex.checker.segments_free(p[:-1], p[1:], count=False).all()
     assert np.allclose(p[0], ex.setpoint) and np.allclose(p[-1], ex.goal)
     assert len(p) < plans[1]["lattice_cells"] / 4  # straightened
-    moving = looked()
+    moving = _looked_at_the_wall(truth)
     moving.v = 0.5
     moving.replan(0.0)
     moving.replan(1.0)

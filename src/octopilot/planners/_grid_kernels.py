@@ -684,67 +684,20 @@ def endpoint_links_nb(geom, levels, px, py, pz, to_p, out):
 
 
 @nb.njit(cache=True, nogil=True)
-def lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark,
-                     queue):  # pragma: no cover - compiled
-    """Whether a cell the start links to (``slink`` around ``scell``, as
-    :func:`endpoint_links_nb` gives them) reaches one the goal links to through 26-connected
-    cells with a free centre (level 1 or 2): the graph the grid search expands, less its
-    edge checks, so a superset of it. False: the search could only exhaust. ``mark`` (the
-    map's shape, uint8 zeros) and ``queue`` (int64, the grid's size) are scratch."""
-    nx, ny, nz = levels.shape
-    lg = glink.shape[0] // 2
-    for a in range(glink.shape[0]):
-        for b in range(glink.shape[1]):
-            for c in range(glink.shape[2]):
-                i, j, k = gcell[0] + a - lg, gcell[1] + b - lg, gcell[2] + c - lg
-                if glink[a, b, c] and 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
-                    mark[i, j, k] = 2
-    ls = slink.shape[0] // 2
-    tail = 0
-    for a in range(slink.shape[0]):
-        for b in range(slink.shape[1]):
-            for c in range(slink.shape[2]):
-                i, j, k = scell[0] + a - ls, scell[1] + b - ls, scell[2] + c - ls
-                if not (slink[a, b, c] and 0 <= i < nx and 0 <= j < ny and 0 <= k < nz):
-                    continue
-                if mark[i, j, k] == 2:
-                    return True
-                if mark[i, j, k] == 0:
-                    mark[i, j, k] = 1
-                    queue[tail] = (i * ny + j) * nz + k
-                    tail += 1
-    head = 0
-    while head < tail:
-        x = queue[head]
-        head += 1
-        i, j, k = x // (ny * nz), (x // nz) % ny, x % nz
-        for q in range(26):
-            u, v, w = i + OFFS26[q, 0], j + OFFS26[q, 1], k + OFFS26[q, 2]
-            if u < 0 or v < 0 or w < 0 or u >= nx or v >= ny or w >= nz or mark[u, v, w] == 1:
-                continue
-            if _level(geom, levels, u, v, w) == 0:
-                continue
-            if mark[u, v, w] == 2:
-                return True
-            mark[u, v, w] = 1
-            queue[tail] = (u * ny + v) * nz + w
-            tail += 1
-    return False
+def lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark, queue, parent, edges,
+                     st):  # pragma: no cover - compiled
+    """A breadth-first flood of the grid search's graph from the cells the start links to
+    (``slink`` around ``scell``, as :func:`endpoint_links_nb` gives them) through
+    26-connected cells with a free centre (level 1 or 2) to a cell the goal links to.
+    Returns that cell's flat index, or -1 when the flood closes first.
 
-
-@nb.njit(cache=True, nogil=True)
-def lattice_path_nb(geom, levels, slink, scell, glink, gcell, mark, queue, parent,
-                    st):  # pragma: no cover - compiled
-    """A path of the grid search's own graph with every edge checked, found breadth first:
-    from a cell the start links to, through 26-connected cells with a free centre whose grid
-    edge is free (:func:`_edge_ok`, as the search checks it), to a cell the goal links to.
-    Returns that last cell's flat index (the path runs back through ``parent``, int32 of the
-    grid's size, to a start-linked cell, whose parent is -1), or -1 when the flood closes
-    first: then no path of grid edges joins the ends (the search's any-angle sight lines can
-    still pass where no grid edge does, so -1 is no proof). ``mark`` (the map's shape, uint8
-    zeros) and ``queue`` (int64, the grid's size) are scratch; ``st`` counts the exact checks
-    as the search's statistics do. A held explorer's search that ran out of time takes this
-    way instead (a flood has no heap and no sight checks)."""
+    ``edges`` False: no edge checks, so a superset of the graph the search expands: -1 means
+    the search could only exhaust. ``edges`` True: each grid edge checked as the search
+    checks it (:func:`_edge_ok`, counted in ``st``), so the cells back through ``parent``
+    (int32 of the grid's size; a start-linked cell's parent is -1) are a path every segment
+    of which is free; -1 is then no proof (the search's sight lines can pass where no grid
+    edge does). ``mark`` (the map's shape, uint8 zeros) and ``queue`` (int64, the grid's
+    size) are scratch."""
     nx, ny, nz = levels.shape
     nyz = ny * nz
     origin, res = geom.origin, geom.res
@@ -777,9 +730,6 @@ def lattice_path_nb(geom, levels, slink, scell, glink, gcell, mark, queue, paren
         x = queue[head]
         head += 1
         i, j, k = x // nyz, (x // nz) % ny, x % nz
-        xx = origin[0] + (i + 0.5) * res
-        xy = origin[1] + (j + 0.5) * res
-        xz = origin[2] + (k + 0.5) * res
         for q in range(26):
             u, v, w = i + OFFS26[q, 0], j + OFFS26[q, 1], k + OFFS26[q, 2]
             if u < 0 or v < 0 or w < 0 or u >= nx or v >= ny or w >= nz or mark[u, v, w] == 1:
@@ -787,8 +737,11 @@ def lattice_path_nb(geom, levels, slink, scell, glink, gcell, mark, queue, paren
             if _level(geom, levels, u, v, w) == 0:
                 continue
             y = (u * ny + v) * nz + w
-            if not _edge_ok(geom, levels, nyz, nz, x, y, xx, xy, xz, origin[0] + (u + 0.5) * res,
-                            origin[1] + (v + 0.5) * res, origin[2] + (w + 0.5) * res, st):
+            if edges and not _edge_ok(
+                    geom, levels, nyz, nz, x, y, origin[0] + (i + 0.5) * res,
+                    origin[1] + (j + 0.5) * res, origin[2] + (k + 0.5) * res,
+                    origin[0] + (u + 0.5) * res, origin[1] + (v + 0.5) * res,
+                    origin[2] + (w + 0.5) * res, st):
                 continue
             parent[y] = x
             if mark[u, v, w] == 2:

@@ -150,38 +150,10 @@ def _links(geom, levels, p, to_p):
     return out, np.array(cell, np.int64), q
 
 
-def lattice_joins(checker: CollisionChecker, start: object, goal: object) -> bool:
-    """False when thetastar's search from ``start`` to ``goal`` could only exhaust (end
-    ``NO_PATH``) unless the straight segment is free: no cell the start links to reaches one
-    the goal links to through the 26-connected cells with a free centre, the graph the search
-    expands (:func:`~._grid_kernels.lattice_flood_nb`, which leaves out the edge checks:
-    True only says a path may exist). Tens of milliseconds where the search takes seconds to
-    exhaust a large optimistic map; tighter than :meth:`CollisionChecker.connectable`, which
-    floods cell centres by the clearance field alone (a superset that can join the ends
-    past cells no plan may hold: an explorer held on real PX4 ran out of time behind
-    4.8 s searches with that flood joined)."""
-    geom = checker.geom
-    levels = cell_levels(checker)
-    a = np.asarray(start, dtype=np.float64).reshape(3)
-    b = np.asarray(goal, dtype=np.float64).reshape(3)
-    slink, scell, _ = _links(geom, levels, a, False)
-    glink, gcell, _ = _links(geom, levels, b, True)
-    if not slink.any() or not glink.any():
-        return False
-    mark = np.zeros(levels.shape, np.uint8)
-    queue = np.empty(levels.size, np.int64)
-    return bool(K.lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark, queue))
-
-
-def lattice_path(checker: CollisionChecker, start: object, goal: object,
-                 ) -> tuple[np.ndarray | None, int]:
-    """A path from ``start`` to ``goal`` over thetastar's own graph with every grid edge
-    checked, found breadth first (:func:`~._grid_kernels.lattice_path_nb`): ``(points, exact
-    checks)``, the points the start, cell centres, the goal (every segment free), or None when
-    no path of grid edges joins them (no proof: sight lines pass where grid edges do not).
-    Fewest cells, not shortest: :func:`refine_path` straightens it. What a held explorer flies
-    when its search has run out of time with the graph's flood joined: the flood is a second
-    where the search had not ended in 4.8 s (test zone D, real PX4)."""
+def _lattice_flood(checker: CollisionChecker, start: object, goal: object, edges: bool,
+                   ) -> tuple[np.ndarray | None, int]:
+    """:func:`~._grid_kernels.lattice_flood_nb` between two points: the path it found
+    (start, cell centres, goal) or None, and the exact checks made."""
     geom = checker.geom
     levels = cell_levels(checker)
     a = np.asarray(start, dtype=np.float64).reshape(3)
@@ -194,8 +166,8 @@ def lattice_path(checker: CollisionChecker, start: object, goal: object,
     queue = np.empty(levels.size, np.int64)
     parent = np.empty(levels.size, np.int32)
     st = np.zeros(K.ST_LEN, np.int64)
-    last = int(K.lattice_path_nb(geom, levels, slink, scell, glink, gcell, mark, queue, parent,
-                                 st))
+    last = int(K.lattice_flood_nb(geom, levels, slink, scell, glink, gcell, mark, queue,
+                                  parent, edges, st))
     checks = q1 + q2 + int(st[K.ST_EXACT])
     if last < 0:
         return None, checks
@@ -204,8 +176,32 @@ def lattice_path(checker: CollisionChecker, start: object, goal: object,
         cells.append(last)
         last = int(parent[last])
     idx = np.stack(np.unravel_index(np.array(cells[::-1]), levels.shape), axis=1)
-    centres = geom.origin + (idx + 0.5) * geom.res
-    return np.vstack([a, centres, b]), checks
+    return np.vstack([a, geom.origin + (idx + 0.5) * geom.res, b]), checks
+
+
+def lattice_joins(checker: CollisionChecker, start: object, goal: object) -> bool:
+    """False when thetastar's search from ``start`` to ``goal`` could only exhaust (end
+    ``NO_PATH``) unless the straight segment is free: no cell the start links to reaches one
+    the goal links to through the 26-connected cells with a free centre, the graph the search
+    expands (:func:`~._grid_kernels.lattice_flood_nb` without the edge checks: True only
+    says a path may exist). Tens of milliseconds where the search takes seconds to
+    exhaust a large optimistic map; tighter than :meth:`CollisionChecker.connectable`, which
+    floods cell centres by the clearance field alone (a superset that can join the ends
+    past cells no plan may hold: an explorer held on real PX4 ran out of time behind
+    4.8 s searches with that flood joined)."""
+    return _lattice_flood(checker, start, goal, False)[0] is not None
+
+
+def lattice_path(checker: CollisionChecker, start: object, goal: object,
+                 ) -> tuple[np.ndarray | None, int]:
+    """A path from ``start`` to ``goal`` over thetastar's own graph with every grid edge
+    checked, found breadth first (:func:`~._grid_kernels.lattice_flood_nb` with its edge
+    checks): ``(points, exact checks)``, the points the start, cell centres, the goal (every
+    segment free), or None when no path of grid edges joins them (no proof: sight lines
+    pass where grid edges do not). Fewest cells, not shortest: :func:`refine_path`
+    straightens it. What a held explorer flies when its search has run out of time with the
+    graph joined: the flood ends where the search had not in 4.8 s (test zone D, real PX4)."""
+    return _lattice_flood(checker, start, goal, True)
 
 
 def lattice_path_py(checker: CollisionChecker, start: object, goal: object) -> np.ndarray | None:
