@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from octopilot.collision import CollisionChecker, _offset_table
-from octopilot.flight.explore import Explorer, explore, fly_offline, make_sensor
+from octopilot.flight.explore import LATTICE_KEEP, Explorer, explore, fly_offline, make_sensor
 from octopilot.flight.sim import SimProcess
 from octopilot.mapping import LiveMap, MapBuilder, known_free_reach_nb
 from octopilot.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap
@@ -524,6 +524,16 @@ def test_a_held_vehicle_whose_search_runs_out_of_time_flies_the_search_graphs_pa
     assert ex.checker.segments_free(p[:-1], p[1:], count=False).all()
     assert np.allclose(p[0], ex.setpoint) and np.allclose(p[-1], ex.goal)
     assert len(p) < plans[1]["lattice_cells"] / 4  # straightened
+    # the setpoint held at the plan's start (the way waits on the camera): the plan stays,
+    # no search, no flood; once the setpoint has moved, or LATTICE_KEEP later, it replans
+    ex.replan(2.0)
+    assert ex.events[-1]["search"] == "lattice path kept" and len(ex.plans) == 1
+    assert ex.replan(1.0 + LATTICE_KEEP + 0.1) is False
+    assert ex.events[-1]["search"] == "timeout"
+    ex._lattice_since = (3.0, ex.setpoint.copy())
+    ex.s = 0.2
+    ex.replan(3.5)
+    assert ex.events[-1]["search"] != "lattice path kept"
     moving = _looked_at_the_wall(truth)
     moving.v = 0.5
     moving.replan(0.0)

@@ -81,6 +81,9 @@ FIRST_LOOK = 2
 FIRST_LOOK_DZ = 0.3
 #: how many times a held vehicle's replan may double its time limit after running out of it
 HELD_DOUBLINGS = 4
+#: seconds a plan from a lattice path is kept without replanning while its setpoint has not
+#: left its start (see :meth:`Explorer._lattice_kept`)
+LATTICE_KEEP = 3.0
 #: metres beyond which returns clear space but mark nothing: the raw depth noise there is
 #: 0.1 m, a cell (2% of 5 m), the filtered noise under a third of it
 MAP_RANGE = 5.0
@@ -404,6 +407,8 @@ class Explorer:
         self.first_looks = 0  # frames taken at the start's height (FIRST_LOOK)
         self.no_path = 0
         self.timeouts = 0  # replans in a row that ran out of time
+        #: (vehicle time, setpoint) when the plan last came from a lattice path, else None
+        self._lattice_since: tuple[float, np.ndarray] | None = None
         self.status = "exploring"
         self.message = ""
         self.need_replan = True
@@ -585,6 +590,12 @@ class Explorer:
             lead, here = [self.setpoint], out
         held = self.v < BRAKED
         lattice = self.planner_name == "thetastar"
+        if held and self._lattice_kept(t, here, aim):
+            # the lattice plan is still free and the setpoint has not left its start (the
+            # way ahead waits on the camera): a search would run out of time and the flood
+            # give the same cells again (maze pair 2 did, 0.5-0.9 s a round for 8 s)
+            self._plan_note["search"] = "lattice path kept"
+            return False
         asked = held and self.timeouts > 0
         if asked and not self._joins(chk, here, aim, lattice):
             # held behind a search that ran out of time, the next gets twice as long and
@@ -598,7 +609,9 @@ class Explorer:
             way = self._lattice_way(chk, here, aim)
             if way is not None:
                 self.timeouts = 0
-                return self._adopt(t, lead, way, aim)
+                self._adopt(t, lead, way, aim)
+                self._lattice_since = (t, self.setpoint.copy())
+                return True
         # held still, a search that ran out of time gets twice as long the next time, up to
         # 16x (4.8 s): hovering costs nothing, and the plan it waits for may need the search
         # to cover most of the map (warehouse flights held for ever at 0.3 s a try)
@@ -627,6 +640,7 @@ class Explorer:
     def _adopt(self, t: float, lead: list[np.ndarray], path: np.ndarray,
                aim: np.ndarray) -> bool:
         """Make ``path`` (after the ``lead`` points, if any) the plan; True."""
+        self._lattice_since = None
         self.no_path = 0
         self.aim = aim
         self.path = np.ascontiguousarray(np.vstack([*lead, path]) if lead else path,
@@ -636,6 +650,17 @@ class Explorer:
         self.plans.append(self.path.copy())
         self._brake_if_turning(t)
         return True
+
+    def _lattice_kept(self, t: float, here: np.ndarray, aim: np.ndarray) -> bool:
+        """Whether the plan adopted from a lattice path stays, unsearched: adopted at most
+        :data:`LATTICE_KEEP` seconds ago, toward the same aim, its setpoint still where it
+        started, every segment still free on the map."""
+        if self._lattice_since is None:
+            return False
+        t0, at = self._lattice_since
+        return (t - t0 <= LATTICE_KEEP and self.aim is not None
+                and bool(np.array_equal(self.aim, aim)) and bool(np.array_equal(here, at))
+                and self._rest_free())
 
     def _lattice_way(self, chk: Any, here: np.ndarray, aim: np.ndarray) -> np.ndarray | None:
         """A plan from ``here`` to ``aim`` without a search: thetastar's graph flooded breadth
@@ -915,6 +940,7 @@ class Explorer:
         if len(path) < 2:
             return
         self.path, self.arc, self.s = np.ascontiguousarray(path), _arc(path), 0.0
+        self._lattice_since = None
         self.retreating = True
         self.retreats += 1
         self._event("retreat", self.t_plan, at=_rounded(here), to=_rounded(path[-1]),
