@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from octopilot.occupancy import OCCUPIED, OccupancyMap
@@ -458,6 +458,11 @@ shapes = st.builds(
 
 @settings(max_examples=30, deadline=None)
 @given(shape=shapes)
+@example(shape=Ellipsoid(  # a thin tilted ellipsoid: GJK once marked a cell 1.8 cm below it
+    pose=np.array([[0.72597999, 0.68305849, -0.07990088, 0.0],
+                   [0.67632039, -0.73017812, -0.09711154, 0.0],
+                   [-0.12467473, 0.01646244, -0.99206109, 0.0625],
+                   [0.0, 0.0, 0.0, 1.0]]), source="s", radii=np.array([0.25, 0.3125, 0.03125])))
 def test_any_primitive_covers_its_points_and_its_shell_is_inside_it(shape):
     occ, okey, m = grid([-1, 1, -1, 1, -1, 1])
     voxelize_shape(occ, okey, RES, shape)

@@ -839,6 +839,16 @@ def voxelize_shape(occ: np.ndarray, okey: np.ndarray, res: float, shape: Shape, 
             kind, p = _CAP, np.array([shape.radius, shape.length / 2, 0.0])
         else:
             kind, p = _ELL, np.asarray(shape.radii, dtype=np.float64)
+        # only cells whose shrunk cube meets the exact bounding box: implied by the overlap
+        # the kernel tests, and a guard against its GJK, which called a cell 1.8 cm below a
+        # thin tilted ellipsoid (radii 0.25, 0.31, 0.03 m) overlapping
+        base = (okey - _KEY).astype(np.float64)
+        t0 = np.ceil((np.asarray(lo, dtype=np.float64) + TOL) / res - base - 1.0)
+        t1 = np.floor((np.asarray(hi, dtype=np.float64) - TOL) / res - base) + 1.0
+        i0 = np.maximum(i0, np.clip(t0, 0, np.asarray(occ.shape)).astype(np.int64))
+        i1 = np.minimum(i1, np.clip(t1, 0, np.asarray(occ.shape)).astype(np.int64))
+        if np.any(i1 <= i0):
+            return 0
         return int(_convex_nb(occ, okey, res, i0, i1, kind, p, c, rot, TOL, surface_only))
     if isinstance(shape, Mesh):
         return _mesh(occ, okey, res, shape, surface_only)[0]
