@@ -276,9 +276,7 @@ def _stagger(planner, runs: list[np.ndarray], deadline: float, how: Corridor,
         piece = old
         left = deadline - time.perf_counter()
         if left > 0:
-            blocks = m.index_of(old) // BLOCK
-            win = m.window(blocks.min(axis=0) - how.margin, blocks.max(axis=0) + how.margin + 1,
-                           inset)
+            win = _window(m, m.index_of(old) // BLOCK, how.margin, inset)
             sub = planner.window_planner(CollisionChecker(win, chk.radius))
             res = sub.solve(a, b, time_limit=left, max_iterations=how.search_cap,
                             seed=int(rng.integers(1 << 62)) if planner.randomized else None)
