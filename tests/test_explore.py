@@ -475,9 +475,10 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     (the door's middle cells lie 0.7 m from the jambs' cells, centre to centre) but no
     lattice node of thetastar lies in it (their centres keep 0.65 m from the jambs), so the
     search could only exhaust. Held (as on PX4 in test zone D, behind 4.8 s searches), the
-    explorer asks lattice_joins after a search out of time, and before the next, longer,
-    one: its "no" twice ends the flight; moving, it does not ask (0.08-1.8 s a call
-    would slow every replan) and flies on."""
+    explorer floods the graph with its edges checked after a search out of time, finds no
+    path, then asks lattice_joins before the next, longer, search: its "no" twice ends the
+    flight; moving, it does not ask (0.08-1.8 s a call would slow every replan) and flies
+    on."""
     truth = OccupancyMap.from_boxes([(5, 5.3, -6, -0.6, 0, 3), (5, 5.3, 0.8, 6, 0, 3)],
                                     resolution=0.1, bounds=[-1, 11, -6, 6, 0, 3])
     ex = _looked_at_the_wall(truth)
@@ -491,6 +492,7 @@ def test_a_held_vehicle_whose_searches_run_out_of_time_asks_the_search_graph():
     plans = [e for e in ex.events if e["kind"] == "plan"]
     assert [(e["search"], e["flood_joins"], e["lattice_joins"]) for e in plans] == \
         [("timeout", True, False), ("cut off", True, False)]
+    assert plans[1]["lattice_path"] is False  # the checked flood ran first, and found none
     assert "search_s" not in plans[1]  # the second, longer, search was not run
     moving = _looked_at_the_wall(truth)
     moving.v = 0.5
@@ -520,6 +522,8 @@ def test_a_held_vehicle_whose_search_runs_out_of_time_flies_the_search_graphs_pa
     assert [(e["search"], e["adopted"]) for e in plans] == [("timeout", False),
                                                             ("lattice path", True)]
     assert plans[1]["lattice_cells"] > 40 and "search_s" not in plans[1]
+    # the path found, the graph's unchecked flood (0.8-1.8 s on PX4) was not run
+    assert plans[1]["flood_joins"] and "lattice_joins" not in plans[1]
     p = ex.plans[-1]
     assert ex.checker.segments_free(p[:-1], p[1:], count=False).all()
     assert np.allclose(p[0], ex.setpoint) and np.allclose(p[-1], ex.goal)

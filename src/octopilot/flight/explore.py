@@ -597,21 +597,26 @@ class Explorer:
             self._plan_note["search"] = "lattice path kept"
             return False
         asked = held and self.timeouts > 0
-        if asked and not self._joins(chk, here, aim, lattice):
+        if asked:
             # held behind a search that ran out of time, the next gets twice as long and
-            # frames wait on it: first ask whether it could find anything at all
-            self._plan_note["search"] = "cut off"
-            return self._no_path(here)
-        if asked and lattice:
-            # the graph joins the ends: a breadth-first path over it, edges checked, is a
-            # flood's work where the search may again run out of time (on PX4, scenario D
-            # held for six 4.8 s searches with the graph joined and timed out)
-            way = self._lattice_way(chk, here, aim)
-            if way is not None:
-                self.timeouts = 0
-                self._adopt(t, lead, way, aim)
-                self._lattice_since = (t, self.setpoint.copy())
-                return True
+            # frames wait on it: first ask whether it could find anything at all (the cells'
+            # flood), then, for thetastar, take a breadth-first path over its graph, edges
+            # checked: a flood's work where the search may again run out of time (on PX4,
+            # scenario D held for six 4.8 s searches with the graph joined and timed out).
+            # Only when that finds none does the graph's unchecked flood decide between
+            # "cut off" and the longer search (each flood took 0.8-1.8 s there)
+            joined = self._joins(chk, here, aim, False)
+            if joined and lattice:
+                way = self._lattice_way(chk, here, aim)
+                if way is not None:
+                    self.timeouts = 0
+                    self._adopt(t, lead, way, aim)
+                    self._lattice_since = (t, self.setpoint.copy())
+                    return True
+                joined = self._graph_joins(chk, here, aim)
+            if not joined:
+                self._plan_note["search"] = "cut off"
+                return self._no_path(here)
         # held still, a search that ran out of time gets twice as long the next time, up to
         # 16x (4.8 s): hovering costs nothing, and the plan it waits for may need the search
         # to cover most of the map (warehouse flights held for ever at 0.3 s a try)
@@ -699,11 +704,15 @@ class Explorer:
         it: moving, it slowed every replan of a maze flight to 0.57 s, which then timed out."""
         joined = bool(chk.connectable(here, aim))
         self._plan_note["flood_joins"] = joined
-        if joined and lattice:
-            from ..planners.thetastar import lattice_joins
+        return self._graph_joins(chk, here, aim) if joined and lattice else joined
 
-            joined = bool(lattice_joins(chk, here, aim))
-            self._plan_note["lattice_joins"] = joined
+    def _graph_joins(self, chk: Any, here: np.ndarray, aim: np.ndarray) -> bool:
+        """thetastar's graph's flood (:func:`~octopilot.planners.thetastar.lattice_joins`),
+        noted in the plan's event; False is a proof."""
+        from ..planners.thetastar import lattice_joins
+
+        joined = bool(lattice_joins(chk, here, aim))
+        self._plan_note["lattice_joins"] = joined
         return joined
 
     def _aim(self, chk: Any) -> np.ndarray | None:
