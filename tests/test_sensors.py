@@ -75,11 +75,12 @@ def test_a_shorter_cast_range_keeps_the_near_returns_and_turns_the_far_ones_into
     assert sensor.cast_limit(3.0) >= 3.0
 
 
-def test_the_decimation_filter_equals_its_twin_and_keeps_measured_depths():
-    """The compiled filter against numpy's sorted blocks; every output is the lower median of
-    a block's valid pixels: a depth some pixel measured (at an edge, one surface's or the
-    other's), NaN where no pixel returned, dropped (-1) where the pixels about the block's
-    centre do not all see that median's surface."""
+def test_the_decimation_filter_equals_its_twin_and_averages_one_surface():
+    """The compiled filter against numpy's sorted blocks; every output is the mean of a
+    block whose valid pixels all lie within the band about their lower median (one surface:
+    never a depth between two surfaces farther apart than the band), NaN where no pixel
+    returned, dropped (-1) where the block straddles surfaces or its central pixels did not
+    return."""
     from octopilot.sensors import _decimate_nb, decimate_py
 
     rng = np.random.default_rng(5)
@@ -87,6 +88,9 @@ def test_the_decimation_filter_equals_its_twin_and_keeps_measured_depths():
     depth[rng.random(depth.shape) < 0.3] = np.nan
     depth[:8, :8] = np.nan  # blocks with no return at all
     depth[8:16, 8:16] = np.where(np.arange(8)[None, :] < 3, 1.0, 4.0)  # an edge
+    depth[16:48, 16:64] = rng.normal(3.0, 0.06, (32, 48))  # one surface, 2% noise
+    depth[16:48, 40:48] = np.nan  # no returns...
+    depth[20:28, 40:48] = 3.0  # ...but about some centres
     for k in (2, 3, 4, 8):
         out = np.empty((48 // k, 64 // k))
         _decimate_nb(depth, k, 0.08, out)
@@ -96,22 +100,30 @@ def test_the_decimation_filter_equals_its_twin_and_keeps_measured_depths():
         blocks = depth[:out.shape[0] * k, :out.shape[1] * k].reshape(
             out.shape[0], k, out.shape[1], k).transpose(0, 2, 1, 3).reshape(*out.shape, -1)
         fin = np.isfinite(out)
-        assert np.all(np.any(blocks == out[..., None], axis=2)[fin])
+        kept, val = blocks[fin], out[fin]
+        lo, hi = np.nanmin(kept, axis=1), np.nanmax(kept, axis=1)
+        assert len(val) >= 20  # the surface's blocks are kept
+        assert np.all((lo - 1e-12 <= val) & (val <= hi + 1e-12) & (hi <= lo * 1.17))
+        np.testing.assert_allclose(val, np.nanmean(kept, axis=1), rtol=1e-12)
         assert np.array_equal(np.isnan(out), np.isnan(blocks).all(axis=2))
     edge = np.full((8, 8), 4.0)
     edge[:, :3] = 1.0  # 3 of 8 columns see a pole at 1 m, the others a wall at 4 m
     out = np.empty((1, 1))
     _decimate_nb(edge, 8, 0.08, out)
-    assert out[0, 0] == 4.0  # a measured 4, not 2.5 (nor a mean's 2.875)
+    assert out[0, 0] == -1.0  # two surfaces: neither 4 m (the pole's cells) nor 2.875 m
     edge[:, :5] = 1.0  # the pole covers the centre too: the centre ray would cross it
     _decimate_nb(edge, 8, 0.08, out)
-    assert out[0, 0] == 1.0  # most pixels see it: its depth
+    assert out[0, 0] == -1.0  # but the block still straddles the wall: dropped
     edge[:, 3:5], edge[:, :3] = 1.0, 4.0  # a thin pole across the centre only
     _decimate_nb(edge, 8, 0.08, out)
     assert out[0, 0] == -1.0  # read at 4 m the centre ray would clear the pole: dropped
     edge[:, :4], edge[:, 4:] = 4.0, 1.0  # half and half, the pole's edge through the centre
     _decimate_nb(edge, 8, 0.08, out)
     assert out[0, 0] == -1.0  # the median is the pole's 1 m, the centre ray may pass beside it
+    edge[:] = 4.0
+    edge[::2] = 4.1  # one surface, its pixels within the band: their mean, not the median
+    _decimate_nb(edge, 8, 0.08, out)
+    assert out[0, 0] == pytest.approx(4.05, abs=1e-12)
 
 
 def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres():
@@ -121,9 +133,9 @@ def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres(
     dec = DepthCamera(width=128, height=96, decimation=4)
     fr, fd = raw.frame(m, [1, 0, 1.5], seed=2), dec.frame(m, [1, 0, 1.5], seed=2)
     assert fd.depth.shape == (24, 32) and len(fd.points) == 24 * 32
-    # the median of 16 Gaussian depths: about 1.25 / 4 of one's sigma
+    # the mean of 16 Gaussian depths: 1 / 4 of one's sigma (the median's would be 1.25 / 4)
     ratio = np.std(fd.points[:, 0] - 3.0) / np.std(fr.points[:, 0] - 3.0)
-    assert 0.2 < ratio < 0.45
+    assert 0.2 < ratio < 0.29
     exact = DepthCamera(width=128, height=96, decimation=4, noise=0.0).frame(m, [1, 0, 1.5])
     np.testing.assert_allclose(exact.points[:, 0], 3.0, atol=1e-3)
     # the rays of the filtered image pass through the blocks' centres
