@@ -1221,16 +1221,8 @@ def _true_pose(session: Any, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
            timeout: float | None, progress: Callable[[str], None] | None,
            map_out: Path | None, live: Any = None) -> ExploreResult:
-    from .frames import OFFBOARD_MODE, ned_to_enu
-    from .mission import (
-        _PRESTREAM_S,
-        _abort,
-        _crash_texts,
-        _engage_offboard,
-        _retry_temporary,
-        _stand_down,
-        _wait,
-    )
+    from .frames import ned_to_enu
+    from .mission import _abort, _arm_in_offboard, _mode_fault, _wait
 
     client = session.client
     fl = _ExploreFlight(session, ex, origin, log)
@@ -1255,23 +1247,9 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
     ex.sense(pose[0], pose[1], fl.world(st))  # a first look from the ground
     ex.replan(0.0)
     fl.yaw = 0.0
-    try:
-        fl.phase = "prestream"
-        fl.send(ex.takeoff if ex.setpoint_gate(ex.takeoff) else ground_pt, np.zeros(3),
-                ex.yaw_target)
-        client.start_stream()
-        _wait(client, "the setpoint stream to run 1.5 s", _PRESTREAM_S + 5.0,
-              lambda s: client.stream_age >= _PRESTREAM_S)
-        fl.phase = "offboard"
-        _engage_offboard(fl)  # type: ignore[arg-type]
-        _wait(client, "the HEARTBEAT to show OFFBOARD", 3.0,
-              lambda s: s.custom_mode == OFFBOARD_MODE)
-        fl.phase = "arm"
-        _retry_temporary(client.arm, "PX4 arms only when its preflight and health checks pass")
-        st = _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
-    except BaseException:
-        _stand_down(fl)  # type: ignore[arg-type]
-        raise
+    first = ex.takeoff if ex.setpoint_gate(ex.takeoff) else ground_pt
+    st = _arm_in_offboard(fl,  # type: ignore[arg-type]
+                          lambda: fl.send(first, np.zeros(3), ex.yaw_target))
     t_arm_ms = st.time_boot_ms
     fl.t_arm = time.monotonic()
     straight = float(np.linalg.norm(ex.goal - ex.start))
@@ -1296,11 +1274,8 @@ def _drive(ex: Explorer, session: Any, origin: np.ndarray, log: Any, *,
             if why:
                 reason = why
                 break
-            if st.custom_mode != OFFBOARD_MODE:
-                reason = f"the vehicle left Offboard (now {st.mode})"
-                break
-            if not st.armed:
-                reason = "the vehicle disarmed in flight" + _crash_texts(client)
+            reason = _mode_fault(client, st)
+            if reason:
                 break
             t = (st.time_boot_ms - t_arm_ms) / 1000.0
             dt = max(st.time_boot_ms - last_ms, 0) / 1000.0

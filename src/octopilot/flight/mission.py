@@ -803,6 +803,30 @@ def _engage_offboard(fl: _Flight) -> None:
                      "setpoint stream")
 
 
+def _arm_in_offboard(fl: _Flight, first_setpoint: Callable[[], None]) -> VehicleState:
+    """Take off's preliminaries, shared by ``fly`` and ``explore``: send the first setpoint,
+    stream it for :data:`_PRESTREAM_S`, switch to OFFBOARD and arm (each retried while PX4
+    says "temporarily rejected"; each failure raises naming the command). Returns the armed
+    state; on any failure the stream stops and the vehicle is left disarmed."""
+    client = fl.client
+    try:
+        fl.phase = "prestream"
+        first_setpoint()
+        client.start_stream()
+        _wait(client, "the setpoint stream to run 1.5 s", _PRESTREAM_S + 5.0,
+              lambda s: client.stream_age >= _PRESTREAM_S)
+        fl.phase = "offboard"
+        _engage_offboard(fl)
+        _wait(client, "the HEARTBEAT to show OFFBOARD", 3.0,
+              lambda s: s.custom_mode == OFFBOARD_MODE)
+        fl.phase = "arm"
+        _retry_temporary(client.arm, "PX4 arms only when its preflight and health checks pass")
+        return _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
+    except BaseException:
+        _stand_down(fl)
+        raise
+
+
 def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time: float,
          feedforward: bool, on_step: Callable | None, log_path: Path | None,
          budget: TrackingBudget | None, kept: float) -> FlightResult:
@@ -827,24 +851,8 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
             f"take-off column below the path start {tr.points[tr.path_start].round(3).tolist()}; "
             "move it there or give the right --origin")
 
-    try:
-        # 1. stream the take-off point (on the ground, on the verified column) before Offboard
-        fl.phase = "prestream"
-        fl.send(tr.points[0], still)
-        client.start_stream()
-        _wait(client, "the setpoint stream to run 1.5 s", _PRESTREAM_S + 5.0,
-              lambda s: client.stream_age >= _PRESTREAM_S)
-        # 2. OFFBOARD, then arm (both raise CommandRejectedError naming the command, result)
-        fl.phase = "offboard"
-        _engage_offboard(fl)
-        _wait(client, "the HEARTBEAT to show OFFBOARD", 3.0,
-              lambda s: s.custom_mode == OFFBOARD_MODE)
-        fl.phase = "arm"
-        _retry_temporary(client.arm, "PX4 arms only when its preflight and health checks pass")
-        st = _wait(client, "the HEARTBEAT to show armed", 3.0, lambda s: s.armed)
-    except BaseException:
-        _stand_down(fl)
-        raise
+    # stream the take-off point (on the ground, on the verified column) before Offboard
+    st = _arm_in_offboard(fl, lambda: fl.send(tr.points[0], still))
     t_arm_ms = st.time_boot_ms
     fl.t_arm = time.monotonic()
 
@@ -878,11 +886,8 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
             if reason:
                 _raise_if_autopilot_silent(fl)
                 break
-            if st.custom_mode != OFFBOARD_MODE:
-                reason = f"the vehicle left Offboard (now {st.mode})"
-                break
-            if not st.armed:
-                reason = "the vehicle disarmed in flight" + _crash_texts(client)
+            reason = _mode_fault(client, st)
+            if reason:
                 break
             if nav_limit is not None:
                 why = _accuracy_fault(fl, budget, nav_limit)
@@ -952,6 +957,16 @@ def _fly(fl: _Flight, *, speed: float, tolerance: float, dwell: float, hold_time
     fl.phase = "done"
     return _result(fl, t_arm_ms, st.time_boot_ms, speed, log_path, budget=budget, kept=kept,
                    tolerance=tolerance)
+
+
+def _mode_fault(client: OffboardClient, st: VehicleState) -> str:
+    """Why a flight in Offboard must stop (it left Offboard, it disarmed: what PX4 said of
+    it), or ""."""
+    if st.custom_mode != OFFBOARD_MODE:
+        return f"the vehicle left Offboard (now {st.mode})"
+    if not st.armed:
+        return "the vehicle disarmed in flight" + _crash_texts(client)
+    return ""
 
 
 def _stand_down(fl: _Flight) -> None:
