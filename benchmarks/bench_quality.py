@@ -4,7 +4,7 @@ On the shared warehouse world (PX4's, ``OCTOPILOT_SHARED_WORLDS``, default ``../
 converted at ``--resolution`` (0.1 m), 20 seeded random pairs anywhere in its free space (ends
 between and above the shelves, each 0.6 m clear, at least 3 m apart), a 0.4 m vehicle. Every
 planner plans on the same map with the same exact checker: thetastar and astar (default
-options; ``thetastar-alt`` is thetastar with ``alternate=True``), rrtstar-opt (seed 0), OMPL's
+options; ``thetastar-alt`` is thetastar with ``alternate=4``), rrtstar-opt (seed 0), OMPL's
 Informed RRT* given ``--ompl-time`` seconds (10), and the slow reference
 (:func:`octopilot.planners.reference.reference_path`: optimal grid seeds, exhaustive
 shortcutting, heavy polishing). Printed per pair: each planner's length, and thetastar's excess
@@ -41,7 +41,7 @@ RADIUS = 0.4
 PLANNERS = ("thetastar", "thetastar-alt", "astar", "rrtstar-opt", "ompl:InformedRRTstar",
             "reference")
 #: planners run with options: name -> (registry name, options)
-VARIANTS = {"thetastar-alt": ("thetastar", {"alternate": True})}
+VARIANTS = {"thetastar-alt": ("thetastar", {"alternate": 4})}
 
 
 def shared_worlds() -> Path:

@@ -85,7 +85,8 @@ def test_iteration_limit_is_a_timeout():
 
 
 @pytest.mark.parametrize("opts", [{"weight": -1}, {"weight": "a"}, {"coarse": 1.5},
-                                  {"coarse": -2}, {"alternate": "yes"}])
+                                  {"coarse": -2}, {"alternate": "yes"}, {"alternate": -1},
+                                  {"alternate": float("nan")}])
 def test_bad_options_are_one_clear_error(opts):
     with pytest.raises(InputError, match="thetastar"):
         make_planner("thetastar", CollisionChecker(door_map(), R), **opts)
@@ -369,6 +370,15 @@ def test_alternate_search_leaves_a_weighted_detour_in_the_warehouse(shared_world
     assert plain.length > 12.6 and alt.length < 12.52
     assert alt.stats["alternate_chosen"] and "alternate_length" in alt.stats
     assert alt.map_queries > plain.map_queries  # the second search is counted
+    # a number caps the second search at that many times the first's expansions: four
+    # times find the same path here, once does not finish
+    four = make_planner("thetastar", chk, alternate=4).solve(a, b)
+    assert four.length == pytest.approx(alt.length, abs=1e-9) and four.stats["alternate_chosen"]
+    assert four.stats["alternate_expansions"] <= 4 * plain.iterations
+    once = make_planner("thetastar", chk, alternate=1).solve(a, b)
+    assert once.stats["alternate_expansions"] <= plain.iterations
+    assert once.length == pytest.approx(plain.length, abs=1e-9)
+    assert "alternate_chosen" not in once.stats
     # weight 1 already: no second search
     one = make_planner("thetastar", chk, weight=1.0, alternate=True).solve(a, b)
     assert "alternate_length" not in one.stats

@@ -23,6 +23,7 @@ shared by every planner built on it (the levels are filled as searches meet cell
 
 from __future__ import annotations
 
+import math
 import time
 import weakref
 from typing import ClassVar
@@ -363,14 +364,18 @@ class ThetaStar(Planner):
     coarse : int, block size in cells of the coarse-grid heuristic (default 4; 0 for the plain
         Euclidean heuristic, admissible but blind to walls).
     refine : bool, shortcut and polish the searched path (default True).
-    alternate : bool, also search with weight 1 (when ``weight`` is not 1; reusing the coarse
-        heuristic), and refine the shorter of the two searched paths after greedy
-        shortcutting (default False). A weighted search can commit to a longer way around an
-        obstacle that polishing cannot leave: on 20 random warehouse pairs (0.1 m, radius
-        0.4 m, ``benchmarks/bench_quality.py``) the default came within 1.35% of the best path
-        any planner found, with ``alternate`` within 0.61% (median time 0.015 against 0.014 s,
-        largest 0.059 against 0.039 s); on the test zone it gains nothing and scenario E takes
-        382 against 95 ms.
+    alternate : bool or number, also search with weight 1 (when ``weight`` is not 1; reusing
+        the coarse heuristic), and refine the shorter of the two searched paths after greedy
+        shortcutting (default False). A number caps that search at that many times the
+        cells the weighted search expanded (True: no cap); a search the cap stops keeps the
+        weighted path. A weighted search can commit to a longer way around an obstacle that
+        polishing cannot leave: on 20 random warehouse pairs (0.1 m, radius 0.4 m,
+        ``benchmarks/bench_quality.py``) the default came within 1.35% of the best path any
+        planner found, with ``alternate`` True or 4 within 0.61% (2: 1.35%; median 13.3 ms
+        against 12.5 ms, largest 46.8 ms with 4 and 50.8 ms uncapped against 35.7 ms). On
+        the test zone it gains 0.16% on scenario F and nothing elsewhere, for 1.4-2.3 times
+        the time with 4 (scenario E 192 against 85 ms; 570 ms uncapped): the search at
+        weight 1 costs 25-50 us a cell expanded, there as at weight 1.1.
 
     ``iterations`` are cell expansions; ``map_queries`` count exact checks (endpoint links,
     sight lines crossing cells that are not wholly free, grid edges, refinement) plus the sight
@@ -408,20 +413,30 @@ class ThetaStar(Planner):
             raise InputError(f"thetastar: weight must be >= 0, got {weight:g}")
         if not isinstance(coarse, int | np.integer) or coarse < 0:
             raise InputError(f"thetastar: coarse must be an integer >= 0, got {coarse!r}")
-        if not isinstance(alternate, bool | np.bool_):
-            raise InputError(f"thetastar: alternate must be true or false, got {alternate!r}")
+        if isinstance(alternate, bool | np.bool_):
+            alt = math.inf if alternate else 0.0
+        else:
+            try:
+                alt = float(alternate)
+            except (TypeError, ValueError):
+                alt = math.nan
+            if not alt >= 0:
+                raise InputError(f"thetastar: alternate must be true, false or a number >= 0 "
+                                 f"(times the weighted search's expansions), got "
+                                 f"{alternate!r}")
         super().__init__(checker, weight=weight, coarse=int(coarse), refine=bool(refine),
-                         alternate=bool(alternate))
+                         alternate=alternate)
         self.weight = weight
         self.coarse = int(coarse)
         self.refine = bool(refine)
-        self.alternate = bool(alternate) and weight != 1.0
+        self.alternate = alt if weight != 1.0 else 0.0
         self._ws: _Workspace | None = None
 
     corridor = DEFAULT
 
     def _window_options(self):
-        return {**self.options, "refine": False}  # the joined path is refined whole
+        # the joined path is refined whole; a window's search is not searched again
+        return {**self.options, "refine": False, "alternate": False}
 
     def _join(self, path, deadline, how):
         if not self.refine or time.perf_counter() >= deadline:
@@ -477,8 +492,11 @@ class ThetaStar(Planner):
         exact += 1
         stats = {"exact_checks": exact, "sight_checks": los}
         now = time.perf_counter()
-        if code == K.FOUND and self.alternate and now < deadline:
+        if code == K.FOUND and self.alternate > 0 and now < deadline:
             left = None if max_iterations is None else max(max_iterations - iters, 1)
+            if math.isfinite(self.alternate):  # a few times the weighted search's work
+                cap = max(int(self.alternate * iters), 1)
+                left = cap if left is None else min(left, cap)
             # half the time left at most: the refinement keeps the other half
             code2, path2, iters2, exact2, los2 = grid_search(
                 chk, start, goal, theta=True, weight=1.0, deadline=now + (deadline - now) / 2,
@@ -486,6 +504,7 @@ class ThetaStar(Planner):
             iters += iters2
             exact += exact2
             los += los2
+            stats["alternate_expansions"] = iters2
             if code2 == K.FOUND:
                 a, qa = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path, np.float64), 0)
                 b, qb = K.shortcut_greedy_nb(geom, np.ascontiguousarray(path2, np.float64), 0)
