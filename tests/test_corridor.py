@@ -42,6 +42,25 @@ def forest():
     return m, SparseMap.from_occupancy(m, radius=0.4)
 
 
+def test_the_block_search_keeps_the_shortest_path_nearest_the_straight_line():
+    """In open space every order of the same moves is a shortest path over blocks; the search
+    takes the one that keeps nearest the start-goal line seen from above (first in first out
+    had run 4.7 blocks beside it here), the same length, in both kernel and twin."""
+    passable = np.ones((30, 12, 6), np.uint8)
+    s, t = np.array([0, 0, 0]), np.array([29, 9, 5])
+    n = passable.size
+    g, parent, flags = np.empty(n, np.float32), np.empty(n, np.int32), np.empty(n, np.uint8)
+    assert block_astar_nb(passable, s, t, g, parent, flags, *new_heap(1 << 16))[0] == FOUND
+    path = np.array(block_astar_py(passable, s, t), float)
+    d = (t - s)[:2] / np.linalg.norm((t - s)[:2])
+    lateral = np.abs((path[:, 0] - s[0]) * d[1] - (path[:, 1] - s[1]) * d[0])
+    assert lateral.max() < 0.5
+    assert g[np.ravel_multi_index(tuple(t), passable.shape)] == pytest.approx(
+        np.linalg.norm(np.diff(path, axis=0), axis=1).sum(), abs=1e-4)
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() == pytest.approx(
+        5 * np.sqrt(3) + 4 * np.sqrt(2) + 20, abs=1e-4)  # octile: 5 + 4 diagonal moves
+
+
 def test_the_block_search_equals_its_twin():
     rng = np.random.default_rng(0)
     for trial in range(6):
@@ -102,7 +121,9 @@ def test_coarse_to_fine_plans_around_what_the_blocks_pass_through(forest, monkey
     full = make_planner("thetastar", CollisionChecker(m, 0.4)).solve(start, goal)
     got = planner.solve(start, goal)  # through Planner.solve: the same decomposition
     assert got.stats["runs"] >= 1 and got.length <= 1.02 * full.length, (got.length, full.length)
-    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() <= 1.02 * full.length
+    # runs of 4 blocks pin the path every 6.4 m to blocks near the line, which runs under the
+    # hollow box here: 2.6% longer than the whole grid's (the default runs, above, 2%)
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() <= 1.03 * full.length
 
 
 def test_searches_across_the_joins_only_shorten_the_runs_path(forest, monkeypatch):

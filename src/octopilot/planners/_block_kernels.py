@@ -37,14 +37,52 @@ def _octile(dx: float, dy: float, dz: float) -> float:
 
 _octile_nb = nb.njit(cache=True, nogil=True)(_octile)
 
+#: f is compared in steps of 1/QUANT block: paths within a step of the same length tie
+QUANT = 256.0
+#: ties are broken by the distance to the start-goal line seen from above, in steps of
+#: 1/LINE_STEP block
+LINE_STEP = 1024.0
+
+
+def _line_key(a: float, b: float, c: float, s0: float, s1: float, s2: float,
+              d0: float, d1: float, d2: float) -> int:
+    """The tie key of block (a, b, c): its horizontal distance to the line from the start
+    block (s0, s1, s2) along the horizontal unit vector (d0, d1, 0), in steps of
+    1/LINE_STEP block. (Measured in 3D, the key made the path follow the line's slope through
+    the canopy: one 137 m pair descending 25 m came out 8% longer, a 803 m pair found no way
+    within 30 s.)"""
+    x, y = a - s0, b - s1
+    t = x * d0 + y * d1
+    x, y = x - t * d0, y - t * d1
+    return int(math.sqrt(x * x + y * y) * LINE_STEP)
+
+
+def _quant(f: float) -> float:
+    return math.floor(f * QUANT + 0.5) / QUANT
+
+
+_line_key_nb = nb.njit(cache=True, nogil=True)(_line_key)
+_quant_nb = nb.njit(cache=True, nogil=True)(_quant)
+
+
+def _unit(s, t) -> tuple[float, float, float]:
+    d = np.asarray(t, np.float64)[:2] - np.asarray(s, np.float64)[:2]
+    n = float(np.sqrt(d @ d))
+    return (0.0, 0.0, 0.0) if n == 0 else (float(d[0] / n), float(d[1] / n), 0.0)
+
 
 @nb.njit(cache=True, nogil=True)
 def block_astar_nb(passable, s, t, g, parent, flags, hf, ht, hn, hp, hg
                    ):  # pragma: no cover - compiled
     """A* from block ``s`` to block ``t`` (3,) over the blocks ``passable`` (3D uint8) marks,
-    26-connected, Euclidean edge lengths in blocks, the octile heuristic (ties broken first
-    in first out). ``g`` float32, ``parent`` int32, ``flags`` uint8 (0 unseen, 1 open, 2
-    closed) are flat scratch of the blocks' number; the heap's five arrays as
+    26-connected, Euclidean edge lengths in blocks, the octile heuristic. Octile lengths
+    tie between many paths (every order of the same moves); ties (f within 1/:data:`QUANT`
+    block) go to the block nearer the straight line from ``s`` to ``t`` seen from above,
+    then first in first out: of the shortest paths over whole blocks, the one that keeps
+    near the line, where the fine search's windows can follow the straight way (first in
+    first out, the path of a 440 m pair ran 42 m beside the line, which windows 3 blocks
+    wide around it could not leave). ``g`` float32, ``parent`` int32, ``flags`` uint8 (0
+    unseen, 1 open, 2 closed) are flat scratch of the blocks' number; the heap's five arrays as
     ``_grid_kernels.new_heap`` makes them. Returns ``(code, expansions)``; on FOUND the path
     runs back from ``t`` through ``parent`` to ``s`` (whose parent is -1)."""
     nx, ny, nz = passable.shape
@@ -55,8 +93,13 @@ def block_astar_nb(passable, s, t, g, parent, flags, hf, ht, hn, hp, hg
     g[src] = 0.0
     parent[src] = -1
     flags[src] = 1
+    d0, d1, d2 = float(t[0] - s[0]), float(t[1] - s[1]), 0.0
+    dn = math.sqrt(d0 * d0 + d1 * d1)
+    if dn > 0:
+        d0, d1 = d0 / dn, d1 / dn
     size = heap_push(hf, ht, hn, hp, hg, 0,
-                     _octile_nb(s[0] - t[0], s[1] - t[1], s[2] - t[2]), 0, src, -1, 0.0)
+                     _quant_nb(_octile_nb(s[0] - t[0], s[1] - t[1], s[2] - t[2])), 0, src, -1,
+                     0.0)
     tie = 1
     cap = hf.shape[0]
     pops = 0
@@ -91,8 +134,9 @@ def block_astar_nb(passable, s, t, g, parent, flags, hf, ht, hn, hp, hg
             g[n] = gn
             parent[n] = node
             flags[n] = 1
-            f = np.float64(gn) + _octile_nb(a - t[0], b - t[1], c - t[2])
-            size = heap_push(hf, ht, hn, hp, hg, size, f, tie, n, node, np.float64(gn))
+            f = _quant_nb(np.float64(gn) + _octile_nb(a - t[0], b - t[1], c - t[2]))
+            key = (_line_key_nb(a, b, c, s[0], s[1], s[2], d0, d1, d2) << 32) + tie
+            size = heap_push(hf, ht, hn, hp, hg, size, f, key, n, node, np.float64(gn))
             tie += 1
     return NONE, pops
 
@@ -106,7 +150,8 @@ def block_astar_py(passable: np.ndarray, s, t) -> list[tuple[int, int, int]] | N
     g = {s: 0.0}
     parent: dict = {s: None}
     closed = set()
-    heap = [(_octile(*(np.subtract(s, t))), 0, s, 0.0)]
+    d = _unit(s, t)
+    heap = [(_quant(_octile(*(np.subtract(s, t)))), 0, s, 0.0)]
     tie = 1
     while heap:
         _, _, node, gent = heapq.heappop(heap)
@@ -129,6 +174,7 @@ def block_astar_py(passable: np.ndarray, s, t) -> list[tuple[int, int, int]] | N
                 continue
             g[n] = gn
             parent[n] = node
-            heapq.heappush(heap, (gn + _octile(*np.subtract(n, t)), tie, n, gn))
+            f = _quant(gn + _octile(*np.subtract(n, t)))
+            heapq.heappush(heap, (f, (_line_key(*n, *s, *d) << 32) + tie, n, gn))
             tie += 1
     return None

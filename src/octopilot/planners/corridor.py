@@ -7,7 +7,8 @@ planner with a ``corridor`` (thetastar, astar, rrtstar, rrtstar-opt; see
 :meth:`~.base.Planner.solve`) plans in these steps:
 
 1. **Coarse:** A* over the map's blocks (8^3 cells), passable where a block holds a cell
-   whose centre clears the radius (:func:`~._block_kernels.block_astar_nb`). Every free path
+   whose centre clears the radius (:func:`~._block_kernels.block_astar_nb`; of the shortest
+   paths over blocks, the one nearest the straight line seen from above). Every free path
    runs through passable blocks, so no coarse path proves that there is no free path.
 2. **Fine:** the coarse path is cut into runs of about ``chunk`` blocks. A run ends at
    a free point of a block of the coarse path that a flood fill does not find in a pocket
