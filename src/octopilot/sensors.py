@@ -142,7 +142,7 @@ def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
     """RealSense's decimation filter: each ``k`` x ``k`` block of ``depth`` (NaN: no
     return) becomes the mean of its valid pixels (NaN if it has none), to be read along the
     ray through the block's centre, provided the block sees one surface: every valid pixel
-    within ``edge`` times the block's lower median of that median. Otherwise it is dropped.
+    within ``edge`` times the lower median of that median. Otherwise it is dropped.
     The mean is the better estimate of a surface's depth (with 16 independent Gaussian
     depths its deviation is 0.25 of one's, the median's 0.31), and with every pixel on one
     surface it cannot float between two: a block straddling surfaces a few cells apart (a
@@ -150,12 +150,11 @@ def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
     cell between them, in free space. Blocks dropped for this: 3.4% of a flight's, against
     2.2% for the centre rule below alone.
 
-    The four central pixels (those about the centre ray) must also have returned, on the
-    median's surface: a centre pixel nearer means the centre ray may cross a nearer surface
-    (read at the median it would clear that surface's cells), one farther or with no return
-    that it may pass beside the surface the median belongs to (the point would mark a cell
-    beside the object: a column of such cells beside a shelf's edge closed a warehouse
-    aisle). A dropped block is -1: neither a return nor a miss."""
+    The four central pixels (those about the centre ray) must also have returned (then on
+    the median's surface, as every pixel is): one with no return means the centre ray may
+    pass beside the surface (the point would mark a cell beside the object: a column of such
+    cells beside a shelf's edge closed a warehouse aisle). A dropped block is -1: neither a
+    return nor a miss."""
     h, w = out.shape
     buf = np.empty(k * k)
     c0, c1 = (k - 1) // 2, k // 2
@@ -177,15 +176,14 @@ def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
                 out[bi, bj] = np.nan
                 continue
             med = buf[(n - 1) // 2]
-            agree = True
+            # every pixel on the median's surface (else the block straddles two, or a
+            # surface too steep to read through one ray) and the centre's all returned
+            agree = med - buf[0] <= edge * med and buf[n - 1] - med <= edge * med
             for a in (bi * k + c0, bi * k + c1):
                 for b in (bj * k + c0, bj * k + c1):
-                    if not abs(depth[a, b] - med) <= edge * med:  # NaN disagrees
+                    if depth[a, b] != depth[a, b]:  # NaN
                         agree = False
-            # every pixel on the median's surface, or the block straddles two (or a surface
-            # too steep to read through one ray): dropped
-            if not (agree and abs(buf[0] - med) <= edge * med
-                    and abs(buf[n - 1] - med) <= edge * med):
+            if not agree:
                 out[bi, bj] = -1.0
                 continue
             total = 0.0
@@ -204,9 +202,9 @@ def decimate_py(depth: np.ndarray, k: int, edge: float) -> np.ndarray:
     c = sorted({(k - 1) // 2, k // 2})
     centre = blocks[:, :, c][:, :, :, c].reshape(h, w, -1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        agree = (np.abs(centre - med[..., None]) <= edge * med[..., None]).all(axis=2)
         valid = ~np.isnan(srt)
-        agree &= np.all(~valid | (np.abs(srt - med[..., None]) <= edge * med[..., None]), axis=2)
+        agree = ~np.isnan(centre).any(axis=2) & np.all(
+            ~valid | (np.abs(srt - med[..., None]) <= edge * med[..., None]), axis=2)
         # summed in ascending order, one by one (cumsum), as the kernel sums them
         mean = np.cumsum(np.where(valid, srt, 0.0), axis=2)[..., -1] / np.maximum(n, 1)
     return np.where(n > 0, np.where(agree, mean, -1.0), np.nan)

@@ -44,10 +44,9 @@ QUANT = 256.0
 LINE_STEP = 1024.0
 
 
-def _line_key(a: float, b: float, c: float, s0: float, s1: float, s2: float,
-              d0: float, d1: float, d2: float) -> int:
-    """The tie key of block (a, b, c): its horizontal distance to the line from the start
-    block (s0, s1, s2) along the horizontal unit vector (d0, d1, 0), in steps of
+def _line_key(a: float, b: float, s0: float, s1: float, d0: float, d1: float) -> int:
+    """The tie key of block column (a, b): its horizontal distance to the line from the start
+    block's column (s0, s1) along the horizontal unit vector (d0, d1), in steps of
     1/LINE_STEP block. (Measured in 3D, the key made the path follow the line's slope through
     the canopy: one 137 m pair descending 25 m came out 8% longer, a 803 m pair found no way
     within 30 s.)"""
@@ -65,10 +64,14 @@ _line_key_nb = nb.njit(cache=True, nogil=True)(_line_key)
 _quant_nb = nb.njit(cache=True, nogil=True)(_quant)
 
 
-def _unit(s, t) -> tuple[float, float, float]:
-    d = np.asarray(t, np.float64)[:2] - np.asarray(s, np.float64)[:2]
-    n = float(np.sqrt(d @ d))
-    return (0.0, 0.0, 0.0) if n == 0 else (float(d[0] / n), float(d[1] / n), 0.0)
+def _unit(s, t) -> tuple[float, float]:
+    """The horizontal unit vector from block ``s`` to block ``t`` ((0, 0) straight above)."""
+    d0, d1 = float(t[0]) - float(s[0]), float(t[1]) - float(s[1])
+    n = math.sqrt(d0 * d0 + d1 * d1)
+    return (d0 / n, d1 / n) if n > 0 else (0.0, 0.0)
+
+
+_unit_nb = nb.njit(cache=True, nogil=True)(_unit)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -93,10 +96,7 @@ def block_astar_nb(passable, s, t, g, parent, flags, hf, ht, hn, hp, hg
     g[src] = 0.0
     parent[src] = -1
     flags[src] = 1
-    d0, d1, d2 = float(t[0] - s[0]), float(t[1] - s[1]), 0.0
-    dn = math.sqrt(d0 * d0 + d1 * d1)
-    if dn > 0:
-        d0, d1 = d0 / dn, d1 / dn
+    d0, d1 = _unit_nb(s, t)
     size = heap_push(hf, ht, hn, hp, hg, 0,
                      _quant_nb(_octile_nb(s[0] - t[0], s[1] - t[1], s[2] - t[2])), 0, src, -1,
                      0.0)
@@ -135,7 +135,7 @@ def block_astar_nb(passable, s, t, g, parent, flags, hf, ht, hn, hp, hg
             parent[n] = node
             flags[n] = 1
             f = _quant_nb(np.float64(gn) + _octile_nb(a - t[0], b - t[1], c - t[2]))
-            key = (_line_key_nb(a, b, c, s[0], s[1], s[2], d0, d1, d2) << 32) + tie
+            key = (_line_key_nb(a, b, s[0], s[1], d0, d1) << 32) + tie
             size = heap_push(hf, ht, hn, hp, hg, size, f, key, n, node, np.float64(gn))
             tie += 1
     return NONE, pops
@@ -175,6 +175,6 @@ def block_astar_py(passable: np.ndarray, s, t) -> list[tuple[int, int, int]] | N
             g[n] = gn
             parent[n] = node
             f = _quant(gn + _octile(*np.subtract(n, t)))
-            heapq.heappush(heap, (f, (_line_key(*n, *s, *d) << 32) + tie, n, gn))
+            heapq.heappush(heap, (f, (_line_key(n[0], n[1], s[0], s[1], *d) << 32) + tie, n, gn))
             tie += 1
     return None

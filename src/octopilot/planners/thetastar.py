@@ -373,9 +373,9 @@ class ThetaStar(Planner):
         ``benchmarks/bench_quality.py``) the default came within 1.35% of the best path any
         planner found, with ``alternate`` True or 4 within 0.61% (2: 1.35%; median 13.3 ms
         against 12.5 ms, largest 46.8 ms with 4 and 50.8 ms uncapped against 35.7 ms). On
-        the test zone it gains 0.16% on scenario F and nothing elsewhere, for 1.4-2.3 times
+        the test zone it gains 0.16% on scenario F and nothing elsewhere, for 1.6-2.3 times
         the time with 4 (scenario E 192 against 85 ms; 570 ms uncapped): the search at
-        weight 1 costs 25-50 us a cell expanded, there as at weight 1.1.
+        weight 1 costs 16-57 us a cell expanded, as at weight 1.1.
 
     ``iterations`` are cell expansions; ``map_queries`` count exact checks (endpoint links,
     sight lines crossing cells that are not wholly free, grid edges, refinement) plus the sight
