@@ -57,6 +57,35 @@ def test_incremental_field_equals_a_full_distance_transform():
     assert back > 0  # noise freed some cells it had marked: the removal path was exercised
 
 
+def test_the_field_stays_exact_as_walls_fill_in_and_empty_out():
+    """Batches of cells turned occupied and back, as walls fill in (cells whose face
+    neighbours are blocked, whose ball passes skip the side nearer those neighbours) and
+    empty out, with scattered cells and cells on the grid's faces: after every batch the
+    field is edt's, capped, in every cell."""
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        lm = LiveMap([0, 3.0, 0, 2.5, 0, 2.0], 0.1, field_cap=LiveMap.cap_for(0.45, 0.1))
+        shape = lm.builder.shape
+        state = lm.builder.state.reshape(shape)
+        for _ in range(10):
+            lo = rng.integers(0, 12, 3)
+            box = np.zeros(shape, bool)
+            box[tuple(slice(a, a + int(rng.integers(3, 20))) for a in lo)] = True
+            ax, at = int(rng.integers(3)), int(rng.integers(shape[0]))
+            slab = np.zeros(shape, bool)
+            slab[(slice(None),) * ax + (slice(at % shape[ax], at % shape[ax] + 1),)] = True
+            occ = state == OCCUPIED
+            freed = occ & ((rng.random(shape) < 0.3) | (box if rng.random() < 0.3 else False))
+            target = (occ | (slab & box) | (rng.random(shape) < 0.002)) & ~freed
+            flips = np.flatnonzero((target != occ).ravel())
+            state[...] = np.where(target, OCCUPIED, FREE)
+            lm._update(flips)
+            full = edt.edt((~target).view(np.uint8), anisotropy=(0.1,) * 3,
+                           black_border=False).astype(np.float32)
+            want = np.minimum(full, np.float32(lm.field_cap))
+            assert np.abs(lm.map.clearance_field - want).max() <= 2e-6
+
+
 def test_a_veto_blocks_unknown_cells_until_a_frame_observes_them():
     """Vetoed cells are blocked for planning (the field counts them) while unknown; a frame
     that observes one, free or occupied, gives it back to the map (it was observable after

@@ -123,14 +123,23 @@ def _traverse_nb(stamp_free, stamp_occ, scan, okey, res, o, pts, max_range, free
     """The cells one scan observes: returns how many free and occupied (their flat indices
     first in the buffers) and the buffers (grown if needed). The updates are
     :func:`_apply_nb`'s (kept apart: with them and the discretisation in one kernel the
-    traversal ran 2.5x slower at LLVM level 1)."""
+    traversal ran 2.5x slower at LLVM level 1).
+
+    From a sensor inside the grid the walk keeps the cell's flat index and stops where the
+    ray leaves the grid (a box: it never comes back), where it had gone on to the end cell
+    checking three bounds a step: the same cells in the same order, 9.5 -> 4.2 ms a
+    decimated warehouse frame (394 frames of an offline flight, measured)."""
     nx, ny, nz = stamp_free.shape
+    sf = stamp_free.reshape(-1)
+    so = stamp_occ.reshape(-1)
     nf = 0
     no = 0
     inv = 1.0 / res
     ox = _key(o[0], inv)
     oy = _key(o[1], inv)
     oz = _key(o[2], inv)
+    a0, b0, c0 = ox - okey[0], oy - okey[1], oz - okey[2]
+    inside = 0 <= a0 < nx and 0 <= b0 < ny and 0 <= c0 < nz
     # OctoMap computes rays in single precision (point3d): so does this, to the same cells
     o0, o1, o2 = np.float32(o[0]), np.float32(o[1]), np.float32(o[2])
     for r in range(pts.shape[0]):
@@ -151,41 +160,61 @@ def _traverse_nb(stamp_free, stamp_occ, scan, okey, res, o, pts, max_range, free
         kx = _key(ex, inv)
         ky = _key(ey, inv)
         kz = _key(ez, inv)
-        if is_hit:
-            a, b, c = kx - okey[0], ky - okey[1], kz - okey[2]
-            if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and stamp_occ[a, b, c] != scan:
-                stamp_occ[a, b, c] = scan
-                occ_buf = _push(occ_buf, no, (a * ny + b) * nz + c)
+        ea, eb, ec = kx - okey[0], ky - okey[1], kz - okey[2]
+        if is_hit and 0 <= ea < nx and 0 <= eb < ny and 0 <= ec < nz:
+            e = (ea * ny + eb) * nz + ec
+            if so[e] != scan:
+                so[e] = scan
+                occ_buf = _push(occ_buf, no, e)
                 no += 1
         if kx == ox and ky == oy and kz == oz:
             continue
         # OctoMap's computeRayKeys: the start cell, then every cell crossed before the end
         dx, dy, dz = vx / length, vy / length, vz / length  # float32, as OctoMap's
-        cx, cy, cz = ox, oy, oz
-        sx, tmx, tdx = _axis_start(cx, dx, o0, res)
-        sy, tmy, tdy = _axis_start(cy, dy, o1, res)
-        sz, tmz, tdz = _axis_start(cz, dz, o2, res)
+        sx, tmx, tdx = _axis_start(ox, dx, o0, res)
+        sy, tmy, tdy = _axis_start(oy, dy, o1, res)
+        sz, tmz, tdz = _axis_start(oz, dz, o2, res)
+        a, b, c = a0, b0, c0
+        idx = (a * ny + b) * nz + c
         while True:
-            a, b, c = cx - okey[0], cy - okey[1], cz - okey[2]
-            if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and stamp_free[a, b, c] != scan:
-                stamp_free[a, b, c] = scan
-                free_buf = _push(free_buf, nf, (a * ny + b) * nz + c)
-                nf += 1
+            if inside:
+                if sf[idx] != scan:
+                    sf[idx] = scan
+                    free_buf = _push(free_buf, nf, idx)
+                    nf += 1
+            elif 0 <= a < nx and 0 <= b < ny and 0 <= c < nz:
+                idx = (a * ny + b) * nz + c
+                if sf[idx] != scan:
+                    sf[idx] = scan
+                    free_buf = _push(free_buf, nf, idx)
+                    nf += 1
             if tmx < tmy:
                 if tmx < tmz:
-                    cx += sx
+                    a += sx
+                    idx += sx * ny * nz
                     tmx += tdx
+                    if inside and not 0 <= a < nx:
+                        break
                 else:
-                    cz += sz
+                    c += sz
+                    idx += sz
                     tmz += tdz
+                    if inside and not 0 <= c < nz:
+                        break
             else:
                 if tmy < tmz:
-                    cy += sy
+                    b += sy
+                    idx += sy * nz
                     tmy += tdy
+                    if inside and not 0 <= b < ny:
+                        break
                 else:
-                    cz += sz
+                    c += sz
+                    idx += sz
                     tmz += tdz
-            if cx == kx and cy == ky and cz == kz:
+                    if inside and not 0 <= c < nz:
+                        break
+            if a == ea and b == eb and c == ec:
                 break
             # rounding can step past the end cell: stop at the ray's length
             if min(tmx, min(tmy, tmz)) > length:
@@ -397,7 +426,7 @@ class MapBuilder:
 
 @nb.njit(cache=True, nogil=True)
 def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, offdist, deltas,
-                     moffsets, mdist, mdeltas, reach, cap, mark, epoch,
+                     moffsets, mdist, mdeltas, rows, reach, cap, mark, epoch,
                      dirty):  # pragma: no cover - compiled
     """Bring the capped distance field up to date after ``flips`` (cells that turned occupied
     or back); returns how many cells it rewrote and ``dirty`` (grown if needed).
@@ -414,7 +443,16 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
     first blocked cell; cells of this batch that turned blocked nearer lower them after.
     A cell at least ``reach`` from every face of the grid takes its ball by flat steps, with
     no bounds checks. Both changes together: 39 -> 7.2 ms median a frame (offline, a maze
-    flight at margin 0.31 m)."""
+    flight at margin 0.31 m).
+
+    Both ball passes skip the part of the ball nearer to a blocked face neighbour of the cell
+    than to the cell (``rows``: the ball's (dx, dy) rows in ``moffsets``, which are in
+    lexicographic order; a blocked neighbour at +x leaves dx <= 0, and so on). Exact: a cell x
+    takes its value from a blocked cell b* nearest to it, and no neighbour of b* is strictly
+    nearer to x, so b*'s pass never skips x; a cell skipped in a freed cell's pass is nearer
+    to a neighbour blocked after the batch, which lowers it (already, or in the last pass).
+    A cell filled into a wall with its four in-plane neighbours blocked visits only the line
+    along the wall's normal."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     nq = offsets.shape[0]
     for q in range(nflip):
@@ -427,12 +465,18 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
             continue
         i, j, k = _cell_ijk(f, ny, nz)
         fast = _inside(i, j, k, reach, nx, ny, nz)
-        for t in range(nq):
-            x = f + mdeltas[t] if fast else _offset_cell(i, j, k, moffsets, t, nx, ny, nz)
-            if x >= 0 and field[x] == mdist[t] and mark[x] != epoch:
-                mark[x] = epoch
-                dirty = _push(dirty, nd, x)
-                nd += 1
+        lx, hx, ly, hy, lz, hz = _open_box(blocked, i, j, k, nx, ny, nz, reach)
+        for u in range(lx, hx + 1):
+            for v in range(ly, hy + 1):
+                row = (u + reach) * (2 * reach + 1) + v + reach
+                w = rows[row, 1]
+                for t in range(rows[row, 0] + max(lz, -w) + w, rows[row, 0] + min(hz, w) + w + 1):
+                    x = f + mdeltas[t] if fast else _offset_cell(i, j, k, moffsets, t, nx, ny,
+                                                                nz)
+                    if x >= 0 and field[x] == mdist[t] and mark[x] != epoch:
+                        mark[x] = epoch
+                        dirty = _push(dirty, nd, x)
+                        nd += 1
     for q in range(nd):
         x = dirty[q]
         i, j, k = _cell_ijk(x, ny, nz)
@@ -451,12 +495,32 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
             continue
         i, j, k = _cell_ijk(f, ny, nz)
         fast = _inside(i, j, k, reach, nx, ny, nz)
-        for t in range(nq):
-            x = f + mdeltas[t] if fast else _offset_cell(i, j, k, moffsets, t, nx, ny, nz)
-            if x >= 0 and mdist[t] < field[x]:
-                field[x] = mdist[t]
-                n += 1
+        lx, hx, ly, hy, lz, hz = _open_box(blocked, i, j, k, nx, ny, nz, reach)
+        for u in range(lx, hx + 1):
+            for v in range(ly, hy + 1):
+                row = (u + reach) * (2 * reach + 1) + v + reach
+                w = rows[row, 1]
+                for t in range(rows[row, 0] + max(lz, -w) + w, rows[row, 0] + min(hz, w) + w + 1):
+                    x = f + mdeltas[t] if fast else _offset_cell(i, j, k, moffsets, t, nx, ny,
+                                                                nz)
+                    if x >= 0 and mdist[t] < field[x]:
+                        field[x] = mdist[t]
+                        n += 1
     return n, dirty
+
+
+@helper
+def _open_box(blocked, i, j, k, nx, ny, nz, reach):
+    """The offsets' box (dx, dy, dz bounds) a ball pass of cell (i, j, k) must visit: a
+    blocked face neighbour on a side takes away that side (its cells are nearer to it)."""
+    f = (i * ny + j) * nz + k
+    lx = 0 if i > 0 and blocked[f - ny * nz] else -reach
+    hx = 0 if i < nx - 1 and blocked[f + ny * nz] else reach
+    ly = 0 if j > 0 and blocked[f - nz] else -reach
+    hy = 0 if j < ny - 1 and blocked[f + nz] else reach
+    lz = 0 if k > 0 and blocked[f - 1] else -reach
+    hz = 0 if k < nz - 1 and blocked[f + 1] else reach
+    return lx, hx, ly, hy, lz, hz
 
 
 @helper
@@ -574,11 +638,21 @@ class LiveMap:
         # warehouse flight's field updates 6.9 -> 6.1 ms median a frame, the same fields
         # (measured; freed cells cost 81 us each against 11-13 for new ones, most of it
         # finding and rescanning the cells they were nearest to)
-        order = np.argsort(self._deltas, kind="stable")
+        # (lexicographic order, which is memory order on any grid wider than the ball); the
+        # ball's rows (dx, dy): where each starts in that order and its half-length in dz
+        order = np.lexsort((offsets[:, 2], offsets[:, 1], offsets[:, 0]))
         self._moffsets = np.ascontiguousarray(offsets[order])
         self._mdist = np.ascontiguousarray(self._offdist[order])
         self._mdeltas = np.ascontiguousarray(self._deltas[order])
-        self._reach = int(np.abs(offsets).max()) if len(offsets) else 0
+        self._reach = reach = int(np.abs(offsets).max()) if len(offsets) else 0
+        side = 2 * reach + 1
+        self._rows = np.zeros((side * side, 2), np.int64)
+        self._rows[:, 1] = -1  # an empty row
+        mo = self._moffsets
+        row = (mo[:, 0] + reach) * side + mo[:, 1] + reach
+        first = np.r_[True, row[1:] != row[:-1]]
+        self._rows[row[first], 0] = np.flatnonzero(first)
+        self._rows[row[first], 1] = -mo[first, 2]
         n = b.state.size
         self._blocked = np.zeros(n, np.bool_)
         self._veto = np.zeros(n, np.uint8)
@@ -636,7 +710,7 @@ class LiveMap:
             self.last_update, self._dirty = _field_update_nb(
                 self._field, self._blocked, b.state, self._veto, np.array(b.shape, np.int64),
                 flips, len(flips), self._offsets, self._offdist, self._deltas,
-                self._moffsets, self._mdist, self._mdeltas, self._reach,
+                self._moffsets, self._mdist, self._mdeltas, self._rows, self._reach,
                 np.float32(self.field_cap),
                 self._mark, np.uint32(self._epoch), self._dirty)
 
