@@ -126,6 +126,45 @@ def test_the_decimation_filter_equals_its_twin_and_averages_one_surface():
     assert out[0, 0] == pytest.approx(4.05, abs=1e-12)
 
 
+def test_the_neighbourhood_rule_equals_its_twin_reads_planes_and_drops_far_steps():
+    """Blocks whose 3 x 3 neighbourhood lies on one plane (in inverse depth) are read at the
+    plane; far blocks that do not (a step, a neighbour without a return, the image's border)
+    are dropped, near ones kept as they are; the compiled rule equals its twin."""
+    from octopilot.sensors import _planar_nb, planar_py
+
+    rng = np.random.default_rng(3)
+    u, v = np.meshgrid(np.arange(40), np.arange(30))
+    plane = 1.0 / (0.25 + 0.002 * u - 0.001 * v)  # a tilted wall, 3.3-5.3 m
+    img = plane * (1 + rng.normal(0, 0.005, plane.shape))  # blocks' means: 0.5% noise
+    img[10:20, 25:] *= 1.15  # a step of 15% (a shelf's front and the boards behind)
+    true = plane.copy()
+    true[10:20, 25:] *= 1.15
+    img[3, 3] = np.nan  # no return
+    img[5, 30] = -1.0  # dropped by the decimation
+    near = img.copy()
+    near[:, :12] = 1.0 / (1.0 + 0.01 * u[:, :12])  # a near surface, ~1 m
+    near[15, 5] = 1.3  # something nearer than 3 m off its neighbours' plane
+    for x in (img, near):
+        out = np.empty_like(x)
+        _planar_nb(x, 3.0, 0.02, out)
+        np.testing.assert_array_equal(out, planar_py(x, 3.0, 0.02))
+    out = np.empty_like(img)
+    _planar_nb(img, 3.0, 0.02, out)
+    read = out > 0
+    assert read.mean() > 0.7  # most of the wall is read...
+    inner = read.copy()
+    inner[9:21, 24:] = False
+    assert np.std(out[inner] / plane[inner] - 1) < 0.0025  # ...at a third of the noise
+    assert np.abs(out[read] / true[read] - 1).max() < 0.01  # none between the step's faces
+    assert not read[0].any() and not read[:, -1].any()  # the border: too far to keep alone
+    assert not read[2:5, 2:5].any() and np.isnan(out[3, 3])  # beside the hole, the hole NaN
+    assert not read[9, 24:].any() and not read[19:21, 25:].any()  # the step's edges dropped
+    out = np.empty_like(near)
+    _planar_nb(near, 3.0, 0.02, out)
+    assert out[15, 5] == 1.3  # near: kept as it is, not read on its neighbours' plane
+    assert out[0, 0] == near[0, 0]  # the near border too
+
+
 def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres():
     m = OccupancyMap.from_boxes([(3, 3.5, -4, 4, 0, 3)], resolution=0.1,
                                 bounds=[0, 12, -4, 4, 0, 3])
@@ -133,9 +172,15 @@ def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres(
     dec = DepthCamera(width=128, height=96, decimation=4)
     fr, fd = raw.frame(m, [1, 0, 1.5], seed=2), dec.frame(m, [1, 0, 1.5], seed=2)
     assert fd.depth.shape == (24, 32) and len(fd.points) == 24 * 32
-    # the mean of 16 Gaussian depths: 1 / 4 of one's sigma (the median's would be 1.25 / 4)
-    ratio = np.std(fd.points[:, 0] - 3.0) / np.std(fr.points[:, 0] - 3.0)
-    assert 0.2 < ratio < 0.29
+    # a block on the image's border (2 m away: kept alone) reads the mean of 16 Gaussian
+    # depths: 1 / 4 of one's sigma (the median's would be 1.25 / 4); one inside it reads the
+    # plane of its 3 x 3 blocks' means: 1 / 12
+    err = (fd.points[:, 0] - 3.0).reshape(24, 32)
+    border = np.ones((24, 32), bool)
+    border[1:-1, 1:-1] = False
+    raw_sigma = np.std(fr.points[:, 0] - 3.0)
+    assert 0.2 < np.std(err[border]) / raw_sigma < 0.3
+    assert 0.06 < np.std(err[~border]) / raw_sigma < 0.11
     exact = DepthCamera(width=128, height=96, decimation=4, noise=0.0).frame(m, [1, 0, 1.5])
     np.testing.assert_allclose(exact.points[:, 0], 3.0, atol=1e-3)
     # the rays of the filtered image pass through the blocks' centres

@@ -192,6 +192,81 @@ def _decimate_nb(depth, k, edge, out):  # pragma: no cover - compiled
             out[bi, bj] = total / n
 
 
+@nb.njit(cache=True, nogil=True)
+def _planar_nb(img, near, tol, out):  # pragma: no cover - compiled
+    """The decimated image's neighbourhood rule: a block whose 3 x 3 blocks all returned and
+    lie, in inverse depth (linear in the pixel coordinates on a plane), within ``tol``
+    (relative) of the plane fitted to them is read at that plane through its centre (the
+    mean of the nine inverse depths); any other block is kept as it is nearer than
+    ``near`` and dropped (-1) from there on. Why: a block's mean still errs by 0.5% of the
+    depth (1 sigma), and with the estimate's error that put returns from 3-5 m two cells in
+    front of surfaces, or between two surfaces a step apart that its band let through;
+    offline over 3.3 M blocks of 16 flights' frames, 392 landed beyond one cell of the
+    truth, 1 with this rule (see DESIGN.md)."""
+    h, w = img.shape
+    for i in range(h):
+        for j in range(w):
+            z = img[i, j]
+            out[i, j] = z
+            if not z > 0.0:  # no return (NaN) or dropped (-1)
+                continue
+            ok = 0 < i < h - 1 and 0 < j < w - 1
+            s = 0.0
+            sd = 0.0
+            sj = 0.0
+            if ok:
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        v = img[i + di, j + dj]
+                        if not v > 0.0:
+                            ok = False
+                        else:
+                            q = 1.0 / v
+                            s += q
+                            sd += di * q
+                            sj += dj * q
+            if ok:
+                a, b, c = s / 9.0, sd / 6.0, sj / 6.0
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        if abs(1.0 / img[i + di, j + dj] - (a + b * di + c * dj)) > tol * a:
+                            ok = False
+            if ok:
+                out[i, j] = 1.0 / a
+            elif z >= near:
+                out[i, j] = -1.0
+
+
+def planar_py(img: np.ndarray, near: float, tol: float) -> np.ndarray:
+    """Plain twin of the neighbourhood rule (the same sums in the same order)."""
+    h, w = img.shape
+    out = img.copy()
+    pad = np.pad(img, 1, constant_values=np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        good = pad > 0
+        inv = np.where(good, 1.0 / np.where(good, pad, 1.0), np.nan)
+        s = np.zeros((h, w))
+        sd = np.zeros((h, w))
+        sj = np.zeros((h, w))
+        ok = good[1:-1, 1:-1].copy()
+        ok[0, :] = ok[-1, :] = False
+        ok[:, 0] = ok[:, -1] = False
+        nbrs = [(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)]
+        for di, dj in nbrs:
+            q = inv[1 + di:1 + di + h, 1 + dj:1 + dj + w]
+            ok &= np.isfinite(q)
+            qz = np.where(np.isfinite(q), q, 0.0)
+            s, sd, sj = s + qz, sd + di * qz, sj + dj * qz
+        a, b, c = s / 9.0, sd / 6.0, sj / 6.0
+        for di, dj in nbrs:
+            q = inv[1 + di:1 + di + h, 1 + dj:1 + dj + w]
+            ok &= ~(np.abs(q - (a + b * di + c * dj)) > tol * a)
+        ret = img > 0
+        out[ret & ok] = 1.0 / a[ret & ok]
+        out[ret & ~ok & (img >= near)] = -1.0
+    return out
+
+
 def decimate_py(depth: np.ndarray, k: int, edge: float) -> np.ndarray:
     """Plain twin of the decimation filter (numpy's sort of the blocks)."""
     h, w = depth.shape[0] // k, depth.shape[1] // k
@@ -233,6 +308,13 @@ def cast_rays_py(occupancy, o, dirs, max_range: float) -> np.ndarray:
 #: surface seen at 20 deg changes its depth by that much between the centre and the central
 #: pixels of a 4 x 4 block)
 EDGE_SIGMAS, EDGE_FLOOR = 3.0, 0.02
+
+#: the decimated image's neighbourhood rule (:func:`_planar_nb`): a block's nine
+#: neighbours within this many sigmas of a block's mean (the pixels' noise over the
+#: decimation k: 16 pixels' mean has a quarter of one's) of their plane; blocks not so read
+#: are dropped from this depth (metres) on (offline, the blocks nearer than 3 m put 3 of
+#: 1.9 M returns beyond one cell of the truth)
+PLANAR_SIGMAS, PLANAR_NEAR = 4.0, 3.0
 
 #: rays per thread below which one thread casts them all
 _THREAD_MIN_RAYS = 8192
@@ -388,6 +470,10 @@ class DepthCamera:
             out = np.empty((self.out_height, self.out_width))
             _decimate_nb(depth.reshape(self.height, self.width), self.decimation,
                          EDGE_SIGMAS * self.noise + EDGE_FLOOR, out)
+            if self.noise > 0:
+                img = out
+                out = np.empty_like(img)
+                _planar_nb(img, PLANAR_NEAR, PLANAR_SIGMAS * self.noise / self.decimation, out)
             depth = out.ravel()
             ray_z, dirs = self._out_ray_z, self._out_dirs
         miss = np.isnan(depth)
