@@ -589,6 +589,13 @@ class Explorer:
                 return False
             lead, here = [self.setpoint], out
         held = self.v < BRAKED
+        if not held and self.timeouts > 0 and not self._rest_free():
+            # moving, after a search that ran out of time, on a plan the map now blocks
+            # ahead: the vehicle will stop at the block, so it is taken as held (the floods
+            # and the longer searches). Counted moving, a maze flight crept on at 0.3 m/s
+            # behind 0.3 s searches that all ran out, back to back, for 25 s, frames at 3 Hz
+            # (maze pair 2: "timeout" after 97 s where the full map has no path)
+            held = True
         lattice = self.planner_name == "thetastar"
         if held and self._lattice_kept(t, here, aim):
             # the lattice plan is still free and the setpoint has not left its start (the
