@@ -281,10 +281,13 @@ def test_explore_ends_stopped_when_the_goal_is_sealed_off(tmp_path):
     plans = [e for e in events if e["kind"] == "plan"]
     assert len(plans) == len(res.replan_ms)
     assert sum(e["adopted"] for e in plans) == len(res.plans)
+    # (a vehicle held, or moving on a plan the map blocks ahead, after a search out of time
+    # floods first: "cut off", or the graph's path, "lattice path", perhaps kept)
     assert {e["search"] for e in plans} <= {"solved", "no_path", "timeout", "invalid_start",
                                             "invalid_goal", "goal crowded",
-                                            "no start: retreat", "error"}
-    assert sum(e["search"] == "solved" for e in plans) >= len(res.plans)
+                                            "no start: retreat", "error", "cut off",
+                                            "lattice path", "lattice path kept"}
+    assert sum(e["search"] in ("solved", "lattice path") for e in plans) >= len(res.plans)
     assert [e["t"] for e in events] == sorted(e["t"] for e in events)
     assert events[-1] == {**events[-1], "kind": "end", "status": "unreachable",
                           "message": res.message}
