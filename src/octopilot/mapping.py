@@ -468,9 +468,7 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
         lx, hx, ly, hy, lz, hz = _open_box(blocked, i, j, k, nx, ny, nz, reach)
         for u in range(lx, hx + 1):
             for v in range(ly, hy + 1):
-                row = (u + reach) * (2 * reach + 1) + v + reach
-                w = rows[row, 1]
-                for t in range(rows[row, 0] + max(lz, -w) + w, rows[row, 0] + min(hz, w) + w + 1):
+                for t in range(*_row_span(rows, reach, u, v, lz, hz)):
                     x = f + mdeltas[t] if fast else _offset_cell(i, j, k, moffsets, t, nx, ny,
                                                                 nz)
                     if x >= 0 and field[x] == mdist[t] and mark[x] != epoch:
@@ -498,15 +496,22 @@ def _field_update_nb(field, blocked, state, veto, shape, flips, nflip, offsets, 
         lx, hx, ly, hy, lz, hz = _open_box(blocked, i, j, k, nx, ny, nz, reach)
         for u in range(lx, hx + 1):
             for v in range(ly, hy + 1):
-                row = (u + reach) * (2 * reach + 1) + v + reach
-                w = rows[row, 1]
-                for t in range(rows[row, 0] + max(lz, -w) + w, rows[row, 0] + min(hz, w) + w + 1):
+                for t in range(*_row_span(rows, reach, u, v, lz, hz)):
                     x = f + mdeltas[t] if fast else _offset_cell(i, j, k, moffsets, t, nx, ny,
                                                                 nz)
                     if x >= 0 and mdist[t] < field[x]:
                         field[x] = mdist[t]
                         n += 1
     return n, dirty
+
+
+@helper
+def _row_span(rows, reach, u, v, lz, hz):
+    """The indices (start, stop) of the ball's row (dx, dy) = (u, v) with lz <= dz <= hz in
+    the lexicographic offsets (an empty row gives an empty span)."""
+    row = (u + reach) * (2 * reach + 1) + v + reach
+    w = rows[row, 1]
+    return rows[row, 0] + max(lz, -w) + w, rows[row, 0] + min(hz, w) + w + 1
 
 
 @helper
