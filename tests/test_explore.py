@@ -588,7 +588,11 @@ def test_a_wall_whose_door_the_ball_cannot_pass_ends_the_flight_unreachable():
                   margin=0.31, time_limit=0.02)
     status, pos = fly_offline(ex, seconds=90.0)
     assert status == "unreachable", ex.message
-    assert ex.timeouts == 0 or not ex.checker.connectable(ex.setpoint, ex.goal)
+    # after a search out of time, the proof is the cells' flood or thetastar's graph's flood
+    # (a vehicle held, or moving on a plan the map blocks ahead, asks it: "cut off")
+    last = [e for e in ex.events if e["kind"] == "plan"][-1]
+    assert ex.timeouts == 0 or not ex.checker.connectable(ex.setpoint, ex.goal) or (
+        last["search"] == "cut off" and last["lattice_joins"] is False)
     assert ex._ball_free(pos) and pos[0] < 5.0 - 0.71
 
 
