@@ -3,9 +3,11 @@ rule, and flights through unseen worlds against ``octopilot sim`` over real MAVL
 
 from __future__ import annotations
 
+import gc
 import json
 import subprocess
 import sys
+import time
 
 import edt
 import numpy as np
@@ -232,11 +234,54 @@ def _watch_kernels(monkeypatch):
     return seen
 
 
+class _Cycle:
+    """Cyclic garbage that says when the collector finalised it."""
+
+    def __init__(self, times):
+        self.me, self.times = self, times
+
+    def __del__(self):
+        self.times.append(time.monotonic())
+
+
+def _old_garbage(n=2000):
+    """``n`` reference cycles in the collector's oldest generation, unreachable from now on:
+    only a full collection frees them (as it frees what numba's compiles leave)."""
+    times = []
+    keep = [_Cycle(times) for _ in range(n)]
+    gc.collect()  # they survive into the oldest generation
+    del keep
+    return times
+
+
+def _watch_arming(monkeypatch):
+    """When the vehicle was armed, and how many objects the collector held frozen then."""
+    import octopilot.flight.mission as fm
+
+    seen = {}
+    arm = fm._arm_in_offboard
+
+    def arm_in_offboard(*a, **kw):
+        st = arm(*a, **kw)
+        seen["t_arm"], seen["frozen"] = time.monotonic(), gc.get_freeze_count()
+        return st
+
+    monkeypatch.setattr(fm, "_arm_in_offboard", arm_in_offboard)
+    return seen
+
+
 def test_explore_through_a_gap_it_has_never_seen(tmp_path, monkeypatch):
     truth, path = _corridor(tmp_path, sealed=False)
     seen = _watch_kernels(monkeypatch)
+    armed = _watch_arming(monkeypatch)
+    finalised = _old_garbage()
     res = _fly(path, truth, np.array([0.0, -1.0, 1.0]), np.array([8.0, -1.0, 1.0]),
                map_out=tmp_path / "built.bt")
+    # the garbage left before the flight was collected on the ground, not in flight (a full
+    # collection after numba's compiles took 0.97 s under the GIL and a CI run met it in
+    # flight), and what was alive at arming was frozen out of the collections in flight
+    assert len(finalised) == 2000 and max(finalised) < armed["t_arm"]
+    assert armed["frozen"] > 1000 and gc.get_freeze_count() == 0
     # no kernel met for the first time in flight: numba compiles under the GIL, and a CI run
     # on a fresh cache had PX4's vision fail safe while the decimation filter compiled
     new = {k: v - seen["before"].get(k, set()) for k, v in seen["after"].items()}

@@ -1104,7 +1104,7 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
     ``.events.jsonl``, a line each as they happen.
     """
     from .log import FlightLog
-    from .mission import FlightSession
+    from .mission import FlightSession, release_collector
 
     if truth_link is None:
         raise InputError("explore needs the vehicle's true pose (--truth URL): the simulated "
@@ -1154,6 +1154,7 @@ def explore(truth: OccupancyMap, start: object, goal: object, *,
             explorer.end_event(res.flight_time_s, res.status, res.message)
             return res
         finally:
+            release_collector()
             session.client.on_position = None
             log.close()
             if events is not None:

@@ -36,6 +36,7 @@ path, landing error) are computed on the truth.
 
 from __future__ import annotations
 
+import gc
 import math
 import threading
 import time
@@ -568,6 +569,7 @@ class FlightSession:
                         feedforward=feedforward, on_step=on_step, log_path=log.path,
                         budget=budget, kept=kept)
         finally:
+            release_collector()
             self.client.on_position = None
             log.close()
 
@@ -803,6 +805,25 @@ def _engage_offboard(fl: _Flight) -> None:
                      "setpoint stream")
 
 
+def settle_collector() -> None:
+    """Collect Python's cyclic garbage now, on the ground, and freeze what survives, so that no
+    full collection in flight walks it (undone by :func:`release_collector`).
+
+    A full collection runs under the GIL and silences the setpoint stream and the vision
+    forwarder for as long as it takes. After numba has compiled a flight's kernels, the garbage
+    it leaves (typing records, LLVM modules whose finalizers dispose of them) took 0.97 s to
+    collect: a CI run met that collection in flight (a 0.85 s setpoint silence at twice real
+    time, where PX4 holds after half a second). Collected here it costs the same, before the
+    stream starts; frozen, the objects alive at take-off are not walked again."""
+    gc.collect()
+    gc.freeze()
+
+
+def release_collector() -> None:
+    """Return the objects :func:`settle_collector` froze to the collector (after a flight)."""
+    gc.unfreeze()
+
+
 def _arm_in_offboard(fl: _Flight, first_setpoint: Callable[[], None]) -> VehicleState:
     """Take off's preliminaries, shared by ``fly`` and ``explore``: send the first setpoint,
     stream it for :data:`_PRESTREAM_S`, switch to OFFBOARD and arm (each retried while PX4
@@ -810,6 +831,7 @@ def _arm_in_offboard(fl: _Flight, first_setpoint: Callable[[], None]) -> Vehicle
     state; on any failure the stream stops and the vehicle is left disarmed."""
     client = fl.client
     try:
+        settle_collector()
         fl.phase = "prestream"
         first_setpoint()
         client.start_stream()
