@@ -81,10 +81,14 @@ def _signatures():
     return out
 
 
+@pytest.mark.parametrize("layout", ["dense", "sparse"])
 @pytest.mark.parametrize("name", ["thetastar", "astar", "rrtstar"])
-def test_prepare_compiles_everything_a_solve_runs(name, tmp_path, monkeypatch):
+def test_prepare_compiles_everything_a_solve_runs(name, layout, tmp_path, monkeypatch):
+    """On a dense map and on a sparse one (whose kernels numba types apart: the warm-up of
+    a sparse map had been a dense one, which compiled kernels no solve ran)."""
     from octopilot.occupancy import OccupancyMap
     from octopilot.planners import base
+    from octopilot.sparse import SparseMap
 
     if name not in available_planners():
         pytest.skip(f"{name} not registered")
@@ -93,6 +97,8 @@ def test_prepare_compiles_everything_a_solve_runs(name, tmp_path, monkeypatch):
     m = OccupancyMap.from_boxes([(2, 2.4, -1, 1.5, 0, 2), (4, 4.3, -1.5, 1, 0, 2)],
                                 resolution=0.1, bounds=[0, 6, -1.5, 1.5, 0, 2])
     m = OccupancyMap.load(m.save(tmp_path / "m.npz"))
+    if layout == "sparse":
+        m = SparseMap.from_occupancy(m, radius=0.3)
     planner = make_planner(name, CollisionChecker(m, 0.3))
     took = planner.prepare()
     assert took > 0 and planner.prepare() == 0.0  # once per process and array kinds

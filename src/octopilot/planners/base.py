@@ -392,12 +392,14 @@ _PREPARED: set[tuple] = set()
 
 
 def _array_kinds(obj: Any) -> Any:
-    """What numba's typing sees of a (nested tuple of) arrays and scalars."""
+    """What numba's typing sees of a (nested tuple of) arrays and scalars; a named tuple (a
+    :class:`~octopilot._geom.Geom` or ``SparseGeom``) as ``(its class name, its fields' kinds)``."""
     if isinstance(obj, np.ndarray):
         return ("array", obj.dtype.str, obj.ndim, bool(obj.flags.writeable),
                 bool(obj.flags.c_contiguous))
     if isinstance(obj, tuple):
-        return tuple(_array_kinds(o) for o in obj)
+        inner = tuple(_array_kinds(o) for o in obj)
+        return (type(obj).__name__, inner) if hasattr(obj, "_fields") else inner
     return type(obj).__name__
 
 
@@ -407,6 +409,9 @@ def _match_kinds(warm: Any, kinds: Any) -> None:
     if isinstance(warm, np.ndarray) and isinstance(kinds, tuple) and kinds[:1] == ("array",):
         if not kinds[3] and warm.flags.writeable:
             warm.setflags(write=False)
+    elif hasattr(warm, "_fields") and isinstance(kinds, tuple) and len(kinds) == 2 \
+            and kinds[0] == type(warm).__name__:
+        _match_kinds(tuple(warm), kinds[1])
     elif isinstance(warm, tuple) and isinstance(kinds, tuple):
         for w, k in zip(warm, kinds, strict=False):
             _match_kinds(w, k)
@@ -433,6 +438,13 @@ def _warmup_for(res: float, radius: float, unknown: str,
     bounds = (0.0, 10 * unit, 0.0, 7 * unit, 0.0, 6 * unit)
     wall = (4.5 * unit, 5.5 * unit, 0.0, 3.5 * unit, 0.0, 6 * unit)
     m = OccupancyMap.from_boxes([wall], resolution=res, bounds=bounds, unknown=unknown)
+    if isinstance(kinds, tuple) and kinds[:1] == ("SparseGeom",):
+        # a sparse map's kernels are typed apart from a dense one's: warming a dense map for
+        # a sparse checker compiled every kernel once more, for arrays no solve passes (its
+        # fields made read-only by position), and left the sparse ones to the first solve
+        from ..sparse import SparseMap
+
+        m = SparseMap.from_occupancy(m, radius=r)
     chk = CollisionChecker(m, r)
     _match_kinds(chk.geom, kinds)
     return chk, np.array([1.5, 1.5, 3.0]) * unit, np.array([8.5, 1.5, 3.0]) * unit
