@@ -20,7 +20,12 @@ pytest.importorskip("pymavlink")
 from octopilot.cli import main  # noqa: E402
 from octopilot.collision import CollisionChecker  # noqa: E402
 from octopilot.errors import CommandRejectedError, FlightError, VehicleTimeoutError  # noqa: E402
-from octopilot.flight import TRACKING_ERROR_BOUND, FlightAbortedError, fly_path  # noqa: E402
+from octopilot.flight import (  # noqa: E402
+    TRACKING_ERROR_BOUND,
+    FlightAbortedError,
+    fly_path,
+    mission,  # noqa: E402
+)
 from octopilot.flight.follow import polyline_distance  # noqa: E402
 from octopilot.flight.log import read_flight_log  # noqa: E402
 from octopilot.flight.offboard import (  # noqa: E402
@@ -302,21 +307,24 @@ def test_position_stream_lost_holds_then_lands(door_world, door_path, sim_factor
     assert err.value.landed
 
 
-def test_offboard_rejected(door_world, door_path, sim_factory):
+def test_offboard_rejected(door_world, door_path, sim_factory, monkeypatch):
     chk, _ = door_world
     sim = sim_factory("--reject-offboard")
+    # retried while "temporarily rejected" (PX4's estimate settling), here for 1.5 s, not 10
+    monkeypatch.setattr(mission, "_OFFBOARD_WAIT", 1.5)
     with pytest.raises(CommandRejectedError,
                        match=r"MAV_CMD_DO_SET_MODE to OFFBOARD \(176\).*result 1 "
-                             r"\(TEMPORARILY_REJECTED\)"):
+                             r"\(TEMPORARILY_REJECTED\).*waited [1-3] s"):
         fly_path(door_path, chk, margin=None, connect=sim.url, setpoint_rate=RATE)
 
 
-def test_arming_rejected(door_world, door_path, sim_factory):
+def test_arming_rejected(door_world, door_path, sim_factory, monkeypatch):
     chk, _ = door_world
     sim = sim_factory("--reject-arm")
+    monkeypatch.setattr(mission, "_OFFBOARD_WAIT", 1.5)
     with pytest.raises(CommandRejectedError,
                        match=r"MAV_CMD_COMPONENT_ARM_DISARM \(arm\) \(400\).*result 1 "
-                             r"\(TEMPORARILY_REJECTED\).*preflight"):
+                             r"\(TEMPORARILY_REJECTED\).*waited [1-3] s.*preflight"):
         fly_path(door_path, chk, margin=None, connect=sim.url, setpoint_rate=RATE)
 
 
