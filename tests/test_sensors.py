@@ -170,9 +170,9 @@ def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres(
                                 bounds=[0, 12, -4, 4, 0, 3])
     raw = DepthCamera(width=128, height=96)
     dec = DepthCamera(width=128, height=96, decimation=4)
-    fr, fd = raw.frame(m, [1, 0, 1.5], seed=2), dec.frame(m, [1, 0, 1.5], seed=2)
+    fr, fd = raw.frame(m, [1.5, 0, 1.5], seed=2), dec.frame(m, [1.5, 0, 1.5], seed=2)
     assert fd.depth.shape == (24, 32) and len(fd.points) == 24 * 32
-    # a block on the image's border (2 m away: kept alone) reads the mean of 16 Gaussian
+    # a block on the image's border (1.5 m away, nearer than PLANAR_NEAR: kept alone) reads the mean of 16 Gaussian
     # depths: 1 / 4 of one's sigma (the median's would be 1.25 / 4); one inside it reads the
     # plane of its 3 x 3 blocks' means: 1 / 12
     err = (fd.points[:, 0] - 3.0).reshape(24, 32)
@@ -181,7 +181,7 @@ def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres(
     raw_sigma = np.std(fr.points[:, 0] - 3.0)
     assert 0.2 < np.std(err[border]) / raw_sigma < 0.3
     assert 0.06 < np.std(err[~border]) / raw_sigma < 0.11
-    exact = DepthCamera(width=128, height=96, decimation=4, noise=0.0).frame(m, [1, 0, 1.5])
+    exact = DepthCamera(width=128, height=96, decimation=4, noise=0.0).frame(m, [1.5, 0, 1.5])
     np.testing.assert_allclose(exact.points[:, 0], 3.0, atol=1e-3)
     # the rays of the filtered image pass through the blocks' centres
     u = (np.arange(32) * 4 + 2.0 - 64.0) / dec.fx

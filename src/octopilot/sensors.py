@@ -312,9 +312,11 @@ EDGE_SIGMAS, EDGE_FLOOR = 3.0, 0.02
 #: the decimated image's neighbourhood rule (:func:`_planar_nb`): a block's nine
 #: neighbours within this many sigmas of a block's mean (the pixels' noise over the
 #: decimation k: 16 pixels' mean has a quarter of one's) of their plane; blocks not so read
-#: are dropped from this depth (metres) on (offline, the blocks nearer than 3 m put 3 of
-#: 1.9 M returns beyond one cell of the truth)
-PLANAR_SIGMAS, PLANAR_NEAR = 4.0, 3.0
+#: are dropped from this depth (metres) on. 2 m, not 3: the blocks it drops between 2 and
+#: 3 m are beside a dropped edge block or a hole, and with the vision estimate's error some
+#: were read in front of the edge (offline, 10 warehouse flights: 1-6 returns beyond one
+#: cell of the truth, all at 2.4-3.0 m, none with 2 m; see ``explore.MAP_RANGE``)
+PLANAR_SIGMAS, PLANAR_NEAR = 4.0, 2.0
 
 #: rays per thread below which one thread casts them all
 _THREAD_MIN_RAYS = 8192

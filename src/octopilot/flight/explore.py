@@ -84,9 +84,12 @@ HELD_DOUBLINGS = 4
 #: seconds a plan from a lattice path is kept without replanning while its setpoint has not
 #: left its start (see :meth:`Explorer._lattice_kept`)
 LATTICE_KEEP = 3.0
-#: metres beyond which returns clear space but mark nothing: the raw depth noise there is
-#: 0.1 m, a cell (2% of 5 m), the filtered noise under a third of it
-MAP_RANGE = 5.0
+#: metres beyond which returns clear space but mark nothing. 3.5, not 5: with the sim's
+#: vision estimate error (about 2 cm a axis, slowly varying) returns from 3.5-5 m put cells
+#: two cells in front of surfaces (offline, 10 warehouse flights with that error, two seeds:
+#: 16 and 19 of 7.4-7.7 M returns, 2 built-map cells each time; 3.5 m with
+#: ``sensors.PLANAR_NEAR`` at 2 m: none of 7.2 M, no built-map cell; flights 21% longer)
+MAP_RANGE = 3.5
 #: the depth camera's decimation filter (RealSense's, k x k blocks to their median) before
 #: mapping: 4, so a 424 x 240 frame maps 106 x 60 rays
 DECIMATION = 4
@@ -1051,20 +1054,23 @@ class Explorer:
 
 
 def fly_offline(ex: Explorer, seconds: float = 60.0, dt: float = 0.02, *,
-                progress: Any = None) -> tuple[str, np.ndarray]:
+                progress: Any = None,
+                estimate: Callable[[float, np.ndarray], np.ndarray] | None = None,
+                ) -> tuple[str, np.ndarray]:
     """The explorer's loop without a vehicle: the vehicle is where its setpoint is, its
     heading turns towards the yaw target at 1.5 rad/s, a frame every 1/15 s from the true
     pose, for at most ``seconds`` of flight in steps of ``dt``. Returns the status
     (``"reached"`` once the setpoint rests within 0.1 m of the goal) and the last position.
     What tests and benchmarks fly to study the explorer alone (no sim, no MAVLink);
-    ``progress``: called with the flight time after each step."""
+    ``progress``: called with the flight time after each step; ``estimate(t, position)``:
+    the estimated position each frame is integrated at (default: the true one)."""
     from ..sensors import rotation
 
     pos, heading, t, last = ex.start.copy(), ex.yaw_target, 0.0, -1.0
     while t < seconds and ex.status == "exploring":
         if t - last >= 1 / 15:
             last = t
-            ex.sense(pos, rotation(heading))
+            ex.sense(pos, rotation(heading), None if estimate is None else estimate(t, pos))
         pos, yaw, _ = ex.advance(t, dt, pos)
         heading += max(-1.5 * dt, min(1.5 * dt, _wrap(yaw - heading)))
         t += dt
