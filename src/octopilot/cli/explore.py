@@ -54,9 +54,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--fov", type=float, default=None, metavar="DEG",
                    help="the sensor's field of view: horizontal (depth) or vertical (lidar)")
     p.add_argument("--map-range", type=float, default=None, metavar="M",
-                   help="returns beyond M metres clear space but mark nothing (default 5 for "
-                        "the depth camera: its raw noise there is 0.1 m, a cell; the lidar's "
-                        "range)")
+                   help="returns beyond M metres clear space but mark nothing (default 3.5 "
+                        "for the depth camera: farther returns, placed at the vehicle's "
+                        "estimate, put cells in front of surfaces; the lidar's range)")
     # the literal is flight.explore.DECIMATION (importing it here would load numpy and the
     # flight stack for every command's parser); a test holds the two equal
     p.add_argument("--decimation", type=int, default=4, metavar="K",
