@@ -53,7 +53,7 @@ from tqdm import tqdm
 from octopilot.collision import CollisionChecker
 from octopilot.errors import OctopilotError
 from octopilot.flight import fly_path, plan_for_flight
-from octopilot.flight.explore import explore
+from octopilot.flight.explore import MAP_RANGE, explore
 from octopilot.flight.sim import SimProcess
 from octopilot.occupancy import OCCUPIED, OccupancyMap
 from octopilot.testzone import SCENARIOS, STUDY_BOUNDS, STUDY_BOUNDS_F, test_zone_map
@@ -216,8 +216,8 @@ def fly_explore(m: OccupancyMap, path: Path, start, goal, speedup: float,
 
 def octomap_frame_time(m: OccupancyMap, decimation: int = 1) -> float | None:
     """Seconds octomap-python's insertPointCloud takes for one depth frame at 0.1 m, its
-    returns cut at explore's 5 m map range: the raw 424 x 240 frame, or the frame through
-    explore's decimation filter (``decimation``: what explore itself maps)."""
+    returns cut at explore's map range (``MAP_RANGE``): the raw 424 x 240 frame, or the frame
+    through explore's decimation filter (``decimation``: what explore itself maps)."""
     try:
         import octomap
     except ImportError:
@@ -228,7 +228,7 @@ def octomap_frame_time(m: OccupancyMap, decimation: int = 1) -> float | None:
     tree = octomap.OcTree(RES)
     t0 = time.perf_counter()
     tree.insertPointCloud(f.points.astype(np.float64), np.array([0.0, 0.0, 1.0]),
-                          maxrange=5.0)
+                          maxrange=MAP_RANGE)
     return time.perf_counter() - t0
 
 
@@ -380,9 +380,10 @@ def report(recs: list[dict], maps: dict, sensor: str = "depth") -> None:
 
     t_raw, t_dec = octomap_frame_time(tz), octomap_frame_time(tz, DECIMATION)
     if t_raw is not None and t_dec is not None and frames:
-        print(f"octomap-python insertPointCloud at {RES} m, returns cut at 5 m: the raw "
-              f"424x240 frame {1e3 * t_raw:.0f} ms, the {DECIMATION}x{DECIMATION}-decimated "
-              f"frame explore maps {1e3 * t_dec:.1f} ms (our whole frame, casting included: "
+        print(f"octomap-python insertPointCloud at {RES} m, returns cut at {MAP_RANGE:g} m: "
+              f"the raw 424x240 frame {1e3 * t_raw:.0f} ms, the "
+              f"{DECIMATION}x{DECIMATION}-decimated frame explore maps {1e3 * t_dec:.1f} ms "
+              f"(our whole frame, casting included: "
               f"{np.median(frames):.1f} ms median)")
     if occ:
         print(f"built maps: {occ} occupied cells, {occ - one} beyond one cell of an occupied "

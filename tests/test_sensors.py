@@ -172,9 +172,9 @@ def test_a_decimated_camera_sees_the_wall_with_less_noise_through_block_centres(
     dec = DepthCamera(width=128, height=96, decimation=4)
     fr, fd = raw.frame(m, [1.5, 0, 1.5], seed=2), dec.frame(m, [1.5, 0, 1.5], seed=2)
     assert fd.depth.shape == (24, 32) and len(fd.points) == 24 * 32
-    # a block on the image's border (1.5 m away, nearer than PLANAR_NEAR: kept alone) reads the mean of 16 Gaussian
-    # depths: 1 / 4 of one's sigma (the median's would be 1.25 / 4); one inside it reads the
-    # plane of its 3 x 3 blocks' means: 1 / 12
+    # a block on the image's border (1.5 m away, nearer than PLANAR_NEAR: kept alone) reads
+    # the mean of 16 Gaussian depths: 1 / 4 of one's sigma (the median's would be 1.25 / 4);
+    # one inside it reads the plane of its 3 x 3 blocks' means: 1 / 12
     err = (fd.points[:, 0] - 3.0).reshape(24, 32)
     border = np.ones((24, 32), bool)
     border[1:-1, 1:-1] = False
