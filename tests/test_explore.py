@@ -694,7 +694,7 @@ def test_the_setpoint_neither_leaps_after_a_stall_nor_feeds_forward_faster_than_
     truth = OccupancyMap.from_boxes([(6, 6.3, -3, 3, 0, 3)], resolution=0.1,
                                     bounds=[-1, 12, -3, 3, 0, 3])
     ex = Explorer(truth, (0, 0, 1), (10, 0, 1), sensor=make_sensor("depth"), radius=0.4,
-                  margin=0.05)
+                  margin=0.05, map_range=5.0)
     for _ in range(2):  # FIRST_LOOK
         ex.sense(np.array([0.0, 0.0, 1.0]), rotation(0.0))
     assert ex.replan(0.0)
